@@ -1,0 +1,1 @@
+//! Cognitive tracker, cognitive node and drift-source identification (being written).
