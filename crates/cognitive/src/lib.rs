@@ -1,1 +1,5 @@
-//! Cognitive tracker, cognitive node and drift-source identification (being written).
+//! Cognitive tracker, cognitive node and drift-source identification.
+
+pub mod error;
+pub mod model;
+pub mod tracker;
