@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Set up a fresh machine for gaslift-twin: Python environment (pinned), the Python package with
+# its Rust extension, and the Node.js packages the MCAP interoperability test uses.
+# Idempotent: a second run only checks what is already there.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+log() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
+
+command -v cargo >/dev/null || { echo "setup: cargo not found: install Rust (rustup) first" >&2; exit 1; }
+command -v python3 >/dev/null || { echo "setup: python3 not found" >&2; exit 1; }
+
+# Python: one venv at .venv with the pinned resolution in py/requirements.txt.
+if [ ! -x .venv/bin/python ]; then
+  log "creating .venv"
+  python3 -m venv .venv
+fi
+stamp=.venv/.requirements.sha
+want=$(sha256sum py/requirements.txt | cut -d' ' -f1)
+if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+  log "installing pinned Python requirements (torch is large: a few minutes on a fresh machine)"
+  .venv/bin/pip install -q --upgrade pip
+  .venv/bin/pip install -q -r py/requirements.txt
+  echo "$want" >"$stamp"
+fi
+
+# The Python package and its pyo3 extension (built by maturin through pip).
+if [ -f py/offline_train/pyproject.toml ]; then
+  log "installing py/offline_train (builds the Rust extension)"
+  .venv/bin/pip install -q --no-build-isolation ./py/offline_train
+fi
+
+# Node.js: the official MCAP reader (@mcap/core) for the recording interoperability test.
+if [ -f tests/node/package-lock.json ] && command -v npm >/dev/null; then
+  if [ ! -d tests/node/node_modules ] || [ tests/node/package-lock.json -nt tests/node/node_modules ]; then
+    log "installing tests/node packages"
+    (cd tests/node && npm ci --no-audit --no-fund --loglevel=error)
+  fi
+fi
+log "done"

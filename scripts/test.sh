@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The project's test command (README, CI): formatting, lints, Rust tests, Python tests.
+# Runs scripts/setup.sh first, so it works on a fresh clone.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scripts/setup.sh
+
+step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
+
+step "rustfmt"
+cargo fmt --all -- --check
+step "clippy"
+cargo clippy --workspace --all-targets --locked -- -D warnings
+step "domain crates stay pure"
+.venv/bin/python scripts/check_crate_deps.py
+step "cargo test"
+cargo test --workspace --locked
+step "ruff"
+.venv/bin/ruff format --check scripts py tests
+.venv/bin/ruff check scripts py tests
+if compgen -G "tests/python/test_*.py" >/dev/null || [ -d py/offline_train/tests ]; then
+  step "pytest"
+  .venv/bin/python -m pytest -q tests/python $( [ -d py/offline_train/tests ] && echo py/offline_train/tests )
+fi
