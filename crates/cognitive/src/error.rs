@@ -60,12 +60,8 @@ pub enum IdentifyError {
     Config(#[from] ConfigError),
     #[error("expected {expected} wells of measurements, got {found}")]
     WellCount { expected: usize, found: usize },
-    #[error("well {well}: `{field}` is not finite ({value})")]
-    NotFinite {
-        well: usize,
-        field: &'static str,
-        value: f64,
-    },
+    #[error("`{field}` is not finite or out of range ({value})")]
+    NotFinite { field: String, value: f64 },
     #[error("sample seq {seq} does not follow seq {last}; call `gap()` after a plant restart")]
     SeqNotIncreasing { last: u64, seq: u64 },
     #[error("well {well}: model failure at t = {t_s} s: {source}")]

@@ -179,6 +179,11 @@ impl WellModel {
         })
     }
 
+    /// Total pipe volume [m3].
+    pub fn volume_m3(&self) -> f64 {
+        self.volume
+    }
+
     pub fn rig(&self) -> &RigParams {
         &self.rig
     }
