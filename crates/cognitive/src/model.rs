@@ -77,6 +77,8 @@ pub struct RigParams {
     pub h_r_m: f64,
     /// Pipe diameter [m].
     pub d_m: f64,
+    /// The literal the rig source uses for pi in the friction term (3.14).
+    pub pi_friction: f64,
     /// Standard gas density [kg/m3], used only with [`GasConversion::StandardDensity`].
     pub rho_g_std_kg_m3: f64,
     /// Gas injection conversion convention.
@@ -86,6 +88,8 @@ pub struct RigParams {
 }
 
 impl Default for RigParams {
+    // 3.14 is the source's literal in the friction term, not an approximation of PI here.
+    #[allow(clippy::approx_constant)]
     fn default() -> Self {
         Self {
             r_j_per_mol_k: 8.314,
@@ -99,6 +103,7 @@ impl Default for RigParams {
             l_r_m: 2.2,
             h_r_m: 2.2,
             d_m: 0.02,
+            pi_friction: 3.14,
             rho_g_std_kg_m3: 1.2041,
             gas_conversion: GasConversion::AtBottomholeDensity,
             // From the source's stored constants res_theta = 1/(theta_res^2 * 1e9) and
@@ -199,7 +204,8 @@ impl WellModel {
         let p_pump = u.p_pump_bar * PA_PER_BAR;
         let w_l = v_o * self.well.theta_res_m2 * sqrt0(p.rho_l_kg_m3 * (p_pump - p_bi));
         let d4 = p.d_m.powi(4);
-        let friction = 128.0 * p.mu_pa_s * (p.l_w_m + p.l_r_m) * w_l / (3.14 * d4 * rho_mix);
+        let friction =
+            128.0 * p.mu_pa_s * (p.l_w_m + p.l_r_m) * w_l / (p.pi_friction * d4 * rho_mix);
         let p_rh = p_bi - rho_mix * p.g_m_s2 * p.h_r_m - friction;
         let w_tot = self.well.theta_top_m2 * sqrt0(rho_mix * (p_rh - p.p_atm_pa));
         let liquid_fraction = if m_g + m_l > 0.0 {

@@ -1,0 +1,837 @@
+//! The cognitive node: from "the plant left the band" to "a new posterior is serving".
+//!
+//! ```text
+//!  tracking ──Z>s──► drift_suspected ──► source_identified ─────────────────► data_ready ──► training
+//!     ▲                    │                                                   ▲              │  │
+//!     │                    └──► source_unidentified ──► collecting_data ──────┘   swap ──────┘  │
+//!     │                                                                                          ▼  │ failed,
+//!     └──────────── refractory ◄──────────────────────────────────────── swapped                  │ rejected,
+//!     └──────────────────────────────────────────────────────────────────────────────────────────┘ timed out
+//! ```
+//!
+//! The node is a pure state machine: the daemon feeds it [`Input`]s (every sample's bands and
+//! measurements with the estimator's report, and notifications from the trainer and the
+//! twin), and gets back a [`Step`]: the transitions as [`Event`]s (publish them on
+//! `twin/cognitive`), the [`Action`]s to carry out (publish a retrain request, cancel one,
+//! rebase the estimator) and the tracker counts of the sample. The node owns the trackers, so
+//! that a swap, a failure or a plant restart restarts their windows in one place.
+//!
+//! Two clocks: plant time `t_s` comes with the samples and stamps the events; the caller's
+//! monotonic `clock_s` (wall seconds in a live run) comes with every input and times the
+//! training, because a lockstep run pauses plant time while the trainer works.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ConfigError, NodeError};
+use crate::identify::{IdentificationReport, Parameter, WellEstimate};
+use crate::tracker::{TargetSample, TargetStatus, TrackerBank, TrackerConfig};
+
+/// Node states. Transient ones (source_*, data_ready, swapped) are entered and left within
+/// one input, but each still gets its events so that the trace reads as the design does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NodeState {
+    Tracking,
+    DriftSuspected,
+    SourceIdentified,
+    SourceUnidentified,
+    CollectingData,
+    DataReady,
+    Training,
+    Swapped,
+    Refractory,
+}
+
+/// Node settings. Defaults follow the paper (MH 100, sensitivity 1, 5000 s of process data).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NodeConfig {
+    pub tracker: TrackerConfig,
+    /// Use the drift-source estimator; off reproduces the paper's unidentified scenario 2.
+    pub identification: bool,
+    /// Samples to wait in drift_suspected for the estimator to name a well.
+    pub identification_wait_samples: usize,
+    /// Samples of process data to collect when the source is unidentified (paper: 5000 s).
+    pub data_wait_samples: usize,
+    /// Samples after a swap during which the trackers do not trigger.
+    pub refractory_samples: usize,
+    /// Longest time from a retrain request to the swap, on the caller's clock [s].
+    pub training_timeout_s: f64,
+    /// Samples after a failed training during which the trackers do not trigger, so that
+    /// the drift that is still there does not re-request at once.
+    pub failure_holdoff_samples: usize,
+    /// For a continuing degradation, the DoE spans the opening from now to this far ahead
+    /// along the estimated slope [s].
+    pub doe_horizon_s: f64,
+}
+
+impl Default for NodeConfig {
+    fn default() -> Self {
+        Self {
+            tracker: TrackerConfig::default(),
+            identification: true,
+            identification_wait_samples: 60,
+            data_wait_samples: 5000,
+            refractory_samples: 300,
+            training_timeout_s: 120.0,
+            failure_holdoff_samples: 300,
+            doe_horizon_s: 1800.0,
+        }
+    }
+}
+
+impl NodeConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.tracker.validate().map_err(|e| e.within("tracker"))?;
+        if self.data_wait_samples == 0 {
+            return Err(ConfigError::new(
+                "data_wait_samples",
+                "must be at least 1 sample (got 0)",
+            ));
+        }
+        if !(self.training_timeout_s.is_finite() && self.training_timeout_s > 0.0) {
+            return Err(ConfigError::new(
+                "training_timeout_s",
+                format!(
+                    "must be a finite number > 0 (got {})",
+                    self.training_timeout_s
+                ),
+            ));
+        }
+        if !(self.doe_horizon_s.is_finite() && self.doe_horizon_s >= 0.0) {
+            return Err(ConfigError::new(
+                "doe_horizon_s",
+                format!("must be a finite number >= 0 (got {})", self.doe_horizon_s),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The state at which the offline instance should generate new DoE data for one well.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DoeState {
+    /// Well number, 1-based.
+    pub well: usize,
+    pub parameter: Parameter,
+    /// Estimated opening now [1].
+    pub v_o: f64,
+    /// Its standard deviation [1].
+    pub v_o_std: f64,
+    /// Estimated rate of a continuing degradation [1/s]; `None` for a step.
+    pub slope_per_s: Option<f64>,
+    /// The opening `doe_horizon_s` ahead along the slope (= v_o for a step), within [0, 1].
+    pub v_o_end: f64,
+}
+
+/// What the trainer should learn from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum RetrainMode {
+    /// Identified source: a new DoE through the plant model at the estimated state.
+    OfflineDoe { states: Vec<DoeState> },
+    /// Unidentified source: the recorded process data of samples `from_seq..=to_seq`.
+    ProcessData { from_seq: u64, to_seq: u64 },
+}
+
+/// A request for online learning (`twin/retrain`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RetrainPlan {
+    /// Request id, increasing from 1; notifications refer to it.
+    pub id: u64,
+    /// Sample at which the request was made.
+    pub seq: u64,
+    pub t_s: f64,
+    /// Wells to retrain, 1-based.
+    pub wells: Vec<usize>,
+    /// Targets whose tracker fired.
+    pub targets: Vec<String>,
+    /// Posterior version in service when the request was made.
+    pub parent_version: Option<u64>,
+    pub mode: RetrainMode,
+}
+
+/// What the daemon should do.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "action", rename_all = "snake_case")]
+pub enum Action {
+    /// Publish this request on `twin/retrain`.
+    RequestRetrain(RetrainPlan),
+    /// Tell the trainer to drop request `id` (it timed out or was overtaken).
+    CancelRetrain { id: u64, reason: String },
+    /// The serving posterior now describes `well` at opening `v_o`: call
+    /// `Identifier::set_reference`.
+    SetIdentifierReference { well: usize, v_o: f64 },
+}
+
+/// Supporting data of an event.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum EventDetail {
+    /// The trackers that fired.
+    Drift {
+        fired: Vec<TargetStatus>,
+    },
+    /// The estimator's verdict for the wells it named.
+    Identified {
+        estimates: Vec<WellEstimate>,
+    },
+    RetrainRequested {
+        plan: RetrainPlan,
+    },
+    Swapped {
+        version: u64,
+        id: Option<u64>,
+    },
+    Failed {
+        id: u64,
+        reason: String,
+    },
+}
+
+/// One transition (or, with `from == to`, a notification the node took note of).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Event {
+    /// Event number, increasing from 1.
+    pub index: u64,
+    /// Latest sample seq (0 before the first sample).
+    pub seq: u64,
+    /// Plant time of the latest sample [s].
+    pub t_s: f64,
+    /// Caller's clock at the input [s].
+    pub clock_s: f64,
+    pub from: NodeState,
+    pub to: NodeState,
+    pub reason: String,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub detail: Option<EventDetail>,
+}
+
+/// One sample as the node sees it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sample {
+    pub seq: u64,
+    pub t_s: f64,
+    /// Band and measurement of every tracked target.
+    pub targets: Vec<TargetSample>,
+    /// The estimator's report for this sample, if it runs.
+    pub identification: Option<IdentificationReport>,
+}
+
+/// Everything the node reacts to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "input", rename_all = "snake_case")]
+pub enum Input {
+    Sample(Sample),
+    /// The plant restarted (or samples were lost): windows restart, seq may start over.
+    Gap {
+        reason: String,
+    },
+    /// The trainer took request `id`.
+    RetrainAccepted {
+        id: u64,
+    },
+    /// The trainer gave up on request `id`.
+    RetrainFailed {
+        id: u64,
+        reason: String,
+    },
+    /// The twin rejected the posterior pushed for request `id`.
+    PosteriorRejected {
+        id: u64,
+        reason: String,
+    },
+    /// The twin swapped in posterior `version`; `id` is the request it answers, `None` for a
+    /// push from elsewhere (an operator).
+    PosteriorSwapped {
+        version: u64,
+        id: Option<u64>,
+    },
+    /// Time passes without a sample (a paused lockstep clock): lets a training time out.
+    Tick,
+}
+
+/// The node's answer to one input.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Step {
+    pub events: Vec<Event>,
+    pub actions: Vec<Action>,
+    /// Tracker counts of this sample (empty for other inputs).
+    pub trackers: Vec<TargetStatus>,
+}
+
+/// A summary for status messages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NodeStatus {
+    pub state: NodeState,
+    pub posterior_version: Option<u64>,
+    pub in_flight: Option<RetrainPlan>,
+    /// Samples of process data collected so far (collecting_data).
+    pub collected_samples: u64,
+    /// Samples left in the refractory period or the failure hold-off.
+    pub quiet_samples_left: usize,
+}
+
+/// The cognitive node.
+#[derive(Debug, Clone, Serialize)]
+pub struct CognitiveNode {
+    config: NodeConfig,
+    trackers: TrackerBank,
+    state: NodeState,
+    events: u64,
+    last_seq: Option<u64>,
+    /// Latest sample (seq, t_s), for stamping events of other inputs.
+    latest: (u64, f64),
+    last_clock_s: Option<f64>,
+    posterior_version: Option<u64>,
+    next_id: u64,
+    /// drift_suspected: the sample that fired and the targets that did.
+    drift_seq: u64,
+    drift: Vec<TargetStatus>,
+    /// collecting_data: first sample of the collection (None until the next sample).
+    collect_from: Option<u64>,
+    in_flight: Option<RetrainPlan>,
+    requested_clock_s: f64,
+    quiet_left: usize,
+}
+
+/// Parses the well number of a target named `well{i}.<var>`.
+fn well_of(target: &str) -> Option<usize> {
+    target.strip_prefix("well")?.split('.').next()?.parse().ok()
+}
+
+impl CognitiveNode {
+    pub fn new(config: NodeConfig) -> Result<Self, NodeError> {
+        config.validate()?;
+        Ok(Self {
+            trackers: TrackerBank::new(config.tracker)?,
+            config,
+            state: NodeState::Tracking,
+            events: 0,
+            last_seq: None,
+            latest: (0, 0.0),
+            last_clock_s: None,
+            posterior_version: None,
+            next_id: 1,
+            drift_seq: 0,
+            drift: Vec::new(),
+            collect_from: None,
+            in_flight: None,
+            requested_clock_s: 0.0,
+            quiet_left: 0,
+        })
+    }
+
+    /// The node with the version of the posterior serving at start.
+    pub fn with_posterior_version(mut self, version: u64) -> Self {
+        self.posterior_version = Some(version);
+        self
+    }
+
+    pub fn config(&self) -> &NodeConfig {
+        &self.config
+    }
+
+    pub fn state(&self) -> NodeState {
+        self.state
+    }
+
+    pub fn trackers(&self) -> &TrackerBank {
+        &self.trackers
+    }
+
+    pub fn status(&self) -> NodeStatus {
+        NodeStatus {
+            state: self.state,
+            posterior_version: self.posterior_version,
+            in_flight: self.in_flight.clone(),
+            collected_samples: match (self.state, self.collect_from) {
+                (NodeState::CollectingData, Some(from)) => (self.latest.0 + 1).saturating_sub(from),
+                _ => 0,
+            },
+            quiet_samples_left: self.quiet_left,
+        }
+    }
+
+    /// Handles one input at the caller's monotonic `clock_s` [s].
+    pub fn handle(&mut self, clock_s: f64, input: &Input) -> Result<Step, NodeError> {
+        if !clock_s.is_finite() {
+            return Err(NodeError::NotFinite {
+                field: "clock_s",
+                value: clock_s,
+            });
+        }
+        if let Some(last_s) = self.last_clock_s
+            && clock_s < last_s
+        {
+            return Err(NodeError::ClockBackwards { last_s, clock_s });
+        }
+        let mut step = Step::default();
+        if let Input::Sample(s) = input {
+            // Validate before anything changes, so a bad sample leaves the node as it was.
+            if !s.t_s.is_finite() {
+                return Err(NodeError::NotFinite {
+                    field: "t_s",
+                    value: s.t_s,
+                });
+            }
+            if let Some(last) = self.last_seq
+                && s.seq <= last
+            {
+                return Err(NodeError::SeqNotIncreasing { last, seq: s.seq });
+            }
+            step.trackers = self.trackers.update(&s.targets)?;
+            self.last_seq = Some(s.seq);
+            self.latest = (s.seq, s.t_s);
+        }
+        self.last_clock_s = Some(clock_s);
+        self.check_timeout(clock_s, &mut step);
+        match input {
+            Input::Sample(s) => self.on_sample(clock_s, s, &mut step),
+            Input::Gap { reason } => self.on_gap(clock_s, reason, &mut step),
+            Input::RetrainAccepted { id } => {
+                if self.is_in_flight(*id) {
+                    self.note(clock_s, format!("trainer accepted request {id}"), &mut step);
+                } else {
+                    self.note(
+                        clock_s,
+                        format!("ignored: acceptance of request {id}, which is not in flight"),
+                        &mut step,
+                    );
+                }
+            }
+            Input::RetrainFailed { id, reason } => self.on_failure(
+                clock_s,
+                *id,
+                format!("training failed: {reason}"),
+                &mut step,
+            ),
+            Input::PosteriorRejected { id, reason } => self.on_failure(
+                clock_s,
+                *id,
+                format!("twin rejected the new posterior: {reason}"),
+                &mut step,
+            ),
+            Input::PosteriorSwapped { version, id } => {
+                self.on_swap(clock_s, *version, *id, &mut step)
+            }
+            Input::Tick => {}
+        }
+        Ok(step)
+    }
+
+    fn is_in_flight(&self, id: u64) -> bool {
+        self.state == NodeState::Training && self.in_flight.as_ref().is_some_and(|p| p.id == id)
+    }
+
+    fn go(
+        &mut self,
+        clock_s: f64,
+        to: NodeState,
+        reason: String,
+        detail: Option<EventDetail>,
+        step: &mut Step,
+    ) {
+        self.events += 1;
+        step.events.push(Event {
+            index: self.events,
+            seq: self.latest.0,
+            t_s: self.latest.1,
+            clock_s,
+            from: self.state,
+            to,
+            reason,
+            detail,
+        });
+        self.state = to;
+    }
+
+    fn note(&mut self, clock_s: f64, reason: String, step: &mut Step) {
+        self.go(clock_s, self.state, reason, None, step);
+    }
+
+    fn check_timeout(&mut self, clock_s: f64, step: &mut Step) {
+        if self.state != NodeState::Training {
+            return;
+        }
+        let waited = clock_s - self.requested_clock_s;
+        if waited <= self.config.training_timeout_s {
+            return;
+        }
+        let Some(plan) = self.in_flight.take() else {
+            return;
+        };
+        let reason = format!(
+            "training of request {} timed out after {waited:.1} s (limit {} s); old posterior keeps serving",
+            plan.id, self.config.training_timeout_s
+        );
+        step.actions.push(Action::CancelRetrain {
+            id: plan.id,
+            reason: reason.clone(),
+        });
+        self.fail_to_tracking(clock_s, plan.id, reason, step);
+    }
+
+    fn fail_to_tracking(&mut self, clock_s: f64, id: u64, reason: String, step: &mut Step) {
+        self.in_flight = None;
+        self.trackers.reset();
+        self.quiet_left = self.config.failure_holdoff_samples;
+        let detail = EventDetail::Failed {
+            id,
+            reason: reason.clone(),
+        };
+        self.go(
+            clock_s,
+            NodeState::Tracking,
+            format!(
+                "{reason}; trackers hold off for {} samples",
+                self.quiet_left
+            ),
+            Some(detail),
+            step,
+        );
+    }
+
+    fn on_failure(&mut self, clock_s: f64, id: u64, reason: String, step: &mut Step) {
+        if self.is_in_flight(id) {
+            self.fail_to_tracking(clock_s, id, reason, step);
+        } else {
+            self.note(
+                clock_s,
+                format!("ignored: failure of request {id}, which is not in flight ({reason})"),
+                step,
+            );
+        }
+    }
+
+    fn on_swap(&mut self, clock_s: f64, version: u64, id: Option<u64>, step: &mut Step) {
+        let plan = self.in_flight.take();
+        let answered = matches!((&plan, id), (Some(p), Some(i)) if p.id == i)
+            && self.state == NodeState::Training;
+        let reason = if answered {
+            format!(
+                "posterior version {version} for request {} swapped in",
+                id.unwrap_or_default()
+            )
+        } else {
+            if let Some(p) = &plan {
+                step.actions.push(Action::CancelRetrain {
+                    id: p.id,
+                    reason: format!("overtaken by posterior version {version}"),
+                });
+            }
+            format!("posterior version {version} swapped in from outside the node")
+        };
+        if answered
+            && let Some(RetrainPlan {
+                mode: RetrainMode::OfflineDoe { states },
+                ..
+            }) = &plan
+        {
+            step.actions
+                .extend(states.iter().map(|s| Action::SetIdentifierReference {
+                    well: s.well,
+                    v_o: s.v_o,
+                }));
+        }
+        self.posterior_version = Some(version);
+        self.collect_from = None;
+        self.go(
+            clock_s,
+            NodeState::Swapped,
+            reason,
+            Some(EventDetail::Swapped { version, id }),
+            step,
+        );
+        self.trackers.reset();
+        self.quiet_left = self.config.refractory_samples;
+        self.go(
+            clock_s,
+            NodeState::Refractory,
+            format!(
+                "trackers restarted; {} samples before they may trigger again",
+                self.quiet_left
+            ),
+            None,
+            step,
+        );
+        if self.quiet_left == 0 {
+            self.go(
+                clock_s,
+                NodeState::Tracking,
+                "no refractory period configured".into(),
+                None,
+                step,
+            );
+        }
+    }
+
+    fn on_gap(&mut self, clock_s: f64, reason: &str, step: &mut Step) {
+        self.trackers.reset();
+        self.last_seq = None;
+        match self.state {
+            NodeState::DriftSuspected => self.go(
+                clock_s,
+                NodeState::Tracking,
+                format!("gap ({reason}): drift evidence discarded, trackers restarted"),
+                None,
+                step,
+            ),
+            NodeState::CollectingData => {
+                self.collect_from = None;
+                self.note(
+                    clock_s,
+                    format!("gap ({reason}): process data must be contiguous, collection restarts"),
+                    step,
+                );
+            }
+            _ => self.note(clock_s, format!("gap ({reason}): trackers restarted"), step),
+        }
+    }
+
+    fn on_sample(&mut self, clock_s: f64, s: &Sample, step: &mut Step) {
+        match self.state {
+            NodeState::Tracking => {
+                if self.quiet_left > 0 {
+                    self.quiet_left -= 1;
+                    return;
+                }
+                let fired: Vec<TargetStatus> =
+                    step.trackers.iter().filter(|t| t.fired).cloned().collect();
+                if fired.is_empty() {
+                    return;
+                }
+                let list = fired
+                    .iter()
+                    .map(|t| format!("{} Z={}/{}", t.target, t.z, t.window))
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                self.drift_seq = s.seq;
+                self.drift = fired.clone();
+                self.go(
+                    clock_s,
+                    NodeState::DriftSuspected,
+                    format!(
+                        "outside the band more than {} times in the horizon: {list}",
+                        self.config.tracker.sensitivity
+                    ),
+                    Some(EventDetail::Drift { fired }),
+                    step,
+                );
+                self.suspect(clock_s, s, step);
+            }
+            NodeState::DriftSuspected => self.suspect(clock_s, s, step),
+            NodeState::CollectingData => self.collect(clock_s, s, step),
+            NodeState::Refractory => {
+                self.quiet_left = self.quiet_left.saturating_sub(1);
+                if self.quiet_left == 0 {
+                    self.trackers.reset();
+                    self.go(
+                        clock_s,
+                        NodeState::Tracking,
+                        "refractory period over; trackers restarted".into(),
+                        None,
+                        step,
+                    );
+                }
+            }
+            // Training waits for notifications; the transient states are never at rest.
+            _ => {}
+        }
+    }
+
+    fn suspect(&mut self, clock_s: f64, s: &Sample, step: &mut Step) {
+        if !self.config.identification {
+            self.go(
+                clock_s,
+                NodeState::SourceUnidentified,
+                "drift-source identification is switched off".into(),
+                None,
+                step,
+            );
+            return self.start_collecting(clock_s, s, step);
+        }
+        let named: Vec<WellEstimate> = s
+            .identification
+            .as_ref()
+            .map(|r| r.identified().cloned().collect())
+            .unwrap_or_default();
+        if !named.is_empty() {
+            return self.identified(clock_s, s, named, step);
+        }
+        let waited = s.seq - self.drift_seq;
+        if waited as usize >= self.config.identification_wait_samples {
+            self.go(
+                clock_s,
+                NodeState::SourceUnidentified,
+                format!("no well identified within {waited} samples of the drift"),
+                None,
+                step,
+            );
+            self.start_collecting(clock_s, s, step);
+        }
+    }
+
+    fn identified(&mut self, clock_s: f64, s: &Sample, named: Vec<WellEstimate>, step: &mut Step) {
+        let list = named
+            .iter()
+            .map(|w| {
+                let slope = if w.continuing {
+                    format!(
+                        ", continuing at {:.3e} ± {:.1e} /s",
+                        w.slope_per_s, w.slope_std_per_s
+                    )
+                } else {
+                    String::new()
+                };
+                format!(
+                    "well{} v_o {:.4} ± {:.4} (reference {:.4}, z {:.1}){slope}",
+                    w.well, w.estimate, w.std, w.reference, w.z
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("; ");
+        let states: Vec<DoeState> = named
+            .iter()
+            .map(|w| {
+                let slope = w.continuing.then_some(w.slope_per_s);
+                let end = w.estimate + slope.unwrap_or(0.0) * self.config.doe_horizon_s;
+                DoeState {
+                    well: w.well,
+                    parameter: w.parameter,
+                    v_o: w.estimate,
+                    v_o_std: w.std,
+                    slope_per_s: slope,
+                    v_o_end: end.clamp(0.0, 1.0),
+                }
+            })
+            .collect();
+        self.go(
+            clock_s,
+            NodeState::SourceIdentified,
+            list,
+            Some(EventDetail::Identified { estimates: named }),
+            step,
+        );
+        self.go(
+            clock_s,
+            NodeState::DataReady,
+            "DoE through the plant model at the estimated state".into(),
+            None,
+            step,
+        );
+        let wells = states.iter().map(|d| d.well).collect();
+        self.request(clock_s, s, wells, RetrainMode::OfflineDoe { states }, step);
+    }
+
+    fn start_collecting(&mut self, clock_s: f64, s: &Sample, step: &mut Step) {
+        // The samples since the drift fired are already post-fault process data.
+        self.collect_from = Some(self.drift_seq);
+        self.go(
+            clock_s,
+            NodeState::CollectingData,
+            format!(
+                "collecting {} samples of process data from seq {}",
+                self.config.data_wait_samples, self.drift_seq
+            ),
+            None,
+            step,
+        );
+        self.collect(clock_s, s, step);
+    }
+
+    fn collect(&mut self, clock_s: f64, s: &Sample, step: &mut Step) {
+        let from = *self.collect_from.get_or_insert(s.seq);
+        let collected = s.seq - from + 1;
+        if collected < self.config.data_wait_samples as u64 {
+            return;
+        }
+        self.go(
+            clock_s,
+            NodeState::DataReady,
+            format!(
+                "{collected} samples of process data collected (seq {from}..={})",
+                s.seq
+            ),
+            None,
+            step,
+        );
+        let mut wells: Vec<usize> = self
+            .drift
+            .iter()
+            .filter_map(|t| well_of(&t.target))
+            .collect();
+        wells.sort_unstable();
+        wells.dedup();
+        self.request(
+            clock_s,
+            s,
+            wells,
+            RetrainMode::ProcessData {
+                from_seq: from,
+                to_seq: s.seq,
+            },
+            step,
+        );
+    }
+
+    fn request(
+        &mut self,
+        clock_s: f64,
+        s: &Sample,
+        wells: Vec<usize>,
+        mode: RetrainMode,
+        step: &mut Step,
+    ) {
+        let plan = RetrainPlan {
+            id: self.next_id,
+            seq: s.seq,
+            t_s: s.t_s,
+            wells,
+            targets: self.drift.iter().map(|t| t.target.clone()).collect(),
+            parent_version: self.posterior_version,
+            mode,
+        };
+        self.next_id += 1;
+        self.requested_clock_s = clock_s;
+        self.in_flight = Some(plan.clone());
+        step.actions.push(Action::RequestRetrain(plan.clone()));
+        self.go(
+            clock_s,
+            NodeState::Training,
+            format!(
+                "retrain request {} sent; times out after {} s",
+                plan.id, self.config.training_timeout_s
+            ),
+            Some(EventDetail::RetrainRequested { plan }),
+            step,
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn well_numbers_parse_from_target_names() {
+        assert_eq!(well_of("well2.m_l_kg"), Some(2));
+        assert_eq!(well_of("well10.q_l_lpm"), Some(10));
+        assert_eq!(well_of("p_pump_bar"), None);
+    }
+
+    #[test]
+    fn bad_config_names_the_nested_field() {
+        let mut c = NodeConfig::default();
+        c.tracker.horizon_samples = 0;
+        let err = c.validate().unwrap_err();
+        assert_eq!(err.field, "tracker.horizon_samples");
+        let c = NodeConfig {
+            training_timeout_s: f64::NAN,
+            ..NodeConfig::default()
+        };
+        assert_eq!(c.validate().unwrap_err().field, "training_timeout_s");
+        let parsed: Result<NodeConfig, _> = serde_json::from_str(r#"{"refractory": 10}"#);
+        assert!(parsed.unwrap_err().to_string().contains("refractory"));
+    }
+}

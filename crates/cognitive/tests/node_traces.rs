@@ -1,0 +1,375 @@
+//! Full state-machine traces of the cognitive node, checked against snapshot files, plus the
+//! properties each trace must have whatever the snapshot says.
+
+#[path = "common/snapshot.rs"]
+mod snapshot;
+
+use cognitive::NodeError;
+use cognitive::identify::{IdentificationReport, Parameter, WellEstimate};
+use cognitive::node::{
+    Action, CognitiveNode, Event, Input, NodeConfig, NodeState, RetrainMode, Sample,
+};
+use cognitive::tracker::TargetSample;
+use serde_json::json;
+
+const TARGETS: [&str; 6] = [
+    "well1.m_g_kg",
+    "well1.m_l_kg",
+    "well2.m_g_kg",
+    "well2.m_l_kg",
+    "well3.m_g_kg",
+    "well3.m_l_kg",
+];
+
+/// What the estimator says about one well at one sample.
+#[derive(Clone, Copy)]
+struct Verdict {
+    well: usize,
+    estimate: f64,
+    slope: Option<f64>,
+}
+
+/// Feeds a node and records every event and action.
+struct Driver {
+    node: CognitiveNode,
+    seq: u64,
+    clock_s: f64,
+    events: Vec<Event>,
+    actions: Vec<Action>,
+}
+
+impl Driver {
+    fn new(config: NodeConfig) -> Self {
+        Self {
+            node: CognitiveNode::new(config)
+                .unwrap()
+                .with_posterior_version(1),
+            seq: 0,
+            clock_s: 0.0,
+            events: Vec::new(),
+            actions: Vec::new(),
+        }
+    }
+
+    fn feed(&mut self, input: Input) {
+        let step = self.node.handle(self.clock_s, &input).unwrap();
+        self.events.extend(step.events);
+        self.actions.extend(step.actions);
+    }
+
+    /// `n` samples, 1 s apart on both clocks; `outside` lists the targets whose measurement
+    /// leaves the band [0, 1]; `verdict` is what the estimator reports (None: no well named).
+    fn samples(&mut self, n: u64, outside: &[&str], verdict: Option<Verdict>) {
+        for _ in 0..n {
+            let targets = TARGETS
+                .iter()
+                .map(|t| TargetSample {
+                    target: (*t).into(),
+                    measured: if outside.contains(t) { 1.5 } else { 0.5 },
+                    lower: 0.0,
+                    upper: 1.0,
+                })
+                .collect();
+            let identification = Some(report(self.seq, verdict));
+            self.feed(Input::Sample(Sample {
+                seq: self.seq,
+                t_s: self.seq as f64,
+                targets,
+                identification,
+            }));
+            self.seq += 1;
+            self.clock_s += 1.0;
+        }
+    }
+
+    /// Wall time passes with the plant clock paused (lockstep training).
+    fn wait(&mut self, seconds: f64) {
+        self.clock_s += seconds;
+        self.feed(Input::Tick);
+    }
+
+    fn last_request_id(&self) -> u64 {
+        self.actions
+            .iter()
+            .rev()
+            .find_map(|a| match a {
+                Action::RequestRetrain(p) => Some(p.id),
+                _ => None,
+            })
+            .expect("a retrain request")
+    }
+
+    fn path(&self) -> Vec<NodeState> {
+        let mut p = vec![NodeState::Tracking];
+        p.extend(self.events.iter().filter(|e| e.from != e.to).map(|e| e.to));
+        p
+    }
+
+    fn snapshot(&self, name: &str) {
+        snapshot::assert_snapshot(
+            name,
+            &json!({ "events": self.events, "actions": self.actions }),
+        );
+    }
+}
+
+fn report(seq: u64, verdict: Option<Verdict>) -> IdentificationReport {
+    let nominal = [0.8, 0.4, 0.6];
+    let wells = (1..=3)
+        .map(|well| {
+            let v = verdict.filter(|v| v.well == well);
+            let reference = nominal[well - 1];
+            let estimate = v.map_or(reference, |v| v.estimate);
+            WellEstimate {
+                well,
+                parameter: Parameter::ValveOpening,
+                reference,
+                estimate,
+                std: 0.005,
+                z: (estimate - reference) / 0.005,
+                slope_per_s: v.and_then(|v| v.slope).unwrap_or(0.0),
+                slope_std_per_s: 1e-5,
+                continuing: v.is_some_and(|v| v.slope.is_some()),
+                identified: v.is_some(),
+            }
+        })
+        .collect();
+    IdentificationReport {
+        seq,
+        t_s: seq as f64,
+        wells,
+    }
+}
+
+use NodeState::*;
+
+#[test]
+fn identified_step_is_retrained_from_a_doe_and_settles() {
+    let mut d = Driver::new(NodeConfig::default());
+    d.samples(150, &[], None);
+    // Well 1 leaves the band; the estimator names it three samples later.
+    d.samples(3, &["well1.m_g_kg", "well1.m_l_kg"], None);
+    let named = Verdict {
+        well: 1,
+        estimate: 0.61,
+        slope: None,
+    };
+    d.samples(5, &["well1.m_g_kg", "well1.m_l_kg"], Some(named));
+    let id = d.last_request_id();
+    d.wait(1.0);
+    d.feed(Input::RetrainAccepted { id });
+    d.wait(35.0);
+    d.feed(Input::PosteriorSwapped {
+        version: 2,
+        id: Some(id),
+    });
+    d.samples(400, &[], Some(named));
+    assert_eq!(
+        d.path(),
+        [
+            Tracking,
+            DriftSuspected,
+            SourceIdentified,
+            DataReady,
+            Training,
+            Swapped,
+            Refractory,
+            Tracking
+        ]
+    );
+    let Action::RequestRetrain(plan) = &d.actions[0] else {
+        panic!("first action {:?}", d.actions[0]);
+    };
+    assert_eq!(
+        (plan.wells.as_slice(), plan.parent_version),
+        (&[1][..], Some(1))
+    );
+    let RetrainMode::OfflineDoe { states } = &plan.mode else {
+        panic!("mode {:?}", plan.mode);
+    };
+    assert_eq!((states[0].v_o, states[0].slope_per_s), (0.61, None));
+    assert!(
+        d.actions
+            .contains(&Action::SetIdentifierReference { well: 1, v_o: 0.61 })
+    );
+    // Drift fires on the second outside sample (Z = 2 > 1) and waits for the estimator.
+    assert_eq!(d.events[0].seq, 151);
+    assert_eq!(d.node.status().posterior_version, Some(2));
+    d.snapshot("identified_step");
+}
+
+#[test]
+fn unidentified_drift_waits_for_5000_samples_of_process_data() {
+    // The paper's scenario 2: identification off.
+    let mut d = Driver::new(NodeConfig {
+        identification: false,
+        ..NodeConfig::default()
+    });
+    d.samples(2700, &[], None);
+    d.samples(4999, &["well2.m_l_kg"], None);
+    assert_eq!(d.node.state(), CollectingData);
+    assert_eq!(d.node.status().collected_samples, 4998);
+    d.samples(1, &["well2.m_l_kg"], None);
+    assert!(d.actions.is_empty());
+    // Sample 7700 is the 5000th from the drift at 2701.
+    d.samples(1, &["well2.m_l_kg"], None);
+    let Action::RequestRetrain(plan) = &d.actions[0] else {
+        panic!("first action {:?}", d.actions[0]);
+    };
+    assert_eq!(
+        plan.mode,
+        RetrainMode::ProcessData {
+            from_seq: 2701,
+            to_seq: 7700
+        }
+    );
+    assert_eq!(plan.wells, vec![2]);
+    let id = plan.id;
+    d.wait(50.0);
+    d.feed(Input::PosteriorSwapped {
+        version: 2,
+        id: Some(id),
+    });
+    d.samples(300, &[], None);
+    assert_eq!(
+        d.path(),
+        [
+            Tracking,
+            DriftSuspected,
+            SourceUnidentified,
+            CollectingData,
+            DataReady,
+            Training,
+            Swapped,
+            Refractory,
+            Tracking
+        ]
+    );
+    // Process data carries no identified state: nothing to rebase.
+    assert!(
+        !d.actions
+            .iter()
+            .any(|a| matches!(a, Action::SetIdentifierReference { .. }))
+    );
+    d.snapshot("unidentified_paper_scenario2");
+}
+
+#[test]
+fn failed_and_timed_out_trainings_return_to_tracking() {
+    let mut d = Driver::new(NodeConfig::default());
+    let ramp = Verdict {
+        well: 3,
+        estimate: 0.55,
+        slope: Some(-2e-4),
+    };
+    d.samples(100, &[], None);
+    d.samples(2, &["well3.m_l_kg"], Some(ramp));
+    let first = d.last_request_id();
+    d.wait(3.0);
+    d.feed(Input::RetrainFailed {
+        id: first,
+        reason: "MCMC diverged".into(),
+    });
+    assert_eq!(d.node.state(), Tracking);
+    // The drift is still there: held off for 300 samples, then it fires again.
+    d.samples(302, &["well3.m_l_kg"], Some(ramp));
+    let second = d.last_request_id();
+    assert_eq!(second, first + 1);
+    // Trainer silent; wall time passes with the plant paused, then the timeout fires.
+    d.wait(60.0);
+    assert_eq!(d.node.state(), Training);
+    d.wait(61.0);
+    assert_eq!(d.node.state(), Tracking);
+    assert!(
+        d.actions.contains(&Action::CancelRetrain {
+            id: second,
+            reason: d
+                .events
+                .iter()
+                .rev()
+                .find(|e| e.reason.contains("timed out"))
+                .map(|e| e.reason.split("; trackers").next().unwrap().to_owned())
+                .unwrap(),
+        })
+    );
+    // A late answer for the cancelled request changes nothing.
+    d.feed(Input::PosteriorRejected {
+        id: second,
+        reason: "late".into(),
+    });
+    assert_eq!(d.node.state(), Tracking);
+    let Action::RequestRetrain(plan) = &d.actions[0] else {
+        panic!();
+    };
+    let RetrainMode::OfflineDoe { states } = &plan.mode else {
+        panic!();
+    };
+    // A continuing degradation: the DoE spans the opening along the slope.
+    assert_eq!(states[0].slope_per_s, Some(-2e-4));
+    assert!((states[0].v_o_end - (0.55 - 2e-4 * 1800.0)).abs() < 1e-12);
+    d.snapshot("failure_and_timeout");
+}
+
+#[test]
+fn gap_restarts_collection_and_an_outside_swap_ends_it() {
+    let mut d = Driver::new(NodeConfig {
+        data_wait_samples: 1000,
+        refractory_samples: 50,
+        ..NodeConfig::default()
+    });
+    d.samples(100, &[], None);
+    // No well named within 60 samples: unidentified, collecting.
+    d.samples(200, &["well1.m_g_kg"], None);
+    assert_eq!(d.node.state(), CollectingData);
+    d.feed(Input::Gap {
+        reason: "plant restarted".into(),
+    });
+    d.seq = 0;
+    d.samples(10, &["well1.m_g_kg"], None);
+    assert_eq!(d.node.status().collected_samples, 10);
+    d.feed(Input::RetrainAccepted { id: 7 });
+    d.feed(Input::PosteriorSwapped {
+        version: 5,
+        id: None,
+    });
+    d.samples(60, &[], None);
+    assert_eq!(d.node.state(), Tracking);
+    assert!(d.actions.is_empty());
+    assert_eq!(d.node.status().posterior_version, Some(5));
+    d.snapshot("gap_and_outside_swap");
+}
+
+#[test]
+fn bad_inputs_are_errors_that_leave_the_node_unchanged() {
+    let mut d = Driver::new(NodeConfig::default());
+    d.samples(3, &["well1.m_g_kg"], None);
+    let before = serde_json::to_value(&d.node).unwrap();
+    let repeat = Input::Sample(Sample {
+        seq: 1,
+        t_s: 1.0,
+        targets: vec![],
+        identification: None,
+    });
+    assert!(matches!(
+        d.node.handle(10.0, &repeat),
+        Err(NodeError::SeqNotIncreasing { last: 2, seq: 1 })
+    ));
+    let nan = Input::Sample(Sample {
+        seq: 3,
+        t_s: 3.0,
+        targets: vec![TargetSample {
+            target: "well1.m_g_kg".into(),
+            measured: 0.5,
+            lower: f64::NAN,
+            upper: 1.0,
+        }],
+        identification: None,
+    });
+    let err = d.node.handle(10.0, &nan).unwrap_err();
+    assert!(err.to_string().contains("well1.m_g_kg") && err.to_string().contains("lower"));
+    assert!(matches!(
+        d.node.handle(1.0, &Input::Tick),
+        Err(NodeError::ClockBackwards { .. })
+    ));
+    assert_eq!(serde_json::to_value(&d.node).unwrap(), before);
+}
