@@ -1,0 +1,37 @@
+"""Type stubs of the Rust extension (src/lib.rs)."""
+
+from os import PathLike
+
+import numpy as np
+import numpy.typing as npt
+
+class NativeError(Exception):
+    """An error reported by the Rust side (plant simulation or posterior)."""
+
+def simulate_batch(
+    q_g_slpm: npt.NDArray[np.float64],
+    p_pump_bar: npt.NDArray[np.float64],
+    v_o: npt.NDArray[np.float64],
+    n_samples: int,
+    dt_s: float = 1.0,
+    substeps: int = 1,
+    start_q_g_slpm: tuple[float, float, float] | None = None,
+    start_p_pump_bar: float | None = None,
+) -> dict[str, npt.NDArray[np.float64]]:
+    """Simulate N experiments; arrays ``[N, T, 3]``: m_g_kg, m_l_kg, p_rh_bar, q_l_lpm."""
+
+class Posterior:
+    @staticmethod
+    def from_file(path: str | PathLike[str]) -> Posterior: ...
+    @staticmethod
+    def from_bytes(data: bytes) -> Posterior: ...
+    @property
+    def k(self) -> int: ...
+    @property
+    def file_dtype(self) -> str: ...
+    @property
+    def spec_json(self) -> str: ...
+    @property
+    def net_names(self) -> list[str]: ...
+    def predict_batch(self, net: str, rows: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Predictions ``[n, K]`` in physical units on raw regressors ``rows [n, n_0]``."""

@@ -1,0 +1,70 @@
+"""Push a posterior to a running twin over zenoh (the `twin/posterior` queryable).
+
+Written with the ``eclipse-zenoh`` Python package (same wire protocol and minor version as
+the Rust bus crate).  The twin answers a push with ``accepted {version}`` or
+``rejected {reason}``; the reply payload is parsed as JSON when it is JSON (the bus crate's
+message types), else as that text.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+class PushRejected(RuntimeError):
+    """The twin refused the posterior; ``reason`` is its message."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(f"posterior rejected by the twin: {reason}")
+        self.reason = reason
+
+
+def _session_config(connect: str):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    conf.insert_json5("listen/endpoints", json.dumps([]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf
+
+
+def parse_reply(payload: bytes) -> int:
+    """The accepted version from a reply, or raise PushRejected with the reason."""
+    text = payload.decode("utf-8", errors="replace").strip()
+    try:
+        msg = json.loads(text)
+    except json.JSONDecodeError:
+        msg = None
+    if isinstance(msg, dict):
+        status = str(msg.get("status", msg.get("result", ""))).lower()
+        if status == "accepted" or ("version" in msg and "reason" not in msg):
+            return int(msg["version"])
+        raise PushRejected(str(msg.get("reason", text)))
+    words = text.split(None, 1)
+    if words and words[0].lower() == "accepted" and len(words) == 2:
+        return int(words[1].strip().strip("{}"))
+    raise PushRejected(words[1] if len(words) == 2 and words[0].lower() == "rejected" else text)
+
+
+def push_posterior(
+    path_or_bytes: str | Path | bytes,
+    connect: str = "tcp/127.0.0.1:7447",
+    site: str = "lab",
+    timeout_s: float = 10.0,
+) -> int:
+    """Send a posterior to ``gaslift/<site>/twin/posterior``; return the accepted version."""
+    import zenoh
+
+    data = path_or_bytes if isinstance(path_or_bytes, bytes) else Path(path_or_bytes).read_bytes()
+    key = f"gaslift/{site}/twin/posterior"
+    with zenoh.open(_session_config(connect)) as session:
+        replies = session.get(key, payload=data, timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                return parse_reply(reply.ok.payload.to_bytes())
+            raise PushRejected(reply.err.payload.to_string())
+    raise TimeoutError(f"no twin answered on {key} via {connect} within {timeout_s} s")

@@ -1,0 +1,51 @@
+"""``python -m offline_train`` / ``offline-train``: one subcommand per stage, and ``pipeline``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import config as configmod
+from .pipeline import STAGES, run_pipeline, run_stage
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="offline-train", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("pipeline", help="run every stage in order")
+    p.add_argument("--config", required=True, help="TOML file, or 'quick' / 'paper' for the packaged ones")
+    p.add_argument("--run", type=Path, default=None, help="run folder (default runs/<config name>)")
+    p.add_argument("--from-stage", choices=STAGES, default=None, help="skip the stages before this one")
+    for s in STAGES:
+        q = sub.add_parser(s, help=f"run the {s} stage")
+        q.add_argument("--config", default="quick")
+        q.add_argument("--run", type=Path, default=None)
+    q = sub.add_parser("push", help="push a posterior file to a running twin")
+    q.add_argument("file", type=Path)
+    q.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    q.add_argument("--site", default="lab")
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "push":
+            from .bus import push_posterior
+
+            print(f"accepted version {push_posterior(args.file, connect=args.connect, site=args.site)}")
+            return 0
+        cfg = configmod.load(args.config)
+        run = args.run or Path("runs") / cfg.name
+        if args.cmd == "pipeline":
+            stages = STAGES[STAGES.index(args.from_stage) :] if args.from_stage else STAGES
+            times = run_pipeline(cfg, run, stages)
+            print(f"pipeline '{cfg.name}' done in {times['total']:.1f} s; outputs in {run}")
+        else:
+            out = run_stage(args.cmd, cfg, run)
+            print(f"stage {args.cmd} done in {out['wall_s']:.1f} s; outputs in {run}")
+        return 0
+    except (ValueError, KeyError, FileNotFoundError, RuntimeError, TimeoutError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""Pipeline configuration: TOML files (``configs/paper.toml``, ``configs/quick.toml``)."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .mcmc import MCMCConfig
+
+
+@dataclass
+class DoeConfig:
+    n_experiments: int = 4000
+    duration_s: float = 100.0
+    dt_s: float = 1.0
+    q_g_bounds_slpm: list[float] = field(default_factory=lambda: [1.0, 5.0])
+    p_pump_bounds_bar: list[float] = field(default_factory=lambda: [1.3, 4.0])
+    v_o: list[float] = field(default_factory=lambda: [0.8, 0.4, 0.6])
+    sensor_noise: bool = True
+
+
+@dataclass
+class RankConfig:
+    max_lag: int = 5
+    rows: int = 100_000
+
+
+@dataclass
+class LipschitzConfig:
+    n_a_max: int = 7
+    n_b_max: int = 4
+    rows: int = 1500
+    p_frac: float = 0.02
+    tol: float = 0.1
+    n_a: int = 0
+    """Override of the chosen N_a for the later stages (0: use the Lipschitz choice)."""
+    n_b: int = 0
+
+
+@dataclass
+class HyperbandConfig:
+    enabled: bool = True
+    max_epochs: int = 27
+    budget_epochs: int = 270
+    rows: int = 40_000
+    batch_size: int = 1024
+    hidden: list[int] = field(default_factory=lambda: [60])
+    """Used when Hyperband is disabled."""
+    activation: str = "relu"
+    lr: float = 1e-2
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 60
+    patience: int = 8
+    batch_size: int = 1024
+    split: list[float] = field(default_factory=lambda: [0.7, 0.15, 0.15])
+    max_train_rows: int = 0
+    """0: all rows of the training experiments."""
+
+
+@dataclass
+class BandConfig:
+    target_coverage: float = 0.99
+    kind: str = "minmax"
+    lower_q: float = 0.025
+    upper_q: float = 0.975
+
+
+@dataclass
+class ReduceConfig:
+    ks: list[int] = field(default_factory=lambda: [5, 10, 20, 40, 60, 80, 100, 150, 200, 300, 400, 600, 800])
+    width_keep: float = 0.9
+    safety: float = 0.25
+    repeats: int = 5
+
+
+@dataclass
+class ExportConfig:
+    dtype: str = "float32"
+    version: int = 1
+    file: str = "posterior.safetensors"
+
+
+@dataclass
+class Config:
+    name: str = "paper"
+    seed: int = 0
+    torch_threads: int = 2
+    doe: DoeConfig = field(default_factory=DoeConfig)
+    rank: RankConfig = field(default_factory=RankConfig)
+    lipschitz: LipschitzConfig = field(default_factory=LipschitzConfig)
+    hyperband: HyperbandConfig = field(default_factory=HyperbandConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    mcmc: MCMCConfig = field(default_factory=MCMCConfig)
+    band: BandConfig = field(default_factory=BandConfig)
+    reduce: ReduceConfig = field(default_factory=ReduceConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+
+
+def _fill(obj: Any, table: dict[str, Any], where: str) -> None:
+    known = {f.name: f for f in fields(obj)}
+    for key, value in table.items():
+        if key not in known:
+            raise ValueError(f"{where}: unknown field {key!r} (known: {', '.join(sorted(known))})")
+        cur = getattr(obj, key)
+        if hasattr(cur, "__dataclass_fields__"):
+            if not isinstance(value, dict):
+                raise ValueError(f"{where}.{key}: expected a table")
+            _fill(cur, value, f"{where}.{key}")
+            continue
+        if isinstance(cur, bool) and not isinstance(value, bool):
+            raise ValueError(f"{where}.{key}: expected true/false, got {value!r}")
+        if isinstance(cur, (int, float)) and not isinstance(cur, bool):
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise ValueError(f"{where}.{key}: expected a number, got {value!r}")
+            value = type(cur)(value) if not (isinstance(cur, int) and isinstance(value, float)) else value
+        if isinstance(cur, list) and not isinstance(value, list):
+            raise ValueError(f"{where}.{key}: expected a list, got {value!r}")
+        setattr(obj, key, value)
+
+
+def load(path: str | Path) -> Config:
+    """Read a config file; a bare name (``quick``, ``paper``) means the packaged one."""
+    p = Path(path)
+    if (
+        not p.exists()
+        and p.suffix == ""
+        and (resources.files("offline_train") / "configs" / f"{p.name}.toml").is_file()
+    ):
+        text = (resources.files("offline_train") / "configs" / f"{p.name}.toml").read_text()
+        where = f"configs/{p.name}.toml"
+    else:
+        text = p.read_text()
+        where = str(p)
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{where}: {e}") from e
+    cfg = Config()
+    _fill(cfg, table, where)
+    cfg.mcmc.validate()
+    return cfg

@@ -1,0 +1,328 @@
+"""MCMC over all weights of a network: Gaussian likelihood on the MSE, broad prior.
+
+Default sampler ``pcsgld``: preconditioned stochastic-gradient Langevin dynamics with control
+variates (Baker et al. 2019, "Control variates for stochastic gradient MCMC"), started at the
+trained network.  Why this one, at ~1000 dimensions and ~400,000 rows:
+
+* A plain minibatch gradient has a noise variance that grows with N^2/n; at a step size that
+  mixes, that noise would dominate the injected Langevin noise and inflate the posterior.
+  The control variate ``grad U(theta_hat) + N/n * sum_B [grad u_i(theta) - grad u_i(theta_hat)]``
+  has a noise that vanishes as theta approaches the mode, and the posterior of a network
+  trained on 10^5 rows sits very close to it.
+* Network posteriors are badly conditioned (weight scales differ by orders of magnitude).  A
+  constant preconditioner ``A = (GN + I/prior_std^2)^-1`` from the Gauss-Newton matrix at the
+  mode makes the preconditioned target close to isotropic, so one step size fits all
+  directions.  A constant preconditioner needs no correction term, unlike pSGLD's adaptive one.
+
+The remaining bias is the Euler step's: for a Gaussian target, variance is inflated by
+``1/(1 - step_size/4)`` (2.5% at the default 0.1).  ``rwm`` is the paper's random-walk
+Metropolis (full-data likelihood each step, exact but slow at this size), with the same
+preconditioner as proposal shape and a scale adapted to 0.234 acceptance during burn-in.
+
+The prior is Gaussian with a standard deviation of ``prior_std`` (10) in scaled units: flat
+where the data constrain the weights (their posterior std is orders of magnitude smaller), and
+proper in the directions no data reach (dead relu units), where a flat prior would let chains
+drift to infinity.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+Forward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""``forward(theta [C, P], x [n, I]) -> [C, n]``: C parameter sets on the same rows."""
+
+
+@dataclass
+class MCMCConfig:
+    sampler: str = "pcsgld"
+    n_samples: int = 50_000
+    """Steps per chain, burn-in included (the paper: 50,000)."""
+    burn_in: int = 10_000
+    n_chains: int = 2
+    batch_size: int = 2048
+    step_size: float = 0.1
+    """pcsgld: Langevin step in preconditioned units (~1 = curvature scale). rwm: initial scale."""
+    prior_std: float = 10.0
+    keep: int = 1000
+    """Thinned post-burn-in draws kept per chain (for diagnostics, bands and export)."""
+    trace_points: int = 500
+    """Thinned points per chain over the whole run for the trace figure (burn-in included)."""
+    jac_rows: int = 4096
+    """Rows used for the Gauss-Newton preconditioner."""
+    init_jitter: float = 1.0
+    """Chains start at the mode plus this many preconditioned standard deviations of noise,
+    so that R-hat compares chains that did not start at one point."""
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.sampler not in ("pcsgld", "rwm"):
+            raise ValueError(f"mcmc.sampler must be 'pcsgld' or 'rwm', got {self.sampler!r}")
+        if self.n_chains < 2:
+            raise ValueError(f"mcmc.n_chains must be >= 2 for R-hat, got {self.n_chains}")
+        if not 0 <= self.burn_in < self.n_samples:
+            raise ValueError(f"mcmc.burn_in must be in [0, n_samples), got {self.burn_in} of {self.n_samples}")
+        if self.keep < 4 or self.keep > self.n_samples - self.burn_in:
+            raise ValueError(f"mcmc.keep must be in [4, n_samples - burn_in], got {self.keep}")
+        if not self.step_size > 0 or not self.prior_std > 0:
+            raise ValueError("mcmc.step_size and mcmc.prior_std must be positive")
+
+
+@dataclass
+class MCMCResult:
+    draws: np.ndarray
+    """Post-burn-in thinned draws ``[chains, keep, P]``."""
+    trace: np.ndarray
+    """Thinned draws over the whole run ``[chains, trace_points, P]`` (burn-in included)."""
+    trace_steps: np.ndarray
+    """Step index of each trace point."""
+    trace_loglik: np.ndarray
+    """Log-likelihood on a fixed subsample at each trace point ``[chains, trace_points]``."""
+    burn_in: int
+    n_samples: int
+    wall_s: float
+    accept_rate: float | None
+    mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    diagnostics: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def pooled(self) -> np.ndarray:
+        return self.draws.reshape(-1, self.draws.shape[-1])
+
+
+class GaussianPosterior:
+    """U(theta) = sum_i (y_i - f_i(theta))^2 / (2 sigma^2) + |theta|^2 / (2 prior_std^2)."""
+
+    def __init__(
+        self, forward: Forward, x: torch.Tensor, y: torch.Tensor, sigma: float, prior_std: float, chunk: int = 65536
+    ) -> None:
+        if x.shape[0] != y.shape[0]:
+            raise ValueError(f"x has {x.shape[0]} rows but y has {y.shape[0]}")
+        if not sigma > 0 or not math.isfinite(sigma):
+            raise ValueError(f"noise sigma must be positive and finite, got {sigma}")
+        self.forward, self.x, self.y = forward, x, y
+        self.sigma, self.prior_std, self.chunk = sigma, prior_std, chunk
+        self.n = x.shape[0]
+
+    def lik_sum(self, theta: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Sum of squared-error energies per chain over ``idx`` (all rows when None) -> [C]."""
+        if idx is None:
+            total = torch.zeros(theta.shape[0], dtype=theta.dtype)
+            for s in range(0, self.n, self.chunk):
+                r = self.y[s : s + self.chunk] - self.forward(theta, self.x[s : s + self.chunk])
+                total = total + 0.5 * (r * r).sum(dim=1) / self.sigma**2
+            return total
+        r = self.y[idx] - self.forward(theta, self.x[idx])
+        return 0.5 * (r * r).sum(dim=1) / self.sigma**2
+
+    def energy(self, theta: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self.lik_sum(theta) + 0.5 * (theta * theta).sum(dim=1) / self.prior_std**2
+
+    def lik_grad(self, theta: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Gradient of ``lik_sum`` per chain -> [C, P] (chains are independent in the sum)."""
+        th = theta.detach().requires_grad_(True)
+        if idx is None:
+            g = torch.zeros_like(theta)
+            for s in range(0, self.n, self.chunk):
+                r = self.y[s : s + self.chunk] - self.forward(th, self.x[s : s + self.chunk])
+                (gi,) = torch.autograd.grad(0.5 * (r * r).sum() / self.sigma**2, th)
+                g += gi
+            return g
+        val = self.lik_sum(th, idx).sum()
+        (g,) = torch.autograd.grad(val, th)
+        return g
+
+    def gauss_newton(self, theta_hat: torch.Tensor, rows: int, gen: torch.Generator) -> torch.Tensor:
+        """Gauss-Newton matrix of the likelihood at ``theta_hat [P]``, from a row subsample (f64)."""
+        m = min(rows, self.n)
+        idx = torch.randperm(self.n, generator=gen)[:m]
+        xs = self.x[idx]
+
+        def f(th: torch.Tensor) -> torch.Tensor:
+            return self.forward(th.unsqueeze(0), xs).squeeze(0)
+
+        jac = torch.func.jacrev(f)(theta_hat.detach()).to(torch.float64)  # [m, P]
+        return (jac.T @ jac) * (self.n / m) / self.sigma**2
+
+
+def _preconditioner(post: GaussianPosterior, theta_hat: torch.Tensor, cfg: MCMCConfig, gen: torch.Generator):
+    gn = post.gauss_newton(theta_hat, cfg.jac_rows, gen)
+    p = gn.shape[0]
+    prec = gn + torch.eye(p, dtype=torch.float64) / cfg.prior_std**2
+    # A = prec^-1 = L L^T with L = chol(prec)^-T: noise L xi has covariance A.
+    chol = torch.linalg.cholesky(prec)
+    eye = torch.eye(p, dtype=torch.float64)
+    l_inv_t = torch.linalg.solve_triangular(chol, eye, upper=False).T
+    a = l_inv_t @ l_inv_t.T
+    return a, l_inv_t
+
+
+def sample(
+    post: GaussianPosterior,
+    theta_hat: torch.Tensor,
+    cfg: MCMCConfig,
+    progress: Callable[[int], None] | None = None,
+) -> MCMCResult:
+    """Run ``cfg.n_chains`` chains (vectorised: one forward pass per step for all chains)."""
+    cfg.validate()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    dtype = post.x.dtype
+    theta_hat = theta_hat.detach().reshape(-1).to(dtype)
+    p = theta_hat.numel()
+    a64, l64 = _preconditioner(post, theta_hat, cfg, gen)
+    a, lfac = a64.to(dtype), l64.to(dtype)
+    c = cfg.n_chains
+
+    def noise() -> torch.Tensor:
+        return torch.randn(c, p, generator=gen, dtype=dtype) @ lfac.T
+
+    theta = theta_hat.unsqueeze(0).repeat(c, 1) + cfg.init_jitter * noise()
+
+    n_post = cfg.n_samples - cfg.burn_in
+    thin = max(1, n_post // cfg.keep)
+    keep_steps = cfg.burn_in + thin * np.arange(1, cfg.keep + 1) - 1
+    trace_steps = np.unique(np.linspace(0, cfg.n_samples - 1, cfg.trace_points).astype(int))
+    draws = np.empty((c, cfg.keep, p), dtype=np.float32 if dtype == torch.float32 else np.float64)
+    trace = np.empty((c, len(trace_steps), p), dtype=draws.dtype)
+    trace_ll = np.empty((c, len(trace_steps)))
+    ll_idx = torch.randperm(post.n, generator=gen)[: min(post.n, 20_000)]
+    ll_scale = post.n / len(ll_idx)
+
+    next_keep = 0
+    next_trace = 0
+    accepted = 0
+    proposals = 0
+    t0 = time.perf_counter()
+    if cfg.sampler == "pcsgld":
+        grad_hat_full = post.lik_grad(theta_hat.unsqueeze(0)).squeeze(0)
+        eps = cfg.step_size
+        sq = math.sqrt(eps)
+        n, b = post.n, min(cfg.batch_size, post.n)
+        for step in range(cfg.n_samples):
+            idx = torch.randint(0, n, (b,), generator=gen)
+            g_b = post.lik_grad(theta, idx)
+            g_hat_b = post.lik_grad(theta_hat.unsqueeze(0), idx)
+            grad = grad_hat_full + (n / b) * (g_b - g_hat_b) + theta / cfg.prior_std**2
+            theta = theta - 0.5 * eps * grad @ a.T + sq * noise()
+            if step % 256 == 0 and not torch.isfinite(theta).all():
+                raise FloatingPointError(
+                    f"pcsgld diverged at step {step}: lower mcmc.step_size (now {eps}) or raise mcmc.batch_size"
+                )
+            next_keep, next_trace = _record(
+                step,
+                theta,
+                post,
+                ll_idx,
+                ll_scale,
+                keep_steps,
+                trace_steps,
+                draws,
+                trace,
+                trace_ll,
+                next_keep,
+                next_trace,
+            )
+            if progress is not None:
+                progress(step)
+        accept_rate = None
+    else:
+        log_s = torch.full((c,), math.log(cfg.step_size * 2.38 / math.sqrt(p)), dtype=torch.float64)
+        energy = post.energy(theta)
+        for step in range(cfg.n_samples):
+            prop = theta + torch.exp(log_s).to(dtype).unsqueeze(1) * noise()
+            e_prop = post.energy(prop)
+            log_u = torch.log(torch.rand(c, generator=gen, dtype=torch.float64))
+            acc = log_u < (energy - e_prop).to(torch.float64)
+            theta = torch.where(acc.unsqueeze(1), prop, theta)
+            energy = torch.where(acc, e_prop, energy)
+            if step < cfg.burn_in:
+                # Robbins-Monro on the log scale towards the optimal 0.234 for random walks.
+                log_s += (acc.to(torch.float64) - 0.234) / math.sqrt(step + 1.0)
+            else:
+                accepted += int(acc.sum())
+                proposals += c
+            next_keep, next_trace = _record(
+                step,
+                theta,
+                post,
+                ll_idx,
+                ll_scale,
+                keep_steps,
+                trace_steps,
+                draws,
+                trace,
+                trace_ll,
+                next_keep,
+                next_trace,
+            )
+            if progress is not None:
+                progress(step)
+        accept_rate = accepted / max(1, proposals)
+    wall = time.perf_counter() - t0
+    res = MCMCResult(
+        draws=draws,
+        trace=trace,
+        trace_steps=trace_steps,
+        trace_loglik=trace_ll,
+        burn_in=cfg.burn_in,
+        n_samples=cfg.n_samples,
+        wall_s=wall,
+        accept_rate=accept_rate,
+    )
+    pooled = res.pooled.astype(np.float64)
+    res.mean = pooled.mean(axis=0)
+    res.cov = np.cov(pooled, rowvar=False)
+    res.diagnostics = diagnostics(res, c)
+    return res
+
+
+def _record(step, theta, post, ll_idx, ll_scale, keep_steps, trace_steps, draws, trace, trace_ll, nk, nt):
+    if nk < len(keep_steps) and step == keep_steps[nk]:
+        draws[:, nk] = theta.detach().numpy()
+        nk += 1
+    if nt < len(trace_steps) and step == trace_steps[nt]:
+        trace[:, nt] = theta.detach().numpy()
+        with torch.no_grad():
+            trace_ll[:, nt] = -(post.lik_sum(theta, ll_idx) * ll_scale).numpy()
+        nt += 1
+    return nk, nt
+
+
+def diagnostics(res: MCMCResult, n_chains: int) -> dict[str, float]:
+    """arviz rank-normalised R-hat and bulk/tail ESS over every parameter of the kept draws."""
+    import arviz as az
+
+    ds = az.convert_to_dataset({"theta": res.draws.astype(np.float64)})
+    rhat = az.rhat(ds, method="rank")["theta"].values
+    ess_bulk = az.ess(ds, method="bulk")["theta"].values
+    ess_tail = az.ess(ds, method="tail")["theta"].values
+    ll = res.trace_loglik[:, res.trace_steps >= res.burn_in]
+    ess_ll = (
+        float(az.ess(az.convert_to_dataset({"ll": ll}), method="bulk")["ll"].values)
+        if ll.shape[1] >= 4
+        else float("nan")
+    )
+    total_steps = n_chains * res.n_samples
+    min_ess = float(np.nanmin(ess_bulk))
+    return {
+        "rhat_max": float(np.nanmax(rhat)),
+        "rhat_median": float(np.nanmedian(rhat)),
+        "frac_rhat_below_1_01": float(np.mean(rhat < 1.01)),
+        "ess_bulk_min": min_ess,
+        "ess_bulk_median": float(np.nanmedian(ess_bulk)),
+        "ess_tail_min": float(np.nanmin(ess_tail)),
+        "ess_loglik": ess_ll,
+        "wall_s": res.wall_s,
+        "samples_per_s": total_steps / res.wall_s,
+        "ess_median_per_s": float(np.nanmedian(ess_bulk)) / res.wall_s,
+        "ess_min_per_s": min_ess / res.wall_s,
+        "accept_rate": float("nan") if res.accept_rate is None else res.accept_rate,
+    }

@@ -1,0 +1,82 @@
+"""The samplers recover the exact posterior of a Bayesian linear regression."""
+
+import numpy as np
+import pytest
+import torch
+from offline_train.mcmc import GaussianPosterior, MCMCConfig, sample
+
+torch.set_num_threads(2)
+
+
+def linear_forward(theta: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    return theta[:, :-1] @ x.T + theta[:, -1:]
+
+
+def _problem(n: int = 4000, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    # Correlated, differently scaled columns: an ill-conditioned posterior, as a network's is.
+    z = rng.normal(size=(n, 4))
+    x = np.column_stack([z[:, 0], 0.9 * z[:, 0] + 0.1 * z[:, 1], 10.0 * z[:, 2], 0.1 * z[:, 3]])
+    beta = np.array([1.0, -2.0, 0.3, 4.0, 0.5])  # last entry: intercept
+    sigma = 0.5
+    y = x @ beta[:-1] + beta[-1] + sigma * rng.normal(size=n)
+    prior_std = 10.0
+    # Exact Gaussian posterior with the N(0, prior_std^2 I) prior.
+    xa = np.column_stack([x, np.ones(n)])
+    prec = xa.T @ xa / sigma**2 + np.eye(5) / prior_std**2
+    cov = np.linalg.inv(prec)
+    mean = cov @ (xa.T @ y / sigma**2)
+    post = GaussianPosterior(
+        linear_forward, torch.tensor(x), torch.tensor(y), sigma=sigma, prior_std=prior_std, chunk=1000
+    )
+    return post, mean, cov
+
+
+@pytest.mark.parametrize(
+    ("sampler", "n_samples", "step"),
+    [("pcsgld", 20_000, 0.1), ("rwm", 20_000, 1.0)],
+)
+def test_recovers_linear_regression_posterior(sampler: str, n_samples: int, step: float) -> None:
+    post, mean, cov = _problem()
+    theta_hat = torch.tensor(mean) + 0.0
+    cfg = MCMCConfig(
+        sampler=sampler,
+        n_samples=n_samples,
+        burn_in=2000,
+        n_chains=4,
+        batch_size=200,
+        step_size=step,
+        keep=2000,
+        trace_points=100,
+        jac_rows=4000,
+        seed=3,
+    )
+    res = sample(post, theta_hat, cfg)
+    sd = np.sqrt(np.diag(cov))
+    # Mean within 0.15 posterior standard deviations; MC error of ~1000 effective draws is ~0.03.
+    assert np.all(np.abs(res.mean - mean) < 0.15 * sd), (res.mean - mean) / sd
+    # Standard deviations within 10% and correlations within 0.08 (about 3 MC standard errors) of the exact ones.
+    sd_hat = np.sqrt(np.diag(res.cov))
+    assert np.all(np.abs(sd_hat / sd - 1) < 0.10), sd_hat / sd
+    corr = cov / np.outer(sd, sd)
+    corr_hat = res.cov / np.outer(sd_hat, sd_hat)
+    assert np.max(np.abs(corr_hat - corr)) < 0.08, corr_hat - corr
+    assert res.diagnostics["rhat_max"] < 1.02
+    assert res.diagnostics["ess_bulk_min"] > 300
+    assert res.draws.shape == (4, 2000, 5)
+
+
+def test_chains_start_apart_and_burn_in_is_recorded() -> None:
+    post, mean, _ = _problem(n=500)
+    cfg = MCMCConfig(n_samples=400, burn_in=100, n_chains=2, keep=50, trace_points=40, batch_size=100, seed=0)
+    res = sample(post, torch.tensor(mean), cfg)
+    assert not np.allclose(res.trace[0, 0], res.trace[1, 0])
+    assert res.trace_steps[0] == 0 and res.trace_steps[-1] == 399
+    assert np.isfinite(res.trace_loglik).all()
+
+
+def test_bad_config_is_rejected() -> None:
+    with pytest.raises(ValueError, match="n_chains"):
+        MCMCConfig(n_chains=1).validate()
+    with pytest.raises(ValueError, match="burn_in"):
+        MCMCConfig(n_samples=10, burn_in=10).validate()
