@@ -1,0 +1,116 @@
+//! The coverage region of one target at one step: the ensemble's mean, inf, sup and
+//! quantiles, widened by the observation-noise term so that it is a predictive band.
+
+use serde::{Deserialize, Serialize};
+
+use crate::spec::{BandKind, BandSpec};
+
+/// Band statistics in the target's physical unit.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Band {
+    pub mean: f64,
+    /// Inf and sup over the ensemble (epistemic spread only).
+    pub min: f64,
+    pub max: f64,
+    /// The spec's `lower_q` and `upper_q` ensemble quantiles (linear interpolation, numpy's
+    /// default).
+    pub q_lo: f64,
+    pub q_hi: f64,
+    /// The predictive band: minmax or quantiles, each side widened by `noise_k * noise_std`.
+    pub lower: f64,
+    pub upper: f64,
+}
+
+impl Band {
+    pub fn contains(&self, y: f64) -> bool {
+        y >= self.lower && y <= self.upper
+    }
+    pub fn width(&self) -> f64 {
+        self.upper - self.lower
+    }
+}
+
+/// Quantile `q` of `sorted` by linear interpolation between order statistics.
+fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    let n = sorted.len();
+    if n == 1 {
+        return sorted[0];
+    }
+    let pos = q * (n - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = (lo + 1).min(n - 1);
+    let frac = pos - lo as f64;
+    sorted[lo] + (sorted[hi] - sorted[lo]) * frac
+}
+
+/// Band over `values` (the K member predictions, at least one). `scratch` is reused to avoid
+/// an allocation per step.
+pub fn band(values: &[f64], spec: &BandSpec, noise_std: f64, scratch: &mut Vec<f64>) -> Band {
+    let n = values.len().max(1) as f64;
+    let mut sum = 0.0;
+    let mut min = f64::INFINITY;
+    let mut max = f64::NEG_INFINITY;
+    for &v in values {
+        sum += v;
+        min = min.min(v);
+        max = max.max(v);
+    }
+    scratch.clear();
+    scratch.extend_from_slice(values);
+    // total_cmp: a NaN member (impossible after validation) sorts last instead of panicking.
+    scratch.sort_unstable_by(f64::total_cmp);
+    let (q_lo, q_hi) = if scratch.is_empty() {
+        (f64::NAN, f64::NAN)
+    } else {
+        (
+            quantile_sorted(scratch, spec.lower_q),
+            quantile_sorted(scratch, spec.upper_q),
+        )
+    };
+    let pad = spec.noise_k * noise_std;
+    let (lo, hi) = match spec.kind {
+        BandKind::Minmax => (min, max),
+        BandKind::Quantile => (q_lo, q_hi),
+    };
+    Band {
+        mean: sum / n,
+        min,
+        max,
+        q_lo,
+        q_hi,
+        lower: lo - pad,
+        upper: hi + pad,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_match_numpy_linear() {
+        // numpy.quantile([3, 1, 4, 1, 5], [0.1, 0.9]) = [1.0, 4.6]
+        let spec = BandSpec {
+            kind: BandKind::Quantile,
+            lower_q: 0.1,
+            upper_q: 0.9,
+            noise_k: 2.0,
+        };
+        let b = band(&[3.0, 1.0, 4.0, 1.0, 5.0], &spec, 0.5, &mut Vec::new());
+        assert!((b.q_lo - 1.0).abs() < 1e-15);
+        assert!((b.q_hi - 4.6).abs() < 1e-12);
+        assert!((b.lower - 0.0).abs() < 1e-15);
+        assert!((b.upper - 5.6).abs() < 1e-12);
+        assert!((b.mean - 2.8).abs() < 1e-15);
+        assert_eq!((b.min, b.max), (1.0, 5.0));
+    }
+
+    #[test]
+    fn minmax_band_is_padded_by_noise() {
+        let spec = BandSpec::default();
+        let b = band(&[2.0, -1.0, 0.5], &spec, 0.25, &mut Vec::new());
+        assert_eq!(b.lower, -1.5);
+        assert_eq!(b.upper, 2.5);
+        assert!(b.contains(2.4) && !b.contains(2.6));
+    }
+}
