@@ -83,6 +83,9 @@ pub struct RigParams {
     pub rho_g_std_kg_m3: f64,
     /// Gas injection conversion convention.
     pub gas_conversion: GasConversion,
+    /// Width of the smooth square-root guard, in the unit of its argument (kg/m3 * Pa);
+    /// the relative change at the rig's valve pressure drops is below 1e-12.
+    pub sqrt_guard_eps: f64,
     /// Valve constants of wells 1, 2, 3.
     pub wells: [WellParams; 3],
 }
@@ -106,6 +109,7 @@ impl Default for RigParams {
             pi_friction: 3.14,
             rho_g_std_kg_m3: 1.2041,
             gas_conversion: GasConversion::AtBottomholeDensity,
+            sqrt_guard_eps: 1.0,
             // From the source's stored constants res_theta = 1/(theta_res^2 * 1e9) and
             // top_theta = 1/(theta_top^2 * 1e8), so that the model matches it to all digits
             // (the rounded m2 values shift well 3's Q_l in the third figure).
@@ -162,11 +166,15 @@ pub struct WellModel {
     volume: f64,
 }
 
-/// Explicit square-root guard: during transients (and for estimator states that are briefly
-/// off the physical manifold) the arguments can dip below zero; the source relies on IDAS and
-/// has none.
-fn sqrt0(x: f64) -> f64 {
-    x.max(0.0).sqrt()
+/// How often a failing integrator step may be halved before the failure is reported.
+const MAX_HALVINGS: u32 = 8;
+
+/// Smooth square-root guard `sqrt((x + sqrt(x^2 + eps^2))/2)`: during transients (and for
+/// estimator states briefly off the physical manifold) the arguments can dip below zero; the
+/// source relies on IDAS and has none. Smooth rather than a clamp so that Newton converges
+/// near a closing valve (a kink at 0 makes it cycle); the same guard as plant_sim's.
+fn sqrt_guarded(x: f64, eps: f64) -> f64 {
+    (0.5 * (x + x.hypot(eps))).sqrt()
 }
 
 impl WellModel {
@@ -202,12 +210,15 @@ impl WellModel {
         let p_bi = rho_g * p.r_j_per_mol_k * p.t_k / p.m_gas_kg_per_mol;
         let rho_mix = ((m_g + m_l) / self.volume).max(1e-6);
         let p_pump = u.p_pump_bar * PA_PER_BAR;
-        let w_l = v_o * self.well.theta_res_m2 * sqrt0(p.rho_l_kg_m3 * (p_pump - p_bi));
+        let w_l = v_o
+            * self.well.theta_res_m2
+            * sqrt_guarded(p.rho_l_kg_m3 * (p_pump - p_bi), p.sqrt_guard_eps);
         let d4 = p.d_m.powi(4);
         let friction =
             128.0 * p.mu_pa_s * (p.l_w_m + p.l_r_m) * w_l / (p.pi_friction * d4 * rho_mix);
         let p_rh = p_bi - rho_mix * p.g_m_s2 * p.h_r_m - friction;
-        let w_tot = self.well.theta_top_m2 * sqrt0(rho_mix * (p_rh - p.p_atm_pa));
+        let w_tot =
+            self.well.theta_top_m2 * sqrt_guarded(rho_mix * (p_rh - p.p_atm_pa), p.sqrt_guard_eps);
         let liquid_fraction = if m_g + m_l > 0.0 {
             m_l / (m_g + m_l)
         } else {
@@ -267,29 +278,48 @@ impl WellModel {
         dt_s: f64,
         substeps: usize,
     ) -> Result<[f64; 2], ModelError> {
-        const GAMMA: f64 = 0.435_866_521_508_459;
-        let b1 = -1.5 * GAMMA * GAMMA + 4.0 * GAMMA - 0.25;
-        let b2 = 1.5 * GAMMA * GAMMA - 5.0 * GAMMA + 1.25;
-        let a = [[0.0, 0.0], [(1.0 - GAMMA) / 2.0, 0.0], [b1, b2]];
         let n = substeps.max(1);
         let h = dt_s / n as f64;
         let mut y = x;
         for _ in 0..n {
-            let mut k: [[f64; 2]; 3] = [[0.0; 2]; 3];
-            let mut stage = y;
-            for i in 0..3 {
-                let mut base = y;
-                for (j, kj) in k.iter().enumerate().take(i) {
-                    base[0] += h * a[i][j] * kj[0];
-                    base[1] += h * a[i][j] * kj[1];
-                }
-                stage = self.solve_stage(base, stage, v_o, u, h * GAMMA)?;
-                k[i] = self.derivatives(stage[0], stage[1], v_o, u);
-            }
-            // Stiffly accurate: the last stage is the step's result.
-            y = stage;
+            y = self.sdirk_step(y, v_o, u, h, MAX_HALVINGS)?;
         }
         Ok(y)
+    }
+
+    /// One SDIRK step of size h; a step whose Newton fails is split in two, `halvings` deep.
+    fn sdirk_step(
+        &self,
+        y: [f64; 2],
+        v_o: f64,
+        u: &WellInputs,
+        h: f64,
+        halvings: u32,
+    ) -> Result<[f64; 2], ModelError> {
+        const GAMMA: f64 = 0.435_866_521_508_459;
+        let b1 = -1.5 * GAMMA * GAMMA + 4.0 * GAMMA - 0.25;
+        let b2 = 1.5 * GAMMA * GAMMA - 5.0 * GAMMA + 1.25;
+        let a = [[0.0, 0.0], [(1.0 - GAMMA) / 2.0, 0.0], [b1, b2]];
+        let mut k: [[f64; 2]; 3] = [[0.0; 2]; 3];
+        let mut stage = y;
+        for i in 0..3 {
+            let mut base = y;
+            for (j, kj) in k.iter().enumerate().take(i) {
+                base[0] += h * a[i][j] * kj[0];
+                base[1] += h * a[i][j] * kj[1];
+            }
+            match self.solve_stage(base, stage, v_o, u, h * GAMMA) {
+                Ok(s) => stage = s,
+                Err(_) if halvings > 0 => {
+                    let mid = self.sdirk_step(y, v_o, u, h / 2.0, halvings - 1)?;
+                    return self.sdirk_step(mid, v_o, u, h / 2.0, halvings - 1);
+                }
+                Err(e) => return Err(e),
+            }
+            k[i] = self.derivatives(stage[0], stage[1], v_o, u);
+        }
+        // Stiffly accurate: the last stage is the step's result.
+        Ok(stage)
     }
 
     /// Newton on Y - base - hg*f(Y) = 0 with a finite-difference Jacobian of f.
@@ -324,9 +354,13 @@ impl WellModel {
             }
             let d0 = (-g[0] * jac[1][1] + g[1] * jac[0][1]) / det;
             let d1 = (-g[1] * jac[0][0] + g[0] * jac[1][0]) / det;
-            y[0] += d0;
-            y[1] += d1;
-            last_norm = (d0 / SCALE[0]).abs().max((d1 / SCALE[1]).abs());
+            let norm = (d0 / SCALE[0]).abs().max((d1 / SCALE[1]).abs());
+            // Where full steps stop contracting (they can settle into a 2-cycle where the
+            // residual is nearly flat in m_g), half steps break the cycle.
+            let damping = if norm > 0.5 * last_norm { 0.5 } else { 1.0 };
+            y[0] += damping * d0;
+            y[1] += damping * d1;
+            last_norm = norm;
             if !last_norm.is_finite() {
                 break;
             }
@@ -339,18 +373,54 @@ impl WellModel {
         })
     }
 
-    /// The steady state (m_g, m_l) at v_o and the inputs: large L-stable steps march to it.
+    /// The steady state (m_g, m_l) at v_o and the inputs: march in time with 1 s steps (the
+    /// slow mode's time constant is 1.4-60 s over the envelope) until the holdups settle,
+    /// then polish with Newton on f(x) = 0. Larger implicit steps from a far start can land
+    /// Newton in the overfilled-pipe region where the guards make the residual non-smooth.
     pub fn steady_state(&self, v_o: f64, u: &WellInputs) -> Result<[f64; 2], ModelError> {
+        const SCALE: [f64; 2] = [1e-5, 1e-2];
         // Start from a riser about 75% full of liquid at rig-like gas density.
         let mut x = [4.5e-4, 0.75 * self.volume * self.rig.rho_l_kg_m3];
-        for _ in 0..200 {
-            let next = self.propagate(x, v_o, u, 20.0, 1)?;
-            let change = ((next[0] - x[0]) / 1e-5)
+        for _ in 0..1000 {
+            let next = self.propagate(x, v_o, u, 5.0, 5)?;
+            let change = ((next[0] - x[0]) / SCALE[0])
                 .abs()
-                .max(((next[1] - x[1]) / 1e-2).abs());
+                .max(((next[1] - x[1]) / SCALE[1]).abs());
             x = next;
-            if change < 1e-9 {
-                return Ok(x);
+            if change < 1e-3 {
+                break;
+            }
+        }
+        let norm = |x: [f64; 2]| {
+            let f = self.derivatives(x[0], x[1], v_o, u);
+            (f[0] / SCALE[0]).abs().max((f[1] / SCALE[1]).abs())
+        };
+        for _ in 0..20 {
+            let f = self.derivatives(x[0], x[1], v_o, u);
+            let mut jac = [[0.0; 2]; 2];
+            for c in 0..2 {
+                let dx = 1e-7 * (x[c].abs() + SCALE[c]);
+                let mut xp = x;
+                xp[c] += dx;
+                let fp = self.derivatives(xp[0], xp[1], v_o, u);
+                for r in 0..2 {
+                    jac[r][c] = (fp[r] - f[r]) / dx;
+                }
+            }
+            let det = jac[0][0] * jac[1][1] - jac[0][1] * jac[1][0];
+            if !det.is_finite() || det == 0.0 {
+                break;
+            }
+            let d0 = (-f[0] * jac[1][1] + f[1] * jac[0][1]) / det;
+            let d1 = (-f[1] * jac[0][0] + f[0] * jac[1][0]) / det;
+            let next = [x[0] + d0, x[1] + d1];
+            // Keep only improving Newton steps; the marched state is already close.
+            if !(norm(next) < norm(x)) {
+                break;
+            }
+            x = next;
+            if (d0 / SCALE[0]).abs().max((d1 / SCALE[1]).abs()) < 1e-12 {
+                break;
             }
         }
         Ok(x)
@@ -458,6 +528,32 @@ mod tests {
         for c in 0..2 {
             let rel = (coarse[c] - fine[c]).abs() / fine[c].abs();
             assert!(rel < 2e-5, "state {c}: relative error {rel:e}");
+        }
+    }
+
+    #[test]
+    fn steady_states_exist_across_the_rig_envelope() {
+        let rig = RigParams::default();
+        for i in 0..3 {
+            let m = WellModel::new(&rig, i).unwrap();
+            for q_g in [1.0, 1.5, 3.0, 5.5] {
+                for p_pump_bar in [1.25, 1.28, 1.5, 2.0] {
+                    for v_o in [0.1, 0.5, 0.995] {
+                        let u = WellInputs {
+                            q_g_slpm: q_g,
+                            p_pump_bar,
+                        };
+                        let x = m.steady_state(v_o, &u).unwrap_or_else(|e| {
+                            panic!("well {i} Q_g {q_g} P {p_pump_bar} v_o {v_o}: {e}")
+                        });
+                        let d = m.derivatives(x[0], x[1], v_o, &u);
+                        assert!(
+                            d[0].abs() < 1e-9 && d[1].abs() < 1e-7,
+                            "well {i} Q_g {q_g} P {p_pump_bar} v_o {v_o}: {d:?}"
+                        );
+                    }
+                }
+            }
         }
     }
 
