@@ -1,0 +1,265 @@
+//! The three-well plant: the model plus one fixed-step integrator per well.
+
+use nalgebra::SVector;
+use serde::{Deserialize, Serialize};
+
+use crate::error::SimError;
+use crate::model::{Algebraic, Inputs, N_DAE, N_WELLS, WellModel};
+use crate::params::PlantParams;
+use crate::radau::{NewtonOptions, Radau, SolverStats};
+
+/// Integrator settings.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IntegratorOptions {
+    /// Radau IIA steps per sample interval (step = dt / substeps). One step per 1 s sample
+    /// meets the 1e-4 accuracy target; more steps reduce the error by 2^5 per doubling.
+    pub substeps: u32,
+    /// When Newton fails on a step even with a fresh Jacobian, the step is split in two,
+    /// recursively, this many times before the failure is reported.
+    pub max_halvings: u32,
+    /// Newton settings.
+    pub newton: NewtonOptions,
+}
+
+impl Default for IntegratorOptions {
+    fn default() -> Self {
+        IntegratorOptions {
+            substeps: 1,
+            max_halvings: 6,
+            newton: NewtonOptions::default(),
+        }
+    }
+}
+
+/// State and solver of one well.
+#[derive(Clone, Debug)]
+struct WellSim {
+    /// `(m_g, m_l, P_bi, w_l, P_rh, w_tot)`, SI.
+    y: SVector<f64, N_DAE>,
+    solver: Radau<N_DAE>,
+}
+
+/// The three-well plant integrated with fixed steps.
+///
+/// Wells are independent given P_pump, so each has its own 6-unknown DAE and solver: three
+/// small factorisations are far cheaper than one of the stacked 18-unknown system.
+#[derive(Clone, Debug)]
+pub struct Plant {
+    params: PlantParams,
+    opts: IntegratorOptions,
+    dt_s: f64,
+    t_s: f64,
+    inputs: Inputs,
+    wells: [WellSim; N_WELLS],
+}
+
+/// A snapshot of one well: the holdups and the algebraic variables (SI).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WellState {
+    /// Gas holdup m_g [kg].
+    pub m_g: f64,
+    /// Liquid holdup m_l [kg].
+    pub m_l: f64,
+    /// All algebraic variables, evaluated with the inputs of the interval that ended at the
+    /// current time (left limit), i.e. what a sensor reads just before an input change.
+    pub alg: Algebraic,
+}
+
+impl Plant {
+    /// A plant at the steady state of `inputs` at t = 0.
+    pub fn at_steady_state(
+        params: PlantParams,
+        inputs: Inputs,
+        dt_s: f64,
+        opts: IntegratorOptions,
+    ) -> Result<Self, SimError> {
+        let mut ys = [SVector::zeros(); N_WELLS];
+        for (i, y) in ys.iter_mut().enumerate() {
+            let m = WellModel {
+                p: &params,
+                w: &params.wells[i],
+                u: inputs.well(i),
+            };
+            *y = m.steady_state(i + 1)?;
+        }
+        Self::build(params, inputs, dt_s, opts, ys)
+    }
+
+    /// A plant at given holdups `[(m_g, m_l); 3]` [kg], with `inputs` as the inputs of the
+    /// interval before t = 0 (they determine the reported algebraic variables).
+    pub fn from_holdups(
+        params: PlantParams,
+        inputs: Inputs,
+        holdups: [(f64, f64); N_WELLS],
+        dt_s: f64,
+        opts: IntegratorOptions,
+    ) -> Result<Self, SimError> {
+        let mut ys = [SVector::zeros(); N_WELLS];
+        for (i, y) in ys.iter_mut().enumerate() {
+            let m = WellModel {
+                p: &params,
+                w: &params.wells[i],
+                u: inputs.well(i),
+            };
+            *y = m.consistent(holdups[i].0, holdups[i].1);
+        }
+        Self::build(params, inputs, dt_s, opts, ys)
+    }
+
+    fn build(
+        params: PlantParams,
+        inputs: Inputs,
+        dt_s: f64,
+        opts: IntegratorOptions,
+        ys: [SVector<f64, N_DAE>; N_WELLS],
+    ) -> Result<Self, SimError> {
+        if !(dt_s.is_finite() && dt_s > 0.0) {
+            return Err(SimError::BadExperiment {
+                index: 0,
+                problem: format!("dt_s must be > 0, got {dt_s}"),
+            });
+        }
+        if opts.substeps == 0 {
+            return Err(SimError::BadExperiment {
+                index: 0,
+                problem: "integrator.substeps must be >= 1".to_string(),
+            });
+        }
+        let wells = ys.map(|y| WellSim {
+            y,
+            solver: Radau::new(opts.newton),
+        });
+        Ok(Plant {
+            params,
+            opts,
+            dt_s,
+            t_s: 0.0,
+            inputs,
+            wells,
+        })
+    }
+
+    /// Advance one sample interval `dt` with `inputs` held constant over it.
+    ///
+    /// Inputs are not range-checked here (the callers validate what comes from outside);
+    /// whatever they are, the state stays finite or the step returns an error.
+    pub fn step(&mut self, inputs: &Inputs) -> Result<(), SimError> {
+        let h = self.dt_s / f64::from(self.opts.substeps);
+        for (i, well) in self.wells.iter_mut().enumerate() {
+            let u = inputs.well(i);
+            let model = WellModel {
+                p: &self.params,
+                w: &self.params.wells[i],
+                u,
+            };
+            if u != self.inputs.well(i) {
+                // The algebraic variables jump with the inputs. Start the step from the
+                // values consistent with the new inputs (the explicit chain gives them) so
+                // that Newton starts near the stage solution; the method would converge to
+                // the same values, but from the old ones Newton may not converge at all
+                // when a valve's pressure drop changes sign.
+                well.y = model.consistent(well.y[0], well.y[1]);
+                well.solver.invalidate();
+            }
+            let mut t = self.t_s;
+            for _ in 0..self.opts.substeps {
+                step_split(
+                    &mut well.solver,
+                    &model,
+                    &mut well.y,
+                    t,
+                    h,
+                    self.opts.max_halvings,
+                )
+                .map_err(|(t, residual)| SimError::NewtonDiverged {
+                    t,
+                    well: i + 1,
+                    residual,
+                })?;
+                t += h;
+            }
+        }
+        self.inputs = *inputs;
+        self.t_s += self.dt_s;
+        Ok(())
+    }
+
+    /// Current time [s].
+    pub fn t_s(&self) -> f64 {
+        self.t_s
+    }
+
+    /// Sample interval [s].
+    pub fn dt_s(&self) -> f64 {
+        self.dt_s
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &PlantParams {
+        &self.params
+    }
+
+    /// The inputs of the last interval (or the initial inputs).
+    pub fn last_inputs(&self) -> &Inputs {
+        &self.inputs
+    }
+
+    /// The raw DAE vector `(m_g, m_l, P_bi, w_l, P_rh, w_tot)` of well `i` (0-based).
+    pub fn dae_state(&self, i: usize) -> &SVector<f64, N_DAE> {
+        &self.wells[i].y
+    }
+
+    /// Snapshot of well `i` (0-based).
+    pub fn well(&self, i: usize) -> WellState {
+        let y = &self.wells[i].y;
+        let m = WellModel {
+            p: &self.params,
+            w: &self.params.wells[i],
+            u: self.inputs.well(i),
+        };
+        // The integrator's algebraic unknowns are converged to the Newton tolerance; the
+        // explicit chain gives the same values (to that tolerance) plus the derived ones.
+        let alg = m.algebraic(y[0], y[1]);
+        WellState {
+            m_g: y[0],
+            m_l: y[1],
+            alg,
+        }
+    }
+
+    /// Solver work counters summed over the wells.
+    pub fn stats(&self) -> SolverStats {
+        let mut s = SolverStats::default();
+        for w in &self.wells {
+            s.steps += w.solver.stats.steps;
+            s.newton_iters += w.solver.stats.newton_iters;
+            s.jacobians += w.solver.stats.jacobians;
+            s.factorizations += w.solver.stats.factorizations;
+        }
+        s
+    }
+}
+
+/// One step of size `h`, split recursively into halves when Newton fails.
+fn step_split(
+    solver: &mut Radau<N_DAE>,
+    model: &WellModel<'_>,
+    y: &mut SVector<f64, N_DAE>,
+    t: f64,
+    h: f64,
+    halvings_left: u32,
+) -> Result<(), (f64, f64)> {
+    match solver.step(model, y, h) {
+        Ok(()) => Ok(()),
+        Err(f) if halvings_left == 0 => Err((t, f.residual)),
+        Err(_) => {
+            solver.invalidate();
+            step_split(solver, model, y, t, h / 2.0, halvings_left - 1)?;
+            step_split(solver, model, y, t + h / 2.0, h / 2.0, halvings_left - 1)?;
+            // Back to the full step next time: its factorisation is rebuilt on demand.
+            solver.invalidate();
+            Ok(())
+        }
+    }
+}
