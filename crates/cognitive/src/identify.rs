@@ -72,6 +72,9 @@ pub struct IdentifierConfig {
     pub inflated_v_o_std: f64,
     /// Samples in the slope fit.
     pub slope_window_samples: usize,
+    /// Shortest last segment (samples since the change point) that can carry a slope: the
+    /// best of many change points over a short segment would pass noise off as a ramp.
+    pub slope_min_segment_samples: usize,
     /// A slope is significant above this many of its sigma.
     pub slope_z: f64,
     /// The line fits when chi2 < dof + slope_fit_z * sqrt(2 dof).
@@ -96,8 +99,9 @@ impl Default for IdentifierConfig {
             warmup_samples: 60,
             innovation_gate: 30.0,
             inflated_v_o_std: 0.2,
-            slope_window_samples: 300,
-            slope_z: 4.0,
+            slope_window_samples: 600,
+            slope_min_segment_samples: 120,
+            slope_z: 6.0,
             slope_fit_z: 4.0,
         }
     }
@@ -151,12 +155,21 @@ impl IdentifierConfig {
                 "must be at least 1 (got 0)",
             ));
         }
-        if self.slope_window_samples < 10 {
+        if self.slope_min_segment_samples < 10 {
+            return Err(ConfigError::new(
+                "slope_min_segment_samples",
+                format!(
+                    "must be at least 10 for a meaningful fit (got {})",
+                    self.slope_min_segment_samples
+                ),
+            ));
+        }
+        if self.slope_window_samples < self.slope_min_segment_samples {
             return Err(ConfigError::new(
                 "slope_window_samples",
                 format!(
-                    "must be at least 10 for a meaningful fit (got {})",
-                    self.slope_window_samples
+                    "must be at least slope_min_segment_samples ({}) (got {})",
+                    self.slope_min_segment_samples, self.slope_window_samples
                 ),
             ));
         }
@@ -363,10 +376,10 @@ impl WellFilter {
     /// before it would halve it); a step gets a flat line after it. Returns (slope of the
     /// last segment, its std, the model fits the window).
     fn slope(&self, cfg: &IdentifierConfig) -> (f64, f64, bool) {
-        const MIN_SEGMENT: usize = 30;
         const CANDIDATE_STRIDE: usize = 5;
+        let min_segment = cfg.slope_min_segment_samples;
         let n = self.window.len();
-        if n < MIN_SEGMENT + 2 {
+        if n < min_segment {
             return (0.0, f64::INFINITY, false);
         }
         let (t0, v0) = (self.window[0].0, self.window[0].1);
@@ -401,7 +414,7 @@ impl WellFilter {
         };
         let mut best = (f64::INFINITY, 0.0, f64::INFINITY);
         let mut c = 0;
-        while c + MIN_SEGMENT <= n {
+        while c + min_segment <= n {
             let (chi_line, slope, var) = line(sums(c, n));
             let chi2 = constant(sums(0, c)) + chi_line;
             if chi2 < best.0 {
@@ -411,7 +424,10 @@ impl WellFilter {
         }
         let dof = (n - 3) as f64;
         let fits = best.0 < dof + cfg.slope_fit_z * (2.0 * dof).sqrt();
-        (best.1, best.2.sqrt(), fits)
+        // Scatter beyond the flow noise (the holdup estimates' slowly varying error) widens
+        // the slope's uncertainty by the usual sqrt(reduced chi2).
+        let spread = (best.0 / dof).max(1.0);
+        (best.1, (best.2 * spread).sqrt(), fits)
     }
 }
 
@@ -569,9 +585,7 @@ impl Identifier {
                 z: change / std,
                 slope_per_s: slope,
                 slope_std_per_s: slope_std,
-                continuing: fits
-                    && f.window.len() * 2 >= cfg.slope_window_samples
-                    && slope.abs() > cfg.slope_z * slope_std,
+                continuing: fits && slope.abs() > cfg.slope_z * slope_std,
                 identified: f.over >= cfg.persistence_samples,
             });
         }
@@ -616,5 +630,115 @@ impl Identifier {
             finite(&|| format!("well{}.p_rh_bar", i + 1), w.p_rh_bar)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A noise-free steady sample of the rig at its operating point.
+    fn steady(seq: u64) -> RigSample {
+        let rig = RigParams::default();
+        let wells = (0..3)
+            .map(|i| {
+                let m = WellModel::new(&rig, i).unwrap();
+                let u = WellInputs {
+                    q_g_slpm: 2.5,
+                    p_pump_bar: 1.298,
+                };
+                let x = m.steady_state(NOMINAL_V_O[i], &u).unwrap();
+                let y = m.measure(x[0], x[1], NOMINAL_V_O[i], &u);
+                WellReading {
+                    q_g_slpm: 2.5,
+                    q_l_lpm: y.q_l_lpm,
+                    p_rh_bar: y.p_rh_bar,
+                }
+            })
+            .collect();
+        RigSample {
+            seq,
+            t_s: seq as f64,
+            p_pump_bar: 1.298,
+            wells,
+        }
+    }
+
+    fn identifier() -> Identifier {
+        Identifier::new(IdentifierConfig::default(), &RigParams::default()).unwrap()
+    }
+
+    #[test]
+    fn noise_free_steady_data_keeps_the_reference() {
+        let mut id = identifier();
+        let mut last = None;
+        for k in 0..200 {
+            last = Some(id.update(&steady(k)).unwrap());
+        }
+        for w in last.unwrap().wells {
+            assert!((w.estimate - w.reference).abs() < 1e-6, "{w:?}");
+            assert!(!w.identified && !w.continuing && w.std < 0.01, "{w:?}");
+        }
+    }
+
+    #[test]
+    fn bad_samples_are_errors_naming_the_field() {
+        let mut id = identifier();
+        id.update(&steady(5)).unwrap();
+        assert!(matches!(
+            id.update(&steady(5)),
+            Err(IdentifyError::SeqNotIncreasing { last: 5, seq: 5 })
+        ));
+        let mut s = steady(6);
+        s.wells[1].q_l_lpm = f64::NAN;
+        let err = id.update(&s).unwrap_err();
+        assert!(err.to_string().contains("well2.q_l_lpm"), "{err}");
+        let mut s = steady(6);
+        s.wells.pop();
+        assert!(matches!(
+            id.update(&s),
+            Err(IdentifyError::WellCount {
+                expected: 3,
+                found: 2
+            })
+        ));
+        // After a gap the sequence may start over.
+        id.gap();
+        id.update(&steady(0)).unwrap();
+        assert!(id.set_reference(4, 0.5).is_err());
+        assert!(id.set_reference(1, f64::NAN).is_err());
+        id.set_reference(1, 0.7).unwrap();
+    }
+
+    #[test]
+    fn bad_config_names_the_field() {
+        let cfg = IdentifierConfig {
+            z_threshold: -1.0,
+            ..IdentifierConfig::default()
+        };
+        let err = Identifier::new(cfg, &RigParams::default()).unwrap_err();
+        assert!(err.to_string().contains("`z_threshold`"), "{err}");
+        let mut cfg = IdentifierConfig::default();
+        cfg.reference_v_o[2] = 1.5;
+        assert_eq!(cfg.validate().unwrap_err().field, "reference_v_o[2]");
+        let cfg = IdentifierConfig {
+            slope_window_samples: 50,
+            ..IdentifierConfig::default()
+        };
+        assert_eq!(cfg.validate().unwrap_err().field, "slope_window_samples");
+    }
+
+    #[test]
+    fn missing_samples_are_bridged_and_long_holes_restart() {
+        let mut id = identifier();
+        for k in 0..100 {
+            id.update(&steady(k)).unwrap();
+        }
+        // 10 samples lost: predicted across, the estimate stays put.
+        let r = id.update(&steady(110)).unwrap();
+        assert!((r.wells[0].estimate - 0.8).abs() < 1e-6);
+        // A long hole restarts the filters: the prior is wide again.
+        let r = id.update(&steady(1000)).unwrap();
+        assert!(r.wells[0].std > 0.01, "{:?}", r.wells[0]);
     }
 }
