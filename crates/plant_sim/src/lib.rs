@@ -11,8 +11,8 @@
 //!   integrated by fixed-step Radau IIA (order 5, L-stable, `radau`), built at the steady
 //!   state of given inputs; [`Plant::step`] advances one sample, [`Plant::well`] gives the
 //!   holdups and every algebraic variable. Newton failure is [`SimError::NewtonDiverged`].
-//! - `Scenario` (TOML files in `scenarios/`, schema in `docs/SCENARIOS.md`) and
-//!   `ScenarioRun`, which yields [`Sample`]s one by one and takes operator commands.
+//! - [`Scenario`] (TOML files in `scenarios/`, schema in `docs/SCENARIOS.md`) and
+//!   [`ScenarioRun`], which yields [`Sample`]s one by one and takes operator [`Command`]s.
 //! - [`simulate_batch`]: many [`Experiment`]s of piecewise-constant inputs in parallel into a
 //!   column-major [`Dataset`]; [`lhs_design`] / [`doe_experiments`] build the paper's DoE.
 //!
@@ -40,6 +40,7 @@ pub mod model;
 pub mod params;
 pub mod plant;
 pub mod radau;
+pub mod scenario;
 pub mod sensors;
 
 pub use batch::{
@@ -51,4 +52,8 @@ pub use model::{Algebraic, Inputs, Limits, N_WELLS, WellInputs};
 pub use params::{GasConversion, PlantParams, WellParams};
 pub use plant::{IntegratorOptions, Plant, WellState};
 pub use radau::{NewtonOptions, SolverStats};
+pub use scenario::{
+    Command, Event, EventKind, OperatingPoint, RunOptions, Scenario, ScenarioRun, Target,
+    TrackerConfig,
+};
 pub use sensors::{GasLoopConfig, NoiseLevels, Sample, WellSample, sample_columns};

@@ -105,9 +105,9 @@ impl Default for Limits {
 impl Limits {
     /// The range for a named input (`p_pump_bar`, `well2.q_g_slpm`, `v_o`, ...).
     pub fn range(&self, field: &str) -> (f64, f64) {
-        if field.ends_with("q_g_slpm") {
+        if field.contains("q_g_slpm") {
             self.q_g_slpm
-        } else if field.ends_with("v_o") {
+        } else if field.contains("v_o") {
             self.v_o
         } else {
             self.p_pump_bar

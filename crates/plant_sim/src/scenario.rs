@@ -1,0 +1,808 @@
+//! Scenario files (schema: docs/SCENARIOS.md) and the sample-by-sample scenario run with
+//! live operator commands.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{InputError, ScenarioError, SimError};
+use crate::model::{Inputs, Limits, N_WELLS, PA_PER_BAR};
+use crate::params::PlantParams;
+use crate::plant::{IntegratorOptions, Plant};
+use crate::sensors::{GasLoop, GasLoopConfig, Noise, NoiseLevels, Sample, measure};
+
+/// The schema version this crate reads.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// The operating point the scenario starts from (the plant starts at its steady state).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OperatingPoint {
+    /// Gas-lift setpoints Q_g,i [sL/min].
+    pub q_g_slpm: [f64; N_WELLS],
+    /// Pump pressure [bar a].
+    pub p_pump_bar: f64,
+    /// Reservoir valve openings [0..1].
+    pub v_o: [f64; N_WELLS],
+}
+
+impl OperatingPoint {
+    /// As simulator inputs (P_pump in Pa).
+    pub fn inputs(&self) -> Inputs {
+        Inputs {
+            q_g_slpm: self.q_g_slpm,
+            p_pump_pa: self.p_pump_bar * PA_PER_BAR,
+            v_o: self.v_o,
+        }
+    }
+}
+
+/// Sensor noise of a scenario.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NoiseConfig {
+    /// Add noise to the sensor readings.
+    pub enabled: bool,
+    /// Seed of the noise stream.
+    pub seed: u64,
+    /// Levels (1 sigma); the rig's by default.
+    pub levels: NoiseLevels,
+}
+
+impl Default for NoiseConfig {
+    fn default() -> Self {
+        NoiseConfig {
+            enabled: true,
+            seed: 0,
+            levels: NoiseLevels::default(),
+        }
+    }
+}
+
+/// Cognitive tracker settings the twin reads from the scenario (the paper's values).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackerConfig {
+    /// Moving horizon MH [samples].
+    pub mh: usize,
+    /// Sensitivity threshold: the tracker fires when more than this many samples in the
+    /// horizon fall outside the band.
+    pub sensitivity: usize,
+}
+
+impl Default for TrackerConfig {
+    fn default() -> Self {
+        TrackerConfig {
+            mh: 100,
+            sensitivity: 1,
+        }
+    }
+}
+
+/// Which input an event acts on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Target {
+    /// Reservoir valve opening v_o,i (needs `well`).
+    VO,
+    /// Gas-lift setpoint Q_g,i [sL/min] (needs `well`).
+    QGSlpm,
+    /// Pump pressure [bar a] (no `well`).
+    PPumpBar,
+}
+
+/// The shape of an event.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventKind {
+    /// Jump to the end value at `t_s`.
+    Step,
+    /// Linear from the value at `t_s` to the end value over `duration_s`.
+    Ramp,
+    /// Exponential approach from the value at `t_s` to the end value with time constant
+    /// `tau_s` (continuous degradation).
+    Exp,
+}
+
+/// One scheduled change of an input. The end value is `value` (absolute, in the target's
+/// unit) or `factor` times the value the input has at `t_s`; give exactly one. A later
+/// event on the same input starts from whatever value the earlier ones left at its `t_s`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Event {
+    /// Start time [s].
+    pub t_s: f64,
+    /// Which input.
+    pub target: Target,
+    /// 1-based well number for `v_o` and `q_g_slpm`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub well: Option<usize>,
+    /// Shape.
+    pub kind: EventKind,
+    /// Absolute end value.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value: Option<f64>,
+    /// End value relative to the value at `t_s` (0.25 = reduced by 75 %).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub factor: Option<f64>,
+    /// Ramp duration [s] (ramps only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+    /// Time constant [s] (exp only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tau_s: Option<f64>,
+}
+
+/// A scenario file. Unknown fields and tables are errors; see docs/SCENARIOS.md for the
+/// schema and for how to add a table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Must be [`SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Short name (used in logs and recordings).
+    pub name: String,
+    /// Free text.
+    #[serde(default)]
+    pub description: String,
+    /// Length of the run [s]; a multiple of `dt_s`.
+    pub duration_s: f64,
+    /// Sample interval [s].
+    #[serde(default = "one")]
+    pub dt_s: f64,
+    /// Starting inputs.
+    pub operating_point: OperatingPoint,
+    /// Sensor noise.
+    #[serde(default)]
+    pub noise: NoiseConfig,
+    /// Gas flow-loop dynamics.
+    #[serde(default)]
+    pub gas_loop: GasLoopConfig,
+    /// Tracker settings for the twin.
+    #[serde(default)]
+    pub tracker: TrackerConfig,
+    /// Model parameter overrides.
+    #[serde(default)]
+    pub plant: PlantParams,
+    /// Integrator settings.
+    #[serde(default)]
+    pub integrator: IntegratorOptions,
+    /// Input ranges.
+    #[serde(default)]
+    pub limits: Limits,
+    /// Scheduled input changes and disturbances.
+    #[serde(default)]
+    pub events: Vec<Event>,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+type Invalid = (String, String);
+
+fn invalid(field: impl Into<String>, problem: impl Into<String>) -> Invalid {
+    (field.into(), problem.into())
+}
+
+impl Scenario {
+    /// Parse and validate scenario text.
+    pub fn from_toml_str(text: &str) -> Result<Self, ScenarioError> {
+        let s: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            file: None,
+            message: e.to_string(),
+        })?;
+        s.validate()
+            .map_err(|(field, problem)| ScenarioError::Invalid {
+                file: None,
+                field,
+                problem,
+            })?;
+        Ok(s)
+    }
+
+    /// Read, parse and validate a scenario file; errors name the file.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ScenarioError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+            file: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        Self::from_toml_str(&text).map_err(|e| e.with_file(path))
+    }
+
+    /// Number of samples of the run: `duration_s / dt_s`.
+    pub fn n_samples(&self) -> u64 {
+        (self.duration_s / self.dt_s).round() as u64
+    }
+
+    /// Check every value; returns the dotted field path and the problem.
+    pub fn validate(&self) -> Result<(), Invalid> {
+        if self.schema_version != SCHEMA_VERSION {
+            return Err(invalid(
+                "schema_version",
+                format!(
+                    "this build reads schema version {SCHEMA_VERSION}, the file has {}",
+                    self.schema_version
+                ),
+            ));
+        }
+        if self.name.trim().is_empty() {
+            return Err(invalid("name", "must not be empty"));
+        }
+        if !(self.dt_s.is_finite() && self.dt_s > 0.0) {
+            return Err(invalid("dt_s", format!("must be > 0, got {}", self.dt_s)));
+        }
+        if !(self.duration_s.is_finite() && self.duration_s > 0.0) {
+            return Err(invalid(
+                "duration_s",
+                format!("must be > 0, got {}", self.duration_s),
+            ));
+        }
+        let n = self.duration_s / self.dt_s;
+        if (n - n.round()).abs() > 1e-9 * n.max(1.0) {
+            return Err(invalid(
+                "duration_s",
+                format!(
+                    "must be a whole number of samples of dt_s = {}, got {}",
+                    self.dt_s, self.duration_s
+                ),
+            ));
+        }
+        let l = &self.limits;
+        for (name, (lo, hi)) in [
+            ("limits.q_g_slpm", l.q_g_slpm),
+            ("limits.p_pump_bar", l.p_pump_bar),
+            ("limits.v_o", l.v_o),
+        ] {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                return Err(invalid(
+                    name,
+                    format!("must be (min, max) with min <= max, got ({lo}, {hi})"),
+                ));
+            }
+        }
+        let op = &self.operating_point;
+        let check = |field: String, v: f64| -> Result<(), Invalid> {
+            l.check(&field, v)
+                .map_err(|e| invalid(field, format!("{} is out of range: {}", e.value, e.problem)))
+        };
+        check("operating_point.p_pump_bar".into(), op.p_pump_bar)?;
+        for i in 0..N_WELLS {
+            check(format!("operating_point.q_g_slpm[{i}]"), op.q_g_slpm[i])?;
+            check(format!("operating_point.v_o[{i}]"), op.v_o[i])?;
+        }
+        self.noise
+            .levels
+            .validate()
+            .map_err(|(f, p)| invalid(format!("noise.levels.{f}"), p))?;
+        if self.gas_loop.enabled && !(self.gas_loop.tau_s.is_finite() && self.gas_loop.tau_s > 0.0)
+        {
+            return Err(invalid(
+                "gas_loop.tau_s",
+                format!("must be > 0, got {}", self.gas_loop.tau_s),
+            ));
+        }
+        if self.tracker.mh == 0 {
+            return Err(invalid("tracker.mh", "must be >= 1 sample"));
+        }
+        if self.tracker.sensitivity >= self.tracker.mh {
+            return Err(invalid(
+                "tracker.sensitivity",
+                format!("must be below tracker.mh = {}", self.tracker.mh),
+            ));
+        }
+        self.plant
+            .validate()
+            .map_err(|(f, p)| invalid(format!("plant.{f}"), p))?;
+        let ig = &self.integrator;
+        if ig.substeps == 0 {
+            return Err(invalid("integrator.substeps", "must be >= 1"));
+        }
+        if !(ig.newton.tol.is_finite() && ig.newton.tol > 0.0) {
+            return Err(invalid("integrator.newton.tol", "must be > 0"));
+        }
+        if ig.newton.max_iter == 0 {
+            return Err(invalid("integrator.newton.max_iter", "must be >= 1"));
+        }
+        // Events: shape fields, and the end values against the limits (by building the
+        // schedule, which knows each event's start value).
+        for (j, ev) in self.events.iter().enumerate() {
+            let f = |name: &str| format!("events[{j}].{name}");
+            if !(ev.t_s.is_finite() && ev.t_s >= 0.0 && ev.t_s <= self.duration_s) {
+                return Err(invalid(
+                    f("t_s"),
+                    format!(
+                        "must lie in [0, duration_s = {}], got {}",
+                        self.duration_s, ev.t_s
+                    ),
+                ));
+            }
+            check_event_shape(ev).map_err(|(name, p)| invalid(f(&name), p))?;
+        }
+        Schedule::new(self.operating_point.inputs(), &self.events, l)
+            .map_err(|(j, e)| invalid(format!("events[{j}]"), e.to_string()))?;
+        Ok(())
+    }
+}
+
+/// Shape checks common to scenario events and operator commands; returns the field name.
+fn check_event_shape(ev: &Event) -> Result<(), Invalid> {
+    match (ev.target, ev.well) {
+        (Target::PPumpBar, Some(_)) => {
+            return Err(invalid(
+                "well",
+                "p_pump_bar is common to all wells: leave `well` out",
+            ));
+        }
+        (Target::VO | Target::QGSlpm, None) => {
+            return Err(invalid("well", "required for v_o and q_g_slpm (1, 2 or 3)"));
+        }
+        (_, Some(w)) if !(1..=N_WELLS).contains(&w) => {
+            return Err(invalid("well", format!("must be 1, 2 or 3, got {w}")));
+        }
+        _ => {}
+    }
+    match (ev.value, ev.factor) {
+        (Some(_), Some(_)) | (None, None) => {
+            return Err(invalid("value", "give exactly one of `value` and `factor`"));
+        }
+        (None, Some(f)) if !(f.is_finite() && f >= 0.0) => {
+            return Err(invalid(
+                "factor",
+                format!("must be finite and >= 0, got {f}"),
+            ));
+        }
+        _ => {}
+    }
+    match ev.kind {
+        EventKind::Step => {
+            if ev.duration_s.is_some() || ev.tau_s.is_some() {
+                return Err(invalid("kind", "a step takes neither duration_s nor tau_s"));
+            }
+        }
+        EventKind::Ramp => match ev.duration_s {
+            Some(d) if d.is_finite() && d > 0.0 => {}
+            Some(d) => return Err(invalid("duration_s", format!("must be > 0, got {d}"))),
+            None => return Err(invalid("duration_s", "required for a ramp")),
+        },
+        EventKind::Exp => match ev.tau_s {
+            Some(t) if t.is_finite() && t > 0.0 => {}
+            Some(t) => return Err(invalid("tau_s", format!("must be > 0, got {t}"))),
+            None => return Err(invalid("tau_s", "required for an exp event")),
+        },
+    }
+    if ev.kind != EventKind::Ramp && ev.duration_s.is_some() {
+        return Err(invalid("duration_s", "only ramps take duration_s"));
+    }
+    if ev.kind != EventKind::Exp && ev.tau_s.is_some() {
+        return Err(invalid("tau_s", "only exp events take tau_s"));
+    }
+    Ok(())
+}
+
+/// One input channel: v_o,i (0..3), Q_g,i (3..6), P_pump (6).
+const N_CHANNELS: usize = 2 * N_WELLS + 1;
+
+fn channel(target: Target, well: Option<usize>) -> usize {
+    match target {
+        Target::VO => well.unwrap_or(1) - 1,
+        Target::QGSlpm => N_WELLS + well.unwrap_or(1) - 1,
+        Target::PPumpBar => 2 * N_WELLS,
+    }
+}
+
+fn channel_name(c: usize) -> String {
+    if c < N_WELLS {
+        format!("well{}.v_o", c + 1)
+    } else if c < 2 * N_WELLS {
+        format!("well{}.q_g_slpm", c - N_WELLS + 1)
+    } else {
+        "p_pump_bar".to_string()
+    }
+}
+
+/// A resolved event: start time, start and end value, shape.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Segment {
+    t0: f64,
+    x0: f64,
+    x1: f64,
+    kind: EventKind,
+    /// Ramp duration or exp time constant.
+    width: f64,
+}
+
+impl Segment {
+    fn at(&self, t: f64) -> f64 {
+        let dt = t - self.t0;
+        match self.kind {
+            EventKind::Step => self.x1,
+            EventKind::Ramp => self.x0 + (self.x1 - self.x0) * (dt / self.width).min(1.0),
+            EventKind::Exp => self.x1 + (self.x0 - self.x1) * (-dt / self.width).exp(),
+        }
+    }
+}
+
+/// Input profiles over time, built from the events; bar-valued P_pump inside.
+#[derive(Clone, Debug, PartialEq)]
+struct Schedule {
+    base: [f64; N_CHANNELS],
+    /// Per channel, segments in start-time order; the latest started one is in force.
+    segs: [Vec<Segment>; N_CHANNELS],
+}
+
+impl Schedule {
+    fn new(
+        initial: Inputs,
+        events: &[Event],
+        limits: &Limits,
+    ) -> Result<Self, (usize, InputError)> {
+        let mut base = [0.0; N_CHANNELS];
+        base[..N_WELLS].copy_from_slice(&initial.v_o);
+        base[N_WELLS..2 * N_WELLS].copy_from_slice(&initial.q_g_slpm);
+        base[2 * N_WELLS] = initial.p_pump_pa / PA_PER_BAR;
+        let mut s = Schedule {
+            base,
+            segs: Default::default(),
+        };
+        let mut order: Vec<usize> = (0..events.len()).collect();
+        // Stable: events at the same time apply in file order.
+        order.sort_by(|&a, &b| events[a].t_s.total_cmp(&events[b].t_s));
+        for j in order {
+            s.push(&events[j], limits).map_err(|e| (j, e))?;
+        }
+        Ok(s)
+    }
+
+    fn value(&self, c: usize, t: f64) -> f64 {
+        // Segments are sorted by start; the last one started by t is in force.
+        match self.segs[c].iter().rev().find(|g| g.t0 <= t) {
+            Some(g) => g.at(t),
+            None => self.base[c],
+        }
+    }
+
+    /// Append an event starting at or after every scheduled one on its channel.
+    fn push(&mut self, ev: &Event, limits: &Limits) -> Result<(), InputError> {
+        let c = channel(ev.target, ev.well);
+        let x0 = self.value(c, ev.t_s);
+        let x1 = match (ev.value, ev.factor) {
+            (Some(v), _) => v,
+            (None, Some(f)) => f * x0,
+            (None, None) => x0,
+        };
+        let name = channel_name(c);
+        limits.check(&name, x1).map_err(|mut e| {
+            e.problem = format!("end value of the event at t = {} s {}", ev.t_s, e.problem);
+            e
+        })?;
+        let width = ev.duration_s.or(ev.tau_s).unwrap_or(0.0);
+        // Drop segments that would start after this one (a live command overrides the
+        // rest of the schedule on its channel from now on).
+        self.segs[c].retain(|g| g.t0 <= ev.t_s);
+        self.segs[c].push(Segment {
+            t0: ev.t_s,
+            x0,
+            x1,
+            kind: ev.kind,
+            width,
+        });
+        Ok(())
+    }
+
+    fn inputs(&self, t: f64) -> Inputs {
+        let v = |c| self.value(c, t);
+        Inputs {
+            v_o: std::array::from_fn(|i| v(i)),
+            q_g_slpm: std::array::from_fn(|i| v(N_WELLS + i)),
+            p_pump_pa: v(2 * N_WELLS) * PA_PER_BAR,
+        }
+    }
+}
+
+/// An operator command applied to a running scenario from the next sample on
+/// (the plant daemon's `plant/cmd`). JSON: `{"kind": "set_q_g", "well": 1, "q_g_slpm": 3.0}`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Command {
+    /// Set the gas-lift setpoint of a well.
+    SetQG {
+        /// 1-based well.
+        well: usize,
+        /// New setpoint [sL/min].
+        q_g_slpm: f64,
+    },
+    /// Set the pump pressure.
+    SetPPump {
+        /// New pump pressure [bar a].
+        p_pump_bar: f64,
+    },
+    /// Step a reservoir valve to a new opening (a disturbance).
+    ValveStep {
+        /// 1-based well.
+        well: usize,
+        /// New opening [0..1].
+        v_o: f64,
+    },
+    /// Ramp a reservoir valve linearly to a new opening.
+    ValveRamp {
+        /// 1-based well.
+        well: usize,
+        /// Final opening [0..1].
+        v_o: f64,
+        /// Ramp duration [s].
+        duration_s: f64,
+    },
+    /// Degrade a reservoir valve exponentially towards a new opening.
+    ValveExp {
+        /// 1-based well.
+        well: usize,
+        /// Asymptotic opening [0..1].
+        v_o: f64,
+        /// Time constant [s].
+        tau_s: f64,
+    },
+}
+
+impl Command {
+    /// The equivalent event starting at `t_s`.
+    pub fn to_event(&self, t_s: f64) -> Event {
+        let ev = |target, well, kind, value, duration_s, tau_s| Event {
+            t_s,
+            target,
+            well,
+            kind,
+            value: Some(value),
+            factor: None,
+            duration_s,
+            tau_s,
+        };
+        match *self {
+            Command::SetQG { well, q_g_slpm } => ev(
+                Target::QGSlpm,
+                Some(well),
+                EventKind::Step,
+                q_g_slpm,
+                None,
+                None,
+            ),
+            Command::SetPPump { p_pump_bar } => ev(
+                Target::PPumpBar,
+                None,
+                EventKind::Step,
+                p_pump_bar,
+                None,
+                None,
+            ),
+            Command::ValveStep { well, v_o } => {
+                ev(Target::VO, Some(well), EventKind::Step, v_o, None, None)
+            }
+            Command::ValveRamp {
+                well,
+                v_o,
+                duration_s,
+            } => ev(
+                Target::VO,
+                Some(well),
+                EventKind::Ramp,
+                v_o,
+                Some(duration_s),
+                None,
+            ),
+            Command::ValveExp { well, v_o, tau_s } => ev(
+                Target::VO,
+                Some(well),
+                EventKind::Exp,
+                v_o,
+                None,
+                Some(tau_s),
+            ),
+        }
+    }
+}
+
+/// Overrides for a run.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct RunOptions {
+    /// Force the sensor noise on or off (None: as the scenario says).
+    pub noise: Option<bool>,
+    /// Run this long instead of `duration_s` [s]; `f64::INFINITY` runs until stopped.
+    pub duration_s: Option<f64>,
+}
+
+/// A scenario being run, one sample at a time.
+#[derive(Debug)]
+pub struct ScenarioRun {
+    plant: Plant,
+    schedule: Schedule,
+    limits: Limits,
+    noise: Option<Noise>,
+    gas_loop: Option<GasLoop>,
+    /// Index of the next sample.
+    k: u64,
+    /// Samples to emit (u64::MAX: unbounded).
+    n: u64,
+    /// Inputs applied over the last emitted sample's interval, to step the plant with.
+    pending: Option<Inputs>,
+}
+
+impl ScenarioRun {
+    /// Start `scenario` at the steady state of its operating point.
+    pub fn new(scenario: &Scenario, opts: RunOptions) -> Result<Self, SimError> {
+        let initial = scenario.operating_point.inputs();
+        let plant = Plant::at_steady_state(
+            scenario.plant.clone(),
+            initial,
+            scenario.dt_s,
+            scenario.integrator,
+        )?;
+        let schedule = Schedule::new(initial, &scenario.events, &scenario.limits)
+            .map_err(|(_, e)| SimError::InvalidInput(e))?;
+        let noise_on = opts.noise.unwrap_or(scenario.noise.enabled);
+        let duration = opts.duration_s.unwrap_or(scenario.duration_s);
+        let n = if duration.is_infinite() {
+            u64::MAX
+        } else {
+            (duration / scenario.dt_s).round().max(0.0) as u64
+        };
+        Ok(ScenarioRun {
+            plant,
+            schedule,
+            limits: scenario.limits,
+            noise: noise_on.then(|| Noise::new(scenario.noise.levels, scenario.noise.seed)),
+            gas_loop: scenario
+                .gas_loop
+                .enabled
+                .then(|| GasLoop::new(&scenario.gas_loop, scenario.dt_s, initial.q_g_slpm)),
+            k: 0,
+            n,
+            pending: None,
+        })
+    }
+
+    /// The next sample, or `None` when the run is over. Sample k is computed when asked
+    /// for: the plant is advanced over [t_k-1, t_k) with the inputs of sample k-1 first,
+    /// so a command given between two calls acts on the interval of the next sample.
+    pub fn next_sample(&mut self) -> Result<Option<Sample>, SimError> {
+        if self.k >= self.n {
+            return Ok(None);
+        }
+        if let Some(u) = self.pending.take() {
+            self.plant.step(&u)?;
+        }
+        let t = self.t_s();
+        let setpoints = self.schedule.inputs(t);
+        let mut applied = setpoints;
+        if let Some(gl) = self.gas_loop.as_mut() {
+            applied.q_g_slpm = gl.next(setpoints.q_g_slpm);
+        }
+        let mut s = measure(&self.plant, self.k, &applied);
+        if let Some(n) = self.noise.as_mut() {
+            n.apply(&mut s);
+        }
+        self.pending = Some(applied);
+        self.k += 1;
+        Ok(Some(s))
+    }
+
+    /// Apply an operator command from the next sample on. Out-of-range values and
+    /// malformed commands are rejected, leaving the schedule unchanged.
+    pub fn command(&mut self, cmd: &Command) -> Result<(), InputError> {
+        let ev = cmd.to_event(self.t_s());
+        check_event_shape(&ev).map_err(|(field, problem)| InputError {
+            field,
+            value: ev.well.map(|w| w as f64).unwrap_or(f64::NAN),
+            problem,
+        })?;
+        self.schedule.push(&ev, &self.limits)
+    }
+
+    /// Time of the next sample [s].
+    pub fn t_s(&self) -> f64 {
+        self.k as f64 * self.plant.dt_s()
+    }
+
+    /// Index of the next sample.
+    pub fn seq(&self) -> u64 {
+        self.k
+    }
+
+    /// Samples in the whole run (`u64::MAX` when unbounded).
+    pub fn n_samples(&self) -> u64 {
+        self.n
+    }
+
+    /// The scheduled setpoints at time `t_s` (before the gas-loop dynamics).
+    pub fn scheduled_inputs(&self, t_s: f64) -> Inputs {
+        self.schedule.inputs(t_s)
+    }
+
+    /// The plant (its state is at the last emitted sample, or one interval behind once
+    /// the interval's inputs are pending).
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"
+schema_version = 1
+name = "t"
+duration_s = 20.0
+[operating_point]
+q_g_slpm = [2.5, 2.5, 2.5]
+p_pump_bar = 1.6
+v_o = [0.8, 0.4, 0.6]
+"#;
+
+    #[test]
+    fn schedule_composes_events_from_current_value() {
+        let text = format!(
+            "{MINIMAL}\n[[events]]\nt_s = 5.0\ntarget = \"v_o\"\nwell = 2\nkind = \"ramp\"\nfactor = 0.5\nduration_s = 10.0\n\
+             [[events]]\nt_s = 10.0\ntarget = \"v_o\"\nwell = 2\nkind = \"step\"\nvalue = 0.1\n"
+        );
+        let s = Scenario::from_toml_str(&text).unwrap();
+        let sch = Schedule::new(s.operating_point.inputs(), &s.events, &s.limits).unwrap();
+        assert_eq!(sch.inputs(4.0).v_o[1], 0.4);
+        assert!((sch.inputs(7.5).v_o[1] - 0.35).abs() < 1e-12);
+        assert_eq!(sch.inputs(10.0).v_o[1], 0.1);
+        assert_eq!(sch.inputs(15.0).v_o[0], 0.8);
+    }
+
+    #[test]
+    fn run_emits_duration_over_dt_samples_with_commands() {
+        let s = Scenario::from_toml_str(MINIMAL).unwrap();
+        let mut run = ScenarioRun::new(
+            &s,
+            RunOptions {
+                noise: Some(false),
+                duration_s: None,
+            },
+        )
+        .unwrap();
+        let first = run.next_sample().unwrap().unwrap();
+        assert_eq!(first.seq, 0);
+        run.command(&Command::SetQG {
+            well: 1,
+            q_g_slpm: 4.0,
+        })
+        .unwrap();
+        let bad = run
+            .command(&Command::ValveStep { well: 2, v_o: 1.5 })
+            .unwrap_err();
+        assert!(bad.field.contains("well2.v_o"), "{bad}");
+        let bad = run
+            .command(&Command::ValveStep { well: 4, v_o: 0.5 })
+            .unwrap_err();
+        assert!(bad.field.contains("well"), "{bad}");
+        let second = run.next_sample().unwrap().unwrap();
+        assert_eq!(second.wells[0].q_g_slpm, 4.0);
+        // The command acts on [t_1, t_2): the state at t_1 is still the steady state.
+        assert_eq!(second.wells[0].m_l_kg, first.wells[0].m_l_kg);
+        let mut n = 2;
+        while let Some(x) = run.next_sample().unwrap() {
+            assert_eq!(x.seq, n);
+            n += 1;
+        }
+        assert_eq!(n, 20);
+    }
+
+    #[test]
+    fn command_json_shape() {
+        let c: Command =
+            serde_json::from_str(r#"{"kind":"valve_ramp","well":3,"v_o":0.3,"duration_s":60}"#)
+                .unwrap();
+        assert_eq!(
+            c,
+            Command::ValveRamp {
+                well: 3,
+                v_o: 0.3,
+                duration_s: 60.0
+            }
+        );
+    }
+}
