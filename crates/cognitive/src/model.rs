@@ -122,6 +122,38 @@ impl Default for RigParams {
     }
 }
 
+impl From<&plant_sim::PlantParams> for RigParams {
+    /// The same rig as a plant_sim configuration (a scenario's `[plant]` table), so that the
+    /// estimator runs on the plant's parameters. The square-root guard stays this crate's
+    /// own: guards differ only near a closed valve, far below the sensor noise elsewhere.
+    fn from(p: &plant_sim::PlantParams) -> Self {
+        Self {
+            r_j_per_mol_k: p.r_j_per_mol_k,
+            m_gas_kg_per_mol: p.m_gas_kg_per_mol,
+            rho_l_kg_m3: p.rho_l_kg_m3,
+            mu_pa_s: p.mu_pa_s,
+            t_k: p.temperature_k,
+            p_atm_pa: p.p_atm_pa,
+            g_m_s2: p.g_m_s2,
+            l_w_m: p.l_w_m,
+            l_r_m: p.l_r_m,
+            h_r_m: p.h_r_m,
+            d_m: p.d_m,
+            pi_friction: p.pi_friction,
+            rho_g_std_kg_m3: p.rho_g_std_kg_m3,
+            gas_conversion: match p.gas_conversion {
+                plant_sim::GasConversion::AtPbi => GasConversion::AtBottomholeDensity,
+                plant_sim::GasConversion::Standard => GasConversion::StandardDensity,
+            },
+            sqrt_guard_eps: RigParams::default().sqrt_guard_eps,
+            wells: p.wells.map(|w| WellParams {
+                theta_res_m2: w.theta_res_m2,
+                theta_top_m2: w.theta_top_m2,
+            }),
+        }
+    }
+}
+
 /// The rig's nominal valve openings (wells 1, 2, 3).
 pub const NOMINAL_V_O: [f64; 3] = [0.8, 0.4, 0.6];
 
@@ -415,7 +447,8 @@ impl WellModel {
             let d1 = (-f[1] * jac[0][0] + f[0] * jac[1][0]) / det;
             let next = [x[0] + d0, x[1] + d1];
             // Keep only improving Newton steps; the marched state is already close.
-            if !(norm(next) < norm(x)) {
+            let (better, now) = (norm(next), norm(x));
+            if better.is_nan() || better >= now {
                 break;
             }
             x = next;
@@ -528,6 +561,22 @@ mod tests {
         for c in 0..2 {
             let rel = (coarse[c] - fine[c]).abs() / fine[c].abs();
             assert!(rel < 2e-5, "state {c}: relative error {rel:e}");
+        }
+    }
+
+    #[test]
+    fn plant_sim_defaults_are_the_same_rig() {
+        let from_plant = RigParams::from(&plant_sim::PlantParams::default());
+        let ours = RigParams::default();
+        assert_eq!(from_plant.gas_conversion, ours.gas_conversion);
+        for (a, b) in [
+            (from_plant.rho_l_kg_m3, ours.rho_l_kg_m3),
+            (from_plant.t_k, ours.t_k),
+            (from_plant.pi_friction, ours.pi_friction),
+            (from_plant.wells[2].theta_res_m2, ours.wells[2].theta_res_m2),
+            (from_plant.wells[0].theta_top_m2, ours.wells[0].theta_top_m2),
+        ] {
+            assert!((a - b).abs() <= 1e-12 * b.abs(), "{a} vs {b}");
         }
     }
 
