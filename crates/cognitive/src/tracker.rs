@@ -239,6 +239,27 @@ impl TrackerBank {
     }
 }
 
+/// Replays a sequence of outside flags through a tracker and returns the indices of the
+/// samples where it starts firing (rising edges of `Z_k > sensitivity`). For sensitivity
+/// analyses over (MH, sensitivity): the first edge after a fault gives the detection delay,
+/// edges before it are false triggers.
+pub fn rising_edges(
+    config: TrackerConfig,
+    outside: impl IntoIterator<Item = bool>,
+) -> Result<Vec<usize>, ConfigError> {
+    let mut t = Tracker::new(config)?;
+    let mut was = false;
+    let mut edges = Vec::new();
+    for (k, flag) in outside.into_iter().enumerate() {
+        let (_, fired) = t.push(flag);
+        if fired && !was {
+            edges.push(k);
+        }
+        was = fired;
+    }
+    Ok(edges)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -276,6 +297,23 @@ mod tests {
             assert_eq!(z, brute_z(&flags, 7), "k = {k}");
             assert_eq!(fired, z > 2);
         }
+    }
+
+    #[test]
+    fn rising_edges_mark_where_firing_starts() {
+        let config = TrackerConfig {
+            horizon_samples: 5,
+            sensitivity: 1,
+        };
+        // Outside at 2, 3 (fires at 3, stays while both are in the window: 3..=6), then
+        // again at 10, 11 (fires at 11).
+        let flags = (0..20).map(|k| [2, 3, 10, 11].contains(&k));
+        assert_eq!(rising_edges(config, flags).unwrap(), vec![3, 11]);
+        let bad = TrackerConfig {
+            horizon_samples: 5,
+            sensitivity: 5,
+        };
+        assert!(rising_edges(bad, [true]).is_err());
     }
 
     #[test]
