@@ -199,6 +199,27 @@ pub struct RigSample {
     pub wells: Vec<WellReading>,
 }
 
+impl From<&plant_sim::Sample> for RigSample {
+    /// The readings the estimator uses from a plant_sim (or `plant/meas`) sample; the
+    /// virtual-plant states and valve openings are left behind.
+    fn from(s: &plant_sim::Sample) -> Self {
+        Self {
+            seq: s.seq,
+            t_s: s.t_s,
+            p_pump_bar: s.p_pump_bar,
+            wells: s
+                .wells
+                .iter()
+                .map(|w| WellReading {
+                    q_g_slpm: w.q_g_slpm,
+                    q_l_lpm: w.q_l_lpm,
+                    p_rh_bar: w.p_rh_bar,
+                })
+                .collect(),
+        }
+    }
+}
+
 /// One well's estimate at one sample.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WellEstimate {
