@@ -20,8 +20,10 @@ fn run(name: &str, duration_s: f64) -> Run {
         .join("../../scenarios")
         .join(format!("{name}.toml"));
     let scenario = Scenario::from_file(&path).unwrap();
-    let mut config = IdentifierConfig::default();
-    config.reference_v_o = scenario.operating_point.v_o;
+    let config = IdentifierConfig {
+        reference_v_o: scenario.operating_point.v_o,
+        ..IdentifierConfig::default()
+    };
     let mut id = Identifier::new(config, &RigParams::from(&scenario.plant)).unwrap();
     let mut sim = ScenarioRun::new(
         &scenario,
