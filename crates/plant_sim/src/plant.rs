@@ -18,6 +18,12 @@ pub struct IntegratorOptions {
     /// When Newton fails on a step even with a fresh Jacobian, the step is split in two,
     /// recursively, this many times before the failure is reported.
     pub max_halvings: u32,
+    /// Graded start after an input change: the first step h is replaced by steps
+    /// h/2^L, h/2^L, h/2^(L-1), ..., h/2 (L + 1 steps). An input step starts a layer in the
+    /// fast gas-pressure mode (tau 14-80 ms); a 1 s step treats it only to an accuracy of
+    /// order tau_fast/tau_slow, which the valve law amplifies in Q_l (0.5 % after a
+    /// P_pump step). Resolving the layer costs L extra steps per input change. 0 turns it off.
+    pub layer_levels: u32,
     /// Newton settings.
     pub newton: NewtonOptions,
 }
@@ -27,6 +33,7 @@ impl Default for IntegratorOptions {
         IntegratorOptions {
             substeps: 1,
             max_halvings: 6,
+            layer_levels: 7,
             newton: NewtonOptions::default(),
         }
     }
@@ -153,7 +160,8 @@ impl Plant {
                 w: &self.params.wells[i],
                 u,
             };
-            if u != self.inputs.well(i) {
+            let changed = u != self.inputs.well(i);
+            if changed {
                 // The algebraic variables jump with the inputs. Start the step from the
                 // values consistent with the new inputs (the explicit chain gives them) so
                 // that Newton starts near the stage solution; the method would converge to
@@ -163,7 +171,8 @@ impl Plant {
                 well.solver.invalidate();
             }
             let mut t = self.t_s;
-            for _ in 0..self.opts.substeps {
+            let levels = if changed { self.opts.layer_levels } else { 0 };
+            let mut sub = |h: f64, t: f64| {
                 step_split(
                     &mut well.solver,
                     &model,
@@ -176,8 +185,22 @@ impl Plant {
                     t,
                     well: i + 1,
                     residual,
-                })?;
-                t += h;
+                })
+            };
+            for j in 0..self.opts.substeps {
+                if j == 0 && levels > 0 {
+                    let mut hk = h / f64::from(1u32 << levels);
+                    sub(hk, t)?;
+                    t += hk;
+                    for _ in 0..levels {
+                        sub(hk, t)?;
+                        t += hk;
+                        hk *= 2.0;
+                    }
+                } else {
+                    sub(h, t)?;
+                    t += h;
+                }
             }
         }
         self.inputs = *inputs;

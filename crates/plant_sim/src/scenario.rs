@@ -494,7 +494,7 @@ impl Schedule {
     fn inputs(&self, t: f64) -> Inputs {
         let v = |c| self.value(c, t);
         Inputs {
-            v_o: std::array::from_fn(|i| v(i)),
+            v_o: std::array::from_fn(v),
             q_g_slpm: std::array::from_fn(|i| v(N_WELLS + i)),
             p_pump_pa: v(2 * N_WELLS) * PA_PER_BAR,
         }

@@ -19,8 +19,12 @@ fn scenario_files() -> Vec<PathBuf> {
     files
 }
 
+/// Samples run per file: enough to pass every scheduled event's start in the shipped files
+/// (the debug build runs about 10k samples per second).
+const RUN_SAMPLES: u64 = 3000;
+
 #[test]
-fn every_scenario_file_parses_and_runs_to_the_end() {
+fn every_scenario_file_parses_and_runs() {
     let files = scenario_files();
     let names: Vec<String> = files
         .iter()

@@ -1,0 +1,165 @@
+//! Integrator properties: mass balance over a transient, convergence order, robustness at
+//! the edges of the input box.
+
+use plant_sim::model::WellModel;
+use plant_sim::{Inputs, IntegratorOptions, NewtonOptions, Plant, PlantParams};
+
+fn stepped() -> Inputs {
+    Inputs {
+        q_g_slpm: [4.0, 1.5, 3.0],
+        p_pump_pa: 1.5e5,
+        v_o: [0.8, 0.6, 0.5],
+    }
+}
+
+fn tight(substeps: u32) -> IntegratorOptions {
+    IntegratorOptions {
+        substeps,
+        newton: NewtonOptions {
+            tol: 1e-13,
+            ..Default::default()
+        },
+        ..Default::default()
+    }
+}
+
+#[test]
+fn holdup_change_equals_integrated_net_inflow() {
+    // A step in every input from the rig's steady state, 20 s at 1 ms steps; the flows
+    // are integrated by Simpson's rule on the 1 ms grid, independently of the integrator.
+    let params = PlantParams::default();
+    let dt = 1e-3;
+    let n = 20_000;
+    let u = stepped();
+    let mut plant = Plant::at_steady_state(params.clone(), Inputs::rig(), dt, tight(1)).unwrap();
+    let start: Vec<(f64, f64)> = (0..3)
+        .map(|i| (plant.well(i).m_g, plant.well(i).m_l))
+        .collect();
+    let net = |plant: &Plant, i: usize| {
+        let m = WellModel {
+            p: &params,
+            w: &params.wells[i],
+            u: u.well(i),
+        };
+        let w = plant.well(i);
+        let a = m.algebraic(w.m_g, w.m_l);
+        [a.w_gin - a.w_gout, a.w_l - a.w_lout]
+    };
+    let mut integral = [[0.0; 2]; 3];
+    for k in 0..=n {
+        let weight = if k == 0 || k == n {
+            1.0
+        } else if k % 2 == 1 {
+            4.0
+        } else {
+            2.0
+        };
+        for (i, acc) in integral.iter_mut().enumerate() {
+            let f = net(&plant, i);
+            acc[0] += weight * dt / 3.0 * f[0];
+            acc[1] += weight * dt / 3.0 * f[1];
+        }
+        if k < n {
+            plant.step(&u).unwrap();
+        }
+    }
+    for i in 0..3 {
+        let w = plant.well(i);
+        let d_mg = w.m_g - start[i].0;
+        let d_ml = w.m_l - start[i].1;
+        // The transient is real: the holdups move by far more than the tolerance.
+        assert!(
+            d_ml.abs() > 1e-3 && d_mg.abs() > 1e-6,
+            "well {i}: {d_mg} {d_ml}"
+        );
+        assert!(
+            (d_mg - integral[i][0]).abs() < 1e-6 * w.m_g,
+            "well {} gas: change {d_mg}, net inflow {}",
+            i + 1,
+            integral[i][0]
+        );
+        assert!(
+            (d_ml - integral[i][1]).abs() < 1e-6 * w.m_l,
+            "well {} liquid: change {d_ml}, net inflow {}",
+            i + 1,
+            integral[i][1]
+        );
+    }
+}
+
+/// State of all wells `t_end` s after the first second of the stepped inputs, with
+/// `substeps` steps per 1 s.
+///
+/// The first second (the fast gas-pressure layer after the input step, tau 0.014-0.08 s)
+/// is integrated finely and shared by every run: a fixed step much longer than the layer
+/// resolves it only to a step-independent O(tau_fast/tau_slow) accuracy, which would hide
+/// the method's order on the slow dynamics that the test is about.
+fn run(substeps: u32, t_end: usize) -> Vec<f64> {
+    let params = PlantParams::default();
+    let mut fine = Plant::at_steady_state(params.clone(), Inputs::rig(), 1.0, tight(512)).unwrap();
+    fine.step(&stepped()).unwrap();
+    let holdups = std::array::from_fn(|i| (fine.well(i).m_g, fine.well(i).m_l));
+    let mut plant = Plant::from_holdups(params, stepped(), holdups, 1.0, tight(substeps)).unwrap();
+    for _ in 0..t_end {
+        plant.step(&stepped()).unwrap();
+    }
+    (0..3)
+        .flat_map(|i| [plant.well(i).m_g, plant.well(i).m_l])
+        .collect()
+}
+
+fn max_rel_err(a: &[f64], reference: &[f64]) -> f64 {
+    a.iter()
+        .zip(reference)
+        .map(|(x, r)| (x / r - 1.0).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn halving_the_step_reduces_the_error_by_the_method_order() {
+    let t_end = 8;
+    let reference = run(256, t_end);
+    let errs: Vec<f64> = [1, 2, 4]
+        .iter()
+        .map(|&s| max_rel_err(&run(s, t_end), &reference))
+        .collect();
+    let orders: Vec<f64> = errs.windows(2).map(|w| (w[0] / w[1]).log2()).collect();
+    eprintln!("errors at h = 1, 1/2, 1/4 s: {errs:?}; observed orders {orders:?}");
+    // Radau IIA (3 stages) is order 5; allow for the pre-asymptotic range at h = 1 s.
+    for o in &orders {
+        assert!(*o > 4.0 && *o < 6.5, "observed order {o} (errors {errs:?})");
+    }
+    assert!(
+        errs[0] > 1e-12,
+        "errors too small to measure an order: {errs:?}"
+    );
+}
+
+#[test]
+fn extreme_inputs_stay_finite() {
+    // Valve nearly shut, pump near the before-injection pressure, and the pump stepping
+    // from the top of the DoE box to its bottom (a valve's pressure drop changes sign).
+    let params = PlantParams::default();
+    let hi = Inputs {
+        q_g_slpm: [1.0, 5.0, 3.0],
+        p_pump_pa: 4.0e5,
+        v_o: [0.1, 1.0, 0.5],
+    };
+    let lo = Inputs {
+        q_g_slpm: [5.0, 1.0, 1.0],
+        p_pump_pa: 1.3e5,
+        v_o: [0.1, 1.0, 0.5],
+    };
+    let mut plant = Plant::at_steady_state(params, hi, 1.0, IntegratorOptions::default()).unwrap();
+    for k in 0..300 {
+        let u = if (k / 50) % 2 == 0 { lo } else { hi };
+        plant.step(&u).unwrap();
+        for i in 0..3 {
+            let w = plant.well(i);
+            assert!(
+                w.m_g > 0.0 && w.m_l > 0.0 && w.alg.w_l.is_finite(),
+                "k {k} well {i}: {w:?}"
+            );
+        }
+    }
+}
