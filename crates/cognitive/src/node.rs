@@ -129,7 +129,14 @@ pub struct DoeState {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum RetrainMode {
     /// Identified source: a new DoE through the plant model at the estimated state.
-    OfflineDoe { states: Vec<DoeState> },
+    OfflineDoe {
+        /// The identified wells' estimated states.
+        states: Vec<DoeState>,
+        /// Openings of every well (1, 2, 3 in order) to hold in the DoE: the estimate for
+        /// the identified wells, the reference (what the serving posterior was trained
+        /// at) for the others, which the estimator found unchanged. `plant/doe` takes this.
+        v_o: Vec<f64>,
+    },
     /// Unidentified source: the recorded process data of samples `from_seq..=to_seq`.
     ProcessData { from_seq: u64, to_seq: u64 },
 }
@@ -524,7 +531,7 @@ impl CognitiveNode {
         };
         if answered
             && let Some(RetrainPlan {
-                mode: RetrainMode::OfflineDoe { states },
+                mode: RetrainMode::OfflineDoe { states, .. },
                 ..
             }) = &plan
         {
@@ -721,7 +728,25 @@ impl CognitiveNode {
             step,
         );
         let wells = states.iter().map(|d| d.well).collect();
-        self.request(clock_s, s, wells, RetrainMode::OfflineDoe { states }, step);
+        let v_o = s
+            .identification
+            .iter()
+            .flat_map(|r| &r.wells)
+            .map(|w| {
+                if w.identified {
+                    w.estimate
+                } else {
+                    w.reference
+                }
+            })
+            .collect();
+        self.request(
+            clock_s,
+            s,
+            wells,
+            RetrainMode::OfflineDoe { states, v_o },
+            step,
+        );
     }
 
     fn start_collecting(&mut self, clock_s: f64, s: &Sample, step: &mut Step) {

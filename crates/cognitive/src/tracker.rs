@@ -16,7 +16,8 @@ use crate::error::{ConfigError, TrackerError};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackerConfig {
-    /// MH: the moving horizon, in samples.
+    /// MH: the moving horizon, in samples (`mh` in scenario files).
+    #[serde(alias = "mh")]
     pub horizon_samples: usize,
     /// The threshold fires when more than this many samples of the horizon are outside.
     pub sensitivity: usize,
@@ -27,6 +28,16 @@ impl Default for TrackerConfig {
         Self {
             horizon_samples: 100,
             sensitivity: 1,
+        }
+    }
+}
+
+impl From<plant_sim::TrackerConfig> for TrackerConfig {
+    /// The tracker settings of a scenario file's `[tracker]` table.
+    fn from(c: plant_sim::TrackerConfig) -> Self {
+        Self {
+            horizon_samples: c.mh,
+            sensitivity: c.sensitivity,
         }
     }
 }
@@ -368,6 +379,13 @@ mod tests {
         .unwrap_err();
         assert_eq!(err.field, "sensitivity");
         assert!(err.to_string().contains("never fire"), "{err}");
+        let alias: TrackerConfig = serde_json::from_str(r#"{"mh": 50, "sensitivity": 3}"#).unwrap();
+        assert_eq!((alias.horizon_samples, alias.sensitivity), (50, 3));
+        let scenario = TrackerConfig::from(plant_sim::TrackerConfig {
+            mh: 60,
+            sensitivity: 2,
+        });
+        assert_eq!((scenario.horizon_samples, scenario.sensitivity), (60, 2));
         let parsed: Result<TrackerConfig, _> =
             serde_json::from_str(r#"{"horizon_samples": 50, "sensitivty": 3}"#);
         assert!(parsed.unwrap_err().to_string().contains("sensitivty"));

@@ -122,7 +122,7 @@ fn run_loop(t: &Trajectory, config: NodeConfig) -> Outcome {
         if let Some((due, plan)) = pending.take_if(|(due, _)| *due == s.seq) {
             debug_assert_eq!(due, s.seq);
             match &plan.mode {
-                RetrainMode::OfflineDoe { states } => {
+                RetrainMode::OfflineDoe { states, .. } => {
                     for st in states {
                         twin.v_o[st.well - 1] = st.v_o;
                     }
@@ -177,7 +177,7 @@ fn with_v_o(well: usize, v_o: f64) -> Inputs {
 
 fn doe_state(plan: &RetrainPlan) -> &cognitive::node::DoeState {
     match &plan.mode {
-        RetrainMode::OfflineDoe { states } => &states[0],
+        RetrainMode::OfflineDoe { states, .. } => &states[0],
         other => panic!("expected a DoE plan, got {other:?}"),
     }
 }

@@ -184,10 +184,12 @@ fn identified_step_is_retrained_from_a_doe_and_settles() {
         (plan.wells.as_slice(), plan.parent_version),
         (&[1][..], Some(1))
     );
-    let RetrainMode::OfflineDoe { states } = &plan.mode else {
+    let RetrainMode::OfflineDoe { states, v_o } = &plan.mode else {
         panic!("mode {:?}", plan.mode);
     };
     assert_eq!((states[0].v_o, states[0].slope_per_s), (0.61, None));
+    // The DoE holds well 1 at its estimate, the others at their references.
+    assert_eq!(v_o, &vec![0.61, 0.4, 0.6]);
     assert!(
         d.actions
             .contains(&Action::SetIdentifierReference { well: 1, v_o: 0.61 })
@@ -301,7 +303,7 @@ fn failed_and_timed_out_trainings_return_to_tracking() {
     let Action::RequestRetrain(plan) = &d.actions[0] else {
         panic!();
     };
-    let RetrainMode::OfflineDoe { states } = &plan.mode else {
+    let RetrainMode::OfflineDoe { states, .. } = &plan.mode else {
         panic!();
     };
     // A continuing degradation: the DoE spans the opening along the slope.
