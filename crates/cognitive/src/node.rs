@@ -42,6 +42,23 @@ pub enum NodeState {
     Refractory,
 }
 
+impl NodeState {
+    /// The state's wire name (as serde writes it), e.g. for `twin/cognitive`'s `state`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Tracking => "tracking",
+            Self::DriftSuspected => "drift_suspected",
+            Self::SourceIdentified => "source_identified",
+            Self::SourceUnidentified => "source_unidentified",
+            Self::CollectingData => "collecting_data",
+            Self::DataReady => "data_ready",
+            Self::Training => "training",
+            Self::Swapped => "swapped",
+            Self::Refractory => "refractory",
+        }
+    }
+}
+
 /// Node settings. Defaults follow the paper (MH 100, sensitivity 1, 5000 s of process data).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -837,6 +854,24 @@ impl CognitiveNode {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn state_names_are_the_serde_names() {
+        use NodeState::*;
+        for s in [
+            Tracking,
+            DriftSuspected,
+            SourceIdentified,
+            SourceUnidentified,
+            CollectingData,
+            DataReady,
+            Training,
+            Swapped,
+            Refractory,
+        ] {
+            assert_eq!(serde_json::to_value(s).unwrap(), s.as_str());
+        }
+    }
 
     #[test]
     fn well_numbers_parse_from_target_names() {
