@@ -9,6 +9,9 @@
 //!     └──────────────────────────────────────────────────────────────────────────────────────────┘ timed out
 //! ```
 //!
+//! A well named by the estimator while the node collects process data ends the wait: a slow
+//! degradation often crosses the estimator's threshold only after the trackers fired.
+//!
 //! The node is a pure state machine: the daemon feeds it [`Input`]s (every sample's bands and
 //! measurements with the estimator's report, and notifications from the trainer and the
 //! twin), and gets back a [`Step`]: the transitions as [`Event`]s (publish them on
@@ -645,7 +648,17 @@ impl CognitiveNode {
                 self.suspect(clock_s, s, step);
             }
             NodeState::DriftSuspected => self.suspect(clock_s, s, step),
-            NodeState::CollectingData => self.collect(clock_s, s, step),
+            NodeState::CollectingData => {
+                // A slow degradation may cross the estimator's threshold only after the
+                // trackers fired: a DoE at the identified state beats waiting for data.
+                let named = self.named_wells(s);
+                if named.is_empty() {
+                    self.collect(clock_s, s, step);
+                } else {
+                    self.collect_from = None;
+                    self.identified(clock_s, s, named, step);
+                }
+            }
             NodeState::Refractory => {
                 self.quiet_left = self.quiet_left.saturating_sub(1);
                 if self.quiet_left == 0 {
@@ -675,11 +688,7 @@ impl CognitiveNode {
             );
             return self.start_collecting(clock_s, s, step);
         }
-        let named: Vec<WellEstimate> = s
-            .identification
-            .as_ref()
-            .map(|r| r.identified().cloned().collect())
-            .unwrap_or_default();
+        let named = self.named_wells(s);
         if !named.is_empty() {
             return self.identified(clock_s, s, named, step);
         }
@@ -694,6 +703,17 @@ impl CognitiveNode {
             );
             self.start_collecting(clock_s, s, step);
         }
+    }
+
+    /// The wells the estimator names in this sample (none when identification is off).
+    fn named_wells(&self, s: &Sample) -> Vec<WellEstimate> {
+        if !self.config.identification {
+            return Vec::new();
+        }
+        s.identification
+            .as_ref()
+            .map(|r| r.identified().cloned().collect())
+            .unwrap_or_default()
     }
 
     fn identified(&mut self, clock_s: f64, s: &Sample, named: Vec<WellEstimate>, step: &mut Step) {

@@ -342,6 +342,50 @@ fn gap_restarts_collection_and_an_outside_swap_ends_it() {
 }
 
 #[test]
+fn late_identification_ends_the_wait_for_process_data() {
+    let mut d = Driver::new(NodeConfig::default());
+    d.samples(100, &[], None);
+    // A slow drift: the trackers fire long before the estimator is sure.
+    d.samples(150, &["well3.m_l_kg"], None);
+    assert_eq!(d.node.state(), CollectingData);
+    let slow = Verdict {
+        well: 3,
+        estimate: 0.57,
+        slope: Some(-1e-4),
+    };
+    d.samples(1, &["well3.m_l_kg"], Some(slow));
+    assert_eq!(d.node.state(), Training);
+    let Action::RequestRetrain(plan) = &d.actions[0] else {
+        panic!("{:?}", d.actions);
+    };
+    assert!(
+        matches!(plan.mode, RetrainMode::OfflineDoe { .. }),
+        "{plan:?}"
+    );
+    assert_eq!(
+        d.path(),
+        [
+            Tracking,
+            DriftSuspected,
+            SourceUnidentified,
+            CollectingData,
+            SourceIdentified,
+            DataReady,
+            Training
+        ]
+    );
+    // With identification off the same verdict is ignored.
+    let mut off = Driver::new(NodeConfig {
+        identification: false,
+        ..NodeConfig::default()
+    });
+    off.samples(100, &[], None);
+    off.samples(150, &["well3.m_l_kg"], Some(slow));
+    assert_eq!(off.node.state(), CollectingData);
+    d.snapshot("late_identification");
+}
+
+#[test]
 fn bad_inputs_are_errors_that_leave_the_node_unchanged() {
     let mut d = Driver::new(NodeConfig::default());
     d.samples(3, &["well1.m_g_kg"], None);
