@@ -14,11 +14,16 @@ def simulate_batch(
     v_o: npt.NDArray[np.float64],
     n_samples: int,
     dt_s: float = 1.0,
-    substeps: int = 1,
+    noise: bool = False,
+    seed: int = 0,
     start_q_g_slpm: tuple[float, float, float] | None = None,
     start_p_pump_bar: float | None = None,
+    substeps: int = 1,
+    newton_max_iter: int = 10,
+    max_halvings: int = 6,
+    threads: int | None = None,
 ) -> dict[str, npt.NDArray[np.float64]]:
-    """Simulate N experiments; arrays ``[N, T, 3]``: m_g_kg, m_l_kg, p_rh_bar, q_l_lpm."""
+    """N experiments x n_samples rows; columns ``experiment`` and the CONTRACTS.md names."""
 
 class Posterior:
     @staticmethod

@@ -1,9 +1,9 @@
 """Push a posterior to a running twin over zenoh (the `twin/posterior` queryable).
 
 Written with the ``eclipse-zenoh`` Python package (same wire protocol and minor version as
-the Rust bus crate).  The twin answers a push with ``accepted {version}`` or
-``rejected {reason}``; the reply payload is parsed as JSON when it is JSON (the bus crate's
-message types), else as that text.
+the Rust bus crate).  The twin answers a push with a ``bus::msg::PosteriorReply`` JSON
+document (accepted with the version now serving, or rejected with the reason); a plain-text
+``accepted N`` / ``rejected REASON`` reply is understood too.
 """
 
 from __future__ import annotations

@@ -90,7 +90,9 @@ class ExportConfig:
 class Config:
     name: str = "paper"
     seed: int = 0
-    torch_threads: int = 2
+    torch_threads: int = 1
+    """1 by default: on a shared 2-core machine torch's second OpenMP thread spin-waits and
+    made a training step 18x slower (581 vs 32 ms) under load; raise it on a free machine."""
     doe: DoeConfig = field(default_factory=DoeConfig)
     rank: RankConfig = field(default_factory=RankConfig)
     lipschitz: LipschitzConfig = field(default_factory=LipschitzConfig)

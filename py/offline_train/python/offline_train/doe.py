@@ -15,11 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from scipy.stats import qmc
 
-from .narx import N_WELLS
-
 DESIGN_COLUMNS = ["well1.q_g_slpm", "well2.q_g_slpm", "well3.q_g_slpm", "p_pump_bar"]
-# The rig's gas flow meter noise FI104-106 (1 sigma, sL/min; PLANT_MODEL.md).
-Q_G_NOISE_SLPM = (0.013, 0.006, 0.005)
 
 
 def lhs_design(n: int, q_g_bounds: Sequence[float], p_pump_bounds: Sequence[float], seed: int) -> np.ndarray:
@@ -48,52 +44,75 @@ def simulate(
     seed: int,
     chunk: int = 250,
     progress: Callable[[int], None] | None = None,
+    newton_max_iter: int = 10,
 ) -> dict[str, np.ndarray]:
-    """Simulate the design through the extension; flat columns with CONTRACTS.md names."""
+    """Simulate the design through the extension (plant_sim's batch API, sensor noise there).
+
+    Returns flat columns with CONTRACTS.md names plus ``experiment`` (int) and ``t_s`` as the
+    time of the whole chained run.  Chunks exist only for the progress bar; each chunk's first
+    experiment starts from the previous chunk's last design point, as in one batch.
+    """
     from . import _native
 
     n = design.shape[0]
-    t = int(round(duration_s / dt_s))
+    t = round(duration_s / dt_s)
     if t < 2:
         raise ValueError(f"doe.duration_s must cover at least 2 samples, got {duration_s} s at {dt_s} s")
-    v = np.tile(np.asarray(v_o, dtype=np.float64), (n, 1))
+    v = np.ascontiguousarray(np.tile(np.asarray(v_o, dtype=np.float64), (n, 1)))
     parts: dict[str, list[np.ndarray]] = {}
     for s in range(0, n, chunk):
         e = min(n, s + chunk)
-        # Chunks chain like the whole batch: the first experiment of a chunk starts from
-        # the steady state of the previous chunk's last design point.
         start = (
             {} if s == 0 else {"start_q_g_slpm": tuple(design[s - 1, :3]), "start_p_pump_bar": float(design[s - 1, 3])}
         )
-        out = _native.simulate_batch(
-            np.ascontiguousarray(design[s:e, :3]),
-            np.ascontiguousarray(design[s:e, 3]),
-            np.ascontiguousarray(v[s:e]),
-            t,
-            dt_s,
-            **start,
-        )
+        try:
+            out = _native.simulate_batch(
+                np.ascontiguousarray(design[s:e, :3]),
+                np.ascontiguousarray(design[s:e, 3]),
+                v[s:e],
+                t,
+                dt_s,
+                noise=sensor_noise,
+                # Noise streams are per (seed, experiment index in the call): offset by chunk.
+                seed=seed * 1_000_003 + s,
+                newton_max_iter=newton_max_iter,
+                **start,
+            )
+        except _native.NativeError as err:
+            raise RuntimeError(
+                f"doe: simulating experiments {s}..{e - 1} (indices below are relative to {s}): {err}"
+            ) from err
+        out["experiment"] = out["experiment"] + s
         for k, a in out.items():
             parts.setdefault(k, []).append(a)
         if progress is not None:
             progress(e - s)
-    sim = {k: np.concatenate(v_, axis=0) for k, v_ in parts.items()}  # [N, T, 3]
-    rng = np.random.default_rng(seed + 7919)
-    data: dict[str, np.ndarray] = {}
-    data["experiment"] = np.repeat(np.arange(n), t)
-    data["t_s"] = np.arange(n * t) * dt_s
-    data["p_pump_bar"] = np.repeat(design[:, 3], t)
-    for i in range(N_WELLS):
-        q = np.repeat(design[:, i], t)
-        if sensor_noise:
-            q = q + Q_G_NOISE_SLPM[i] * rng.normal(size=q.shape)
-        data[f"well{i + 1}.q_g_slpm"] = q
-        data[f"well{i + 1}.q_l_lpm"] = sim["q_l_lpm"][:, :, i].reshape(-1)
-        data[f"well{i + 1}.p_rh_bar"] = sim["p_rh_bar"][:, :, i].reshape(-1)
-        data[f"well{i + 1}.m_g_kg"] = sim["m_g_kg"][:, :, i].reshape(-1)
-        data[f"well{i + 1}.m_l_kg"] = sim["m_l_kg"][:, :, i].reshape(-1)
-        data[f"well{i + 1}.v_o"] = v[:, i].repeat(t)
+    data = {k: np.concatenate(v_) for k, v_ in parts.items()}
+    data["experiment"] = data["experiment"].astype(np.int64)
+    data["t_s"] = np.arange(len(data["experiment"])) * dt_s
     return data
+
+
+# Physical envelope of the rig model (PLANT_MODEL.md): the pipe volume A*(L_w+L_r) =
+# 1.2566e-3 m3 holds at most rho_l*V = 1.2523 kg of liquid, and the riser head cannot fall
+# below atmospheric pressure (1.01 bar a) while fluid flows out through the top valve.
+M_L_MAX_KG = 1.2523
+P_RH_MIN_BAR = 1.0
+
+
+def unphysical_experiments(data: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Experiments with a non-finite or non-physical sample (to drop and report)."""
+    bad = np.zeros(len(data["experiment"]), dtype=bool)
+    for i in (1, 2, 3):
+        m_l, m_g, p_rh = data[f"well{i}.m_l_kg"], data[f"well{i}.m_g_kg"], data[f"well{i}.p_rh_bar"]
+        bad |= ~np.isfinite(m_l) | ~np.isfinite(m_g) | ~np.isfinite(p_rh)
+        bad |= (m_l > M_L_MAX_KG) | (m_l <= 0) | (m_g <= 0) | (p_rh < P_RH_MIN_BAR)
+    return np.unique(data["experiment"][bad])
+
+
+def drop_experiments(data: dict[str, np.ndarray], bad: np.ndarray) -> dict[str, np.ndarray]:
+    keep = ~np.isin(data["experiment"], bad)
+    return {k: v[keep] for k, v in data.items()}
 
 
 def write_parquet(data: Mapping[str, np.ndarray], path: str | Path) -> None:

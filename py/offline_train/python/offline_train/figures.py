@@ -63,7 +63,7 @@ def lipschitz_figure(per: dict[str, Any], path: Path) -> None:
 
 def hyperband_figure(winners: dict[str, Any], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(9, 4.5))
-    for i, (n, w) in enumerate(winners.items()):
+    for i, (_n, w) in enumerate(winners.items()):
         tr = w.get("trials", [])
         ax.scatter(
             [i] * len(tr),

@@ -60,6 +60,12 @@ def stage_doe(cfg: Config, run: Path) -> dict[str, Any]:
     with tqdm(total=c.n_experiments, desc="doe: simulate", unit="exp") as bar:
         data = doe.simulate(design, c.v_o, c.duration_s, c.dt_s, c.sensor_noise, cfg.seed, progress=bar.update)
     sim_s = time.perf_counter() - t0
+    # The plant can leave its physical envelope after a large P_pump drop at low gas lift
+    # (reported to plant_sim); such experiments are dropped and listed, never trained on.
+    bad = doe.unphysical_experiments(data)
+    if len(bad):
+        tqdm.write(f"doe: dropping {len(bad)} experiment(s) with non-physical states: {bad.tolist()[:20]}")
+        data = doe.drop_experiments(data, bad)
     doe.write_parquet(data, run / "dataset.parquet")
     np.save(run / "design.npy", design)
     figures.doe_figure(design, corr, doe.DESIGN_COLUMNS, run / "doe.png")
@@ -69,6 +75,10 @@ def stage_doe(cfg: Config, run: Path) -> dict[str, Any]:
         "rows": n_rows,
         "columns": [k.replace(".", "_") for k in data],
         "input_correlation_max_abs_offdiag": max_off,
+        "dropped_unphysical_experiments": bad.tolist(),
+        "dropped_design_points": {
+            int(j): {"from": design[j - 1].tolist() if j else None, "to": design[j].tolist()} for j in bad[:50]
+        },
         "simulate_s": sim_s,
         "simulated_s_per_wall_s": n_rows * c.dt_s / sim_s,
     }
@@ -482,7 +492,9 @@ def stage_export(cfg: Config, run: Path) -> dict[str, Any]:
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "parent_version": None,
         "data": f"plant_sim LHS {cfg.doe.n_experiments} x {cfg.doe.duration_s} s, seed {cfg.seed}, config {cfg.name}",
-        "sampler": f"{cfg.mcmc.sampler}: {cfg.mcmc.n_samples} steps, {cfg.mcmc.burn_in} burn-in, {cfg.mcmc.n_chains} chains",
+        "sampler": (
+            f"{cfg.mcmc.sampler}: {cfg.mcmc.n_samples} steps, {cfg.mcmc.burn_in} burn-in, {cfg.mcmc.n_chains} chains"
+        ),
         "seed": cfg.seed,
         "diagnostics": {n: {kk: diag[n][kk] for kk in ("rhat_max", "ess_bulk_min", "ess_bulk_median")} for n in nets},
         "band": {

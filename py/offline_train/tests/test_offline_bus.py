@@ -1,0 +1,79 @@
+"""push_posterior over real zenoh on loopback, against a queryable that validates with twin_core."""
+
+import json
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from offline_train import band as bandmod
+from offline_train import export, narx
+from offline_train.bus import PushRejected, parse_reply, push_posterior
+
+zenoh = pytest.importorskip("zenoh")
+native = pytest.importorskip("offline_train._native")
+
+
+def test_parse_reply_understands_the_bus_message() -> None:
+    ok = json.dumps({"schema_version": 1, "outcome": {"status": "accepted", "version": 7}}).encode()
+    assert parse_reply(ok) == 7
+    bad = json.dumps({"schema_version": 1, "outcome": {"status": "rejected", "reason": "tensor well1.m_g.w1: NaN"}})
+    with pytest.raises(PushRejected, match=r"well1.m_g.w1: NaN"):
+        parse_reply(bad.encode())
+    with pytest.raises(PushRejected, match="unrecognised"):
+        parse_reply(b'{"foo": 1}')
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _posterior(version: int, nan: bool = False) -> bytes:
+    regs = narx.gaslift_regressors(1, 5, 2)
+    spec = narx.NetSpec("well1.m_g", "well1.m_g_kg", regs, [8], "relu", np.zeros(14), np.ones(14), 4e-4, 1e-4, 2e-6)
+    th = np.random.default_rng(0).normal(size=(4, narx.n_params(spec.layer_sizes)))
+    blob = export.to_bytes([spec], [th], version, bandmod.BandSpec(), {})
+    if nan:
+        # Corrupt one weight after serialisation (the exporter refuses NaN itself).
+        hdr = int.from_bytes(blob[:8], "little")
+        b = bytearray(blob)
+        b[8 + hdr : 8 + hdr + 4] = np.array([np.nan], dtype=np.float32).tobytes()
+        blob = bytes(b)
+    return blob
+
+
+def test_push_posterior_round_trip() -> None:
+    port = _free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    serving = {"version": 1}
+
+    def handler(query) -> None:
+        try:
+            p = native.Posterior.from_bytes(query.payload.to_bytes())
+            v = json.loads(p.spec_json)["version"]
+            if v <= serving["version"]:
+                raise ValueError(f"version {v} is not newer than {serving['version']}")
+            serving["version"] = v
+            out = {"status": "accepted", "version": v}
+        except (ValueError, native.NativeError) as e:
+            out = {"status": "rejected", "reason": str(e)}
+        query.reply(query.key_expr, json.dumps({"schema_version": 1, "outcome": out}))
+
+    with zenoh.open(conf) as session:
+        q = session.declare_queryable("gaslift/lab/twin/posterior", handler)
+        time.sleep(0.3)
+        ep = f"tcp/127.0.0.1:{port}"
+        assert push_posterior(_posterior(5), connect=ep) == 5
+        with pytest.raises(PushRejected, match="not newer"):
+            push_posterior(_posterior(4), connect=ep)
+        with pytest.raises(PushRejected, match="(?i)finite|nan"):
+            push_posterior(_posterior(9, nan=True), connect=ep)
+        q.undeclare()
+    assert serving["version"] == 5

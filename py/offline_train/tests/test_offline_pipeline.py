@@ -1,0 +1,106 @@
+"""The quick pipeline end to end (CI), and torch vs twin_core on the exported posterior."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offline_train import config, export
+from offline_train.band import ensemble_predict
+from offline_train.pipeline import STAGES, run_pipeline
+
+native = pytest.importorskip("offline_train._native")
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("quick")
+    run_pipeline(config.load("quick"), run)
+    return run
+
+
+def test_every_stage_wrote_outputs_and_a_figure(quick_run: Path) -> None:
+    for s in STAGES:
+        out = json.loads((quick_run / f"{s}.json").read_text())
+        assert out["wall_s"] > 0
+    for png in [
+        "doe",
+        "rank",
+        "lipschitz",
+        "hyperband",
+        "train_parity",
+        "train_timeseries",
+        "mcmc_trace",
+        "band",
+        "reduce",
+        "export",
+    ]:
+        assert (quick_run / f"{png}.png").stat().st_size > 10_000, png
+    assert (quick_run / "dataset.parquet").exists()
+
+
+def test_dataset_has_unit_named_columns(quick_run: Path) -> None:
+    import pyarrow.parquet as pq
+
+    cols = set(pq.read_schema(quick_run / "dataset.parquet").names)
+    for c in [
+        "t_s",
+        "p_pump_bar",
+        "well1_q_g_slpm",
+        "well2_q_l_lpm",
+        "well3_p_rh_bar",
+        "well1_m_g_kg",
+        "well3_m_l_kg",
+        "well2_v_o",
+    ]:
+        assert c in cols
+
+
+def test_ranking_puts_each_wells_own_inputs_first(quick_run: Path) -> None:
+    rank = json.loads((quick_run / "rank.json").read_text())["per_output"]
+    for i in (1, 2, 3):
+        top2 = set(list(rank[f"well{i}.m_l"]["by_variable"])[:2])
+        assert top2 == {f"well{i}.q_g_slpm", "p_pump_bar"}, rank[f"well{i}.m_l"]["by_variable"]
+
+
+def test_posterior_moves_and_band_covers_test_data(quick_run: Path) -> None:
+    diag = json.loads((quick_run / "mcmc.json").read_text())["diagnostics"]
+    for d in diag.values():
+        assert np.isfinite(d["rhat_max"]) and d["ess_bulk_median"] > 10
+    band = json.loads((quick_run / "band.json").read_text())
+    for n, row in band["per_network"].items():
+        assert row["val"]["coverage"] >= band["target_coverage"] - 1e-9, n
+        assert row["test"]["coverage"] > 0.95, (n, row)
+    draws = np.load(quick_run / "mcmc_well1.m_l.npz")["draws"]
+    assert draws.reshape(-1, draws.shape[-1]).std(axis=0).max() > 0
+
+
+def test_torch_and_twin_core_agree_on_the_exported_posterior(quick_run: Path) -> None:
+    red = json.loads((quick_run / "reduce.json").read_text())
+    path = quick_run / "posterior.safetensors"
+    back = export.read(path)
+    rust = native.Posterior.from_file(path)
+    assert rust.k == back.k == red["k_chosen"]
+    assert rust.net_names == [f"well{i}.{t}" for i in (1, 2, 3) for t in ("m_g", "m_l")]
+    rng = np.random.default_rng(0)
+    for spec, theta in zip(back.nets, back.thetas, strict=True):
+        # Raw regressors around the training data's scale.
+        x = spec.x_mean + spec.x_std * rng.normal(size=(300, spec.n_inputs))
+        p_torch = ensemble_predict(spec, theta, x)  # [K, n], torch float32
+        p_rust = rust.predict_batch(spec.name, np.ascontiguousarray(x)).T
+        scale = np.abs(p_torch).max()
+        assert np.max(np.abs(p_rust - p_torch)) / scale < 1e-5, spec.name
+    with pytest.raises(native.NativeError, match="no network named"):
+        rust.predict_batch("well9.m_g", np.zeros((1, 14)))
+    with pytest.raises(native.NativeError, match="regressors"):
+        rust.predict_batch("well1.m_g", np.zeros((1, 3)))
+
+
+def test_free_run_and_one_step_errors_are_reported(quick_run: Path) -> None:
+    m = json.loads((quick_run / "train.json").read_text())["metrics"]
+    for net, row in m.items():
+        assert row["test_one_step"]["mae_phys"] > 0
+        assert row["test_free_run"]["mae_phys"] >= 0
+        # Scaled one-step error well below the target's spread: the network learnt something.
+        assert row["test_one_step"]["mse_scaled"] < 0.1, net
