@@ -1,0 +1,631 @@
+//! MCAP recording and replay of everything on a site's keys.
+//!
+//! # File layout
+//! - One channel per key. A key whose puts are JSON messages of a known type gets that type's
+//!   JSON Schema (schema encoding `jsonschema`, the text of `crate::schema`) and message
+//!   encoding `json`.
+//! - Payloads that are not valid messages of their key's type are still recorded (every byte
+//!   that crossed the bus), on a second channel of the same topic with message encoding
+//!   [`RAW_ENCODING`] and no schema, so that the JSON channels stay valid against their schema.
+//! - `twin/posterior` puts are safetensors bytes: encoding [`SAFETENSORS_ENCODING`], no schema.
+//! - Other keys: JSON (no schema) if zenoh says `application/json`, else [`RAW_ENCODING`].
+//! - Each channel's metadata holds the zenoh encoding (`zenoh_encoding`) for replay.
+//! - Chunked, zstd-compressed, with message indexes and a summary section; log time is the
+//!   receive time [ns since the Unix epoch].
+//!
+//! The recorder closes the current chunk and flushes the file at least every
+//! [`RecorderOptions::flush_every`] (1 s by default), so a recorder killed at any moment leaves
+//! a file whose complete chunks every reader can stream (without the summary, which only a
+//! clean stop writes).
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, sync_channel};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use mcap::records::MessageHeader;
+use zenoh::Wait;
+use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
+
+use crate::codec::Decoder;
+use crate::error::BusError;
+use crate::keys::Keys;
+use crate::schema;
+
+/// Message encoding of payloads that are not (valid) JSON messages.
+pub const RAW_ENCODING: &str = "application/octet-stream";
+/// Message encoding of posterior puts.
+pub const SAFETENSORS_ENCODING: &str = "safetensors";
+/// Channel metadata key holding the zenoh encoding of the payloads.
+pub const META_ZENOH_ENCODING: &str = "zenoh_encoding";
+
+/// Recorder settings.
+#[derive(Debug, Clone)]
+pub struct RecorderOptions {
+    /// Output file (created or truncated).
+    pub out: PathBuf,
+    /// Close the chunk and flush at least this often.
+    pub flush_every: Duration,
+    /// Target uncompressed chunk size [bytes]; a chunk also closes at each flush.
+    pub chunk_size: u64,
+    /// Queue between the zenoh callback and the writer thread [messages].
+    pub queue: usize,
+}
+
+impl RecorderOptions {
+    /// Defaults: flush every second, 1 MiB chunks, a 65,536-message queue.
+    pub fn new(out: impl Into<PathBuf>) -> Self {
+        Self {
+            out: out.into(),
+            flush_every: Duration::from_secs(1),
+            chunk_size: 1 << 20,
+            queue: 65_536,
+        }
+    }
+}
+
+/// What a recording run wrote.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RecordSummary {
+    /// Messages written per (topic, message encoding).
+    pub messages: BTreeMap<(String, String), u64>,
+    /// Messages written in all.
+    pub total: u64,
+    /// Decoder counters per key (what did not validate against its type).
+    pub counters: Vec<crate::msg::KeyCounters>,
+}
+
+struct Received {
+    key: String,
+    encoding: String,
+    payload: Vec<u8>,
+    log_time_ns: u64,
+}
+
+/// Wall-clock time [ns since the Unix epoch].
+pub fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+/// Record `gaslift/<site>/**` into an MCAP file until `shutdown` is set.
+///
+/// `ready` (if given) is set once the subscriber is declared, so a caller can start
+/// publishing knowing nothing is missed from then on.
+pub fn record(
+    session: &zenoh::Session,
+    keys: &Keys,
+    opts: &RecorderOptions,
+    shutdown: &AtomicBool,
+    ready: Option<&AtomicBool>,
+) -> Result<RecordSummary, BusError> {
+    let (tx, rx) = sync_channel::<Received>(opts.queue.max(1));
+    let all = keys.all();
+    let sub = session
+        .declare_subscriber(all.clone())
+        .callback(move |sample| {
+            let msg = Received {
+                key: sample.key_expr().as_str().to_string(),
+                encoding: sample.encoding().to_string(),
+                payload: sample.payload().to_bytes().into_owned(),
+                log_time_ns: now_ns(),
+            };
+            // Blocking send: when the disk falls behind, back-pressure the bus rather than
+            // lose a message; the queue absorbs normal bursts. Err = writer gone: nothing to do.
+            let _ = tx.send(msg);
+        })
+        .wait()
+        .map_err(|e| BusError::zenoh(format!("declare subscriber on {all}"), e))?;
+    if let Some(r) = ready {
+        r.store(true, Ordering::SeqCst);
+    }
+    let result = write_loop(&rx, keys, opts, shutdown);
+    drop(sub);
+    result
+}
+
+#[derive(Hash, PartialEq, Eq, Clone)]
+struct ChannelKey {
+    key: String,
+    message_encoding: String,
+    zenoh_encoding: String,
+}
+
+/// The MCAP writer state behind [`record`] (public so tests and tools can write a recording
+/// without a session).
+pub struct McapRecorder {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    keys: Keys,
+    channels: HashMap<ChannelKey, (u16, u32)>,
+    decoder: Arc<Decoder>,
+    summary: RecordSummary,
+    dirty: bool,
+}
+
+impl std::fmt::Debug for McapRecorder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("McapRecorder")
+            .field("path", &self.path)
+            .field("total", &self.summary.total)
+            .finish()
+    }
+}
+
+impl McapRecorder {
+    /// Create the file.
+    pub fn create(path: &Path, keys: &Keys, chunk_size: u64) -> Result<Self, BusError> {
+        let io = |source| BusError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = File::create(path).map_err(io)?;
+        let writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(chunk_size))
+            .profile("")
+            .library(concat!("gaslift-twin bus ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .map_err(|source| BusError::Mcap {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            writer,
+            keys: keys.clone(),
+            channels: HashMap::new(),
+            decoder: Arc::new(Decoder::new()),
+            summary: RecordSummary::default(),
+            dirty: false,
+        })
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> BusError {
+        BusError::Mcap {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// Write one payload received on `key` with zenoh encoding `zenoh_encoding`.
+    pub fn write(
+        &mut self,
+        key: &str,
+        zenoh_encoding: &str,
+        payload: &[u8],
+        log_time_ns: u64,
+    ) -> Result<(), BusError> {
+        let topic = self.keys.topic_of(key).unwrap_or(key).to_string();
+        let typed = schema::for_put_topic(&topic);
+        let (message_encoding, schema_entry) = if topic == "twin/posterior" {
+            (SAFETENSORS_ENCODING, None)
+        } else if let Some(entry) = typed {
+            let check = schema::check_put_payload(&topic, payload);
+            let err = check.and_then(Result::err);
+            self.decoder.count(key, err.as_ref());
+            if err.is_none() {
+                ("json", Some(entry))
+            } else {
+                (RAW_ENCODING, None)
+            }
+        } else if zenoh_encoding.starts_with("application/json")
+            && serde_json::from_slice::<serde_json::Value>(payload).is_ok()
+        {
+            ("json", None)
+        } else {
+            (RAW_ENCODING, None)
+        };
+        let ck = ChannelKey {
+            key: key.to_string(),
+            message_encoding: message_encoding.to_string(),
+            zenoh_encoding: zenoh_encoding.to_string(),
+        };
+        let (channel_id, seq) = match self.channels.get(&ck) {
+            Some(&c) => c,
+            None => {
+                let schema_id = match &schema_entry {
+                    Some(e) => self
+                        .writer
+                        .add_schema(e.name, "jsonschema", e.text.as_bytes())
+                        .map_err(|e| self.mcap_err(e))?,
+                    None => 0,
+                };
+                let meta =
+                    BTreeMap::from([(META_ZENOH_ENCODING.to_string(), zenoh_encoding.to_string())]);
+                let id = self
+                    .writer
+                    .add_channel(schema_id, key, message_encoding, &meta)
+                    .map_err(|e| self.mcap_err(e))?;
+                (id, 0)
+            }
+        };
+        self.writer
+            .write_to_known_channel(
+                &MessageHeader {
+                    channel_id,
+                    sequence: seq,
+                    log_time: log_time_ns,
+                    publish_time: log_time_ns,
+                },
+                payload,
+            )
+            .map_err(|e| self.mcap_err(e))?;
+        self.channels.insert(ck, (channel_id, seq.wrapping_add(1)));
+        *self
+            .summary
+            .messages
+            .entry((topic, message_encoding.to_string()))
+            .or_default() += 1;
+        self.summary.total += 1;
+        self.dirty = true;
+        Ok(())
+    }
+
+    /// Close the current chunk and flush it to the file.
+    pub fn flush(&mut self) -> Result<(), BusError> {
+        if self.dirty {
+            self.writer.flush().map_err(|e| self.mcap_err(e))?;
+            self.dirty = false;
+        }
+        Ok(())
+    }
+
+    /// Write the summary section and close the file.
+    pub fn finish(mut self) -> Result<RecordSummary, BusError> {
+        self.summary.counters = self.decoder.snapshot();
+        let counters = serde_json::to_string(&self.summary.counters).unwrap_or_default();
+        self.writer
+            .write_metadata(&mcap::records::Metadata {
+                name: "gaslift.recorder".into(),
+                metadata: BTreeMap::from([
+                    ("site".to_string(), self.keys.site().to_string()),
+                    ("decoder_counters".to_string(), counters),
+                ]),
+            })
+            .map_err(|e| self.mcap_err(e))?;
+        self.writer.finish().map_err(|e| self.mcap_err(e))?;
+        Ok(self.summary)
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> Vec<crate::msg::KeyCounters> {
+        self.decoder.snapshot()
+    }
+}
+
+fn write_loop(
+    rx: &Receiver<Received>,
+    keys: &Keys,
+    opts: &RecorderOptions,
+    shutdown: &AtomicBool,
+) -> Result<RecordSummary, BusError> {
+    let mut rec = McapRecorder::create(&opts.out, keys, opts.chunk_size)?;
+    let mut last_flush = Instant::now();
+    let tick = opts.flush_every.min(Duration::from_millis(100));
+    loop {
+        match rx.recv_timeout(tick) {
+            Ok(m) => rec.write(&m.key, &m.encoding, &m.payload, m.log_time_ns)?,
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if last_flush.elapsed() >= opts.flush_every {
+            rec.flush()?;
+            last_flush = Instant::now();
+        }
+        if shutdown.load(Ordering::SeqCst) {
+            // Drain what already arrived, then close.
+            while let Ok(m) = rx.try_recv() {
+                rec.write(&m.key, &m.encoding, &m.payload, m.log_time_ns)?;
+            }
+            break;
+        }
+    }
+    rec.finish()
+}
+
+/// One message read back from a recording.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordedMessage {
+    /// Full key (the channel's topic).
+    pub key: String,
+    /// The channel's message encoding.
+    pub message_encoding: String,
+    /// The channel's schema name and encoding, if any.
+    pub schema: Option<(String, String)>,
+    /// zenoh encoding from the channel metadata.
+    pub zenoh_encoding: String,
+    /// Receive time [ns since the Unix epoch].
+    pub log_time_ns: u64,
+    /// Per-channel sequence number.
+    pub sequence: u32,
+    /// The payload.
+    pub data: Vec<u8>,
+}
+
+/// A recording read back.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    /// Messages in file order.
+    pub messages: Vec<RecordedMessage>,
+    /// `Some(reason)` if the file ended early (a killed recorder): the messages are those of
+    /// every complete chunk.
+    pub truncated: Option<String>,
+}
+
+/// Read every message of a recording in file order. A file cut short (no summary, a partial
+/// last chunk) yields the messages before the cut and says so in [`Recording::truncated`];
+/// a file that is not MCAP at all is an error.
+pub fn read_recording(path: &Path) -> Result<Recording, BusError> {
+    let bytes = std::fs::read(path).map_err(|source| BusError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let opts = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, opts).map_err(|source| BusError::Mcap {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    let mut messages = Vec::new();
+    let mut truncated = None;
+    for m in stream {
+        match m {
+            Ok(m) => messages.push(RecordedMessage {
+                key: m.channel.topic.clone(),
+                message_encoding: m.channel.message_encoding.clone(),
+                schema: m
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map(|s| (s.name.clone(), s.encoding.clone())),
+                zenoh_encoding: m
+                    .channel
+                    .metadata
+                    .get(META_ZENOH_ENCODING)
+                    .cloned()
+                    .unwrap_or_default(),
+                log_time_ns: m.log_time,
+                sequence: m.sequence,
+                data: m.data.into_owned(),
+            }),
+            Err(e) => {
+                truncated = Some(e.to_string());
+                break;
+            }
+        }
+    }
+    Ok(Recording {
+        messages,
+        truncated,
+    })
+}
+
+/// Replay pace.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Speed {
+    /// `factor` times the original pace (1.0 = as recorded).
+    Factor(f64),
+    /// As fast as the bus takes it.
+    Max,
+}
+
+impl std::str::FromStr for Speed {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s.eq_ignore_ascii_case("max") {
+            return Ok(Speed::Max);
+        }
+        match s.parse::<f64>() {
+            Ok(f) if f.is_finite() && f > 0.0 => Ok(Speed::Factor(f)),
+            _ => Err(format!(
+                "speed {s:?}: expected a positive number (1 = original pace) or `max`"
+            )),
+        }
+    }
+}
+
+/// What a replay published.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ReplaySummary {
+    /// Messages published.
+    pub published: u64,
+    /// Set if the file was cut short (see [`Recording::truncated`]).
+    pub truncated: Option<String>,
+}
+
+/// Republish a recording on `site` (the recorded key's site part is replaced, so a recording
+/// of `lab` can be replayed onto `test`), pacing by log time scaled by `speed`, until done or
+/// `shutdown`.
+pub fn replay(
+    session: &zenoh::Session,
+    keys: &Keys,
+    path: &Path,
+    speed: Speed,
+    shutdown: &AtomicBool,
+) -> Result<ReplaySummary, BusError> {
+    let rec = read_recording(path)?;
+    if let Some(t) = &rec.truncated {
+        tracing::warn!(path = %path.display(), "recording is cut short, replaying what is complete: {t}");
+    }
+    let mut pubs: HashMap<(String, String), zenoh::pubsub::Publisher<'static>> = HashMap::new();
+    let start = Instant::now();
+    let t0 = rec.messages.first().map(|m| m.log_time_ns).unwrap_or(0);
+    let mut published = 0u64;
+    for m in &rec.messages {
+        if shutdown.load(Ordering::SeqCst) {
+            break;
+        }
+        if let Speed::Factor(f) = speed {
+            let due = Duration::from_secs_f64(m.log_time_ns.saturating_sub(t0) as f64 * 1e-9 / f);
+            // Sleep in slices so that Ctrl-C is honoured during long quiet stretches.
+            while let Some(left) = due.checked_sub(start.elapsed()) {
+                if shutdown.load(Ordering::SeqCst) || left.is_zero() {
+                    break;
+                }
+                std::thread::sleep(left.min(Duration::from_millis(100)));
+            }
+        }
+        let key = remap_site(&m.key, keys.site());
+        let pk = (key.clone(), m.zenoh_encoding.clone());
+        if !pubs.contains_key(&pk) {
+            let enc = if m.zenoh_encoding.is_empty() {
+                Encoding::APPLICATION_OCTET_STREAM
+            } else {
+                Encoding::from(m.zenoh_encoding.as_str())
+            };
+            let p = session
+                .declare_publisher(key.clone())
+                .encoding(enc)
+                .congestion_control(CongestionControl::Block)
+                .wait()
+                .map_err(|e| BusError::zenoh(format!("declare publisher on {key}"), e))?;
+            pubs.insert(pk.clone(), p);
+        }
+        if let Some(p) = pubs.get(&pk) {
+            p.put(m.data.clone())
+                .wait()
+                .map_err(|e| BusError::zenoh(format!("put on {key}"), e))?;
+        }
+        published += 1;
+    }
+    Ok(ReplaySummary {
+        published,
+        truncated: rec.truncated,
+    })
+}
+
+/// `gaslift/<any>/rest` -> `gaslift/<site>/rest`; other keys unchanged.
+pub fn remap_site(key: &str, site: &str) -> String {
+    match key.strip_prefix("gaslift/").and_then(|r| r.split_once('/')) {
+        Some((_, rest)) => format!("gaslift/{site}/{rest}"),
+        None => key.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::codec::encode;
+    use crate::msg::{Meas, WellMeas};
+
+    fn meas(seq: u64) -> Meas {
+        Meas {
+            schema_version: 1,
+            run_id: "r".into(),
+            seq,
+            t_s: seq as f64,
+            p_pump_bar: 1.3,
+            wells: vec![WellMeas {
+                well: 1,
+                q_g_slpm: 2.5,
+                q_l_lpm: 7.8,
+                p_rh_bar: 1.02,
+                m_g_kg: 4e-4,
+                m_l_kg: 0.95,
+                v_o: Some(0.8),
+            }],
+        }
+    }
+
+    #[test]
+    fn write_then_read_back_with_schemas_and_raw_channels() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("r.mcap");
+        let keys = Keys::new("lab").unwrap();
+        let mut rec = McapRecorder::create(&path, &keys, 4096).unwrap();
+        let mut want = Vec::new();
+        for i in 0..500u64 {
+            let b = encode(&meas(i)).unwrap();
+            rec.write(&keys.plant_meas(), "application/json", &b, 1_000 + i)
+                .unwrap();
+            want.push(b);
+            if i == 250 {
+                rec.write(&keys.plant_meas(), "application/json", b"{oops", 1_000 + i)
+                    .unwrap();
+                rec.write(&keys.twin_posterior(), "", &[0u8, 1, 2, 3], 1_000 + i)
+                    .unwrap();
+            }
+        }
+        assert_eq!(rec.counters()[0].malformed, 1);
+        let summary = rec.finish().unwrap();
+        assert_eq!(summary.total, 502);
+        let r = read_recording(&path).unwrap();
+        assert!(r.truncated.is_none(), "{:?}", r.truncated);
+        let json: Vec<_> = r
+            .messages
+            .iter()
+            .filter(|m| m.message_encoding == "json")
+            .collect();
+        assert_eq!(json.len(), 500);
+        for (m, w) in json.iter().zip(&want) {
+            assert_eq!(&m.data, w);
+            assert_eq!(m.schema.as_ref().unwrap().0, "gaslift.Meas");
+        }
+        assert!(json.windows(2).all(|w| w[1].sequence == w[0].sequence + 1));
+        let raw: Vec<_> = r
+            .messages
+            .iter()
+            .filter(|m| m.message_encoding == RAW_ENCODING)
+            .collect();
+        assert_eq!(raw.len(), 1);
+        assert_eq!(raw[0].data, b"{oops");
+        assert!(raw[0].schema.is_none());
+        assert!(
+            r.messages
+                .iter()
+                .any(|m| m.message_encoding == SAFETENSORS_ENCODING && m.data == [0, 1, 2, 3])
+        );
+    }
+
+    #[test]
+    fn a_file_cut_short_yields_its_complete_chunks() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cut.mcap");
+        let keys = Keys::new("lab").unwrap();
+        let mut rec = McapRecorder::create(&path, &keys, 1 << 20).unwrap();
+        for i in 0..100u64 {
+            let b = encode(&meas(i)).unwrap();
+            rec.write(&keys.plant_meas(), "application/json", &b, i)
+                .unwrap();
+            if i % 10 == 9 {
+                rec.flush().unwrap();
+            }
+        }
+        let flushed_len = std::fs::metadata(&path).unwrap().len();
+        // Simulate a kill: a partial chunk after the flushed ones, no summary.
+        for i in 100..105u64 {
+            let b = encode(&meas(i)).unwrap();
+            rec.write(&keys.plant_meas(), "application/json", &b, i)
+                .unwrap();
+        }
+        rec.flush().unwrap();
+        drop(rec);
+        let full = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &full[..flushed_len as usize + 20]).unwrap();
+        let r = read_recording(&path).unwrap();
+        assert!(r.truncated.is_some());
+        assert_eq!(r.messages.len(), 100);
+        assert_eq!(r.messages[99].data, encode(&meas(99)).unwrap());
+    }
+
+    #[test]
+    fn speed_parses() {
+        assert_eq!("max".parse::<Speed>().unwrap(), Speed::Max);
+        assert_eq!("10".parse::<Speed>().unwrap(), Speed::Factor(10.0));
+        assert!("0".parse::<Speed>().unwrap_err().contains("positive"));
+        assert!("x".parse::<Speed>().is_err());
+        assert_eq!(
+            remap_site("gaslift/lab/plant/meas", "t"),
+            "gaslift/t/plant/meas"
+        );
+        assert_eq!(remap_site("other/x", "t"), "other/x");
+    }
+}

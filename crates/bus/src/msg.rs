@@ -1,0 +1,908 @@
+//! Message types for every key (JSON on the wire), with their JSON Schemas.
+//!
+//! Rules that every type follows:
+//! - `schema_version` first; a decoder rejects a message whose version differs from the
+//!   type's [`BusMessage::SCHEMA_VERSION`] (bump it on any incompatible change).
+//! - Engineering units in field names (`p_pump_bar`, `q_g_slpm`, `t_s`); variable names as in
+//!   docs/CONTRACTS.md.
+//! - Sample `seq = k` has `t_s = k * dt`; state and sensor values at `t_k`, inputs applied over
+//!   `[t_k, t_{k+1})` (CONTRACTS.md, sample timing).
+//! - Every number is finite: [`BusMessage::non_finite`] names the first field that is not, and
+//!   both the encoder and the decoder refuse such messages.
+//!
+//! `schemas/*.json` are generated from these types (see `crate::schema`) and checked in.
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize, de::DeserializeOwned};
+
+/// A message type carried on one key.
+pub trait BusMessage: Serialize + DeserializeOwned + JsonSchema + Send + Sync + 'static {
+    /// Schema name in MCAP and in `schemas/<NAME>.json`.
+    const NAME: &'static str;
+    /// Version of this type's wire format.
+    const SCHEMA_VERSION: u32;
+    /// The key this type is published on, relative to `gaslift/<site>/`.
+    const TOPIC: &'static str;
+    /// The version carried by this message.
+    fn schema_version(&self) -> u32;
+    /// Path of the first non-finite number (`wells[1].q_l_lpm`), or `None`.
+    fn non_finite(&self) -> Option<String>;
+}
+
+/// Collects the first non-finite field path.
+#[derive(Debug, Default)]
+struct FiniteCheck(Option<String>);
+
+impl FiniteCheck {
+    fn f(&mut self, path: impl FnOnce() -> String, v: f64) -> &mut Self {
+        if self.0.is_none() && !v.is_finite() {
+            self.0 = Some(path());
+        }
+        self
+    }
+    fn o(&mut self, path: impl FnOnce() -> String, v: Option<f64>) -> &mut Self {
+        if let Some(v) = v {
+            self.f(path, v);
+        }
+        self
+    }
+    fn v(&mut self, path: &str, vs: &[f64]) -> &mut Self {
+        if self.0.is_none()
+            && let Some(i) = vs.iter().position(|x| !x.is_finite())
+        {
+            self.0 = Some(format!("{path}[{i}]"));
+        }
+        self
+    }
+    fn done(&mut self) -> Option<String> {
+        self.0.take()
+    }
+}
+
+macro_rules! bus_message {
+    ($t:ty, $name:literal, $version:literal, $topic:literal, |$s:ident, $c:ident| $body:block) => {
+        impl BusMessage for $t {
+            const NAME: &'static str = $name;
+            const SCHEMA_VERSION: u32 = $version;
+            const TOPIC: &'static str = $topic;
+            fn schema_version(&self) -> u32 {
+                self.schema_version
+            }
+            fn non_finite(&self) -> Option<String> {
+                let $s = self;
+                let mut $c = FiniteCheck::default();
+                $body
+                $c.done()
+            }
+        }
+    };
+}
+
+// ---------------------------------------------------------------------------------------------
+// plant/meas
+
+/// One sample of the plant (`plant/meas`), published every sample with `seq` without gaps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Meas {
+    /// Wire format version, [`Meas::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Fresh id per plant start: a change tells a subscriber that the plant restarted and
+    /// `seq` began again at 0.
+    pub run_id: String,
+    /// Sample number k, starting at 0 for each run, consecutive.
+    pub seq: u64,
+    /// Sample time k*dt [s] since the start of the run.
+    pub t_s: f64,
+    /// Pump outlet pressure PI104 [bar a].
+    pub p_pump_bar: f64,
+    /// One entry per well, in well order.
+    pub wells: Vec<WellMeas>,
+}
+
+/// The readings of one well in a [`Meas`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WellMeas {
+    /// Well number, 1-based (`well1` in variable names).
+    pub well: u32,
+    /// Gas-lift injection FI10(3+i) [sL/min].
+    pub q_g_slpm: f64,
+    /// Liquid flow FI10i (reservoir inflow) [L/min].
+    pub q_l_lpm: f64,
+    /// Riser-head pressure PI10i [bar a].
+    pub p_rh_bar: f64,
+    /// Gas holdup, a virtual-plant state [kg].
+    pub m_g_kg: f64,
+    /// Liquid holdup, a virtual-plant state [kg].
+    pub m_l_kg: f64,
+    /// Reservoir valve opening [1]: the unmeasured disturbance, known only in the virtual
+    /// plant (`null` from a real rig).
+    pub v_o: Option<f64>,
+}
+
+bus_message!(Meas, "gaslift.Meas", 1, "plant/meas", |s, c| {
+    c.f(|| "t_s".into(), s.t_s)
+        .f(|| "p_pump_bar".into(), s.p_pump_bar);
+    for (i, w) in s.wells.iter().enumerate() {
+        c.f(|| format!("wells[{i}].q_g_slpm"), w.q_g_slpm)
+            .f(|| format!("wells[{i}].q_l_lpm"), w.q_l_lpm)
+            .f(|| format!("wells[{i}].p_rh_bar"), w.p_rh_bar)
+            .f(|| format!("wells[{i}].m_g_kg"), w.m_g_kg)
+            .f(|| format!("wells[{i}].m_l_kg"), w.m_l_kg)
+            .o(|| format!("wells[{i}].v_o"), w.v_o);
+    }
+});
+
+impl Meas {
+    /// The value of a variable by its CONTRACTS.md name: `t_s`, `p_pump_bar`, or
+    /// `well{i}.{q_g_slpm|q_l_lpm|p_rh_bar|m_g_kg|m_l_kg|v_o}`. `None` for an unknown name,
+    /// a well that is not in this message, or a `v_o` that is not known.
+    pub fn value(&self, name: &str) -> Option<f64> {
+        match name {
+            "t_s" => return Some(self.t_s),
+            "p_pump_bar" => return Some(self.p_pump_bar),
+            _ => {}
+        }
+        let (well, var) = name.strip_prefix("well")?.split_once('.')?;
+        let well: u32 = well.parse().ok()?;
+        let w = self.wells.iter().find(|w| w.well == well)?;
+        match var {
+            "q_g_slpm" => Some(w.q_g_slpm),
+            "q_l_lpm" => Some(w.q_l_lpm),
+            "p_rh_bar" => Some(w.p_rh_bar),
+            "m_g_kg" => Some(w.m_g_kg),
+            "m_l_kg" => Some(w.m_l_kg),
+            "v_o" => w.v_o,
+            _ => None,
+        }
+    }
+
+    /// The per-well variable names [`Meas::value`] knows, without the `well{i}.` prefix.
+    pub const WELL_VARS: [&'static str; 6] =
+        ["q_g_slpm", "q_l_lpm", "p_rh_bar", "m_g_kg", "m_l_kg", "v_o"];
+}
+
+// ---------------------------------------------------------------------------------------------
+// plant/cmd and plant/status
+
+/// A command to the plant (`plant/cmd`). The plant validates it and answers on
+/// `plant/status` with [`PlantEvent::CmdAccepted`] or [`PlantEvent::CmdRejected`] carrying `id`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlantCmd {
+    /// Wire format version, [`PlantCmd::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Caller's id, echoed in the result.
+    pub id: String,
+    /// What to do, from the next sample on.
+    pub action: CmdAction,
+}
+
+/// Setpoints and disturbance injections. Applied at the next sample boundary; they override
+/// the scenario's schedule for that input from then on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum CmdAction {
+    /// Gas-lift injection setpoint of one well [sL/min].
+    GasLift {
+        /// Well number, 1-based.
+        well: u32,
+        /// Setpoint [sL/min].
+        q_g_slpm: f64,
+    },
+    /// Pump outlet pressure [bar a].
+    PumpPressure {
+        /// Setpoint [bar a].
+        p_pump_bar: f64,
+    },
+    /// Disturbance: reservoir valve opening of one well, as a step (`ramp_s` absent or 0) or a
+    /// linear ramp over `ramp_s` seconds from the current opening.
+    Valve {
+        /// Well number, 1-based.
+        well: u32,
+        /// Target opening [1].
+        v_o: f64,
+        /// Ramp duration [s]; absent or 0 for a step.
+        #[serde(default)]
+        ramp_s: Option<f64>,
+    },
+    /// Drop every override: the scenario's schedule drives every input again.
+    ClearOverrides,
+}
+
+bus_message!(PlantCmd, "gaslift.PlantCmd", 1, "plant/cmd", |s, c| {
+    match &s.action {
+        CmdAction::GasLift { q_g_slpm, .. } => {
+            c.f(|| "action.q_g_slpm".into(), *q_g_slpm);
+        }
+        CmdAction::PumpPressure { p_pump_bar } => {
+            c.f(|| "action.p_pump_bar".into(), *p_pump_bar);
+        }
+        CmdAction::Valve { v_o, ramp_s, .. } => {
+            c.f(|| "action.v_o".into(), *v_o)
+                .o(|| "action.ramp_s".into(), *ramp_s);
+        }
+        CmdAction::ClearOverrides => {}
+    }
+});
+
+/// Plant status (`plant/status`): lifecycle, command results and a periodic heartbeat.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlantStatus {
+    /// Wire format version, [`PlantStatus::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// The run this status belongs to (as in [`Meas::run_id`]).
+    pub run_id: String,
+    /// Last sample published (0 before the first).
+    pub seq: u64,
+    /// Its time [s].
+    pub t_s: f64,
+    /// What happened.
+    pub event: PlantEvent,
+    /// Messages received per key, with what was dropped and why.
+    pub counters: Vec<KeyCounters>,
+}
+
+/// What a [`PlantStatus`] reports.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum PlantEvent {
+    /// The plant started a run.
+    Started {
+        /// Scenario file or name.
+        scenario: String,
+        /// Sample period [s].
+        dt_s: f64,
+        /// Samples per wall second (`null` for as fast as possible).
+        speed: Option<f64>,
+    },
+    /// Periodic heartbeat (about once a wall second).
+    Heartbeat {
+        /// Samples published so far in this run.
+        samples_published: u64,
+        /// Simulated seconds per wall second over the last interval.
+        sim_rate: f64,
+    },
+    /// A command was valid and is applied from the next sample.
+    CmdAccepted {
+        /// The command's id.
+        id: String,
+    },
+    /// A command was refused; nothing changed.
+    CmdRejected {
+        /// The command's id (empty if the command could not be decoded).
+        id: String,
+        /// Why, naming the field.
+        reason: String,
+    },
+    /// A DoE query was served.
+    DoeServed {
+        /// The request's id.
+        request_id: String,
+        /// Samples in the dataset.
+        n_samples: u64,
+        /// Wall time to simulate it [s].
+        wall_s: f64,
+    },
+    /// A DoE query was refused.
+    DoeRejected {
+        /// The request's id (empty if undecodable).
+        request_id: String,
+        /// Why.
+        reason: String,
+    },
+    /// The run ended (duration reached or shutdown requested).
+    Stopped {
+        /// Samples published in this run.
+        samples_published: u64,
+    },
+    /// The simulation failed and the plant stops.
+    Failed {
+        /// The error chain.
+        reason: String,
+    },
+}
+
+bus_message!(
+    PlantStatus,
+    "gaslift.PlantStatus",
+    1,
+    "plant/status",
+    |s, c| {
+        c.f(|| "t_s".into(), s.t_s);
+        match &s.event {
+            PlantEvent::Started { dt_s, speed, .. } => {
+                c.f(|| "event.dt_s".into(), *dt_s)
+                    .o(|| "event.speed".into(), *speed);
+            }
+            PlantEvent::Heartbeat { sim_rate, .. } => {
+                c.f(|| "event.sim_rate".into(), *sim_rate);
+            }
+            PlantEvent::DoeServed { wall_s, .. } => {
+                c.f(|| "event.wall_s".into(), *wall_s);
+            }
+            _ => {}
+        }
+    }
+);
+
+/// Decoder counters of one key (see `crate::codec::Decoder`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct KeyCounters {
+    /// The key expression.
+    pub key: String,
+    /// Payloads received.
+    pub received: u64,
+    /// Decoded and passed on.
+    pub decoded: u64,
+    /// Not JSON, or not UTF-8.
+    pub malformed: u64,
+    /// `schema_version` other than the expected one.
+    pub schema_mismatch: u64,
+    /// A required field absent (including `schema_version`).
+    pub missing_field: u64,
+    /// A number that is not finite (null, out of range).
+    pub non_finite: u64,
+    /// Valid JSON of the wrong shape: wrong type, unknown field, unknown variant.
+    pub invalid: u64,
+}
+
+impl KeyCounters {
+    /// Payloads dropped for any reason.
+    pub fn dropped(&self) -> u64 {
+        self.malformed + self.schema_mismatch + self.missing_field + self.non_finite + self.invalid
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// plant/doe (queryable)
+
+/// A DoE request (`plant/doe` query payload): a Latin-hypercube design of piecewise-constant
+/// inputs simulated on a copy of the plant model at a given disturbance state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DoeRequest {
+    /// Wire format version, [`DoeRequest::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Caller's id, echoed in every reply chunk.
+    pub request_id: String,
+    /// Number of experiments (the paper: 4000).
+    pub n_experiments: u32,
+    /// Duration of each experiment [s] (the paper: 100).
+    pub experiment_s: f64,
+    /// Gas-lift injection bounds [sL/min], `[low, high]`, all wells.
+    pub q_g_slpm: [f64; 2],
+    /// Pump pressure bounds [bar a], `[low, high]`.
+    pub p_pump_bar: [f64; 2],
+    /// Valve openings per well [1] held during the design; `null` uses the plant's current
+    /// (true) openings, which is "the requested disturbance state" of an identified drift.
+    pub v_o: Option<Vec<f64>>,
+    /// Seed of the design and of the sensor noise.
+    pub seed: u64,
+    /// Sensor noise on (the default) or off.
+    #[serde(default = "default_true")]
+    pub noise: bool,
+    /// Samples per reply chunk (default 20,000) so that large datasets arrive in pieces.
+    #[serde(default)]
+    pub chunk_samples: Option<u32>,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+bus_message!(DoeRequest, "gaslift.DoeRequest", 1, "plant/doe", |s, c| {
+    c.v("q_g_slpm", &s.q_g_slpm)
+        .v("p_pump_bar", &s.p_pump_bar)
+        .f(|| "experiment_s".into(), s.experiment_s);
+    if let Some(v) = &s.v_o {
+        c.v("v_o", v);
+    }
+});
+
+/// One reply of a DoE query: a contiguous slice of the dataset, column-wise. Concatenating the
+/// chunks in `chunk` order gives the whole dataset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DoeChunk {
+    /// Wire format version, [`DoeChunk::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// The request's id.
+    pub request_id: String,
+    /// This chunk's index, 0-based.
+    pub chunk: u32,
+    /// Number of chunks in the reply.
+    pub n_chunks: u32,
+    /// Samples in the whole dataset.
+    pub n_samples_total: u64,
+    /// Index of this chunk's first sample in the whole dataset.
+    pub first_sample: u64,
+    /// Sample period [s].
+    pub dt_s: f64,
+    /// Columns of equal length: `experiment` (index), `t_s` (time within the experiment),
+    /// then CONTRACTS.md variable names (`p_pump_bar`, `well1.q_g_slpm`, ...).
+    pub columns: Vec<Column>,
+}
+
+/// A named column of numbers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Column {
+    /// Variable name (CONTRACTS.md), unit in the name.
+    pub name: String,
+    /// Values, one per sample.
+    pub values: Vec<f64>,
+}
+
+bus_message!(DoeChunk, "gaslift.DoeChunk", 1, "plant/doe", |s, c| {
+    c.f(|| "dt_s".into(), s.dt_s);
+    for col in &s.columns {
+        c.v(&format!("columns[{}].values", col.name), &col.values);
+    }
+});
+
+// ---------------------------------------------------------------------------------------------
+// twin/pred and twin/forecast
+
+/// The twin's one-step-ahead prediction of one sample (`twin/pred`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Pred {
+    /// Wire format version, [`Pred::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// The plant run the prediction belongs to ([`Meas::run_id`]).
+    pub run_id: String,
+    /// The sample predicted ([`Meas::seq`]).
+    pub seq: u64,
+    /// Its time [s].
+    pub t_s: f64,
+    /// Posterior version in force when this prediction was computed.
+    pub posterior_version: u64,
+    /// True on the first prediction after missing samples or a plant restart (the regressors
+    /// were refilled, so the history behind this prediction is new).
+    pub gap: bool,
+    /// One entry per predicted variable.
+    pub targets: Vec<TargetPred>,
+}
+
+/// Prediction of one target variable, in the target's unit (named by `name`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TargetPred {
+    /// Variable name (CONTRACTS.md), e.g. `well1.m_g_kg`.
+    pub name: String,
+    /// Ensemble mean.
+    pub mean: f64,
+    /// Lower edge of the predictive band (ensemble band minus the noise term).
+    pub lower: f64,
+    /// Upper edge of the predictive band.
+    pub upper: f64,
+    /// The measured value at this sample, when the measurement carries it.
+    pub measured: Option<f64>,
+    /// Whether `measured` lies in `[lower, upper]` (`null` without a measurement).
+    pub inside: Option<bool>,
+    /// Prediction of the frozen initial posterior-mean network (the paper's "traditional
+    /// model"), for comparison.
+    pub frozen_mean: Option<f64>,
+}
+
+bus_message!(Pred, "gaslift.Pred", 1, "twin/pred", |s, c| {
+    c.f(|| "t_s".into(), s.t_s);
+    for (i, t) in s.targets.iter().enumerate() {
+        c.f(|| format!("targets[{i}].mean"), t.mean)
+            .f(|| format!("targets[{i}].lower"), t.lower)
+            .f(|| format!("targets[{i}].upper"), t.upper)
+            .o(|| format!("targets[{i}].measured"), t.measured)
+            .o(|| format!("targets[{i}].frozen_mean"), t.frozen_mean);
+    }
+});
+
+/// A free-run forecast from one sample over a horizon with inputs held (`twin/forecast`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Forecast {
+    /// Wire format version, [`Forecast::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Plant run ([`Meas::run_id`]).
+    pub run_id: String,
+    /// The sample the forecast starts from; step j predicts sample `seq + 1 + j`.
+    pub seq: u64,
+    /// Its time [s].
+    pub t_s: f64,
+    /// Sample period [s].
+    pub dt_s: f64,
+    /// Posterior version used.
+    pub posterior_version: u64,
+    /// One entry per target.
+    pub targets: Vec<TargetForecast>,
+}
+
+/// Free-run trajectory of one target: arrays of the horizon's length.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TargetForecast {
+    /// Variable name (CONTRACTS.md).
+    pub name: String,
+    /// Ensemble mean per step.
+    pub mean: Vec<f64>,
+    /// Lower band edge per step.
+    pub lower: Vec<f64>,
+    /// Upper band edge per step.
+    pub upper: Vec<f64>,
+}
+
+bus_message!(Forecast, "gaslift.Forecast", 1, "twin/forecast", |s, c| {
+    c.f(|| "t_s".into(), s.t_s).f(|| "dt_s".into(), s.dt_s);
+    for (i, t) in s.targets.iter().enumerate() {
+        c.v(&format!("targets[{i}].mean"), &t.mean)
+            .v(&format!("targets[{i}].lower"), &t.lower)
+            .v(&format!("targets[{i}].upper"), &t.upper);
+    }
+});
+
+// ---------------------------------------------------------------------------------------------
+// twin/cognitive and twin/retrain
+
+/// Cognitive tracker and node (`twin/cognitive`): published every sample, or on events only,
+/// as the twin chooses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Cognitive {
+    /// Wire format version, [`Cognitive::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Plant run ([`Meas::run_id`]).
+    pub run_id: String,
+    /// Sample ([`Meas::seq`]).
+    pub seq: u64,
+    /// Its time [s].
+    pub t_s: f64,
+    /// Posterior version serving.
+    pub posterior_version: u64,
+    /// Node state, e.g. `monitoring`, `collecting`, `awaiting_posterior`, `refractory`
+    /// (the cognitive crate owns the state machine; this is its name).
+    pub state: String,
+    /// Tracker per target.
+    pub trackers: Vec<Tracker>,
+    /// Events at this sample (often empty).
+    pub events: Vec<CognitiveEvent>,
+}
+
+/// The Heaviside count of one target over the moving horizon.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Tracker {
+    /// Variable name (CONTRACTS.md).
+    pub name: String,
+    /// Z_k: samples in `[k-MH, k]` whose measurement was outside the band.
+    pub outside: u32,
+    /// MH, the horizon [samples].
+    pub horizon: u32,
+    /// The sensitivity threshold Z_k is compared with.
+    pub threshold: u32,
+    /// Whether the tracker fires (Z_k > threshold).
+    pub fired: bool,
+}
+
+/// Something the cognitive node did or saw.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum CognitiveEvent {
+    /// Trackers fired for these targets.
+    Drift {
+        /// Target names.
+        targets: Vec<String>,
+    },
+    /// The drift source was identified.
+    SourceIdentified {
+        /// Well number, 1-based.
+        well: u32,
+        /// Which input drifted (CONTRACTS.md name, e.g. `well1.v_o`).
+        variable: String,
+        /// Its estimated value.
+        estimate: f64,
+    },
+    /// Online learning was requested ([`RetrainRequest::request_id`]).
+    RetrainRequested {
+        /// The request's id.
+        request_id: String,
+    },
+    /// A new posterior is serving.
+    Swapped {
+        /// Its version.
+        version: u64,
+    },
+    /// A pushed posterior was refused.
+    Rejected {
+        /// The version it claimed (0 if unreadable).
+        version: u64,
+        /// Why.
+        reason: String,
+    },
+    /// Anything else, as text.
+    Note {
+        /// Free text.
+        text: String,
+    },
+}
+
+bus_message!(
+    Cognitive,
+    "gaslift.Cognitive",
+    1,
+    "twin/cognitive",
+    |s, c| {
+        c.f(|| "t_s".into(), s.t_s);
+        for (i, e) in s.events.iter().enumerate() {
+            if let CognitiveEvent::SourceIdentified { estimate, .. } = e {
+                c.f(|| format!("events[{i}].estimate"), *estimate);
+            }
+        }
+    }
+);
+
+/// A request for online learning (`twin/retrain`), answered by a posterior push.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RetrainRequest {
+    /// Wire format version, [`RetrainRequest::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Unique id of this request.
+    pub request_id: String,
+    /// Plant run ([`Meas::run_id`]).
+    pub run_id: String,
+    /// Sample at which it was made.
+    pub seq: u64,
+    /// Its time [s].
+    pub t_s: f64,
+    /// Posterior version serving (the trainer starts from it: transfer learning).
+    pub posterior_version: u64,
+    /// Wells whose networks should be retrained, 1-based.
+    pub wells: Vec<u32>,
+    /// Where the training data comes from.
+    pub data: RetrainData,
+}
+
+/// Training data of a [`RetrainRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RetrainData {
+    /// Ask the plant model for DoE data at an identified state (scenarios 1 and 3): send this
+    /// request to `plant/doe`.
+    OfflineDoe {
+        /// The DoE query to run.
+        doe: DoeRequest,
+    },
+    /// Use collected process data (scenario 2): samples `from_seq..=to_seq` of `run_id`, from
+    /// a recording or inline.
+    ProcessData {
+        /// First sample.
+        from_seq: u64,
+        /// Last sample.
+        to_seq: u64,
+        /// An MCAP recording holding them, if any.
+        recording: Option<String>,
+        /// The samples themselves, if sent inline.
+        samples: Option<Vec<Meas>>,
+    },
+}
+
+bus_message!(
+    RetrainRequest,
+    "gaslift.RetrainRequest",
+    1,
+    "twin/retrain",
+    |s, c| {
+        c.f(|| "t_s".into(), s.t_s);
+        match &s.data {
+            RetrainData::OfflineDoe { doe } => {
+                if let Some(p) = doe.non_finite() {
+                    c.0 = Some(format!("data.doe.{p}"));
+                }
+            }
+            RetrainData::ProcessData { samples, .. } => {
+                for (i, m) in samples.iter().flatten().enumerate() {
+                    if c.0.is_none()
+                        && let Some(p) = m.non_finite()
+                    {
+                        c.0 = Some(format!("data.samples[{i}].{p}"));
+                    }
+                }
+            }
+        }
+    }
+);
+
+// ---------------------------------------------------------------------------------------------
+// twin/posterior (queryable reply) and twin/status
+
+/// The twin's answer to a posterior push (`twin/posterior` query reply).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PosteriorReply {
+    /// Wire format version, [`PosteriorReply::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Accepted or rejected.
+    pub outcome: PushOutcome,
+}
+
+/// Outcome of a posterior push.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "status", rename_all = "snake_case", deny_unknown_fields)]
+pub enum PushOutcome {
+    /// Validated and now serving.
+    Accepted {
+        /// The version now serving.
+        version: u64,
+    },
+    /// Refused; the previous posterior keeps serving.
+    Rejected {
+        /// Why, naming the tensor or field.
+        reason: String,
+    },
+}
+
+bus_message!(
+    PosteriorReply,
+    "gaslift.PosteriorReply",
+    1,
+    "twin/posterior",
+    |_s, _c| {}
+);
+
+/// Twin status (`twin/status`), about once a wall second.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TwinStatus {
+    /// Wire format version, [`TwinStatus::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Fresh id per twin start.
+    pub twin_run_id: String,
+    /// Plant run being followed (empty before the first sample).
+    pub plant_run_id: String,
+    /// Last sample seen.
+    pub seq: u64,
+    /// Posterior version serving.
+    pub posterior_version: u64,
+    /// Ensemble size K serving.
+    pub ensemble_size: u32,
+    /// Samples received.
+    pub samples_in: u64,
+    /// Predictions published.
+    pub preds_out: u64,
+    /// Gaps seen (missing samples or plant restarts).
+    pub gaps: u64,
+    /// Posterior pushes accepted.
+    pub pushes_accepted: u64,
+    /// Posterior pushes rejected.
+    pub pushes_rejected: u64,
+    /// Time from receiving a sample to publishing its prediction.
+    pub step_latency: LatencyStats,
+    /// Decoder counters per key.
+    pub counters: Vec<KeyCounters>,
+}
+
+/// Summary of a latency distribution [microseconds].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LatencyStats {
+    /// Observations in the window.
+    pub count: u64,
+    /// Mean [us].
+    pub mean_us: f64,
+    /// Median [us].
+    pub p50_us: f64,
+    /// 99th percentile [us].
+    pub p99_us: f64,
+    /// Maximum [us].
+    pub max_us: f64,
+}
+
+impl LatencyStats {
+    /// Statistics of `samples_us` (any order; sorted in place). All zero for an empty slice.
+    pub fn from_samples(samples_us: &mut [f64]) -> Self {
+        if samples_us.is_empty() {
+            return Self::default();
+        }
+        samples_us.sort_by(f64::total_cmp);
+        let n = samples_us.len();
+        let q = |p: f64| samples_us[((p * (n - 1) as f64).round() as usize).min(n - 1)];
+        Self {
+            count: n as u64,
+            mean_us: samples_us.iter().sum::<f64>() / n as f64,
+            p50_us: q(0.5),
+            p99_us: q(0.99),
+            max_us: samples_us[n - 1],
+        }
+    }
+}
+
+bus_message!(
+    TwinStatus,
+    "gaslift.TwinStatus",
+    1,
+    "twin/status",
+    |s, c| {
+        let l = &s.step_latency;
+        c.f(|| "step_latency.mean_us".into(), l.mean_us)
+            .f(|| "step_latency.p50_us".into(), l.p50_us)
+            .f(|| "step_latency.p99_us".into(), l.p99_us)
+            .f(|| "step_latency.max_us".into(), l.max_us);
+    }
+);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn meas(seq: u64) -> Meas {
+        Meas {
+            schema_version: Meas::SCHEMA_VERSION,
+            run_id: "r1".into(),
+            seq,
+            t_s: seq as f64,
+            p_pump_bar: 1.298,
+            wells: (1..=3)
+                .map(|w| WellMeas {
+                    well: w,
+                    q_g_slpm: 2.5,
+                    q_l_lpm: 7.0 + w as f64,
+                    p_rh_bar: 1.02,
+                    m_g_kg: 4.3e-4,
+                    m_l_kg: 0.94,
+                    v_o: Some(0.1 * w as f64),
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn value_reads_contract_names() {
+        let m = meas(7);
+        assert_eq!(m.value("t_s"), Some(7.0));
+        assert_eq!(m.value("p_pump_bar"), Some(1.298));
+        assert_eq!(m.value("well2.q_l_lpm"), Some(9.0));
+        assert_eq!(m.value("well3.v_o"), Some(0.1 * 3.0));
+        assert_eq!(m.value("well4.q_l_lpm"), None);
+        assert_eq!(m.value("well1.bogus"), None);
+        assert_eq!(m.value("q_l_lpm"), None);
+    }
+
+    #[test]
+    fn non_finite_names_the_field() {
+        let mut m = meas(0);
+        assert_eq!(m.non_finite(), None);
+        m.wells[1].p_rh_bar = f64::NAN;
+        assert_eq!(m.non_finite().as_deref(), Some("wells[1].p_rh_bar"));
+        let mut f = Forecast {
+            schema_version: 1,
+            run_id: "r".into(),
+            seq: 0,
+            t_s: 0.0,
+            dt_s: 1.0,
+            posterior_version: 1,
+            targets: vec![TargetForecast {
+                name: "well1.m_g_kg".into(),
+                mean: vec![1.0, 2.0],
+                lower: vec![0.0, f64::INFINITY],
+                upper: vec![2.0, 3.0],
+            }],
+        };
+        assert_eq!(f.non_finite().as_deref(), Some("targets[0].lower[1]"));
+        f.targets[0].lower[1] = 1.0;
+        assert_eq!(f.non_finite(), None);
+    }
+
+    #[test]
+    fn latency_stats_quantiles() {
+        let mut v: Vec<f64> = (1..=100).rev().map(f64::from).collect();
+        let s = LatencyStats::from_samples(&mut v);
+        assert_eq!(s.count, 100);
+        assert_eq!(s.max_us, 100.0);
+        assert!((s.p50_us - 50.0).abs() <= 1.0);
+        assert!((s.p99_us - 99.0).abs() <= 1.0);
+        assert!((s.mean_us - 50.5).abs() < 1e-12);
+    }
+}
