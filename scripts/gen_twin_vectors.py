@@ -60,7 +60,9 @@ def columns(net: dict) -> list[tuple[str, int]]:
     return [(r["var"], lag) for r in net["regressors"] for lag in r["lags"]]
 
 
-def forward_np(net: dict, weights: list[tuple[np.ndarray, np.ndarray]], xs: np.ndarray) -> np.ndarray:
+def forward_np(
+    net: dict, weights: list[tuple[np.ndarray, np.ndarray]], xs: np.ndarray
+) -> np.ndarray:
     """Plain numpy f64: xs [T, I] scaled -> [T, K] scaled outputs."""
     act = np.maximum if net["activation"] == "relu" else None
     h = np.broadcast_to(xs[None, :, :], (K, *xs.shape))  # [K, T, I]
@@ -73,7 +75,9 @@ def forward_np(net: dict, weights: list[tuple[np.ndarray, np.ndarray]], xs: np.n
     return (np.einsum("kh,kth->kt", w, h) + b[:, None]).T
 
 
-def forward_torch(net: dict, weights: list[tuple[np.ndarray, np.ndarray]], xs: np.ndarray) -> np.ndarray:
+def forward_torch(
+    net: dict, weights: list[tuple[np.ndarray, np.ndarray]], xs: np.ndarray
+) -> np.ndarray:
     """torch f32 with bmm: the same math in the tool a user would otherwise pick."""
     h = torch.from_numpy(xs.astype(np.float32)).unsqueeze(0).expand(K, -1, -1)
     for w, b in weights[:-1]:
@@ -88,6 +92,8 @@ def forward_torch(net: dict, weights: list[tuple[np.ndarray, np.ndarray]], xs: n
 
 
 def main() -> None:
+    # One thread: the f32 reductions then run in one order and the file is reproducible.
+    torch.set_num_threads(1)
     rng = np.random.default_rng(SEED)
     spec_nets = []
     tensors64: dict[str, np.ndarray] = {}
@@ -97,7 +103,9 @@ def main() -> None:
         widths = [n_in, *net["hidden"], 1]
         layers = []
         for i in range(1, len(widths)):
-            w = rng.normal(0.0, 1.0 / np.sqrt(widths[i - 1]), size=(K, widths[i], widths[i - 1]))
+            w = rng.normal(
+                0.0, 1.0 / np.sqrt(widths[i - 1]), size=(K, widths[i], widths[i - 1])
+            )
             b = rng.normal(0.0, 0.3, size=(K, widths[i]))
             layers.append((w, b))
         # Output layer: network a in the [K, n] / [K] form, network b in [K, 1, n] / [K, 1].
@@ -123,10 +131,19 @@ def main() -> None:
         "version": 1,
         "dt_s": 1.0,
         "networks": spec_nets,
-        "band": {"kind": "quantile", "lower_q": LOWER_Q, "upper_q": UPPER_Q, "noise_k": NOISE_K},
+        "band": {
+            "kind": "quantile",
+            "lower_q": LOWER_Q,
+            "upper_q": UPPER_Q,
+            "noise_k": NOISE_K,
+        },
         "provenance": {"generator": "scripts/gen_twin_vectors.py", "seed": SEED},
     }
-    meta = {"format": "gaslift-twin-posterior", "schema_version": "1", "spec": json.dumps(spec)}
+    meta = {
+        "format": "gaslift-twin-posterior",
+        "schema_version": "1",
+        "spec": json.dumps(spec),
+    }
     OUT.mkdir(parents=True, exist_ok=True)
     # safetensors writes an array's raw buffer: views (slices, transposes) must be made
     # C-contiguous first or the file holds the elements in memory order.
@@ -139,13 +156,23 @@ def main() -> None:
     for net in spec_nets:
         name = net["name"]
         n_in = len(net["x_mean"])
-        x = rng.normal(0.0, 2.0, size=(T, n_in)) * np.array(net["x_std"]) + np.array(net["x_mean"])
+        x = rng.normal(0.0, 2.0, size=(T, n_in)) * np.array(net["x_std"]) + np.array(
+            net["x_mean"]
+        )
         xs = (x - np.array(net["x_mean"])) / np.array(net["x_std"])
         y64 = net["y_mean"] + net["y_std"] * forward_np(net, weights[name], xs)
         # f32 reference: f32 weights and inputs through torch, scaled as the twin does
         # (scaling in f64, the network in f32, unscaling in f64).
-        w32 = [(w.astype(np.float32).astype(np.float64), b.astype(np.float32).astype(np.float64)) for w, b in weights[name]]
-        y32 = net["y_mean"] + net["y_std"] * forward_torch(net, w32, xs.astype(np.float32).astype(np.float64))
+        w32 = [
+            (
+                w.astype(np.float32).astype(np.float64),
+                b.astype(np.float32).astype(np.float64),
+            )
+            for w, b in weights[name]
+        ]
+        y32 = net["y_mean"] + net["y_std"] * forward_torch(
+            net, w32, xs.astype(np.float32).astype(np.float64)
+        )
         io[f"{name}.x"] = x
         io[f"{name}.y_f64"] = y64
         io[f"{name}.y_f32"] = y32
@@ -154,13 +181,26 @@ def main() -> None:
         q_lo = np.quantile(y64, LOWER_Q, axis=1)
         q_hi = np.quantile(y64, UPPER_Q, axis=1)
         io[f"{name}.band"] = np.stack(
-            [y64.mean(axis=1), y64.min(axis=1), y64.max(axis=1), q_lo, q_hi, q_lo - pad, q_hi + pad], axis=1
+            [
+                y64.mean(axis=1),
+                y64.min(axis=1),
+                y64.max(axis=1),
+                q_lo,
+                q_hi,
+                q_lo - pad,
+                q_hi + pad,
+            ],
+            axis=1,
         )
 
     # Free run: a fixed history (oldest first), then every member rolled HORIZON steps with
     # the exogenous input u held at its last value.
     depth = max(lag for net in NETWORKS for _, lag in columns(net))
-    hist = {"u": rng.normal(size=depth), "y_a": rng.normal(size=depth), "y_b": rng.normal(size=depth)}
+    hist = {
+        "u": rng.normal(size=depth),
+        "y_a": rng.normal(size=depth),
+        "y_b": rng.normal(size=depth),
+    }
     for var, values in hist.items():
         io[f"hist.{var}"] = values
     targets = {net["target"]: net for net in spec_nets}
@@ -170,20 +210,29 @@ def main() -> None:
         for _ in range(HORIZON):
             new = {}
             for net in spec_nets:
-                row = np.array([series[var][len(series[var]) - lag] for var, lag in columns(net)])
+                row = np.array(
+                    [series[var][len(series[var]) - lag] for var, lag in columns(net)]
+                )
                 xs = ((row - np.array(net["x_mean"])) / np.array(net["x_std"]))[None, :]
-                y = net["y_mean"] + net["y_std"] * forward_np(net, weights[net["name"]], xs)[0, m]
+                y = (
+                    net["y_mean"]
+                    + net["y_std"] * forward_np(net, weights[net["name"]], xs)[0, m]
+                )
                 new[net["target"]] = y
             step = len(series["u"]) - depth
             traj_col = step
             for net in spec_nets:
                 traj[net["name"]][m, traj_col] = new[net["target"]]
-            for var in series:
-                series[var].append(new[var] if var in targets else series[var][-1])
+            for var, values in series.items():
+                values.append(new[var] if var in targets else values[-1])
     for name, tr in traj.items():
         io[f"freerun.{name}"] = tr
     io = {k: np.ascontiguousarray(v) for k, v in io.items()}
-    save_file(io, str(OUT / "vectors_io.safetensors"), metadata={"K": str(K), "horizon": str(HORIZON)})
+    save_file(
+        io,
+        str(OUT / "vectors_io.safetensors"),
+        metadata={"K": str(K), "horizon": str(HORIZON)},
+    )
     print(f"wrote test vectors to {OUT}")
 
 

@@ -29,6 +29,8 @@ fn act<T: Real>(a: Activation, v: T) -> T {
 
 /// Dot product of `w` and `act(h)`, eight lanes wide so that the compiler vectorises it
 /// without reassociating a single accumulator.
+// Lane-indexed loops over fixed [T; 8] arrays are what the vectoriser wants here.
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 fn act_dot<T: Real>(a: Activation, w: &[T], h: &[T]) -> T {
     let mut acc = [T::zero_(); 8];

@@ -76,10 +76,23 @@ impl<T: Real> HotSwap<T> {
         window: &SmokeWindow,
         bounds: &PhysicalBounds,
     ) -> Result<u64> {
-        // A poisoned lock only means another push panicked mid-validation; the stored
-        // posterior is still consistent, so carry on.
-        let _w = self.writer.lock().unwrap_or_else(|e| e.into_inner());
         let new = self.validate(bytes, window, bounds)?;
+        self.store_validated(new)
+    }
+
+    /// Store a posterior that passed [`HotSwap::validate`], re-checking under the writer lock
+    /// that it is still newer than the serving one (another push may have won meanwhile).
+    pub fn store_validated(&self, new: Posterior<T>) -> Result<u64> {
+        // A poisoned lock only means another push panicked; the stored posterior is still
+        // consistent, so carry on.
+        let _w = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        let serving = self.current.load().spec.version;
+        if new.spec.version <= serving {
+            return Err(TwinError::StaleVersion {
+                serving,
+                pushed: new.spec.version,
+            });
+        }
         let v = new.spec.version;
         self.current.store(Arc::new(new));
         Ok(v)
@@ -114,16 +127,16 @@ pub fn smoke<T: Real>(
                 });
             }
             let mean = row.iter().sum::<f64>() / p.k as f64;
-            if let Some(&(lo, hi)) = bounds.0.get(&spec.target) {
-                if !(lo..=hi).contains(&mean) {
-                    return Err(TwinError::Smoke {
-                        network: spec.name.clone(),
-                        problem: format!(
-                            "mean prediction {mean:e} of {} at window row {t} is outside the physical bounds [{lo:e}, {hi:e}]",
-                            spec.target
-                        ),
-                    });
-                }
+            if let Some(&(lo, hi)) = bounds.0.get(&spec.target)
+                && !(lo..=hi).contains(&mean)
+            {
+                return Err(TwinError::Smoke {
+                    network: spec.name.clone(),
+                    problem: format!(
+                        "mean prediction {mean:e} of {} at window row {t} is outside the physical bounds [{lo:e}, {hi:e}]",
+                        spec.target
+                    ),
+                });
             }
         }
     }

@@ -34,7 +34,8 @@ fn with_tensor(bytes: &[u8], name: &str, shape: Vec<usize>, values: Vec<f64>) ->
         .map(|(n, s, d)| {
             (
                 n.clone(),
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), d).unwrap(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F64, s.clone(), d)
+                    .unwrap(),
             )
         })
         .collect();
@@ -88,7 +89,12 @@ fn errors_name_the_tensor_and_shapes() {
     let (_, bytes) = rig_bytes(1, 4, 0);
     assert!(Posterior::<f64>::from_bytes(&bytes).is_ok());
 
-    let bad = with_tensor(&bytes, "well2.m_l.w1", vec![4, 12, 13], vec![0.1; 4 * 12 * 13]);
+    let bad = with_tensor(
+        &bytes,
+        "well2.m_l.w1",
+        vec![4, 12, 13],
+        vec![0.1; 4 * 12 * 13],
+    );
     let e = Posterior::<f64>::from_bytes(&bad).unwrap_err();
     assert_eq!(
         e,
@@ -104,12 +110,19 @@ fn errors_name_the_tensor_and_shapes() {
     vals[7] = f64::NAN;
     let e = Posterior::<f64>::from_bytes(&with_tensor(&bytes, "well1.m_g.b1", vec![4, 12], vals))
         .unwrap_err();
-    assert!(matches!(e, TwinError::NonFinite { ref tensor, index: 7, .. } if tensor == "well1.m_g.b1"), "{e}");
+    assert!(
+        matches!(e, TwinError::NonFinite { ref tensor, index: 7, .. } if tensor == "well1.m_g.b1"),
+        "{e}"
+    );
 
     // A K that disagrees between networks.
-    let e = Posterior::<f64>::from_bytes(&with_tensor(&bytes, "well3.m_g.b2", vec![5], vec![0.0; 5]))
-        .unwrap_err();
-    assert!(e.to_string().contains("well3.m_g.b2") && e.to_string().contains("[4]"), "{e}");
+    let e =
+        Posterior::<f64>::from_bytes(&with_tensor(&bytes, "well3.m_g.b2", vec![5], vec![0.0; 5]))
+            .unwrap_err();
+    assert!(
+        e.to_string().contains("well3.m_g.b2") && e.to_string().contains("[4]"),
+        "{e}"
+    );
 
     let e = Posterior::<f64>::from_bytes(b"definitely not safetensors").unwrap_err();
     assert!(matches!(e, TwinError::Format(_)), "{e}");
@@ -122,7 +135,10 @@ fn spec_errors_name_the_field() {
     let mut spec = rig_spec(1, 12);
     spec.networks[2].x_std[3] = 0.0;
     let e = Spec::from_json(&spec.to_json()).unwrap_err();
-    assert!(e.to_string().contains("networks[2] (well2.m_g).x_std"), "{e}");
+    assert!(
+        e.to_string().contains("networks[2] (well2.m_g).x_std"),
+        "{e}"
+    );
     let mut spec = rig_spec(1, 12);
     spec.networks[0].regressors[0].lags[0] = 0;
     let e = Spec::from_json(&spec.to_json()).unwrap_err();
@@ -130,7 +146,10 @@ fn spec_errors_name_the_field() {
     let mut spec = rig_spec(1, 12);
     spec.networks[1].x_mean.pop();
     let e = Spec::from_json(&spec.to_json()).unwrap_err();
-    assert!(e.to_string().contains("x_mean") && e.to_string().contains("13 entries"), "{e}");
+    assert!(
+        e.to_string().contains("x_mean") && e.to_string().contains("13 entries"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -139,7 +158,8 @@ fn history_builds_lagged_columns_and_rejects_bad_samples() {
     let mut h = History::new(&spec);
     assert!(!h.ready());
     for t in 0..5 {
-        h.push(|v| Some(t as f64 + if v == "p_pump_bar" { 100.0 } else { 0.0 })).unwrap();
+        h.push(|v| Some(t as f64 + if v == "p_pump_bar" { 100.0 } else { 0.0 }))
+            .unwrap();
     }
     assert!(h.ready());
     let mut r = Vec::new();
@@ -147,11 +167,23 @@ fn history_builds_lagged_columns_and_rejects_bad_samples() {
     // q_g lags 1..5 (newest t=4 first), p_pump lags 1..5, m_g lags 1,2, m_l lags 1,2.
     assert_eq!(
         r,
-        vec![4., 3., 2., 1., 0., 104., 103., 102., 101., 100., 4., 3., 4., 3.]
+        vec![
+            4., 3., 2., 1., 0., 104., 103., 102., 101., 100., 4., 3., 4., 3.
+        ]
     );
-    let e = h.push(|v| if v == "well2.m_l_kg" { None } else { Some(1.0) }).unwrap_err();
+    let e = h
+        .push(|v| if v == "well2.m_l_kg" { None } else { Some(1.0) })
+        .unwrap_err();
     assert!(e.to_string().contains("well2.m_l_kg"), "{e}");
-    let e = h.push(|v| Some(if v == "p_pump_bar" { f64::INFINITY } else { 1.0 })).unwrap_err();
+    let e = h
+        .push(|v| {
+            Some(if v == "p_pump_bar" {
+                f64::INFINITY
+            } else {
+                1.0
+            })
+        })
+        .unwrap_err();
     assert!(e.to_string().contains("p_pump_bar"), "{e}");
     // The rejected samples changed nothing.
     assert!(h.regressors_into(0, &mut r));
@@ -176,7 +208,12 @@ fn step_batch_and_single_member_paths_agree_in_f32_and_f64() {
         for m in 0..50 {
             assert!((b[m] - s64[net][m]).abs() <= 1e-14 * b[m].abs().max(1e-3));
             let rel = (s32[net][m] - s64[net][m]).abs() / s64[net][m].abs();
-            assert!(rel < 1e-4, "net {net} member {m}: f32 {} f64 {}", s32[net][m], s64[net][m]);
+            assert!(
+                rel < 1e-4,
+                "net {net} member {m}: f32 {} f64 {}",
+                s32[net][m],
+                s64[net][m]
+            );
         }
     }
     // Persistence posterior: every member near the last measured value.
@@ -193,7 +230,12 @@ fn free_run_holds_inputs_and_rolls_members() {
     let fr = free_run(&p, &hist, 60, None).unwrap();
     assert_eq!(fr.bands.len(), 6);
     assert_eq!(fr.bands[0].len(), 60);
-    assert!(fr.bands.iter().flatten().all(|b| b.mean.is_finite() && b.lower <= b.upper));
+    assert!(
+        fr.bands
+            .iter()
+            .flatten()
+            .all(|b| b.mean.is_finite() && b.lower <= b.upper)
+    );
     // A single member rolled gives a zero-spread band (only the noise term).
     let one = free_run(&p, &hist, 5, Some(&[3])).unwrap();
     assert!(one.bands[0].iter().all(|b| b.min == b.max));
@@ -225,8 +267,15 @@ fn reduction_subsets_are_seeded_nested_and_curve_is_sane() {
 
     let n = 200;
     let names: Vec<String> = hist.vars().to_vec();
-    let cols: Vec<Vec<f64>> = names.iter().map(|v| (0..n).map(|t| rig_value(v, t)).collect()).collect();
-    let data: Vec<(&str, &[f64])> = names.iter().map(|s| s.as_str()).zip(cols.iter().map(|c| c.as_slice())).collect();
+    let cols: Vec<Vec<f64>> = names
+        .iter()
+        .map(|v| (0..n).map(|t| rig_value(v, t)).collect())
+        .collect();
+    let data: Vec<(&str, &[f64])> = names
+        .iter()
+        .map(|s| s.as_str())
+        .zip(cols.iter().map(|c| c.as_slice()))
+        .collect();
     let curve = reduction_curve(&p, &data, &[40, 20, 5, 1], 7).unwrap();
     assert_eq!(curve.len(), 4);
     for net in 0..6 {
@@ -253,24 +302,41 @@ fn hot_swap_accepts_newer_and_rejects_bad_pushes() {
 
     // Older and equal versions.
     let e = hs.try_swap(&v1, &w, &bounds).unwrap_err();
-    assert_eq!(e, TwinError::StaleVersion { serving: 2, pushed: 1 });
+    assert_eq!(
+        e,
+        TwinError::StaleVersion {
+            serving: 2,
+            pushed: 1
+        }
+    );
     assert!(hs.try_swap(&v2, &w, &bounds).is_err());
 
     // Different spec: a regressor variable renamed.
     let mut other = rig_spec(3, 12);
     other.networks[0].regressors[0].var = "well1.q_l_lpm".into();
     let p = persistence_posterior::<f64>(&other, 8, 0, 0.05);
-    let e = hs.try_swap(&to_safetensors(&p, &other).unwrap(), &w, &bounds).unwrap_err();
-    assert!(matches!(e, TwinError::SpecMismatch { ref field, .. } if field == "well1.m_g.regressors"), "{e}");
+    let e = hs
+        .try_swap(&to_safetensors(&p, &other).unwrap(), &w, &bounds)
+        .unwrap_err();
+    assert!(
+        matches!(e, TwinError::SpecMismatch { ref field, .. } if field == "well1.m_g.regressors"),
+        "{e}"
+    );
 
     // Finite but absurd weights: the smoke prediction leaves the physical bounds.
     let (_, v3) = rig_bytes(3, 8, 0);
     let huge = with_tensor(&v3, "well1.m_l.b2", vec![8], vec![1e6; 8]);
     let e = hs.try_swap(&huge, &w, &bounds).unwrap_err();
-    assert!(matches!(e, TwinError::Smoke { ref network, .. } if network == "well1.m_l"), "{e}");
+    assert!(
+        matches!(e, TwinError::Smoke { ref network, .. } if network == "well1.m_l"),
+        "{e}"
+    );
 
     // Garbage.
-    assert!(matches!(hs.try_swap(b"\x00\x01garbage", &w, &bounds), Err(TwinError::Format(_))));
+    assert!(matches!(
+        hs.try_swap(b"\x00\x01garbage", &w, &bounds),
+        Err(TwinError::Format(_))
+    ));
     assert_eq!(hs.version(), 2);
     assert_eq!(hs.try_swap(&v3, &w, &bounds).unwrap(), 3);
 }

@@ -1,0 +1,85 @@
+//! Machine-readable per-step timings for `scripts/bench_twin_vs_torch.py`: best-of-N wall time
+//! of one step of the rig's 6 networks (14-60-1) for K = 100, 1,000, 10,000 in f32 and f64 on
+//! one thread, the weight bytes read per step, and a streaming-read bandwidth measured in the
+//! same process. Prints one JSON object per line.
+//!
+//!     cargo run --release -p twin_core --example step_timing
+
+use std::time::Instant;
+
+use twin_core::testing::{persistence_posterior, rig_spec};
+use twin_core::{Evaluator, History, Real};
+
+// Lane-indexed loop over a fixed [f64; 8] accumulator, for the vectoriser.
+#[allow(clippy::needless_range_loop)]
+/// Best-of-5 streaming read (sum of a 512 MiB f64 buffer, far beyond any cache), in bytes/s.
+fn stream_read_bandwidth() -> f64 {
+    let n = 64 << 20;
+    let buf: Vec<f64> = (0..n).map(|i| i as f64).collect();
+    let mut best = f64::INFINITY;
+    let mut sink = 0.0;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let mut acc = [0.0f64; 8];
+        for c in buf.chunks_exact(8) {
+            for i in 0..8 {
+                acc[i] += c[i];
+            }
+        }
+        sink += acc.iter().sum::<f64>();
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    std::hint::black_box(sink);
+    (n * 8) as f64 / best
+}
+
+fn time_step<T: Real>(k: usize, bw: f64) {
+    let spec = rig_spec(1, 60);
+    let p = persistence_posterior::<T>(&spec, k, 0, 0.05);
+    let mut h = History::new(&spec);
+    for t in 0..5 {
+        h.push(|v| {
+            Some(if v.ends_with("m_l_kg") {
+                0.93
+            } else if v.ends_with("m_g_kg") {
+                4.5e-4
+            } else {
+                2.0 + t as f64 * 0.1
+            })
+        })
+        .expect("all variables given");
+    }
+    let regs: Vec<Vec<f64>> = (0..6)
+        .map(|n| {
+            let mut r = Vec::new();
+            h.regressors_into(n, &mut r);
+            r
+        })
+        .collect();
+    let mut ev = Evaluator::new(&p);
+    let reps = (2_000_000 / k).clamp(20, 20_000);
+    let mut times = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let t = Instant::now();
+        let out = ev.step(&p, &regs).expect("valid regressors");
+        std::hint::black_box(out[0][0]);
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    let bytes = p.weight_bytes();
+    println!(
+        "{{\"impl\":\"rust-faer\",\"dtype\":\"{}\",\"k\":{k},\"best_s\":{:e},\"median_s\":{:e},\"weight_bytes\":{bytes},\"stream_bw_bytes_per_s\":{bw:e},\"bandwidth_limit_s\":{:e}}}",
+        T::NAME.to_lowercase(),
+        times[0],
+        times[reps / 2],
+        bytes as f64 / bw
+    );
+}
+
+fn main() {
+    let bw = stream_read_bandwidth();
+    for k in [100, 1_000, 10_000] {
+        time_step::<f32>(k, bw);
+        time_step::<f64>(k, bw);
+    }
+}
