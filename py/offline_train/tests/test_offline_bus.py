@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 import pytest
-
 from offline_train import band as bandmod
 from offline_train import export, narx
 from offline_train.bus import PushRejected, parse_reply, push_posterior
@@ -73,7 +72,7 @@ def test_push_posterior_round_trip() -> None:
         assert push_posterior(_posterior(5), connect=ep) == 5
         with pytest.raises(PushRejected, match="not newer"):
             push_posterior(_posterior(4), connect=ep)
-        with pytest.raises(PushRejected, match="(?i)finite|nan"):
+        with pytest.raises(PushRejected, match=r"(?i)finite|nan"):
             push_posterior(_posterior(9, nan=True), connect=ep)
         q.undeclare()
     assert serving["version"] == 5

@@ -80,3 +80,32 @@ def test_bad_config_is_rejected() -> None:
         MCMCConfig(n_chains=1).validate()
     with pytest.raises(ValueError, match="burn_in"):
         MCMCConfig(n_samples=10, burn_in=10).validate()
+
+
+def test_diagonal_preconditioner_path_for_wide_networks() -> None:
+    # Above dense_max_params the preconditioner is diagonal with a power-iteration step cap;
+    # on a well-conditioned regression it must still recover the posterior.
+    rng = np.random.default_rng(5)
+    n = 3000
+    x = rng.normal(size=(n, 3)) * np.array([1.0, 5.0, 0.2])
+    sigma, prior_std = 0.3, 10.0
+    y = x @ np.array([0.5, -1.0, 2.0]) + 0.1 + sigma * rng.normal(size=n)
+    xa = np.column_stack([x, np.ones(n)])
+    cov = np.linalg.inv(xa.T @ xa / sigma**2 + np.eye(4) / prior_std**2)
+    mean = cov @ (xa.T @ y / sigma**2)
+    post = GaussianPosterior(linear_forward, torch.tensor(x), torch.tensor(y), sigma=sigma, prior_std=prior_std)
+    cfg = MCMCConfig(
+        n_samples=20_000,
+        burn_in=2000,
+        n_chains=2,
+        batch_size=300,
+        keep=2000,
+        trace_points=50,
+        dense_max_params=0,
+        seed=1,
+    )
+    res = sample(post, torch.tensor(mean), cfg)
+    assert res.dense_preconditioner is False and res.step_size <= 0.1
+    sd = np.sqrt(np.diag(cov))
+    assert np.all(np.abs(res.mean - mean) < 0.2 * sd)
+    assert np.all(np.abs(np.sqrt(np.diag(res.cov)) / sd - 1) < 0.15)

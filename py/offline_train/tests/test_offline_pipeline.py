@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from offline_train import config, export
 from offline_train.band import ensemble_predict
 from offline_train.pipeline import STAGES, run_pipeline

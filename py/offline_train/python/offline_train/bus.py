@@ -40,10 +40,15 @@ def parse_reply(payload: bytes) -> int:
     except json.JSONDecodeError:
         msg = None
     if isinstance(msg, dict):
-        status = str(msg.get("status", msg.get("result", ""))).lower()
-        if status == "accepted" or ("version" in msg and "reason" not in msg):
-            return int(msg["version"])
-        raise PushRejected(str(msg.get("reason", text)))
+        # bus::msg::PosteriorReply: {"schema_version": 1, "outcome": {"status": "accepted",
+        # "version": N}} or {"status": "rejected", "reason": "..."}.
+        outcome = msg.get("outcome", msg)
+        status = str(outcome.get("status", "")).lower() if isinstance(outcome, dict) else ""
+        if status == "accepted":
+            return int(outcome["version"])
+        if status == "rejected":
+            raise PushRejected(str(outcome.get("reason", text)))
+        raise PushRejected(f"unrecognised reply from the twin: {text[:200]}")
     words = text.split(None, 1)
     if words and words[0].lower() == "accepted" and len(words) == 2:
         return int(words[1].strip().strip("{}"))

@@ -69,6 +69,9 @@ class BandConfig:
     kind: str = "minmax"
     lower_q: float = 0.025
     upper_q: float = 0.975
+    max_rows: int = 10_000
+    """Rows (random, seeded) of the validation and test splits used for bands and reduction:
+    K members x rows predictions per network is the cost of these stages."""
 
 
 @dataclass

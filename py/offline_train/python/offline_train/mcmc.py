@@ -56,6 +56,13 @@ class MCMCConfig:
     """Thinned points per chain over the whole run for the trace figure (burn-in included)."""
     jac_rows: int = 4096
     """Rows used for the Gauss-Newton preconditioner."""
+    damping: float = 1e-3
+    """Preconditioner damping, relative to the median Gauss-Newton diagonal."""
+    mode_iters: int = 100
+    """Full-batch L-BFGS iterations from the trained weights to the mode before sampling."""
+    dense_max_params: int = 3000
+    """Up to this many weights the preconditioner is the dense Gauss-Newton inverse, above it
+    the diagonal (the paper's 961-weight networks get the dense one)."""
     init_jitter: float = 1.0
     """Chains start at the mode plus this many preconditioned standard deviations of noise,
     so that R-hat compares chains that did not start at one point."""
@@ -87,6 +94,8 @@ class MCMCResult:
     burn_in: int
     n_samples: int
     wall_s: float
+    step_size: float
+    dense_preconditioner: bool
     accept_rate: float | None
     mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
@@ -140,29 +149,93 @@ class GaussianPosterior:
         (g,) = torch.autograd.grad(val, th)
         return g
 
-    def gauss_newton(self, theta_hat: torch.Tensor, rows: int, gen: torch.Generator) -> torch.Tensor:
-        """Gauss-Newton matrix of the likelihood at ``theta_hat [P]``, from a row subsample (f64)."""
-        m = min(rows, self.n)
-        idx = torch.randperm(self.n, generator=gen)[:m]
-        xs = self.x[idx]
 
-        def f(th: torch.Tensor) -> torch.Tensor:
-            return self.forward(th.unsqueeze(0), xs).squeeze(0)
+@dataclass
+class _Precond:
+    dense: bool
+    a: torch.Tensor
+    """Dense: A [P, P]; diagonal: the diagonal of A [P]."""
+    lfac: torch.Tensor
+    """Dense: L [P, P] with L L^T = A; diagonal: sqrt of the diagonal [P]."""
+    step: float
 
-        jac = torch.func.jacrev(f)(theta_hat.detach()).to(torch.float64)  # [m, P]
-        return (jac.T @ jac) * (self.n / m) / self.sigma**2
+    def apply(self, g: torch.Tensor) -> torch.Tensor:
+        return g @ self.a.T if self.dense else g * self.a
+
+    def noise(self, xi: torch.Tensor) -> torch.Tensor:
+        return xi @ self.lfac.T if self.dense else xi * self.lfac
 
 
-def _preconditioner(post: GaussianPosterior, theta_hat: torch.Tensor, cfg: MCMCConfig, gen: torch.Generator):
-    gn = post.gauss_newton(theta_hat, cfg.jac_rows, gen)
-    p = gn.shape[0]
-    prec = gn + torch.eye(p, dtype=torch.float64) / cfg.prior_std**2
-    # A = prec^-1 = L L^T with L = chol(prec)^-T: noise L xi has covariance A.
-    chol = torch.linalg.cholesky(prec)
-    eye = torch.eye(p, dtype=torch.float64)
-    l_inv_t = torch.linalg.solve_triangular(chol, eye, upper=False).T
-    a = l_inv_t @ l_inv_t.T
-    return a, l_inv_t
+def _preconditioner(
+    post: GaussianPosterior, theta_hat: torch.Tensor, cfg: MCMCConfig, gen: torch.Generator, dtype: torch.dtype
+) -> _Precond:
+    m = min(cfg.jac_rows, post.n)
+    idx = torch.randperm(post.n, generator=gen)[:m]
+    xs = post.x[idx]
+
+    def f(th: torch.Tensor) -> torch.Tensor:
+        return post.forward(th.unsqueeze(0), xs).squeeze(0)
+
+    jac = torch.func.jacrev(f)(theta_hat.detach()).to(torch.float64)  # [m, P]
+    scale = (post.n / m) / post.sigma**2
+    p = jac.shape[1]
+    prior_prec = 1.0 / cfg.prior_std**2
+    gn_diag = scale * (jac * jac).sum(dim=0)
+    # Damping (Levenberg style) of the preconditioner only; the target is unchanged by any
+    # constant SPD preconditioner.  Without it, weights into relu units that are dead at the
+    # mode (zero curvature there) would get prior-sized steps, revive their unit and throw the
+    # chain out of the posterior on the first step.
+    damp = max(prior_prec, cfg.damping * float(torch.median(gn_diag)))
+    if p <= cfg.dense_max_params:
+        # Dense Gauss-Newton + damping: A = prec^-1 = L L^T with L = chol(prec)^-T.
+        prec = scale * (jac.T @ jac) + damp * torch.eye(p, dtype=torch.float64)
+        chol = torch.linalg.cholesky(prec)
+        l_inv_t = torch.linalg.solve_triangular(chol, torch.eye(p, dtype=torch.float64), upper=False).T
+        return _Precond(True, (l_inv_t @ l_inv_t.T).to(dtype), l_inv_t.to(dtype), cfg.step_size)
+    # Wide networks: a dense P x P factorisation is out of reach, so the diagonal of the
+    # Gauss-Newton matrix preconditions, and the step is capped by the largest eigenvalue of
+    # the preconditioned curvature (power iteration, matrix-free through the Jacobian) so that
+    # the Langevin step stays stable (step * lambda_max < 2).
+    d_inv = 1.0 / (gn_diag + damp)
+    v = torch.randn(p, generator=gen, dtype=torch.float64)
+    lam = 1.0
+    for _ in range(30):
+        w = torch.sqrt(d_inv) * (scale * (jac.T @ (jac @ (torch.sqrt(d_inv) * v)))) + prior_prec * d_inv * v
+        lam = float(torch.linalg.norm(w))
+        v = w / lam
+    step = min(cfg.step_size, 0.5 / lam)
+    return _Precond(False, d_inv.to(dtype), torch.sqrt(d_inv).to(dtype), step)
+
+
+def refine_mode(post: GaussianPosterior, theta: torch.Tensor, iters: int) -> tuple[torch.Tensor, float, float]:
+    """Full-batch L-BFGS from the trained weights to the posterior mode.
+
+    Adam's minibatch end point is not a stationary point of the full-data energy, and with
+    the likelihood's 1/sigma^2 its gradient there is large; the control variate needs its
+    anchor at the mode, where the estimator's noise vanishes.  Returns the refined weights
+    and the gradient norms before and after.
+    """
+    th = theta.detach().clone().unsqueeze(0).requires_grad_(True)
+    prior = 1.0 / post.prior_std**2
+
+    def grad_norm() -> float:
+        return float((post.lik_grad(th.detach()) + th.detach() * prior).norm())
+
+    g0 = grad_norm()
+    if iters <= 0:
+        return th.detach().squeeze(0), g0, g0
+    opt = torch.optim.LBFGS([th], lr=1.0, max_iter=iters, history_size=20, line_search_fn="strong_wolfe")
+    u0 = float(post.energy(th.detach()))
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad()
+        u = post.lik_sum(th).sum() + 0.5 * prior * (th * th).sum()
+        # Scale by the starting energy so L-BFGS's tolerances see an O(1) objective.
+        (u / u0).backward()
+        return u / u0
+
+    opt.step(closure)
+    return th.detach().squeeze(0), g0, grad_norm()
 
 
 def sample(
@@ -176,15 +249,21 @@ def sample(
     gen = torch.Generator().manual_seed(cfg.seed)
     dtype = post.x.dtype
     theta_hat = theta_hat.detach().reshape(-1).to(dtype)
+    g_before = g_after = float("nan")
+    if cfg.sampler == "pcsgld" or cfg.mode_iters > 0:
+        theta_hat, g_before, g_after = refine_mode(post, theta_hat, cfg.mode_iters)
     p = theta_hat.numel()
-    a64, l64 = _preconditioner(post, theta_hat, cfg, gen)
-    a, lfac = a64.to(dtype), l64.to(dtype)
+    pre = _preconditioner(post, theta_hat, cfg, gen, dtype)
     c = cfg.n_chains
 
     def noise() -> torch.Tensor:
-        return torch.randn(c, p, generator=gen, dtype=dtype) @ lfac.T
+        return pre.noise(torch.randn(c, p, generator=gen, dtype=dtype))
 
-    theta = theta_hat.unsqueeze(0).repeat(c, 1) + cfg.init_jitter * noise()
+    # Dense: the preconditioned posterior has unit scale, so one unit of noise is a typical
+    # posterior draw. Diagonal: its tightest direction has scale ~sqrt(step), and a start
+    # further out along it would be thrown out by the first gradient.
+    jitter = cfg.init_jitter * (1.0 if pre.dense else math.sqrt(pre.step))
+    theta = theta_hat.unsqueeze(0).repeat(c, 1) + jitter * noise()
 
     n_post = cfg.n_samples - cfg.burn_in
     thin = max(1, n_post // cfg.keep)
@@ -203,7 +282,7 @@ def sample(
     t0 = time.perf_counter()
     if cfg.sampler == "pcsgld":
         grad_hat_full = post.lik_grad(theta_hat.unsqueeze(0)).squeeze(0)
-        eps = cfg.step_size
+        eps = pre.step
         sq = math.sqrt(eps)
         n, b = post.n, min(cfg.batch_size, post.n)
         for step in range(cfg.n_samples):
@@ -211,7 +290,7 @@ def sample(
             g_b = post.lik_grad(theta, idx)
             g_hat_b = post.lik_grad(theta_hat.unsqueeze(0), idx)
             grad = grad_hat_full + (n / b) * (g_b - g_hat_b) + theta / cfg.prior_std**2
-            theta = theta - 0.5 * eps * grad @ a.T + sq * noise()
+            theta = theta - 0.5 * eps * pre.apply(grad) + sq * noise()
             if step % 256 == 0 and not torch.isfinite(theta).all():
                 raise FloatingPointError(
                     f"pcsgld diverged at step {step}: lower mcmc.step_size (now {eps}) or raise mcmc.batch_size"
@@ -269,6 +348,8 @@ def sample(
     wall = time.perf_counter() - t0
     res = MCMCResult(
         draws=draws,
+        step_size=pre.step if cfg.sampler == "pcsgld" else float("nan"),
+        dense_preconditioner=pre.dense,
         trace=trace,
         trace_steps=trace_steps,
         trace_loglik=trace_ll,
@@ -281,6 +362,8 @@ def sample(
     res.mean = pooled.mean(axis=0)
     res.cov = np.cov(pooled, rowvar=False)
     res.diagnostics = diagnostics(res, c)
+    res.diagnostics["grad_norm_trained"] = g_before
+    res.diagnostics["grad_norm_mode"] = g_after
     return res
 
 
@@ -325,4 +408,6 @@ def diagnostics(res: MCMCResult, n_chains: int) -> dict[str, float]:
         "ess_median_per_s": float(np.nanmedian(ess_bulk)) / res.wall_s,
         "ess_min_per_s": min_ess / res.wall_s,
         "accept_rate": float("nan") if res.accept_rate is None else res.accept_rate,
+        "step_size": res.step_size,
+        "dense_preconditioner": float(res.dense_preconditioner),
     }

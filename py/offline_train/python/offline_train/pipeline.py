@@ -341,7 +341,7 @@ def _load_models(run: Path) -> dict[str, Any]:
 
 
 def _split_xy(
-    cfg: Config, data: dict[str, np.ndarray], spec: narx.NetSpec, split: str
+    cfg: Config, data: dict[str, np.ndarray], spec: narx.NetSpec, split: str, max_rows: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     ids = dict(
         zip(
@@ -350,6 +350,10 @@ def _split_xy(
     )[split]
     rows = np.flatnonzero(np.isin(data["experiment"], ids))
     x, y, _ = narx.build_xy(data, data["experiment"], spec.regressors, spec.target, rows)
+    if max_rows and len(y) > max_rows:
+        # Same seed for every network: all six see the same sample times.
+        sel = np.sort(np.random.default_rng(cfg.seed + 17).choice(len(y), max_rows, replace=False))
+        x, y = x[sel], y[sel]
     return x, y
 
 
@@ -404,7 +408,7 @@ def stage_band(cfg: Config, run: Path) -> dict[str, Any]:
     preds = {s: {} for s in ("val", "test")}
     for net, m in models.items():
         for s in preds:
-            x, y = _split_xy(cfg, data, m["spec"], s)
+            x, y = _split_xy(cfg, data, m["spec"], s, cfg.band.max_rows)
             preds[s][net] = (bandmod.ensemble_predict(m["spec"], ens[net], x), y)
     nets = list(models)
     noise = [models[n]["spec"].noise_std for n in nets]
@@ -449,7 +453,7 @@ def stage_reduce(cfg: Config, run: Path) -> dict[str, Any]:
     nets = list(models)
     preds, ys = [], []
     for n in nets:
-        x, y = _split_xy(cfg, data, models[n]["spec"], "val")
+        x, y = _split_xy(cfg, data, models[n]["spec"], "val", cfg.band.max_rows)
         preds.append(bandmod.ensemble_predict(models[n]["spec"], ens[n], x))
         ys.append(y)
     rc = bandmod.reduction_curve(
