@@ -137,8 +137,8 @@ pub fn simulate_batch(
         Some(n) => rayon::ThreadPoolBuilder::new()
             .num_threads(n)
             .build()
-            .map_err(|e| SimError::BadExperiment {
-                index: 0,
+            .map_err(|e| SimError::InvalidConfig {
+                field: "threads".to_string(),
                 problem: format!("cannot start {n} worker threads: {e}"),
             })?
             .install(run_all)?,
@@ -170,9 +170,9 @@ pub fn simulate_batch(
 fn validate_experiment(e: &Experiment, limits: &Limits) -> Result<(), SimError> {
     e.initial.validate(limits)?;
     if e.segments.is_empty() {
-        return Err(SimError::BadExperiment {
-            index: 0,
-            problem: "no segments".to_string(),
+        return Err(SimError::InvalidConfig {
+            field: "segments".to_string(),
+            problem: "an experiment needs at least one segment".to_string(),
         });
     }
     for s in &e.segments {

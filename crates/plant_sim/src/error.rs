@@ -44,11 +44,11 @@ pub enum SimError {
     /// An input or command value is out of range.
     #[error("invalid input: {0}")]
     InvalidInput(#[from] InputError),
-    /// A batch experiment is malformed.
-    #[error("experiment {index}: {problem}")]
-    BadExperiment {
-        /// 0-based index of the experiment.
-        index: usize,
+    /// A simulator setting is unusable.
+    #[error("invalid setting `{field}`: {problem}")]
+    InvalidConfig {
+        /// The setting.
+        field: String,
         /// What is wrong.
         problem: String,
     },

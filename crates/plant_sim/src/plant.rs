@@ -122,15 +122,15 @@ impl Plant {
         ys: [SVector<f64, N_DAE>; N_WELLS],
     ) -> Result<Self, SimError> {
         if !(dt_s.is_finite() && dt_s > 0.0) {
-            return Err(SimError::BadExperiment {
-                index: 0,
-                problem: format!("dt_s must be > 0, got {dt_s}"),
+            return Err(SimError::InvalidConfig {
+                field: "dt_s".to_string(),
+                problem: format!("must be > 0, got {dt_s}"),
             });
         }
         if opts.substeps == 0 {
-            return Err(SimError::BadExperiment {
-                index: 0,
-                problem: "integrator.substeps must be >= 1".to_string(),
+            return Err(SimError::InvalidConfig {
+                field: "integrator.substeps".to_string(),
+                problem: "must be >= 1".to_string(),
             });
         }
         let wells = ys.map(|y| WellSim {
