@@ -47,6 +47,9 @@ class HyperbandConfig:
     budget_epochs: int = 270
     rows: int = 40_000
     batch_size: int = 1024
+    max_layers: int = 4
+    max_units: int = 100
+    """Caps on the paper's space (1-4 layers, 20-100 units); the quick config lowers them."""
     hidden: list[int] = field(default_factory=lambda: [60])
     """Used when Hyperband is disabled."""
     activation: str = "relu"

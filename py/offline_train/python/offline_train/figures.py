@@ -74,7 +74,10 @@ def hyperband_figure(winners: dict[str, Any], path: Path) -> None:
         )
         if "val_mse_scaled" in w:
             ax.scatter([i], [w["val_mse_scaled"]], marker="*", s=120, c="C3")
-    ax.set_yscale("log")
+    if any(w.get("trials") for w in winners.values()):
+        ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "Hyperband disabled: structure from the config", ha="center", transform=ax.transAxes)
     ax.set_xticks(
         range(len(winners)),
         [f"{n}\n{w['hidden']} {w['activation']} lr={w['lr']}" for n, w in winners.items()],

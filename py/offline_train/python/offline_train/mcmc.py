@@ -99,6 +99,8 @@ class MCMCResult:
     accept_rate: float | None
     mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    """Posterior covariance [P, P], or the variances [P] for networks wider than
+    ``dense_max_params``."""
     diagnostics: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -360,7 +362,9 @@ def sample(
     )
     pooled = res.pooled.astype(np.float64)
     res.mean = pooled.mean(axis=0)
-    res.cov = np.cov(pooled, rowvar=False)
+    # The full covariance for the paper-sized networks (961 weights: 7 MB); beyond
+    # dense_max_params a P x P matrix would run to gigabytes, so only the variances are kept.
+    res.cov = np.cov(pooled, rowvar=False) if p <= cfg.dense_max_params else pooled.var(axis=0, ddof=1)
     res.diagnostics = diagnostics(res, c)
     res.diagnostics["grad_norm_trained"] = g_before
     res.diagnostics["grad_norm_mode"] = g_after

@@ -193,7 +193,10 @@ def stage_hyperband(cfg: Config, run: Path) -> dict[str, Any]:
                 c.max_epochs
             )
 
-        res = hyperband.search(hyperband.paper_space, curve, c.max_epochs, c.budget_epochs, seed=cfg.seed)
+        def space(trial, _c=c):
+            return hyperband.paper_space(trial, _c.max_layers, _c.max_units)
+
+        res = hyperband.search(space, curve, c.max_epochs, c.budget_epochs, seed=cfg.seed)
         winners[net] = {
             **res.best_params,
             "val_mse_scaled": res.best_value,
