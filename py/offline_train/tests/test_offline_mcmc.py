@@ -99,6 +99,7 @@ def test_diagonal_preconditioner_path_for_wide_networks() -> None:
         burn_in=2000,
         n_chains=2,
         batch_size=300,
+        step_size=0.1,
         keep=2000,
         trace_points=50,
         dense_max_params=0,

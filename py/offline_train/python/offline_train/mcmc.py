@@ -47,7 +47,7 @@ class MCMCConfig:
     burn_in: int = 10_000
     n_chains: int = 2
     batch_size: int = 2048
-    step_size: float = 0.1
+    step_size: float = 0.002
     """pcsgld: Langevin step in preconditioned units (~1 = curvature scale). rwm: initial scale."""
     prior_std: float = 10.0
     keep: int = 1000
@@ -168,6 +168,48 @@ class _Precond:
         return xi @ self.lfac.T if self.dense else xi * self.lfac
 
 
+def _power_max(op: Callable[[torch.Tensor], torch.Tensor], p: int, gen: torch.Generator, iters: int = 30) -> float:
+    """Largest eigenvalue of a symmetric PSD operator by power iteration."""
+    v = torch.randn(p, generator=gen, dtype=torch.float64)
+    v /= torch.linalg.norm(v)
+    lam = 1.0
+    for _ in range(iters):
+        w = op(v)
+        lam = float(torch.linalg.norm(w))
+        if lam == 0.0:
+            return 1.0
+        v = w / lam
+    return lam
+
+
+def _minibatch_curvature(
+    post: GaussianPosterior,
+    theta_hat: torch.Tensor,
+    cfg: MCMCConfig,
+    gen: torch.Generator,
+    precondition: Callable[[torch.Tensor], torch.Tensor],
+    n_batches: int = 4,
+) -> float:
+    """Largest preconditioned curvature that one minibatch gradient step sees (max over a few).
+
+    The control-variate gradient carries ``N/b`` times the minibatch's own curvature; a batch
+    holding a few sharply constrained rows (step transients) sees far more than the full-data
+    average, and the Langevin step is only stable below 2 over this, not the average.
+    """
+    b = min(cfg.batch_size, post.n)
+    scale = (post.n / b) / post.sigma**2
+    worst = 0.0
+    for _ in range(n_batches):
+        xs = post.x[torch.randint(0, post.n, (b,), generator=gen)]
+
+        def f(th: torch.Tensor, _xs: torch.Tensor = xs) -> torch.Tensor:
+            return post.forward(th.unsqueeze(0), _xs).squeeze(0)
+
+        jac = precondition(torch.func.jacrev(f)(theta_hat.detach()).to(torch.float64))
+        worst = max(worst, _power_max(lambda v, _j=jac: scale * (_j.T @ (_j @ v)), jac.shape[1], gen))
+    return worst
+
+
 def _preconditioner(
     post: GaussianPosterior, theta_hat: torch.Tensor, cfg: MCMCConfig, gen: torch.Generator, dtype: torch.dtype
 ) -> _Precond:
@@ -193,19 +235,18 @@ def _preconditioner(
         prec = scale * (jac.T @ jac) + damp * torch.eye(p, dtype=torch.float64)
         chol = torch.linalg.cholesky(prec)
         l_inv_t = torch.linalg.solve_triangular(chol, torch.eye(p, dtype=torch.float64), upper=False).T
-        return _Precond(True, (l_inv_t @ l_inv_t.T).to(dtype), l_inv_t.to(dtype), cfg.step_size)
+        lam = _minibatch_curvature(post, theta_hat, cfg, gen, lambda j: j @ l_inv_t)
+        step = min(cfg.step_size, 0.5 / lam)
+        return _Precond(True, (l_inv_t @ l_inv_t.T).to(dtype), l_inv_t.to(dtype), step)
     # Wide networks: a dense P x P factorisation is out of reach, so the diagonal of the
     # Gauss-Newton matrix preconditions, and the step is capped by the largest eigenvalue of
     # the preconditioned curvature (power iteration, matrix-free through the Jacobian) so that
     # the Langevin step stays stable (step * lambda_max < 2).
     d_inv = 1.0 / (gn_diag + damp)
-    v = torch.randn(p, generator=gen, dtype=torch.float64)
-    lam = 1.0
-    for _ in range(30):
-        w = torch.sqrt(d_inv) * (scale * (jac.T @ (jac @ (torch.sqrt(d_inv) * v)))) + prior_prec * d_inv * v
-        lam = float(torch.linalg.norm(w))
-        v = w / lam
-    step = min(cfg.step_size, 0.5 / lam)
+    sq = torch.sqrt(d_inv)
+    lam = _power_max(lambda v: sq * (scale * (jac.T @ (jac @ (sq * v)))) + prior_prec * d_inv * v, p, gen)
+    lam_b = _minibatch_curvature(post, theta_hat, cfg, gen, lambda j: j * sq)
+    step = min(cfg.step_size, 0.5 / lam, 0.5 / lam_b)
     return _Precond(False, d_inv.to(dtype), torch.sqrt(d_inv).to(dtype), step)
 
 
@@ -286,6 +327,7 @@ def sample(
         grad_hat_full = post.lik_grad(theta_hat.unsqueeze(0)).squeeze(0)
         eps = pre.step
         sq = math.sqrt(eps)
+        restarts = 0
         n, b = post.n, min(cfg.batch_size, post.n)
         for step in range(cfg.n_samples):
             idx = torch.randint(0, n, (b,), generator=gen)
@@ -293,10 +335,16 @@ def sample(
             g_hat_b = post.lik_grad(theta_hat.unsqueeze(0), idx)
             grad = grad_hat_full + (n / b) * (g_b - g_hat_b) + theta / cfg.prior_std**2
             theta = theta - 0.5 * eps * pre.apply(grad) + sq * noise()
-            if step % 256 == 0 and not torch.isfinite(theta).all():
-                raise FloatingPointError(
-                    f"pcsgld diverged at step {step}: lower mcmc.step_size (now {eps}) or raise mcmc.batch_size"
-                )
+            if step % 64 == 0 and not torch.isfinite(theta).all():
+                if step >= cfg.burn_in:
+                    raise FloatingPointError(
+                        f"pcsgld diverged at step {step} after burn-in: lower mcmc.step_size (now {eps})"
+                    )
+                # During burn-in: restart from the mode with a quarter of the step (recorded).
+                eps /= 4.0
+                sq = math.sqrt(eps)
+                restarts += 1
+                theta = theta_hat.unsqueeze(0).repeat(c, 1) + sq * noise()
             next_keep, next_trace = _record(
                 step,
                 theta,
@@ -315,6 +363,7 @@ def sample(
                 progress(step)
         accept_rate = None
     else:
+        eps, restarts = float("nan"), 0
         log_s = torch.full((c,), math.log(cfg.step_size * 2.38 / math.sqrt(p)), dtype=torch.float64)
         energy = post.energy(theta)
         for step in range(cfg.n_samples):
@@ -350,7 +399,7 @@ def sample(
     wall = time.perf_counter() - t0
     res = MCMCResult(
         draws=draws,
-        step_size=pre.step if cfg.sampler == "pcsgld" else float("nan"),
+        step_size=eps if cfg.sampler == "pcsgld" else float("nan"),
         dense_preconditioner=pre.dense,
         trace=trace,
         trace_steps=trace_steps,
@@ -366,6 +415,7 @@ def sample(
     # dense_max_params a P x P matrix would run to gigabytes, so only the variances are kept.
     res.cov = np.cov(pooled, rowvar=False) if p <= cfg.dense_max_params else pooled.var(axis=0, ddof=1)
     res.diagnostics = diagnostics(res, c)
+    res.diagnostics["burn_in_restarts"] = float(restarts) if cfg.sampler == "pcsgld" else 0.0
     res.diagnostics["grad_norm_trained"] = g_before
     res.diagnostics["grad_norm_mode"] = g_after
     return res
