@@ -40,7 +40,7 @@ def make_inputs(duration: int, hold: int, seed: int) -> np.ndarray:
     return np.repeat(seg, hold, axis=0)[:duration]
 
 
-def run_plant_sim(inputs: np.ndarray) -> tuple[np.ndarray, float]:
+def run_plant_sim(inputs: np.ndarray, binary: Path | None) -> tuple[np.ndarray, float]:
     root = ref.ROOT
     with tempfile.TemporaryDirectory() as d:
         fin, fout = Path(d) / "in.csv", Path(d) / "out.csv"
@@ -92,19 +92,30 @@ def main() -> None:
         "--hold", type=int, default=100, help="seconds each random input point is held"
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--binary", type=Path, help="a built trajectory example (default: cargo run)"
+    )
     args = ap.parse_args()
 
     u = make_inputs(args.duration, args.hold, args.seed)
     n = u.shape[0]
     print(f"trajectory: {n} s of 3 wells, inputs changing every {args.hold} s")
 
-    ours, wall_rs = run_plant_sim(u)
+    ours, wall_rs = run_plant_sim(u, args.binary)
+    print(
+        f"plant_sim: {wall_rs:.4f} s wall, {n / wall_rs:.0f} simulated s per wall s",
+        flush=True,
+    )
     x0 = [(ours[0, 1 + 3 * i], ours[0, 2 + 3 * i]) for i in range(3)]
 
+    scipy8, wall_sp = ref.integrate(u, 1e-8, (5e-12, 1e-8), x_init=x0)
+    print(
+        f"scipy Radau rtol 1e-8: {wall_sp:.2f} s wall (ratio {wall_sp / wall_rs:.0f}x)",
+        flush=True,
+    )
     t0 = time.perf_counter()
     tight, _ = ref.integrate(u, 1e-10, (1e-17, 1e-13), x_init=x0)
     wall_tight = time.perf_counter() - t0
-    scipy8, wall_sp = ref.integrate(u, 1e-8, (5e-12, 1e-8), x_init=x0)
 
     q_tight, _ = ref.readings(u, tight)
     q_sp, _ = ref.readings(u, scipy8)
