@@ -32,10 +32,13 @@ pub fn run_simulate(args: &SimulateArgs) -> anyhow::Result<()> {
     };
     let mut run = ScenarioRun::new(&scenario, opts)
         .with_context(|| format!("starting scenario {}", args.scenario.display()))?;
-    let file = File::create(&args.out)
-        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let file =
+        File::create(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut w = BufWriter::new(file);
-    let header: Vec<String> = sample_columns().iter().map(|c| c.replace('.', "_")).collect();
+    let header: Vec<String> = sample_columns()
+        .iter()
+        .map(|c| c.replace('.', "_"))
+        .collect();
     let write_err = || format!("writing {}", args.out.display());
     writeln!(w, "{}", header.join(",")).with_context(write_err)?;
     let t0 = Instant::now();
@@ -94,7 +97,10 @@ mod tests {
         let text = std::fs::read_to_string(&out).unwrap();
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-        assert_eq!(&header[..4], &["t_s", "p_pump_bar", "well1_q_g_slpm", "well1_q_l_lpm"]);
+        assert_eq!(
+            &header[..4],
+            &["t_s", "p_pump_bar", "well1_q_g_slpm", "well1_q_l_lpm"]
+        );
         assert!(header.contains(&"well3_v_o") && header.contains(&"well2_m_l_kg"));
         let rows: Vec<Vec<f64>> = lines
             .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
