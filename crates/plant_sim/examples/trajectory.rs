@@ -1,7 +1,7 @@
 //! Simulate a three-well trajectory of per-sample inputs and time it (for
 //! scripts/bench_plant_vs_scipy.py).
 //!
-//! `cargo run --release -p plant_sim --example trajectory -- INPUTS.csv OUT.csv`
+//! `cargo run --release -p plant_sim --example trajectory -- INPUTS.csv OUT.csv [SUBSTEPS]`
 //!
 //! INPUTS.csv: a header, then one row per 1 s sample: `q_g1,q_g2,q_g3,p_pump_pa,v_o1,v_o2,v_o3`
 //! (sL/min, Pa, 1), applied over [t_k, t_k+1). The plant starts at the steady state of row 0.
@@ -23,9 +23,16 @@ fn main() {
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    if args.len() != 3 {
-        return Err("usage: trajectory INPUTS.csv OUT.csv".into());
+    if !(3..=4).contains(&args.len()) {
+        return Err("usage: trajectory INPUTS.csv OUT.csv [SUBSTEPS]".into());
     }
+    let integrator = IntegratorOptions {
+        substeps: match args.get(3) {
+            Some(s) => s.parse().map_err(|e| format!("SUBSTEPS {s:?}: {e}"))?,
+            None => 1,
+        },
+        ..Default::default()
+    };
     let text = std::fs::read_to_string(&args[1])?;
     let mut inputs = Vec::new();
     for (n, line) in text.lines().enumerate().skip(1) {
@@ -61,12 +68,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let mut stats = None;
     for _ in 0..5 {
         let t0 = Instant::now();
-        let mut plant = Plant::at_steady_state(
-            PlantParams::default(),
-            inputs[0],
-            1.0,
-            IntegratorOptions::default(),
-        )?;
+        let mut plant = Plant::at_steady_state(PlantParams::default(), inputs[0], 1.0, integrator)?;
         record(&plant, 0, &mut states[0]);
         for (k, u) in inputs.iter().enumerate() {
             plant.step(u)?;
