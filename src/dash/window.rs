@@ -1,0 +1,677 @@
+//! The dashboard's server-side state: a scrolling window of what crossed the bus, so that a
+//! page (or a reload of it) gets the whole window back at once, then live updates.
+//!
+//! Everything is placed on one time axis `x` [s of plant time]. A plant restart begins its
+//! `t_s` at 0 again; the window continues the axis after the previous run (`x = offset + t_s`)
+//! and marks the restart, so that a restart never folds the charts back onto themselves.
+//!
+//! The window holds updates already serialised as JSON (what the page is sent), trimmed to
+//! `window_s` behind the newest `x`. Pure logic: no IO, tested below.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::Arc;
+
+use bus::msg::{
+    Cognitive, CognitiveEvent, KeyCounters, Meas, PlantEvent, PlantStatus, Pred, RetrainRequest,
+    TargetPred, Tracker, TwinStatus, WellMeas,
+};
+use serde::Serialize;
+
+/// Gap [s] left on the axis between the last sample of a run and the first of the next.
+const RESTART_GAP_S: f64 = 1.0;
+/// Runs whose offsets are remembered (late messages of an older run are dropped).
+const MAX_RUNS: usize = 32;
+
+/// What a marker on the time axis stands for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MarkerKind {
+    /// The tracker fired (drift detected).
+    Drift,
+    /// The cognitive node identified the drift source.
+    Source,
+    /// Online learning was requested.
+    Retrain,
+    /// A new posterior is serving.
+    Swap,
+    /// A pushed posterior was refused.
+    Rejected,
+    /// The plant restarted (a new run id).
+    Restart,
+    /// The twin flagged a gap in the measurements.
+    Gap,
+}
+
+/// A moment marked on the time axis of every chart.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Marker {
+    /// Position on the axis [s of plant time].
+    pub x: f64,
+    /// What it is.
+    pub kind: MarkerKind,
+    /// Text shown with it.
+    pub label: String,
+}
+
+/// The posterior in force, as announced by the twin on `twin/posterior` (its safetensors
+/// header) and confirmed by `twin/status`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PosteriorInfo {
+    /// Version from the spec (or `twin/status` when no announcement was seen).
+    pub version: u64,
+    /// Ensemble size K (posterior samples).
+    pub k: u64,
+    /// Element type of the file (`F32`, `F64`), empty when unknown.
+    pub dtype: String,
+    /// Target variables predicted.
+    pub targets: Vec<String>,
+    /// The spec's free-form `provenance`, untouched (`null` when unknown).
+    pub provenance: serde_json::Value,
+    /// Where on the axis it was first seen serving [s of plant time].
+    pub since_x: f64,
+    /// Wall-clock time it was first seen serving [ms since the Unix epoch].
+    pub since_unix_ms: u64,
+}
+
+/// Why announced posterior bytes could not be read.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("posterior announcement: {0}")]
+pub struct PosteriorHeaderError(pub String);
+
+/// Read the parts of a safetensors posterior the page shows (version, K, dtype, targets,
+/// provenance) from its header alone, without loading the weights.
+pub fn read_posterior_header(bytes: &[u8]) -> Result<PosteriorInfo, PosteriorHeaderError> {
+    let err = |m: String| PosteriorHeaderError(m);
+    let len_bytes: [u8; 8] = bytes
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .ok_or_else(|| err(format!("{} bytes, shorter than the 8-byte header length", bytes.len())))?;
+    let n = u64::from_le_bytes(len_bytes);
+    let header = usize::try_from(n)
+        .ok()
+        .and_then(|n| bytes.get(8..8usize.checked_add(n)?))
+        .ok_or_else(|| {
+            err(format!(
+                "header length {n} exceeds the {} bytes received",
+                bytes.len()
+            ))
+        })?;
+    let header: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| err(format!("header is not JSON: {e}")))?;
+    let obj = header
+        .as_object()
+        .ok_or_else(|| err("header is not a JSON object".into()))?;
+    let spec_text = obj
+        .get("__metadata__")
+        .and_then(|m| m.get("spec"))
+        .and_then(|s| s.as_str())
+        .ok_or_else(|| err("__metadata__.spec missing".into()))?;
+    let spec: serde_json::Value = serde_json::from_str(spec_text)
+        .map_err(|e| err(format!("__metadata__.spec is not JSON: {e}")))?;
+    let version = spec
+        .get("version")
+        .and_then(|v| v.as_u64())
+        .ok_or_else(|| err("spec.version missing or not a positive integer".into()))?;
+    let targets = spec
+        .get("networks")
+        .and_then(|n| n.as_array())
+        .map(|nets| {
+            nets.iter()
+                .filter_map(|n| n.get("target").and_then(|t| t.as_str()).map(String::from))
+                .collect()
+        })
+        .unwrap_or_default();
+    // Every tensor's first dimension is K (CONTRACTS.md); take the first tensor's.
+    let (k, dtype) = obj
+        .iter()
+        .filter(|(name, _)| name.as_str() != "__metadata__")
+        .find_map(|(_, t)| {
+            let k = t.get("shape")?.as_array()?.first()?.as_u64()?;
+            let dtype = t.get("dtype")?.as_str()?.to_string();
+            Some((k, dtype))
+        })
+        .ok_or_else(|| err("no tensor with a shape in the header".into()))?;
+    Ok(PosteriorInfo {
+        version,
+        k,
+        dtype,
+        targets,
+        provenance: spec.get("provenance").cloned().unwrap_or(serde_json::Value::Null),
+        since_x: 0.0,
+        since_unix_ms: 0,
+    })
+}
+
+/// One update sent to pages, tagged with `type` (web/src/dash.js reads the same names).
+#[derive(Debug, Clone, Serialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum Update<'a> {
+    /// A plant sample.
+    Meas {
+        x: f64,
+        run_id: &'a str,
+        seq: u64,
+        t_s: f64,
+        p_pump_bar: f64,
+        wells: &'a [WellMeas],
+    },
+    /// A twin prediction.
+    Pred {
+        x: f64,
+        seq: u64,
+        posterior_version: u64,
+        gap: bool,
+        targets: &'a [TargetPred],
+    },
+    /// The cognitive tracker and node.
+    Cognitive {
+        x: f64,
+        seq: u64,
+        state: &'a str,
+        posterior_version: u64,
+        trackers: &'a [Tracker],
+        events: &'a [CognitiveEvent],
+    },
+    /// A marker on the time axis.
+    Marker(&'a Marker),
+    /// The posterior in force changed.
+    Posterior(&'a PosteriorInfo),
+}
+
+/// The plant's and twin's latest status and this dashboard's own bus counters.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StatusView {
+    /// Last `plant/status` seen.
+    pub plant: Option<PlantStatus>,
+    /// Scenario of the current run, from its `started` event.
+    pub plant_scenario: Option<String>,
+    /// Result of the last command (`cmd_accepted` / `cmd_rejected`).
+    pub last_cmd: Option<PlantEvent>,
+    /// Last `twin/status` seen.
+    pub twin: Option<TwinStatus>,
+    /// This dashboard's decoder counters per key.
+    pub counters: Vec<KeyCounters>,
+    /// Messages received on `gaslift/<site>/**` since the dashboard started.
+    pub messages: u64,
+    /// Age of the newest message per source [ms], `null` when never seen.
+    pub age_ms: Ages,
+}
+
+/// Age of the newest message per source [ms].
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Ages {
+    pub meas: Option<u64>,
+    pub pred: Option<u64>,
+    pub cognitive: Option<u64>,
+    pub plant_status: Option<u64>,
+    pub twin_status: Option<u64>,
+}
+
+/// The scrolling window.
+#[derive(Debug)]
+pub struct Window {
+    window_s: f64,
+    /// `(x, json)` in arrival order; `x` is non-decreasing except for late messages.
+    items: VecDeque<(f64, Arc<str>)>,
+    /// Axis offset per plant run, most recent last.
+    runs: Vec<(String, f64)>,
+    /// Newest `x` seen.
+    max_x: f64,
+    posterior: Option<PosteriorInfo>,
+    /// Swap versions already marked (a swap is seen both on `twin/posterior` and as a
+    /// cognitive `swapped` event).
+    marked_swap: u64,
+    /// Retrain request ids already marked (seen on `twin/retrain` and as cognitive events).
+    marked_retrain: VecDeque<String>,
+    /// Latest statuses (the counters and ages are filled in by the caller).
+    pub status: StatusView,
+}
+
+impl Window {
+    /// An empty window keeping `window_s` seconds of plant time.
+    pub fn new(window_s: f64) -> Self {
+        Self {
+            window_s,
+            items: VecDeque::new(),
+            runs: Vec::new(),
+            max_x: 0.0,
+            posterior: None,
+            marked_swap: 0,
+            marked_retrain: VecDeque::new(),
+            status: StatusView::default(),
+        }
+    }
+
+    /// The newest position on the axis [s].
+    pub fn max_x(&self) -> f64 {
+        self.max_x
+    }
+
+    /// Updates held.
+    pub fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    /// Whether nothing is held.
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+
+    /// The posterior in force, if known.
+    pub fn posterior(&self) -> Option<&PosteriorInfo> {
+        self.posterior.as_ref()
+    }
+
+    /// Axis position of `t_s` in `run_id`; a new run continues the axis after the newest
+    /// point and emits a restart marker. A run so old it was forgotten counts as new.
+    fn x_of(&mut self, run_id: &str, t_s: f64, out: &mut Vec<Arc<str>>) -> f64 {
+        if let Some((_, off)) = self.runs.iter().find(|(r, _)| r == run_id) {
+            return off + t_s;
+        }
+        let first = self.runs.is_empty();
+        let off = if first {
+            0.0
+        } else {
+            self.max_x + RESTART_GAP_S - t_s
+        };
+        self.runs.push((run_id.to_string(), off));
+        if self.runs.len() > MAX_RUNS {
+            self.runs.remove(0);
+        }
+        if !first {
+            let short: String = run_id.chars().take(8).collect();
+            self.mark(
+                off + t_s,
+                MarkerKind::Restart,
+                format!("plant restart (run {short})"),
+                out,
+            );
+        }
+        off + t_s
+    }
+
+    fn push(&mut self, x: f64, json: String, out: &mut Vec<Arc<str>>) {
+        let json: Arc<str> = json.into();
+        if x > self.max_x {
+            self.max_x = x;
+        }
+        self.items.push_back((x, Arc::clone(&json)));
+        out.push(json);
+        self.trim();
+    }
+
+    fn trim(&mut self) {
+        let keep_from = self.max_x - self.window_s;
+        // Late messages may sit behind newer ones: pop from the front while the front is old,
+        // which keeps the deque bounded by the window (plus a few stragglers).
+        while let Some((x, _)) = self.items.front() {
+            if *x < keep_from {
+                self.items.pop_front();
+            } else {
+                break;
+            }
+        }
+    }
+
+    fn mark(&mut self, x: f64, kind: MarkerKind, label: String, out: &mut Vec<Arc<str>>) {
+        let m = Marker { x, kind, label };
+        let json = to_json(&Update::Marker(&m));
+        self.push(x, json, out);
+    }
+
+    /// Add a measurement; returns the updates to broadcast.
+    pub fn on_meas(&mut self, m: &Meas) -> Vec<Arc<str>> {
+        let mut out = Vec::new();
+        let x = self.x_of(&m.run_id, m.t_s, &mut out);
+        let json = to_json(&Update::Meas {
+            x,
+            run_id: &m.run_id,
+            seq: m.seq,
+            t_s: m.t_s,
+            p_pump_bar: m.p_pump_bar,
+            wells: &m.wells,
+        });
+        self.push(x, json, &mut out);
+        out
+    }
+
+    /// Add a prediction.
+    pub fn on_pred(&mut self, p: &Pred) -> Vec<Arc<str>> {
+        let mut out = Vec::new();
+        let x = self.x_of(&p.run_id, p.t_s, &mut out);
+        if p.gap {
+            self.mark(x, MarkerKind::Gap, "twin: gap in measurements".into(), &mut out);
+        }
+        let json = to_json(&Update::Pred {
+            x,
+            seq: p.seq,
+            posterior_version: p.posterior_version,
+            gap: p.gap,
+            targets: &p.targets,
+        });
+        self.push(x, json, &mut out);
+        out
+    }
+
+    /// Add a cognitive message; its events become markers.
+    pub fn on_cognitive(&mut self, c: &Cognitive) -> Vec<Arc<str>> {
+        let mut out = Vec::new();
+        let x = self.x_of(&c.run_id, c.t_s, &mut out);
+        for e in &c.events {
+            match e {
+                CognitiveEvent::Drift { targets } => self.mark(
+                    x,
+                    MarkerKind::Drift,
+                    format!("drift: {}", targets.join(", ")),
+                    &mut out,
+                ),
+                CognitiveEvent::SourceIdentified {
+                    variable, estimate, ..
+                } => self.mark(
+                    x,
+                    MarkerKind::Source,
+                    format!("source: {variable} = {estimate:.4}"),
+                    &mut out,
+                ),
+                CognitiveEvent::RetrainRequested { request_id } => {
+                    self.mark_retrain(x, request_id, &mut out)
+                }
+                CognitiveEvent::Swapped { version } => self.mark_swap(x, *version, &mut out),
+                CognitiveEvent::Rejected { version, reason } => self.mark(
+                    x,
+                    MarkerKind::Rejected,
+                    format!("rejected v{version}: {reason}"),
+                    &mut out,
+                ),
+                CognitiveEvent::Note { .. } => {}
+            }
+        }
+        let json = to_json(&Update::Cognitive {
+            x,
+            seq: c.seq,
+            state: &c.state,
+            posterior_version: c.posterior_version,
+            trackers: &c.trackers,
+            events: &c.events,
+        });
+        self.push(x, json, &mut out);
+        out
+    }
+
+    /// A retrain request on `twin/retrain`.
+    pub fn on_retrain(&mut self, r: &RetrainRequest) -> Vec<Arc<str>> {
+        let mut out = Vec::new();
+        let x = self.x_of(&r.run_id, r.t_s, &mut out);
+        self.mark_retrain(x, &r.request_id, &mut out);
+        out
+    }
+
+    fn mark_retrain(&mut self, x: f64, id: &str, out: &mut Vec<Arc<str>>) {
+        if self.marked_retrain.iter().any(|r| r == id) {
+            return;
+        }
+        self.marked_retrain.push_back(id.to_string());
+        if self.marked_retrain.len() > 64 {
+            self.marked_retrain.pop_front();
+        }
+        self.mark(x, MarkerKind::Retrain, format!("retrain requested ({id})"), out);
+    }
+
+    fn mark_swap(&mut self, x: f64, version: u64, out: &mut Vec<Arc<str>>) {
+        if version <= self.marked_swap {
+            return;
+        }
+        self.marked_swap = version;
+        self.mark(x, MarkerKind::Swap, format!("posterior v{version} swapped in"), out);
+    }
+
+    /// The twin announced the posterior it serves (`twin/posterior` put). A version other
+    /// than the one in force is a swap: marked, and the posterior panel updated. The first
+    /// one seen is in force without a marker (it was not swapped in under our eyes).
+    pub fn on_posterior(&mut self, mut info: PosteriorInfo, now_unix_ms: u64) -> Vec<Arc<str>> {
+        let mut out = Vec::new();
+        if self.posterior.as_ref().is_some_and(|p| p.version == info.version) {
+            return out;
+        }
+        let x = self.max_x;
+        if self.posterior.is_some() {
+            self.mark_swap(x, info.version, &mut out);
+        } else {
+            self.marked_swap = self.marked_swap.max(info.version);
+        }
+        info.since_x = x;
+        info.since_unix_ms = now_unix_ms;
+        out.push(to_json(&Update::Posterior(&info)).into());
+        self.posterior = Some(info);
+        out
+    }
+
+    /// Plant status: kept for the status panel; a command result is remembered.
+    pub fn on_plant_status(&mut self, s: PlantStatus) {
+        match &s.event {
+            PlantEvent::Started { scenario, .. } => self.status.plant_scenario = Some(scenario.clone()),
+            PlantEvent::CmdAccepted { .. } | PlantEvent::CmdRejected { .. } => {
+                self.status.last_cmd = Some(s.event.clone())
+            }
+            _ => {}
+        }
+        self.status.plant = Some(s);
+    }
+
+    /// Twin status: kept; without an announcement it also tells the version and K in force.
+    pub fn on_twin_status(&mut self, s: TwinStatus, now_unix_ms: u64) -> Vec<Arc<str>> {
+        let mut out = Vec::new();
+        let known = self.posterior.as_ref().map(|p| p.version);
+        if known.is_none_or(|v| s.posterior_version > v) && s.posterior_version > 0 {
+            let info = PosteriorInfo {
+                version: s.posterior_version,
+                k: u64::from(s.ensemble_size),
+                dtype: String::new(),
+                targets: Vec::new(),
+                provenance: serde_json::Value::Null,
+                since_x: 0.0,
+                since_unix_ms: 0,
+            };
+            out = self.on_posterior(info, now_unix_ms);
+        }
+        self.status.twin = Some(s);
+        out
+    }
+
+    /// Everything a new page needs: the window's updates in order and the latest panels, as
+    /// one JSON object `{"type":"snapshot", ...}`.
+    pub fn snapshot_json(&self) -> String {
+        let mut s = String::with_capacity(64 + self.items.iter().map(|(_, j)| j.len() + 1).sum::<usize>());
+        s.push_str(r#"{"type":"snapshot","window_s":"#);
+        s.push_str(&json_num(self.window_s));
+        s.push_str(r#","posterior":"#);
+        s.push_str(&serde_json::to_string(&self.posterior).unwrap_or_else(|_| "null".into()));
+        s.push_str(r#","status":"#);
+        s.push_str(&self.status_json());
+        s.push_str(r#","items":["#);
+        for (i, (_, j)) in self.items.iter().enumerate() {
+            if i > 0 {
+                s.push(',');
+            }
+            s.push_str(j);
+        }
+        s.push_str("]}");
+        s
+    }
+
+    /// The status panel as `{"type":"status", ...}`.
+    pub fn status_json(&self) -> String {
+        #[derive(Serialize)]
+        struct Tagged<'a> {
+            r#type: &'static str,
+            #[serde(flatten)]
+            status: &'a StatusView,
+            max_x: f64,
+        }
+        serde_json::to_string(&Tagged {
+            r#type: "status",
+            status: &self.status,
+            max_x: self.max_x,
+        })
+        .unwrap_or_else(|_| r#"{"type":"status"}"#.into())
+    }
+}
+
+fn json_num(v: f64) -> String {
+    serde_json::to_string(&v).unwrap_or_else(|_| "null".into())
+}
+
+/// Serialise an update. The bus decoder has already refused non-finite numbers, so this
+/// cannot fail on data from the bus; a failure would be a bug, reported as an `error` update.
+fn to_json(u: &Update<'_>) -> String {
+    serde_json::to_string(u).unwrap_or_else(|e| {
+        serde_json::json!({"type": "error", "reason": format!("serialising an update: {e}")})
+            .to_string()
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meas(run: &str, seq: u64) -> Meas {
+        Meas {
+            schema_version: 1,
+            run_id: run.into(),
+            seq,
+            t_s: seq as f64,
+            p_pump_bar: 1.3,
+            wells: vec![WellMeas {
+                well: 1,
+                q_g_slpm: 2.5,
+                q_l_lpm: 7.8,
+                p_rh_bar: 1.02,
+                m_g_kg: 4e-4,
+                m_l_kg: 0.95,
+                v_o: Some(0.1),
+            }],
+        }
+    }
+
+    fn xs(w: &Window) -> Vec<f64> {
+        w.items.iter().map(|(x, _)| *x).collect()
+    }
+
+    #[test]
+    fn window_keeps_only_window_s_of_plant_time() {
+        let mut w = Window::new(10.0);
+        for k in 0..100 {
+            w.on_meas(&meas("a", k));
+        }
+        let x = xs(&w);
+        assert_eq!(x.first().copied(), Some(89.0));
+        assert_eq!(x.last().copied(), Some(99.0));
+        assert_eq!(w.len(), 11);
+    }
+
+    #[test]
+    fn restart_continues_the_axis_and_is_marked() {
+        let mut w = Window::new(1000.0);
+        for k in 0..5 {
+            w.on_meas(&meas("a", k));
+        }
+        let out = w.on_meas(&meas("b", 0));
+        // The restart marker, then the sample, both one gap after the last point of run a.
+        assert_eq!(out.len(), 2);
+        assert!(out[0].contains(r#""kind":"restart""#), "{}", out[0]);
+        assert!(out[1].contains(r#""x":5.0"#), "{}", out[1]);
+        // A late prediction of run a still lands on run a's part of the axis.
+        let p = Pred {
+            schema_version: 1,
+            run_id: "a".into(),
+            seq: 4,
+            t_s: 4.0,
+            posterior_version: 1,
+            gap: false,
+            targets: vec![],
+        };
+        let out = w.on_pred(&p);
+        assert!(out[0].contains(r#""x":4.0"#), "{}", out[0]);
+        assert_eq!(w.max_x(), 5.0);
+    }
+
+    #[test]
+    fn swaps_are_marked_once_and_the_first_posterior_is_not_a_swap() {
+        let mut w = Window::new(100.0);
+        w.on_meas(&meas("a", 3));
+        let info = |v| PosteriorInfo {
+            version: v,
+            k: 8,
+            dtype: "F64".into(),
+            targets: vec![],
+            provenance: serde_json::Value::Null,
+            since_x: 0.0,
+            since_unix_ms: 0,
+        };
+        let out = w.on_posterior(info(1), 10);
+        assert_eq!(out.len(), 1);
+        assert!(out[0].contains(r#""type":"posterior""#));
+        let out = w.on_posterior(info(2), 20);
+        assert_eq!(out.len(), 2);
+        assert!(out[0].contains(r#""kind":"swap""#) && out[0].contains("v2"), "{}", out[0]);
+        assert_eq!(w.posterior().map(|p| (p.version, p.since_x)), Some((2, 3.0)));
+        // The same swap reported as a cognitive event is not marked again.
+        let c = Cognitive {
+            schema_version: 1,
+            run_id: "a".into(),
+            seq: 4,
+            t_s: 4.0,
+            posterior_version: 2,
+            state: "refractory".into(),
+            trackers: vec![],
+            events: vec![
+                CognitiveEvent::Swapped { version: 2 },
+                CognitiveEvent::RetrainRequested {
+                    request_id: "r1".into(),
+                },
+            ],
+        };
+        let out = w.on_cognitive(&c);
+        assert_eq!(out.len(), 2, "{out:?}");
+        assert!(out[0].contains(r#""kind":"retrain""#));
+        assert!(out[1].contains(r#""type":"cognitive""#));
+        let snap = w.snapshot_json();
+        let v: serde_json::Value = serde_json::from_str(&snap).unwrap();
+        assert_eq!(v["posterior"]["version"], 2);
+        let kinds: Vec<&str> = v["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|i| i["kind"].as_str())
+            .collect();
+        assert_eq!(kinds, ["swap", "retrain"]);
+    }
+
+    #[test]
+    fn posterior_header_is_read_and_bad_bytes_named() {
+        let spec = r#"{"version":7,"networks":[{"target":"well1.m_g_kg"}],"provenance":{"seed":3}}"#;
+        let header = serde_json::json!({
+            "__metadata__": {"format": "gaslift-twin-posterior", "spec": spec},
+            "well1.m_g.b2": {"dtype": "F32", "shape": [50], "data_offsets": [0, 200]},
+        })
+        .to_string();
+        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+        bytes.extend_from_slice(header.as_bytes());
+        bytes.extend(std::iter::repeat_n(0u8, 200));
+        let info = read_posterior_header(&bytes).unwrap();
+        assert_eq!((info.version, info.k, info.dtype.as_str()), (7, 50, "F32"));
+        assert_eq!(info.targets, ["well1.m_g_kg"]);
+        assert_eq!(info.provenance["seed"], 3);
+
+        let e = read_posterior_header(b"abc").unwrap_err().to_string();
+        assert!(e.contains("shorter"), "{e}");
+        let mut huge = u64::MAX.to_le_bytes().to_vec();
+        huge.extend_from_slice(b"{}");
+        let e = read_posterior_header(&huge).unwrap_err().to_string();
+        assert!(e.contains("exceeds"), "{e}");
+        let mut nospec = 2u64.to_le_bytes().to_vec();
+        nospec.extend_from_slice(b"{}");
+        let e = read_posterior_header(&nospec).unwrap_err().to_string();
+        assert!(e.contains("__metadata__.spec"), "{e}");
+    }
+}

@@ -1,0 +1,363 @@
+// gaslift-twin dashboard: one EventSource on /events. The server sends a `snapshot` of its
+// whole window first (also after a reconnect or when this page lagged), then updates:
+// `meas`, `pred`, `cognitive`, `marker`, `posterior` and a `status` each second. The page keeps
+// rows keyed by the server's time axis `x` [s of plant time] and redraws at most 4 times a
+// second. Field names are those of src/dash/window.rs and crates/bus/src/msg.rs.
+"use strict";
+
+const WELLS = [1, 2, 3];
+const WELL_VARS = [
+  ["m_g_kg", "m_g [kg]"],
+  ["m_l_kg", "m_l [kg]"],
+  ["q_l_lpm", "Q_l [L/min]"],
+  ["p_rh_bar", "P_rh [bar a]"],
+];
+const MARKER_COLORS = {
+  drift: "#e65100", source: "#6a1b9a", retrain: "#1565c0", swap: "#2e7d32",
+  rejected: "#c62828", restart: "#455a64", gap: "#9e9e9e",
+};
+const STALE_MS = 3000;
+
+const st = {
+  windowS: 900,
+  rows: new Map(), // x -> {x, meas, pred: {name: target}, cog}
+  xs: [], // sorted keys of rows
+  markers: [],
+  posterior: null,
+  status: null,
+  statusAt: 0,
+  source: null, // last identified source {variable, estimate, x}
+  nodeState: null,
+  trackers: [],
+  sseOpen: false,
+  snapshots: 0,
+  updates: 0,
+  counts: { meas: 0, pred: 0, cognitive: 0 },
+  dirty: true,
+};
+const charts = [];
+
+// The test (tests/browser) and curious operators read this.
+window.__dash = {
+  get connected() { return connState() === "live"; },
+  get state() { return connState(); },
+  get snapshots() { return st.snapshots; },
+  get counts() { return { ...st.counts }; },
+  get markers() { return st.markers.map((m) => ({ ...m })); },
+  get posterior() { return st.posterior; },
+  get rows() { return st.xs.length; },
+  get span() { return st.xs.length ? [st.xs[0], st.xs[st.xs.length - 1]] : null; },
+  // Points drawn per chart (non-null values of the first series after x).
+  get drawn() { return charts.map((c) => ({ id: c.id, points: c.points })); },
+};
+
+const $ = (id) => document.getElementById(id);
+const fmt = (v, d = 4) => (v == null || !Number.isFinite(v) ? "–" : Number(v).toPrecision(d));
+
+function row(x) {
+  let r = st.rows.get(x);
+  if (!r) {
+    r = { x, meas: null, pred: null, cog: null };
+    st.rows.set(x, r);
+    const n = st.xs.length;
+    if (n === 0 || x > st.xs[n - 1]) st.xs.push(x);
+    else {
+      // A late message (an older run's prediction): insert in order.
+      let lo = 0, hi = n;
+      while (lo < hi) { const mid = (lo + hi) >> 1; if (st.xs[mid] < x) lo = mid + 1; else hi = mid; }
+      st.xs.splice(lo, 0, x);
+    }
+  }
+  return r;
+}
+
+function trim() {
+  const n = st.xs.length;
+  if (n === 0) return;
+  const from = st.xs[n - 1] - st.windowS;
+  let cut = 0;
+  while (cut < n && st.xs[cut] < from) { st.rows.delete(st.xs[cut]); cut++; }
+  if (cut) st.xs.splice(0, cut);
+  st.markers = st.markers.filter((m) => m.x >= from);
+}
+
+function apply(u) {
+  st.updates++;
+  switch (u.type) {
+    case "meas": row(u.x).meas = u; st.counts.meas++; break;
+    case "pred": {
+      const t = {};
+      for (const p of u.targets) t[p.name] = p;
+      const r = row(u.x);
+      r.pred = t;
+      r.version = u.posterior_version;
+      st.counts.pred++;
+      break;
+    }
+    case "cognitive":
+      row(u.x).cog = u;
+      st.counts.cognitive++;
+      st.nodeState = u.state;
+      st.trackers = u.trackers;
+      for (const e of u.events) {
+        if (e.kind === "source_identified") st.source = { ...e, x: u.x };
+      }
+      break;
+    case "marker": st.markers.push(u); break;
+    case "posterior": st.posterior = u; break;
+    case "status": st.status = u; st.statusAt = Date.now(); break;
+    case "snapshot":
+      st.rows.clear(); st.xs = []; st.markers = [];
+      st.counts = { meas: 0, pred: 0, cognitive: 0 };
+      st.windowS = u.window_s;
+      st.posterior = u.posterior;
+      for (const it of u.items) apply(it);
+      apply(u.status);
+      st.snapshots++;
+      break;
+    case "error": console.error("dash server:", u.reason); break;
+    default: break;
+  }
+  st.dirty = true;
+}
+
+function connState() {
+  if (!st.sseOpen) return "down";
+  const s = st.status;
+  if (!s || Date.now() - st.statusAt > STALE_MS) return "stale";
+  if (s.age_ms.meas == null || s.age_ms.meas > STALE_MS) return "stale";
+  return "live";
+}
+
+// ---- charts --------------------------------------------------------------------------------
+
+function drawMarkers(u) {
+  const { ctx } = u;
+  const { top, height, left, width } = u.bbox;
+  ctx.save();
+  ctx.lineWidth = 2 * devicePixelRatio;
+  ctx.font = `${10 * devicePixelRatio}px sans-serif`;
+  for (const m of st.markers) {
+    const px = u.valToPos(m.x, "x", true);
+    if (!(px >= left && px <= left + width)) continue;
+    ctx.strokeStyle = MARKER_COLORS[m.kind] || "#000";
+    ctx.setLineDash(m.kind === "gap" ? [4, 4] : []);
+    ctx.beginPath(); ctx.moveTo(px, top); ctx.lineTo(px, top + height); ctx.stroke();
+    if (m.kind === "swap") {
+      ctx.fillStyle = ctx.strokeStyle;
+      ctx.fillText(m.label.replace(" swapped in", ""), px + 3, top + 11 * devicePixelRatio);
+    }
+  }
+  ctx.restore();
+}
+
+function chartWidth(perRow) {
+  return Math.max(240, Math.floor((document.body.clientWidth - 24 - 6 * (perRow - 1)) / perRow) - 2);
+}
+
+// `series`: [{label, stroke, get(row) -> value|null, dash?, fill?}], `bands`: [[upperIdx, lowerIdx]].
+function makeChart(parent, id, title, series, bands = [], perRow = 4) {
+  const el = document.createElement("div");
+  el.className = "chart";
+  el.id = `chart-${id}`;
+  el.innerHTML = `<div class="title">${title}</div>`;
+  parent.appendChild(el);
+  const opts = {
+    width: chartWidth(perRow),
+    height: 170,
+    scales: { x: { time: false } },
+    axes: [
+      { label: "plant time [s]", size: 30, labelSize: 14 },
+      { size: 60, values: (u, vals) => vals.map((v) => fmt(v, 3)) },
+    ],
+    series: [{ label: "x" }, ...series.map((s) => ({
+      label: s.label, stroke: s.stroke, width: s.width ?? 1.5, dash: s.dash,
+      points: { show: false }, spanGaps: false,
+    }))],
+    bands: bands.map(([a, b]) => ({ series: [a, b], fill: "rgba(33,150,243,0.18)" })),
+    legend: { show: true, live: false },
+    cursor: { show: false },
+    hooks: { draw: [drawMarkers] },
+  };
+  const u = new uPlot(opts, [[], ...series.map(() => [])], el);
+  const c = { id, u, series, points: 0, perRow };
+  charts.push(c);
+  return c;
+}
+
+function buildCharts() {
+  const root = $("charts");
+  for (const i of WELLS) {
+    const h = document.createElement("h3");
+    h.textContent = `Well ${i}`;
+    root.appendChild(h);
+    const sec = document.createElement("div");
+    sec.className = "well";
+    root.appendChild(sec);
+    for (const [v, title] of WELL_VARS) {
+      const name = `well${i}.${v}`;
+      const w = (r) => r.meas?.wells.find((x) => x.well === i);
+      const t = (r) => r.pred?.[name];
+      makeChart(sec, `well${i}-${v}`, title, [
+        { label: "measured", stroke: "#111", get: (r) => w(r)?.[v] ?? null },
+        { label: "upper", stroke: "rgba(33,150,243,0.6)", width: 1, get: (r) => t(r)?.upper ?? null },
+        { label: "lower", stroke: "rgba(33,150,243,0.6)", width: 1, get: (r) => t(r)?.lower ?? null },
+        { label: "mean", stroke: "#1565c0", get: (r) => t(r)?.mean ?? null },
+        { label: "frozen", stroke: "#ef6c00", dash: [5, 3], get: (r) => t(r)?.frozen_mean ?? null },
+      ], [[2, 3]]);
+    }
+  }
+  let h = document.createElement("h3");
+  h.textContent = "Cognitive tracker: Z (samples outside the band in the horizon) vs threshold";
+  root.appendChild(h);
+  let sec = document.createElement("div");
+  sec.className = "well";
+  sec.style.gridTemplateColumns = "repeat(3, 1fr)";
+  root.appendChild(sec);
+  for (const i of WELLS) {
+    const tr = (r, v) => r.cog?.trackers.find((x) => x.name === `well${i}.${v}`);
+    makeChart(sec, `tracker${i}`, `Well ${i}: Z`, [
+      { label: "Z m_g", stroke: "#1565c0", get: (r) => tr(r, "m_g_kg")?.outside ?? null },
+      { label: "Z m_l", stroke: "#6a1b9a", get: (r) => tr(r, "m_l_kg")?.outside ?? null },
+      { label: "threshold", stroke: "#c62828", dash: [6, 3], get: (r) => tr(r, "m_g_kg")?.threshold ?? tr(r, "m_l_kg")?.threshold ?? null },
+    ], [], 3);
+  }
+  h = document.createElement("h3");
+  h.textContent = "Plant inputs and disturbances";
+  root.appendChild(h);
+  sec = document.createElement("div");
+  sec.className = "well";
+  sec.style.gridTemplateColumns = "repeat(3, 1fr)";
+  root.appendChild(sec);
+  const colors = ["#1565c0", "#2e7d32", "#ef6c00"];
+  makeChart(sec, "inputs-qg", "Q_g [sL/min]", WELLS.map((i) => ({
+    label: `well ${i}`, stroke: colors[i - 1],
+    get: (r) => r.meas?.wells.find((x) => x.well === i)?.q_g_slpm ?? null,
+  })), [], 3);
+  makeChart(sec, "inputs-ppump", "P_pump [bar a]", [
+    { label: "P_pump", stroke: "#111", get: (r) => r.meas?.p_pump_bar ?? null },
+  ], [], 3);
+  makeChart(sec, "inputs-vo", "v_o [1] (disturbance, virtual plant)", WELLS.map((i) => ({
+    label: `well ${i}`, stroke: colors[i - 1],
+    get: (r) => r.meas?.wells.find((x) => x.well === i)?.v_o ?? null,
+  })), [], 3);
+}
+
+function redrawCharts() {
+  const rows = st.xs.map((x) => st.rows.get(x));
+  const xs = st.xs.slice();
+  for (const c of charts) {
+    const data = [xs];
+    let points = 0;
+    c.series.forEach((s, k) => {
+      const col = rows.map((r) => s.get(r));
+      if (k === 0) points = col.reduce((n, v) => n + (v == null ? 0 : 1), 0);
+      data.push(col);
+    });
+    c.points = points;
+    c.u.setData(data);
+  }
+}
+
+// ---- panels --------------------------------------------------------------------------------
+
+function text(id, v) { const e = $(id); if (e.textContent !== String(v)) e.textContent = v; }
+
+function redrawPanels() {
+  const state = connState();
+  const conn = $("conn");
+  conn.className = `conn ${state}`;
+  conn.dataset.state = state;
+  const s = st.status;
+  const age = s?.age_ms?.meas;
+  text("conn-text", state === "live" ? "live"
+    : state === "down" ? "dashboard unreachable (reconnecting)"
+      : age == null ? "no plant data yet" : `no plant data for ${(age / 1000).toFixed(1)} s`);
+  if (s) {
+    text("plant-time", fmt(s.max_x, 6));
+    text("n-messages", s.messages);
+    let dropped = 0, malformed = 0;
+    const body = $("counters").tBodies[0];
+    const rowsHtml = s.counters.map((c) => {
+      const d = c.malformed + c.schema_mismatch + c.missing_field + c.non_finite + c.invalid;
+      dropped += d; malformed += c.malformed;
+      return `<tr><td>${c.key.split("/").slice(2).join("/")}</td><td>${c.received}</td><td>${c.decoded}</td><td>${c.malformed}</td><td>${d}</td></tr>`;
+    }).join("");
+    if (body.innerHTML !== rowsHtml) body.innerHTML = rowsHtml;
+    text("n-dropped", dropped);
+    text("n-malformed", malformed);
+    const p = s.plant;
+    text("plant-run", p ? p.run_id.slice(0, 12) : "–");
+    text("plant-scenario", s.plant_scenario ?? "–");
+    text("plant-seq", p ? p.seq : "–");
+    text("plant-rate", p?.event?.kind === "heartbeat" ? `${fmt(p.event.sim_rate, 3)} s/s` : "–");
+    const lc = s.last_cmd;
+    text("plant-cmd", !lc ? "–" : lc.kind === "cmd_accepted" ? `accepted (${lc.id})` : `rejected (${lc.id}): ${lc.reason}`);
+    const t = s.twin;
+    text("twin-lat", t ? `${fmt(t.step_latency.p50_us, 3)} / ${fmt(t.step_latency.p99_us, 3)} µs` : "–");
+    text("twin-gaps", t ? t.gaps : "–");
+    text("twin-pushes", t ? `${t.pushes_accepted} / ${t.pushes_rejected}` : "–");
+  }
+  const po = st.posterior;
+  text("post-version", po ? po.version : "–");
+  text("post-k", po ? po.k : "–");
+  text("post-dtype", po?.dtype || "–");
+  text("post-since", po ? `x = ${fmt(po.since_x, 6)} s (${new Date(po.since_unix_ms).toISOString().slice(11, 19)} UTC)` : "–");
+  text("post-prov", po ? JSON.stringify(po.provenance, null, 1) : "–");
+  text("node-state", st.nodeState ?? "–");
+  text("node-source", st.source ? `${st.source.variable} = ${fmt(st.source.estimate, 4)} (well ${st.source.well}, x = ${fmt(st.source.x, 6)} s)` : "none");
+  const tb = $("trackers").tBodies[0];
+  const th = st.trackers.map((t) => `<tr class="${t.fired ? "fired" : ""}"><td>${t.name}</td><td>${t.outside}</td><td>${t.threshold}</td><td>${t.horizon}</td><td>${t.fired ? "FIRED" : ""}</td></tr>`).join("");
+  if (tb.innerHTML !== th) tb.innerHTML = th;
+  const ml = st.markers.slice(-50).reverse().map((m) => `<li data-kind="${m.kind}">x = ${fmt(m.x, 6)} s: ${m.label}</li>`).join("");
+  const mk = $("markers");
+  if (mk.innerHTML !== ml) mk.innerHTML = ml;
+}
+
+function tick() {
+  if (st.dirty) {
+    trim();
+    redrawCharts();
+    st.dirty = false;
+  }
+  redrawPanels();
+}
+
+// ---- stream and controls -------------------------------------------------------------------
+
+function connect() {
+  const es = new EventSource("events");
+  es.onopen = () => { st.sseOpen = true; };
+  es.onerror = () => { st.sseOpen = false; }; // EventSource reconnects by itself
+  es.onmessage = (ev) => {
+    try { apply(JSON.parse(ev.data)); } catch (e) { console.error("bad update", e); }
+  };
+}
+
+async function setupControls() {
+  const cfg = await (await fetch("api/config")).json();
+  text("site", `· site ${cfg.site}`);
+  if (!cfg.controls_enabled) return;
+  $("controls").hidden = false;
+  $("cmd-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const kind = $("cmd-kind").value;
+    const well = Number($("cmd-well").value);
+    const value = Number($("cmd-value").value);
+    const action = kind === "gas_lift" ? { kind, well, q_g_slpm: value }
+      : kind === "pump_pressure" ? { kind, p_pump_bar: value }
+        : kind === "valve" ? { kind, well, v_o: value } : { kind };
+    const cmd = { schema_version: 1, id: `dash-${Date.now()}`, action };
+    const r = await fetch("api/cmd", { method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify(cmd) });
+    const body = await r.json();
+    text("cmd-result", r.ok ? `sent ${body.sent}; the plant answers on plant/status` : `refused: ${body.error}`);
+  });
+}
+
+buildCharts();
+connect();
+setupControls().catch((e) => console.error("api/config", e));
+setInterval(tick, 250);
+window.addEventListener("resize", () => {
+  for (const c of charts) c.u.setSize({ width: chartWidth(c.perRow), height: 170 });
+});
