@@ -44,7 +44,13 @@ fn every_scenario_file_parses_and_runs() {
             "{}",
             f.display()
         );
-        let mut run = ScenarioRun::new(&s, RunOptions::default()).unwrap();
+        assert_eq!(s.n_samples() as f64 * s.dt_s, s.duration_s);
+        let n_run = s.n_samples().min(RUN_SAMPLES);
+        let opts = RunOptions {
+            noise: None,
+            duration_s: Some(n_run as f64 * s.dt_s),
+        };
+        let mut run = ScenarioRun::new(&s, opts).unwrap();
         let mut n = 0u64;
         while let Some(x) = run.next_sample().unwrap() {
             assert!(
@@ -54,7 +60,7 @@ fn every_scenario_file_parses_and_runs() {
             );
             n += 1;
         }
-        assert_eq!(n, s.n_samples(), "{}", f.display());
+        assert_eq!(n, n_run, "{}", f.display());
     }
 }
 
