@@ -213,11 +213,7 @@ mod tests {
         let c = PlantCmd {
             schema_version: 1,
             id: "a".into(),
-            action: CmdAction::Valve {
-                well: 2,
-                v_o: 0.1,
-                ramp_s: None,
-            },
+            action: CmdAction::Valve { well: 2, v_o: 0.1 },
         };
         let bytes = encode(&c).unwrap();
         assert!(String::from_utf8_lossy(&bytes).contains(r#""kind":"valve""#));

@@ -179,8 +179,8 @@ pub struct PlantCmd {
     pub action: CmdAction,
 }
 
-/// Setpoints and disturbance injections. Applied at the next sample boundary; they override
-/// the scenario's schedule for that input from then on.
+/// Setpoints and disturbance injections, applied from the next sample on as a new event in
+/// the scenario's schedule for that input.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum CmdAction {
@@ -196,19 +196,32 @@ pub enum CmdAction {
         /// Setpoint [bar a].
         p_pump_bar: f64,
     },
-    /// Disturbance: reservoir valve opening of one well, as a step (`ramp_s` absent or 0) or a
-    /// linear ramp over `ramp_s` seconds from the current opening.
+    /// Disturbance: step the reservoir valve of one well to a new opening.
     Valve {
         /// Well number, 1-based.
         well: u32,
-        /// Target opening [1].
+        /// New opening [1].
         v_o: f64,
-        /// Ramp duration [s]; absent or 0 for a step.
-        #[serde(default)]
-        ramp_s: Option<f64>,
     },
-    /// Drop every override: the scenario's schedule drives every input again.
-    ClearOverrides,
+    /// Disturbance: ramp the reservoir valve linearly from its current opening.
+    ValveRamp {
+        /// Well number, 1-based.
+        well: u32,
+        /// Final opening [1].
+        v_o: f64,
+        /// Ramp duration [s].
+        duration_s: f64,
+    },
+    /// Disturbance: degrade the reservoir valve exponentially towards an opening
+    /// (continuous degradation, as in scenario 3).
+    ValveExp {
+        /// Well number, 1-based.
+        well: u32,
+        /// Asymptotic opening [1].
+        v_o: f64,
+        /// Time constant [s].
+        tau_s: f64,
+    },
 }
 
 bus_message!(PlantCmd, "gaslift.PlantCmd", 1, "plant/cmd", |s, c| {
@@ -219,11 +232,19 @@ bus_message!(PlantCmd, "gaslift.PlantCmd", 1, "plant/cmd", |s, c| {
         CmdAction::PumpPressure { p_pump_bar } => {
             c.f(|| "action.p_pump_bar".into(), *p_pump_bar);
         }
-        CmdAction::Valve { v_o, ramp_s, .. } => {
-            c.f(|| "action.v_o".into(), *v_o)
-                .o(|| "action.ramp_s".into(), *ramp_s);
+        CmdAction::Valve { v_o, .. } => {
+            c.f(|| "action.v_o".into(), *v_o);
         }
-        CmdAction::ClearOverrides => {}
+        CmdAction::ValveRamp {
+            v_o, duration_s, ..
+        } => {
+            c.f(|| "action.v_o".into(), *v_o)
+                .f(|| "action.duration_s".into(), *duration_s);
+        }
+        CmdAction::ValveExp { v_o, tau_s, .. } => {
+            c.f(|| "action.v_o".into(), *v_o)
+                .f(|| "action.tau_s".into(), *tau_s);
+        }
     }
 });
 
@@ -385,7 +406,9 @@ pub struct DoeRequest {
     /// Sensor noise on (the default) or off.
     #[serde(default = "default_true")]
     pub noise: bool,
-    /// Samples per reply chunk (default 20,000) so that large datasets arrive in pieces.
+    /// Samples per reply chunk (default: the plant's `doe.chunk_samples`, 20,000) so that large
+    /// datasets arrive in pieces. The replies share the query's key: query with consolidation
+    /// `None` (`bus::Bus::doe_query` does) or zenoh keeps only the last one.
     #[serde(default)]
     pub chunk_samples: Option<u32>,
 }

@@ -1,0 +1,80 @@
+//! What every binary shares: the bus flags and the tracing setup.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use bus::SessionConfig;
+
+/// Bus flags, the same on every binary (flatten into a binary's clap struct).
+///
+/// Default topology: the plant (or a replay) listens on `tcp/127.0.0.1:7447`; everything
+/// else connects to it, retrying until it is up. See `bus::session`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CommonArgs {
+    /// Zenoh JSON5 config file replacing the loopback default (e.g. to reach a zenohd router;
+    /// see config/zenoh-router.json5). --connect and --listen still apply on top.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the default).
+    #[arg(long, value_name = "EP")]
+    pub connect: Vec<String>,
+    /// Endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the default).
+    #[arg(long, value_name = "EP")]
+    pub listen: Vec<String>,
+    /// Site name: keys are gaslift/<site>/...
+    #[arg(long, value_name = "NAME", default_value = bus::DEFAULT_SITE)]
+    pub site: String,
+}
+
+impl Default for CommonArgs {
+    /// The flags' defaults: loopback topology, site `lab`.
+    fn default() -> Self {
+        Self {
+            config: None,
+            connect: vec![],
+            listen: vec![],
+            site: bus::DEFAULT_SITE.into(),
+        }
+    }
+}
+
+impl CommonArgs {
+    /// The session options these flags describe.
+    pub fn session(&self) -> SessionConfig {
+        SessionConfig {
+            config_file: self.config.clone(),
+            connect: self.connect.clone(),
+            listen: self.listen.clone(),
+        }
+    }
+}
+
+/// Log to stderr, filtered by `RUST_LOG` (default `info`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    // A second call (tests running several mains in one process) keeps the first subscriber.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// A shutdown flag set by Ctrl-C (SIGINT).
+pub fn shutdown_on_ctrl_c() -> anyhow::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = Arc::clone(&flag);
+    ctrlc::set_handler(move || f.store(true, Ordering::SeqCst))
+        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C handler: {e}"))?;
+    Ok(flag)
+}
+
+/// Print an error chain to stderr and return a failing exit code.
+pub fn report_error(e: &anyhow::Error) -> std::process::ExitCode {
+    eprintln!("error: {e}");
+    for cause in e.chain().skip(1) {
+        eprintln!("  caused by: {cause}");
+    }
+    std::process::ExitCode::FAILURE
+}

@@ -1,0 +1,115 @@
+"""A real client no one here wrote: the eclipse-zenoh Python package (same minor version as the
+Rust crate) subscribes to the `plant` binary's `plant/meas` and decodes every sample against the
+checked-in JSON Schema.
+
+Needs the binaries: `cargo build --bins` (or set GASLIFT_BIN_DIR to the directory holding them).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import queue
+import socket
+import subprocess
+
+import jsonschema
+import pytest
+import zenoh
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+TIMEOUT_S = 60.0
+
+
+def bin_path(name: str) -> pathlib.Path:
+    d = pathlib.Path(os.environ.get("GASLIFT_BIN_DIR", ROOT / "target" / "debug"))
+    p = d / name
+    if not p.exists():
+        pytest.fail(f"{p} not found: run `cargo build --bins` or set GASLIFT_BIN_DIR")
+    return p
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def client_config(port: int) -> zenoh.Config:
+    """Client mode on loopback, no scouting: the same default the Rust spokes use."""
+    return zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                "listen": {"endpoints": []},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        )
+    )
+
+
+def test_zenoh_minor_version_matches_the_rust_crate():
+    lock = (ROOT / "Cargo.lock").read_text()
+    block = lock.split('name = "zenoh"\nversion = "', 1)[1]
+    rust_version = block.split('"', 1)[0]
+    from importlib.metadata import version
+
+    py_version = version("eclipse-zenoh")
+    assert py_version.split(".")[:2] == rust_version.split(".")[:2], (py_version, rust_version)
+
+
+def test_python_subscriber_decodes_plant_meas():
+    port = free_port()
+    site = f"py{os.getpid()}"
+    n = 300
+    schema = json.loads((ROOT / "schemas" / "gaslift.Meas.json").read_text())
+    validator = jsonschema.Draft202012Validator(schema)
+    plant = subprocess.Popen(
+        [
+            str(bin_path("plant")),
+            "--speed",
+            "200",
+            "--duration",
+            str(n),
+            "--wait-subscriber",
+            "30",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--site",
+            site,
+        ],
+        cwd=ROOT,
+    )
+    try:
+        got: queue.Queue[bytes] = queue.Queue()
+        with zenoh.open(client_config(port)) as session:
+            sub = session.declare_subscriber(
+                f"gaslift/{site}/plant/meas", lambda s: got.put(s.payload.to_bytes())
+            )
+            msgs = []
+            for _ in range(n):
+                try:
+                    msgs.append(json.loads(got.get(timeout=TIMEOUT_S)))
+                except queue.Empty:
+                    pytest.fail(f"only {len(msgs)} of {n} samples arrived")
+            sub.undeclare()
+        assert plant.wait(timeout=TIMEOUT_S) == 0
+    finally:
+        if plant.poll() is None:
+            plant.kill()
+    for m in msgs:
+        validator.validate(m)
+    assert [m["seq"] for m in msgs] == list(range(n))
+    run_ids = {m["run_id"] for m in msgs}
+    assert len(run_ids) == 1 and run_ids.pop()
+    dt = msgs[1]["t_s"] - msgs[0]["t_s"]
+    assert dt > 0
+    for m in msgs:
+        assert m["t_s"] == pytest.approx(m["seq"] * dt)
+        assert [w["well"] for w in m["wells"]] == [1, 2, 3]
+        # The rig's operating region: pressures above atmosphere, holdups positive.
+        assert m["p_pump_bar"] > 1.0
+        for w in m["wells"]:
+            assert w["p_rh_bar"] > 0.9 and w["m_l_kg"] > 0 and w["q_l_lpm"] > 0
