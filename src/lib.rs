@@ -1,2 +1,9 @@
 //! gaslift-twin: the binaries' library. Each binary in `src/bin` is a thin `main` over a
 //! `run_*` function here, so tests drive the same code the users run.
+
+pub mod common;
+pub mod dash;
+pub mod plant_daemon;
+pub mod record;
+pub mod replay;
+pub mod simulate;

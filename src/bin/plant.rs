@@ -1,1 +1,56 @@
-fn main() {}
+//! `plant`: the virtual gas-lift rig.
+//!
+//! `plant simulate --scenario FILE --out FILE.csv [--no-noise]` runs a scenario offline.
+//! With no subcommand the plant runs as the bus daemon (`gaslift_twin::plant_daemon`):
+//! `plant [--scenario FILE] [--speed N|max] [--duration S] [--wait-subscriber S]
+//! [--plant-config FILE] [--config FILE] [--connect EP] [--listen EP] [--site NAME]`.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use gaslift_twin::common::shutdown_on_ctrl_c;
+use gaslift_twin::plant_daemon::{PlantDaemonArgs, run_plant};
+use gaslift_twin::simulate::{SimulateArgs, run_simulate};
+
+#[derive(Debug, Parser)]
+#[command(name = "plant", version, about = "The virtual three-well gas-lift rig")]
+struct Cli {
+    /// Offline tools; without one the plant runs as the bus daemon.
+    #[command(subcommand)]
+    command: Option<Command>,
+    /// The daemon's flags (used when no subcommand is given).
+    #[command(flatten)]
+    daemon: PlantDaemonArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run a scenario without the bus and write one CSV row per sample.
+    Simulate(SimulateArgs),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Some(Command::Simulate(args)) => run_simulate(args),
+        None => (|| {
+            let run = cli.daemon.resolve()?;
+            let shutdown = shutdown_on_ctrl_c()?;
+            run_plant(&run, shutdown).map(drop)
+        })(),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
