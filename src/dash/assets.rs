@@ -4,15 +4,31 @@
 //! workspace needs no npm. CI runs `npm run check` there to prove web/dist matches the pin.
 
 const FILES: &[(&str, &str, &str)] = &[
-    ("index.html", "text/html; charset=utf-8", include_str!("../../web/src/index.html")),
-    ("dash.js", "text/javascript; charset=utf-8", include_str!("../../web/src/dash.js")),
-    ("dash.css", "text/css; charset=utf-8", include_str!("../../web/src/dash.css")),
+    (
+        "index.html",
+        "text/html; charset=utf-8",
+        include_str!("../../web/src/index.html"),
+    ),
+    (
+        "dash.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../web/src/dash.js"),
+    ),
+    (
+        "dash.css",
+        "text/css; charset=utf-8",
+        include_str!("../../web/src/dash.css"),
+    ),
     (
         "vendor/uPlot.iife.min.js",
         "text/javascript; charset=utf-8",
         include_str!("../../web/dist/uPlot.iife.min.js"),
     ),
-    ("vendor/uPlot.min.css", "text/css; charset=utf-8", include_str!("../../web/dist/uPlot.min.css")),
+    (
+        "vendor/uPlot.min.css",
+        "text/css; charset=utf-8",
+        include_str!("../../web/dist/uPlot.min.css"),
+    ),
 ];
 
 /// The MIME type and body of an embedded file, by its path under `/`.
@@ -37,7 +53,12 @@ mod tests {
             assert!(!body.is_empty(), "{p} is empty");
             assert!(mime.starts_with("text/"), "{p}: {mime}");
         }
-        assert!(super::get("vendor/uPlot.iife.min.js").unwrap().1.contains("uPlot"));
+        assert!(
+            super::get("vendor/uPlot.iife.min.js")
+                .unwrap()
+                .1
+                .contains("uPlot")
+        );
         assert!(super::get("../Cargo.toml").is_none());
     }
 }

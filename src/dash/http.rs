@@ -20,6 +20,8 @@ use super::{CONTROLS_OFF, Shared, assets};
 pub(crate) fn router(shared: Arc<Shared>) -> Router {
     Router::new()
         .route("/", get(|| async { asset("index.html") }))
+        // Browsers ask for it unprompted; an empty answer keeps their consoles clean.
+        .route("/favicon.ico", get(|| async { StatusCode::NO_CONTENT }))
         .route("/{*path}", get(static_file))
         .route("/events", get(events))
         .route("/api/snapshot", get(snapshot))
@@ -35,7 +37,10 @@ fn json(status: StatusCode, body: String) -> Response {
 fn asset(path: &str) -> Response {
     match assets::get(path) {
         Some((mime, body)) => (
-            [(header::CONTENT_TYPE, mime), (header::CACHE_CONTROL, "no-cache")],
+            [
+                (header::CONTENT_TYPE, mime),
+                (header::CACHE_CONTROL, "no-cache"),
+            ],
             body,
         )
             .into_response(),
@@ -61,7 +66,10 @@ async fn config(State(s): State<Arc<Shared>>) -> Response {
 }
 
 fn error(status: StatusCode, reason: impl Into<String>) -> Response {
-    json(status, serde_json::json!({ "error": reason.into() }).to_string())
+    json(
+        status,
+        serde_json::json!({ "error": reason.into() }).to_string(),
+    )
 }
 
 /// `POST /api/cmd`: a `PlantCmd` (JSON, its schema) relayed to `plant/cmd`. The plant checks
@@ -72,7 +80,12 @@ async fn cmd(State(s): State<Arc<Shared>>, body: Bytes) -> Response {
     }
     let cmd: PlantCmd = match bus::codec::decode(&body) {
         Ok(c) => c,
-        Err(e) => return error(StatusCode::BAD_REQUEST, format!("not a valid plant command: {e}")),
+        Err(e) => {
+            return error(
+                StatusCode::BAD_REQUEST,
+                format!("not a valid plant command: {e}"),
+            );
+        }
     };
     let id = cmd.id.clone();
     // zenoh's blocking put is kept off the async workers.
@@ -82,8 +95,14 @@ async fn cmd(State(s): State<Arc<Shared>>, body: Bytes) -> Response {
             StatusCode::ACCEPTED,
             serde_json::json!({ "sent": id, "answer_on": "plant/status" }).to_string(),
         ),
-        Ok(Err(e)) => error(StatusCode::BAD_GATEWAY, format!("publishing on plant/cmd: {e}")),
-        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, format!("publishing task: {e}")),
+        Ok(Err(e)) => error(
+            StatusCode::BAD_GATEWAY,
+            format!("publishing on plant/cmd: {e}"),
+        ),
+        Err(e) => error(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("publishing task: {e}"),
+        ),
     }
 }
 
@@ -93,7 +112,9 @@ enum Phase {
 }
 
 /// `GET /events`: the snapshot, then live updates; a page that lags gets a new snapshot.
-async fn events(State(s): State<Arc<Shared>>) -> Sse<impl Stream<Item = Result<Event, Infallible>>> {
+async fn events(
+    State(s): State<Arc<Shared>>,
+) -> Sse<impl Stream<Item = Result<Event, Infallible>>> {
     let stream = futures_util::stream::unfold(Phase::Start(s), |phase| async move {
         match phase {
             Phase::Start(s) => {

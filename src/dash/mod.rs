@@ -29,9 +29,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
-use bus::msg::{
-    Cognitive, Meas, PlantCmd, PlantStatus, Pred, RetrainRequest, TwinStatus,
-};
+use bus::msg::{Cognitive, Meas, PlantCmd, PlantStatus, Pred, RetrainRequest, TwinStatus};
 use bus::{Bus, DecodeError, Role, SessionConfig};
 use serde::Deserialize;
 use zenoh::Wait;
@@ -41,7 +39,10 @@ use window::{Ages, Window, read_posterior_header};
 
 /// Command-line flags of `dash`.
 #[derive(Debug, Clone, clap::Parser)]
-#[command(name = "dash", about = "Live web dashboard of the gas-lift twin (read-only by default)")]
+#[command(
+    name = "dash",
+    about = "Live web dashboard of the gas-lift twin (read-only by default)"
+)]
 pub struct DashArgs {
     #[command(flatten)]
     pub common: CommonArgs,
@@ -116,7 +117,11 @@ impl DashFileConfig {
             "status_period_s must be > 0 [s], is {}",
             self.status_period_s
         );
-        anyhow::ensure!(self.stream_capacity >= 16, "stream_capacity must be >= 16, is {}", self.stream_capacity);
+        anyhow::ensure!(
+            self.stream_capacity >= 16,
+            "stream_capacity must be >= 16, is {}",
+            self.stream_capacity
+        );
         Ok(())
     }
 }
@@ -226,7 +231,10 @@ impl Shared {
                 None => (None, Vec::new()),
             },
             "twin/status" => match d.decode::<TwinStatus>(key, payload) {
-                Some(s) => (Some(Source::TwinStatus), inner.window.on_twin_status(s, unix_ms())),
+                Some(s) => (
+                    Some(Source::TwinStatus),
+                    inner.window.on_twin_status(s, unix_ms()),
+                ),
                 None => (None, Vec::new()),
             },
             "twin/posterior" => match read_posterior_header(payload) {
@@ -235,7 +243,12 @@ impl Shared {
                     (None, inner.window.on_posterior(info, unix_ms()))
                 }
                 Err(e) => {
-                    d.count(key, Some(&DecodeError::Malformed { detail: e.to_string() }));
+                    d.count(
+                        key,
+                        Some(&DecodeError::Malformed {
+                            detail: e.to_string(),
+                        }),
+                    );
                     (None, Vec::new())
                 }
             },
@@ -296,8 +309,7 @@ impl Shared {
 }
 
 /// The answer to a command when controls are off.
-pub(crate) const CONTROLS_OFF: &str =
-    "controls are disabled: the dashboard is read-only unless [controls] enabled = true in its config";
+pub(crate) const CONTROLS_OFF: &str = "controls are disabled: the dashboard is read-only unless [controls] enabled = true in its config";
 
 /// Run the dashboard until `shutdown` is set. `on_bound` is called with the address served
 /// once the HTTP listener is bound.
@@ -402,7 +414,10 @@ mod tests {
         assert_eq!(c.window_s, d.window_s);
         assert_eq!(c.status_period_s, d.status_period_s);
         assert_eq!(c.stream_capacity, d.stream_capacity);
-        assert!(!c.controls.enabled, "the shipped dashboard must be read-only");
+        assert!(
+            !c.controls.enabled,
+            "the shipped dashboard must be read-only"
+        );
     }
 
     #[test]

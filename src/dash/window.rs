@@ -8,7 +8,7 @@
 //! The window holds updates already serialised as JSON (what the page is sent), trimmed to
 //! `window_s` behind the newest `x`. Pure logic: no IO, tested below.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::sync::Arc;
 
 use bus::msg::{
@@ -85,7 +85,12 @@ pub fn read_posterior_header(bytes: &[u8]) -> Result<PosteriorInfo, PosteriorHea
     let len_bytes: [u8; 8] = bytes
         .get(..8)
         .and_then(|b| b.try_into().ok())
-        .ok_or_else(|| err(format!("{} bytes, shorter than the 8-byte header length", bytes.len())))?;
+        .ok_or_else(|| {
+            err(format!(
+                "{} bytes, shorter than the 8-byte header length",
+                bytes.len()
+            ))
+        })?;
     let n = u64::from_le_bytes(len_bytes);
     let header = usize::try_from(n)
         .ok()
@@ -136,7 +141,10 @@ pub fn read_posterior_header(bytes: &[u8]) -> Result<PosteriorInfo, PosteriorHea
         k,
         dtype,
         targets,
-        provenance: spec.get("provenance").cloned().unwrap_or(serde_json::Value::Null),
+        provenance: spec
+            .get("provenance")
+            .cloned()
+            .unwrap_or(serde_json::Value::Null),
         since_x: 0.0,
         since_unix_ms: 0,
     })
@@ -340,7 +348,12 @@ impl Window {
         let mut out = Vec::new();
         let x = self.x_of(&p.run_id, p.t_s, &mut out);
         if p.gap {
-            self.mark(x, MarkerKind::Gap, "twin: gap in measurements".into(), &mut out);
+            self.mark(
+                x,
+                MarkerKind::Gap,
+                "twin: gap in measurements".into(),
+                &mut out,
+            );
         }
         let json = to_json(&Update::Pred {
             x,
@@ -414,7 +427,12 @@ impl Window {
         if self.marked_retrain.len() > 64 {
             self.marked_retrain.pop_front();
         }
-        self.mark(x, MarkerKind::Retrain, format!("retrain requested ({id})"), out);
+        self.mark(
+            x,
+            MarkerKind::Retrain,
+            format!("retrain requested ({id})"),
+            out,
+        );
     }
 
     fn mark_swap(&mut self, x: f64, version: u64, out: &mut Vec<Arc<str>>) {
@@ -422,7 +440,12 @@ impl Window {
             return;
         }
         self.marked_swap = version;
-        self.mark(x, MarkerKind::Swap, format!("posterior v{version} swapped in"), out);
+        self.mark(
+            x,
+            MarkerKind::Swap,
+            format!("posterior v{version} swapped in"),
+            out,
+        );
     }
 
     /// The twin announced the posterior it serves (`twin/posterior` put). A version other
@@ -430,7 +453,11 @@ impl Window {
     /// one seen is in force without a marker (it was not swapped in under our eyes).
     pub fn on_posterior(&mut self, mut info: PosteriorInfo, now_unix_ms: u64) -> Vec<Arc<str>> {
         let mut out = Vec::new();
-        if self.posterior.as_ref().is_some_and(|p| p.version == info.version) {
+        if self
+            .posterior
+            .as_ref()
+            .is_some_and(|p| p.version == info.version)
+        {
             return out;
         }
         let x = self.max_x;
@@ -449,7 +476,9 @@ impl Window {
     /// Plant status: kept for the status panel; a command result is remembered.
     pub fn on_plant_status(&mut self, s: PlantStatus) {
         match &s.event {
-            PlantEvent::Started { scenario, .. } => self.status.plant_scenario = Some(scenario.clone()),
+            PlantEvent::Started { scenario, .. } => {
+                self.status.plant_scenario = Some(scenario.clone())
+            }
             PlantEvent::CmdAccepted { .. } | PlantEvent::CmdRejected { .. } => {
                 self.status.last_cmd = Some(s.event.clone())
             }
@@ -481,7 +510,8 @@ impl Window {
     /// Everything a new page needs: the window's updates in order and the latest panels, as
     /// one JSON object `{"type":"snapshot", ...}`.
     pub fn snapshot_json(&self) -> String {
-        let mut s = String::with_capacity(64 + self.items.iter().map(|(_, j)| j.len() + 1).sum::<usize>());
+        let mut s =
+            String::with_capacity(64 + self.items.iter().map(|(_, j)| j.len() + 1).sum::<usize>());
         s.push_str(r#"{"type":"snapshot","window_s":"#);
         s.push_str(&json_num(self.window_s));
         s.push_str(r#","posterior":"#);
@@ -613,8 +643,15 @@ mod tests {
         assert!(out[0].contains(r#""type":"posterior""#));
         let out = w.on_posterior(info(2), 20);
         assert_eq!(out.len(), 2);
-        assert!(out[0].contains(r#""kind":"swap""#) && out[0].contains("v2"), "{}", out[0]);
-        assert_eq!(w.posterior().map(|p| (p.version, p.since_x)), Some((2, 3.0)));
+        assert!(
+            out[0].contains(r#""kind":"swap""#) && out[0].contains("v2"),
+            "{}",
+            out[0]
+        );
+        assert_eq!(
+            w.posterior().map(|p| (p.version, p.since_x)),
+            Some((2, 3.0))
+        );
         // The same swap reported as a cognitive event is not marked again.
         let c = Cognitive {
             schema_version: 1,
@@ -649,7 +686,8 @@ mod tests {
 
     #[test]
     fn posterior_header_is_read_and_bad_bytes_named() {
-        let spec = r#"{"version":7,"networks":[{"target":"well1.m_g_kg"}],"provenance":{"seed":3}}"#;
+        let spec =
+            r#"{"version":7,"networks":[{"target":"well1.m_g_kg"}],"provenance":{"seed":3}}"#;
         let header = serde_json::json!({
             "__metadata__": {"format": "gaslift-twin-posterior", "spec": spec},
             "well1.m_g.b2": {"dtype": "F32", "shape": [50], "data_offsets": [0, 200]},

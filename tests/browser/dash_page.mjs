@@ -55,17 +55,17 @@ const liveWithData = () => {
 };
 
 async function open(url) {
-  browser = await chromium.launch({
+  // A fresh profile (--user-data-dir) each run: playwright passes it for a persistent context.
+  browser = await chromium.launchPersistentContext(profile, {
     executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
     headless: true,
+    viewport: { width: 1600, height: 1000 },
     args: [
       "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
       "--disable-background-networking", "--disable-component-update", "--disable-sync",
-      `--user-data-dir=${profile}`,
     ],
   });
-  const ctx = await browser.newContext({ viewport: { width: 1600, height: 1000 } });
-  page = await ctx.newPage();
+  page = browser.pages()[0] ?? (await browser.newPage());
   page.on("console", (m) => { if (m.type() === "error") consoleErrors.push(m.text()); });
   page.on("pageerror", (e) => consoleErrors.push(String(e)));
   // Every request must go to the dashboard itself: no CDN, nothing from outside.

@@ -168,7 +168,7 @@ function makeChart(parent, id, title, series, bands = [], perRow = 4) {
     scales: { x: { time: false } },
     axes: [
       { label: "plant time [s]", size: 30, labelSize: 14 },
-      { size: 60, values: (u, vals) => vals.map((v) => fmt(v, 3)) },
+      { size: 72, values: (u, vals) => vals.map((v) => fmt(v, 3)) },
     ],
     series: [{ label: "x" }, ...series.map((s) => ({
       label: s.label, stroke: s.stroke, width: s.width ?? 1.5, dash: s.dash,

@@ -1,0 +1,275 @@
+//! The dashboard in a real browser: the real `plant`, `twin` and `dash` binaries on loopback
+//! free ports, and Debian's headless chromium driven by playwright-core
+//! (tests/browser/dash_page.mjs, one step per line). Checks that the page connects and its
+//! charts receive data, that a posterior pushed to the twin appears as a swap marker (and
+//! cognitive events as drift / source / retrain markers), that the indicator shows data
+//! stopping when the plant is killed, and that the stream survives a plant restart and a page
+//! reload without losing the window. The screenshot lands in target/artifacts/dash.png.
+//!
+//! Needs `/usr/bin/chromium` (Debian package `chromium`; or `$CHROMIUM`) and `npm ci` in web/
+//! (playwright-core). Without them the test fails and says so: it never passes untested.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::Path;
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use bus::msg::{BusMessage, Cognitive, CognitiveEvent, Meas, PushOutcome, Tracker};
+use bus::{Bus, Role, SessionConfig, session::free_port};
+use gaslift_twin::twin_daemon::push_posterior;
+use twin_core::testing::{persistence_posterior, rig_spec};
+use twin_core::to_safetensors;
+
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+/// A child process killed when the test ends, however it ends.
+struct Proc {
+    child: Child,
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn(name: &'static str, exe: &str, args: &[String]) -> Proc {
+    let child = Command::new(exe)
+        .args(args)
+        .current_dir(ROOT)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("starting {name} ({exe}): {e}"));
+    Proc { child }
+}
+
+fn plant(port: u16) -> Proc {
+    // 10 samples per wall second: the test sees a few hundred samples of plant time.
+    let args = [
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+        "--speed",
+        "10",
+    ];
+    spawn(
+        "plant",
+        env!("CARGO_BIN_EXE_plant"),
+        &args.map(String::from),
+    )
+}
+
+/// The page driver: node + playwright-core + chromium.
+struct Page {
+    proc: Proc,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+}
+
+impl Page {
+    fn start() -> Self {
+        let chromium = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+        assert!(
+            Path::new(&chromium).exists(),
+            "{chromium} is missing: install Debian's browser (apt-get install -y chromium) or \
+             set CHROMIUM to a chromium binary"
+        );
+        let pw = Path::new(ROOT).join("web/node_modules/playwright-core");
+        assert!(
+            pw.exists(),
+            "{} is missing: run `npm ci` in web/ (playwright-core is pinned there)",
+            pw.display()
+        );
+        let mut child = Command::new("node")
+            .arg("tests/browser/dash_page.mjs")
+            .current_dir(ROOT)
+            .env("CHROMIUM", &chromium)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("starting node (needed for playwright-core)");
+        let stdin = child.stdin.take().expect("piped stdin");
+        let stdout = BufReader::new(child.stdout.take().expect("piped stdout"));
+        Self {
+            proc: Proc { child },
+            stdin,
+            stdout,
+        }
+    }
+
+    /// Run one step; panics with the driver's reason on failure.
+    fn step(&mut self, line: &str) -> serde_json::Value {
+        writeln!(self.stdin, "{line}").expect("writing to the page driver");
+        self.stdin
+            .flush()
+            .expect("flushing the page driver's stdin");
+        let mut answer = String::new();
+        self.stdout
+            .read_line(&mut answer)
+            .expect("reading the page driver");
+        let name = line.split_whitespace().next().unwrap_or_default();
+        let ok = format!("OK {name} ");
+        match answer.strip_prefix(&ok) {
+            Some(json) => {
+                eprintln!("page: {line} -> {}", json.trim());
+                serde_json::from_str(json.trim()).expect("the driver's JSON")
+            }
+            None => panic!("page step `{line}` failed: {}", answer.trim()),
+        }
+    }
+}
+
+fn posterior_bytes(version: u64, k: usize, seed: u64) -> Vec<u8> {
+    let mut spec = rig_spec(version, 16);
+    spec.provenance = serde_json::json!({
+        "data": "tests/dash_browser.rs", "sampler": "persistence + jitter (test fixture)",
+        "seed": seed, "parent_version": version - 1,
+    });
+    let post = persistence_posterior::<f64>(&spec, k, seed, 0.05);
+    to_safetensors(&post, &spec).expect("serialising a test posterior")
+}
+
+fn latest_meas(sub: &bus::Subscription<Meas>) -> Meas {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut last = None;
+    while Instant::now() < deadline {
+        match sub.recv_timeout(Duration::from_millis(300)) {
+            Some(m) => last = Some(m),
+            None if last.is_some() => break,
+            None => {}
+        }
+        while let Some(m) = sub.try_recv() {
+            last = Some(m);
+        }
+        if last.is_some() {
+            break;
+        }
+    }
+    last.expect("no plant/meas within 20 s")
+}
+
+#[test]
+fn dashboard_in_a_real_browser() {
+    let zport = free_port().unwrap();
+    let hport = free_port().unwrap();
+    let ep = format!("tcp/127.0.0.1:{zport}");
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("v1.safetensors");
+    std::fs::write(&model, posterior_bytes(1, 8, 1)).unwrap();
+
+    let mut plant_proc = plant(zport);
+    let _twin = spawn(
+        "twin",
+        env!("CARGO_BIN_EXE_twin"),
+        &[
+            "--connect".into(),
+            ep.clone(),
+            "--model".into(),
+            model.display().to_string(),
+            "--state-dir".into(),
+            dir.path().join("state").display().to_string(),
+        ],
+    );
+    // The window is an hour so that nothing is trimmed during the test: "window kept" then
+    // means exactly the same first sample (trimming has its own unit tests).
+    let _dash = spawn(
+        "dash",
+        env!("CARGO_BIN_EXE_dash"),
+        &[
+            "--connect".into(),
+            ep.clone(),
+            "--http".into(),
+            format!("127.0.0.1:{hport}"),
+            "--window-s".into(),
+            "3600".into(),
+        ],
+    );
+
+    let mut page = Page::start();
+    let opened = page.step(&format!("open http://127.0.0.1:{hport}/"));
+    assert_eq!(opened["posterior"]["version"], 1, "{opened}");
+    assert_eq!(opened["posterior"]["k"], 8, "{opened}");
+    page.step("cmd_forbidden");
+
+    // The test's own bus client: cognitive events (the tracker lives in the twin's cognitive
+    // node; here they are published directly so that every marker kind is exercised) and the
+    // posterior push through the twin's queryable.
+    let bus = Bus::open(&SessionConfig::spoke_to_port(zport), Role::Spoke, "lab").unwrap();
+    let meas = bus.subscribe::<Meas>(4096).unwrap();
+    let cog = bus.publisher::<Cognitive>().unwrap();
+    let m = latest_meas(&meas);
+    let trackers = (1..=3)
+        .flat_map(|i| ["m_g_kg", "m_l_kg"].map(|t| format!("well{i}.{t}")))
+        .map(|name| Tracker {
+            fired: name == "well1.m_g_kg",
+            outside: if name == "well1.m_g_kg" { 31 } else { 2 },
+            name,
+            horizon: 100,
+            threshold: 25,
+        })
+        .collect();
+    cog.put(&Cognitive {
+        schema_version: Cognitive::SCHEMA_VERSION,
+        run_id: m.run_id.clone(),
+        seq: m.seq,
+        t_s: m.t_s,
+        posterior_version: 1,
+        state: "collecting".into(),
+        trackers,
+        events: vec![
+            CognitiveEvent::Drift {
+                targets: vec!["well1.m_g_kg".into()],
+            },
+            CognitiveEvent::SourceIdentified {
+                well: 1,
+                variable: "well1.v_o".into(),
+                estimate: 0.42,
+            },
+            CognitiveEvent::RetrainRequested {
+                request_id: "rq-dash-1".into(),
+            },
+        ],
+    })
+    .unwrap();
+    page.step("marker drift well1.m_g_kg");
+    page.step("marker source well1.v_o");
+    page.step("marker retrain rq-dash-1");
+
+    let outcome = push_posterior(&bus, posterior_bytes(2, 12, 2), Duration::from_secs(20)).unwrap();
+    assert_eq!(outcome, PushOutcome::Accepted { version: 2 });
+    let swap = page.step("marker swap v2");
+    assert_eq!(swap["posterior"]["version"], 2, "{swap}");
+    assert_eq!(swap["posterior"]["k"], 12, "{swap}");
+    assert_eq!(swap["posterior"]["provenance"]["seed"], 2, "{swap}");
+
+    // Plant restart: the indicator shows the data stopping, then the new run continues the
+    // time axis, marked, with nothing of the window lost.
+    page.step("remember");
+    let _ = plant_proc.child.kill();
+    let _ = plant_proc.child.wait();
+    page.step("state stale");
+    plant_proc = plant(zport);
+    page.step("marker restart");
+    page.step("state live");
+    page.step("window_kept");
+
+    // Reload: the server hands the whole window back, markers included.
+    page.step("remember");
+    page.step("reload");
+    page.step("marker swap v2");
+    page.step("marker retrain rq-dash-1");
+
+    let shot = Path::new(ROOT).join("target/artifacts/dash.png");
+    page.step(&format!("screenshot {}", shot.display()));
+    let size = std::fs::metadata(&shot).map(|m| m.len()).unwrap_or(0);
+    assert!(
+        size > 10_000,
+        "screenshot {} is {size} bytes",
+        shot.display()
+    );
+    writeln!(page.stdin, "quit").unwrap();
+    let status = page.proc.child.wait().unwrap();
+    assert!(status.success(), "page driver exited with {status}");
+    drop(plant_proc);
+}
