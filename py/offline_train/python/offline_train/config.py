@@ -81,6 +81,9 @@ class BandConfig:
 class ReduceConfig:
     ks: list[int] = field(default_factory=lambda: [5, 10, 20, 40, 60, 80, 100, 150, 200, 300, 400, 600, 800])
     width_keep: float = 0.9
+    coverage_tol: float = 0.005
+    """K' keeps the coverage when it is at least target_coverage - coverage_tol (noise_k is
+    calibrated on the full ensemble, so any subset sits just below the target)."""
     safety: float = 0.25
     repeats: int = 5
 

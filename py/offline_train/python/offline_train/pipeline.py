@@ -464,7 +464,7 @@ def stage_reduce(cfg: Config, run: Path) -> dict[str, Any]:
         ys,
         [models[n]["spec"].noise_std for n in nets],
         bs,
-        cfg.band.target_coverage,
+        cfg.band.target_coverage - cfg.reduce.coverage_tol,
         cfg.reduce.ks,
         cfg.reduce.width_keep,
         cfg.reduce.safety,
