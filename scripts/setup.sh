@@ -30,11 +30,26 @@ if [ -f py/offline_train/pyproject.toml ]; then
   .venv/bin/pip install -q --no-build-isolation ./py/offline_train
 fi
 
-# Node.js: the official MCAP reader (@mcap/core) for the recording interoperability test.
-if [ -f tests/node/package-lock.json ] && command -v npm >/dev/null; then
-  if [ ! -d tests/node/node_modules ] || [ tests/node/package-lock.json -nt tests/node/node_modules ]; then
-    log "installing tests/node packages"
-    (cd tests/node && npm ci --no-audit --no-fund --loglevel=error)
+# Node.js packages, pinned by their lock files: the official MCAP reader (@mcap/core) for the
+# recording test, and the dashboard's chart library plus playwright-core for the browser test.
+for dir in tests/node web; do
+  if [ -f "$dir/package-lock.json" ]; then
+    command -v npm >/dev/null || { echo "setup: npm not found (needed for $dir)" >&2; exit 1; }
+    if [ ! -d "$dir/node_modules" ] || [ "$dir/package-lock.json" -nt "$dir/node_modules" ]; then
+      log "installing $dir packages"
+      (cd "$dir" && npm ci --no-audit --no-fund --loglevel=error)
+    fi
+  fi
+done
+
+# Debian's Chromium for the dashboard's browser test (playwright-core drives it; no browser
+# download). Only where we may install system packages (root, as in CI).
+if [ ! -x /usr/bin/chromium ] && [ -z "${CHROMIUM:-}" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    log "installing Debian's chromium"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+  else
+    echo "setup: /usr/bin/chromium missing: install Debian's chromium (or set CHROMIUM) for the browser test" >&2
   fi
 fi
 log "done"
