@@ -1,0 +1,679 @@
+//! The `twin` daemon: subscribes to `plant/meas`, evaluates the posterior ensemble every
+//! sample and publishes `twin/pred` (tagged with the posterior version used, with the frozen
+//! initial posterior-mean network's prediction alongside), free-run forecasts on
+//! `twin/forecast`, and step-latency statistics on `twin/status`; serves the `twin/posterior`
+//! queryable (hot swap) and persists the last accepted posterior so that a restart resumes it.
+//!
+//! Threads: the step loop (this function's thread) owns the evaluators and the regressor
+//! history and never takes a lock: it `load()`s the serving posterior from the `ArcSwap` in
+//! [`twin_core::HotSwap`]. The queryable callback (a zenoh thread) validates and stores pushes;
+//! it reads the recent regressor window through a second `ArcSwap` that the step loop
+//! refreshes.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use arc_swap::ArcSwap;
+use bus::msg::{
+    BusMessage, Forecast, LatencyStats, Meas, PosteriorReply, Pred, PushOutcome, TargetForecast,
+    TargetPred, TwinStatus,
+};
+use bus::{Bus, Role, SessionConfig};
+use serde::Deserialize;
+use twin_core::{
+    Band, Evaluator, History, HotSwap, PhysicalBounds, Posterior, Real, SmokeWindow, band,
+    free_run, random_subset,
+};
+use zenoh::Wait;
+
+use crate::common::CommonArgs;
+
+/// File name of the persisted posterior inside the state directory.
+pub const STATE_FILE: &str = "posterior.safetensors";
+
+/// Command-line flags of `twin`.
+#[derive(Debug, Clone, clap::Parser)]
+#[command(
+    name = "twin",
+    about = "The digital twin: posterior ensemble, coverage band, hot swap"
+)]
+pub struct TwinArgs {
+    #[command(flatten)]
+    pub common: CommonArgs,
+    /// Posterior to start from (safetensors, docs/CONTRACTS.md); its mean network is the
+    /// frozen "traditional model".
+    #[arg(
+        long,
+        value_name = "FILE",
+        default_value = "models/default.safetensors"
+    )]
+    pub model: PathBuf,
+    /// Twin settings (TOML, see config/twin.toml); built-in defaults without it.
+    #[arg(long, value_name = "FILE")]
+    pub twin_config: Option<PathBuf>,
+    /// Directory where the last accepted posterior is kept (overrides the config file).
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
+    /// Evaluate in f32 or f64 (overrides the config file).
+    #[arg(long, value_name = "f32|f64")]
+    pub precision: Option<Precision>,
+}
+
+/// Element type of the evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    F32,
+    F64,
+}
+
+/// The `config/twin.toml` settings; every field has a default.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TwinFileConfig {
+    /// Where the last accepted posterior is persisted; empty for none.
+    pub state_dir: PathBuf,
+    pub precision: Precision,
+    /// Free-run horizon [samples].
+    pub forecast_horizon: usize,
+    /// Publish a free-run forecast every this many samples (0: never).
+    pub forecast_every: u64,
+    /// Ensemble members rolled in a forecast (a seeded subset; all if larger than K).
+    pub forecast_members: usize,
+    /// Status period [s of wall time].
+    pub status_period_s: f64,
+    /// Rows of recent regressors the smoke prediction of a push runs on.
+    pub smoke_window: usize,
+    /// Physical bounds per variable name, `[low, high]` in the variable's unit: a pushed
+    /// posterior whose mean prediction on the recent window leaves them is rejected.
+    pub bounds: BTreeMap<String, [f64; 2]>,
+}
+
+impl Default for TwinFileConfig {
+    fn default() -> Self {
+        let mut bounds = BTreeMap::new();
+        for i in 1..=3 {
+            // Holdups of the rig's risers (about 1.3 L each): generous physical envelopes.
+            bounds.insert(format!("well{i}.m_g_kg"), [0.0, 0.05]);
+            bounds.insert(format!("well{i}.m_l_kg"), [0.0, 2.0]);
+            bounds.insert(format!("well{i}.q_l_lpm"), [0.0, 60.0]);
+            bounds.insert(format!("well{i}.p_rh_bar"), [0.5, 10.0]);
+        }
+        Self {
+            state_dir: PathBuf::from("state/twin"),
+            precision: Precision::F64,
+            forecast_horizon: twin_core::DEFAULT_HORIZON,
+            forecast_every: 10,
+            forecast_members: 100,
+            status_period_s: 1.0,
+            smoke_window: 16,
+            bounds,
+        }
+    }
+}
+
+impl TwinFileConfig {
+    /// Parse a TOML file, naming the file in errors.
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let cfg: Self =
+            toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        cfg.validate()
+            .with_context(|| format!("checking {}", path.display()))?;
+        Ok(cfg)
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.forecast_horizon >= 1, "forecast_horizon must be >= 1");
+        anyhow::ensure!(self.forecast_members >= 1, "forecast_members must be >= 1");
+        anyhow::ensure!(
+            self.status_period_s.is_finite() && self.status_period_s > 0.0,
+            "status_period_s must be > 0, is {}",
+            self.status_period_s
+        );
+        anyhow::ensure!(self.smoke_window >= 1, "smoke_window must be >= 1");
+        for (var, [lo, hi]) in &self.bounds {
+            anyhow::ensure!(lo <= hi, "bounds.{var:?}: low {lo} above high {hi}");
+        }
+        Ok(())
+    }
+}
+
+/// Everything `run_twin` needs, resolved from flags and the config file.
+#[derive(Debug, Clone)]
+pub struct TwinConfig {
+    pub session: SessionConfig,
+    pub site: String,
+    pub model: PathBuf,
+    /// None: do not persist.
+    pub state_dir: Option<PathBuf>,
+    pub settings: TwinFileConfig,
+}
+
+impl TwinConfig {
+    pub fn from_args(args: &TwinArgs) -> anyhow::Result<Self> {
+        let mut settings = match &args.twin_config {
+            Some(p) => TwinFileConfig::from_file(p)?,
+            None => TwinFileConfig::default(),
+        };
+        if let Some(p) = args.precision {
+            settings.precision = p;
+        }
+        let state_dir = args
+            .state_dir
+            .clone()
+            .or_else(|| Some(settings.state_dir.clone()))
+            .filter(|p| !p.as_os_str().is_empty());
+        Ok(Self {
+            session: args.common.session(),
+            site: args.common.site.clone(),
+            model: args.model.clone(),
+            state_dir,
+            settings,
+        })
+    }
+}
+
+/// Run the twin until `shutdown` is set. `ready`, if given, is set once the subscription and
+/// the queryable are declared.
+pub fn run_twin(
+    config: &TwinConfig,
+    shutdown: &AtomicBool,
+    ready: Option<&AtomicBool>,
+) -> anyhow::Result<()> {
+    config.settings.validate()?;
+    match config.settings.precision {
+        Precision::F32 => run_typed::<f32>(config, shutdown, ready),
+        Precision::F64 => run_typed::<f64>(config, shutdown, ready),
+    }
+}
+
+/// Write `bytes` to `dir/STATE_FILE` atomically (temp file + rename), so that a twin killed
+/// mid-write still finds the previous posterior.
+fn persist(dir: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join(format!("{STATE_FILE}.tmp"));
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, dir.join(STATE_FILE))
+}
+
+/// The posterior to serve at start: the persisted one when it is valid, compatible with the
+/// model file and not older; else the model file's.
+fn initial_posterior<T: Real>(
+    config: &TwinConfig,
+    model: &Posterior<T>,
+    model_bytes: &[u8],
+) -> (Posterior<T>, Vec<u8>) {
+    if let Some(dir) = &config.state_dir {
+        let path = dir.join(STATE_FILE);
+        if path.exists() {
+            let loaded = std::fs::read(&path)
+                .map_err(|e| e.to_string())
+                .and_then(|b| {
+                    let p = Posterior::<T>::from_bytes(&b).map_err(|e| e.to_string())?;
+                    model
+                        .spec
+                        .check_compatible(&p.spec)
+                        .map_err(|e| e.to_string())?;
+                    if p.spec.version < model.spec.version {
+                        return Err(format!(
+                            "version {} is older than the model file's {}",
+                            p.spec.version, model.spec.version
+                        ));
+                    }
+                    Ok((p, b))
+                });
+            match loaded {
+                Ok((p, b)) => {
+                    tracing::info!(path = %path.display(), version = p.spec.version, "resuming the persisted posterior");
+                    return (p, b);
+                }
+                Err(e) => {
+                    tracing::warn!(path = %path.display(), "ignoring the persisted posterior: {e}")
+                }
+            }
+        }
+    }
+    (model.clone(), model_bytes.to_vec())
+}
+
+/// Counters shared between the step loop and the queryable.
+#[derive(Debug, Default)]
+struct Counters {
+    pushes_accepted: AtomicU64,
+    pushes_rejected: AtomicU64,
+}
+
+fn run_typed<T: Real>(
+    config: &TwinConfig,
+    shutdown: &AtomicBool,
+    ready: Option<&AtomicBool>,
+) -> anyhow::Result<()> {
+    let s = &config.settings;
+    let model_bytes = std::fs::read(&config.model)
+        .with_context(|| format!("reading the model {}", config.model.display()))?;
+    let model = Posterior::<T>::from_bytes(&model_bytes)
+        .with_context(|| format!("loading the model {}", config.model.display()))?;
+    // The paper's "traditional AI model": the initial posterior's mean network, frozen.
+    let frozen = model.mean_network();
+    let (initial, initial_bytes) = initial_posterior(config, &model, &model_bytes);
+    if let Some(dir) = &config.state_dir {
+        persist(dir, &initial_bytes)
+            .with_context(|| format!("writing the state directory {}", dir.display()))?;
+    }
+    let swap = Arc::new(HotSwap::new(initial));
+    let window: Arc<ArcSwap<SmokeWindow>> = Arc::new(ArcSwap::from_pointee(SmokeWindow::default()));
+    let bounds = PhysicalBounds(
+        s.bounds
+            .iter()
+            .map(|(k, [lo, hi])| (k.clone(), (*lo, *hi)))
+            .collect::<HashMap<_, _>>(),
+    );
+    let counters = Arc::new(Counters::default());
+
+    let bus = Bus::open(&config.session, Role::Spoke, &config.site).context("opening the bus")?;
+    let meas_sub = bus.subscribe::<Meas>(4096)?;
+    let pred_pub = bus.publisher::<Pred>()?;
+    let forecast_pub = bus.publisher::<Forecast>()?;
+    let status_pub = bus.publisher::<TwinStatus>()?;
+    let posterior_key = bus.keys().twin_posterior();
+    // Announce the serving posterior on the key so that recordings hold it.
+    let announce = {
+        let session = bus.session().clone();
+        let key = posterior_key.clone();
+        move |bytes: Vec<u8>| {
+            if let Err(e) = session.put(key.clone(), bytes).wait() {
+                tracing::warn!("announcing the serving posterior on {key}: {e}");
+            }
+        }
+    };
+    announce(initial_bytes);
+
+    // Pushes are handled one at a time (validate, persist, store); the step loop never
+    // touches this lock.
+    let push_lock = Arc::new(Mutex::new(()));
+    let _queryable = {
+        let swap = Arc::clone(&swap);
+        let window = Arc::clone(&window);
+        let counters = Arc::clone(&counters);
+        let state_dir = config.state_dir.clone();
+        let key = posterior_key.clone();
+        let announce = announce.clone();
+        bus.session()
+            .declare_queryable(posterior_key.clone())
+            .callback(move |query| {
+                let _g = push_lock.lock().unwrap_or_else(|e| e.into_inner());
+                let bytes = query
+                    .payload()
+                    .map(|p| p.to_bytes().to_vec())
+                    .unwrap_or_default();
+                let outcome =
+                    handle_push(&swap, &bytes, &window.load(), &bounds, state_dir.as_deref());
+                match &outcome {
+                    PushOutcome::Accepted { version } => {
+                        counters.pushes_accepted.fetch_add(1, Ordering::Relaxed);
+                        tracing::info!(version, bytes = bytes.len(), "posterior accepted");
+                        announce(bytes);
+                    }
+                    PushOutcome::Rejected { reason } => {
+                        counters.pushes_rejected.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(bytes = bytes.len(), "posterior rejected: {reason}");
+                    }
+                }
+                let reply = PosteriorReply {
+                    schema_version: PosteriorReply::SCHEMA_VERSION,
+                    outcome,
+                };
+                match bus::codec::encode(&reply) {
+                    Ok(payload) => {
+                        if let Err(e) = query.reply(key.clone(), payload).wait() {
+                            tracing::warn!("replying to a posterior push: {e}");
+                        }
+                    }
+                    Err(e) => tracing::error!("encoding the push reply: {e}"),
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("declaring the queryable {posterior_key}: {e}"))?
+    };
+    if let Some(r) = ready {
+        r.store(true, Ordering::SeqCst);
+    }
+    tracing::info!(
+        model = %config.model.display(),
+        version = swap.version(),
+        k = swap.load().k,
+        precision = T::NAME,
+        "twin running"
+    );
+
+    let mut lp = StepLoop::<T>::new(config, &swap, frozen);
+    let twin_run_id = format!(
+        "twin-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_millis())
+            .unwrap_or(0)
+    );
+    let status_period = Duration::from_secs_f64(s.status_period_s);
+    let mut last_status = Instant::now() - status_period;
+    while !shutdown.load(Ordering::SeqCst) {
+        if last_status.elapsed() >= status_period {
+            last_status = Instant::now();
+            let mut lat = std::mem::take(&mut lp.latencies_us);
+            let served = swap.load();
+            let status = TwinStatus {
+                schema_version: TwinStatus::SCHEMA_VERSION,
+                twin_run_id: twin_run_id.clone(),
+                plant_run_id: lp.run_id.clone().unwrap_or_default(),
+                seq: lp.last_seq.unwrap_or(0),
+                posterior_version: served.spec.version,
+                ensemble_size: served.k as u32,
+                samples_in: lp.samples_in,
+                preds_out: lp.preds_out,
+                gaps: lp.gaps,
+                pushes_accepted: counters.pushes_accepted.load(Ordering::Relaxed),
+                pushes_rejected: counters.pushes_rejected.load(Ordering::Relaxed),
+                step_latency: LatencyStats::from_samples(&mut lat),
+                counters: bus.decoder().snapshot(),
+            };
+            if let Err(e) = status_pub.put(&status) {
+                tracing::warn!("publishing twin/status: {e}");
+            }
+        }
+        let Some(meas) = meas_sub.recv_timeout(Duration::from_millis(100)) else {
+            continue;
+        };
+        let out = lp.on_meas(&meas, &swap);
+        if let Some(pred) = out.pred {
+            pred_pub.put(&pred).context("publishing twin/pred")?;
+        }
+        if let Some(f) = out.forecast {
+            forecast_pub.put(&f).context("publishing twin/forecast")?;
+        }
+        if let Some(w) = out.window {
+            window.store(Arc::new(w));
+        }
+    }
+    tracing::info!(preds = lp.preds_out, gaps = lp.gaps, "twin stopped");
+    Ok(())
+}
+
+/// Validate, persist and store a push; the reply's outcome.
+fn handle_push<T: Real>(
+    swap: &HotSwap<T>,
+    bytes: &[u8],
+    window: &SmokeWindow,
+    bounds: &PhysicalBounds,
+    state_dir: Option<&Path>,
+) -> PushOutcome {
+    let new = match swap.validate(bytes, window, bounds) {
+        Ok(p) => p,
+        Err(e) => {
+            return PushOutcome::Rejected {
+                reason: e.to_string(),
+            };
+        }
+    };
+    // Persist before serving: an accepted version must survive a restart.
+    if let Some(dir) = state_dir
+        && let Err(e) = persist(dir, bytes)
+    {
+        return PushOutcome::Rejected {
+            reason: format!("persisting to {}: {e}", dir.display()),
+        };
+    }
+    match swap.store_validated(new) {
+        Ok(version) => PushOutcome::Accepted { version },
+        Err(e) => PushOutcome::Rejected {
+            reason: e.to_string(),
+        },
+    }
+}
+
+/// What one measurement produced.
+struct StepOutput {
+    pred: Option<Pred>,
+    forecast: Option<Forecast>,
+    window: Option<SmokeWindow>,
+}
+
+/// The per-sample state of the twin: history, evaluators, counters. No IO, so tests can
+/// drive it directly.
+struct StepLoop<T: Real> {
+    hist: History,
+    ev: Evaluator<T>,
+    frozen: Posterior<T>,
+    frozen_ev: Evaluator<T>,
+    regs: Vec<Vec<f64>>,
+    recent: Vec<std::collections::VecDeque<Vec<f64>>>,
+    band_scratch: Vec<f64>,
+    run_id: Option<String>,
+    last_seq: Option<u64>,
+    gap_pending: bool,
+    samples_in: u64,
+    preds_out: u64,
+    gaps: u64,
+    latencies_us: Vec<f64>,
+    horizon: usize,
+    forecast_every: u64,
+    forecast_members: usize,
+    smoke_window: usize,
+    /// Version the forecast member subset was drawn for.
+    members_for: (u64, Vec<usize>),
+    warned_bad_sample: Instant,
+}
+
+impl<T: Real> StepLoop<T> {
+    fn new(config: &TwinConfig, swap: &HotSwap<T>, frozen: Posterior<T>) -> Self {
+        let p = swap.load();
+        let n = p.nets.len();
+        Self {
+            hist: History::new(&p.spec),
+            ev: Evaluator::new(&p),
+            frozen_ev: Evaluator::new(&frozen),
+            frozen,
+            regs: vec![Vec::new(); n],
+            recent: vec![Default::default(); n],
+            band_scratch: Vec::new(),
+            run_id: None,
+            last_seq: None,
+            gap_pending: false,
+            samples_in: 0,
+            preds_out: 0,
+            gaps: 0,
+            latencies_us: Vec::new(),
+            horizon: config.settings.forecast_horizon,
+            forecast_every: config.settings.forecast_every,
+            forecast_members: config.settings.forecast_members,
+            smoke_window: config.settings.smoke_window,
+            members_for: (0, Vec::new()),
+            warned_bad_sample: Instant::now() - Duration::from_secs(10),
+        }
+    }
+
+    fn on_meas(&mut self, meas: &Meas, swap: &HotSwap<T>) -> StepOutput {
+        let mut out = StepOutput {
+            pred: None,
+            forecast: None,
+            window: None,
+        };
+        self.samples_in += 1;
+        // A new run or a hole in seq: the history no longer describes the plant's past.
+        let same_run = self.run_id.as_deref() == Some(meas.run_id.as_str());
+        match (same_run, self.last_seq) {
+            (true, Some(last)) if meas.seq <= last => {
+                // A duplicate or reordered sample: the history is already past it.
+                return out;
+            }
+            (true, Some(last)) if meas.seq == last + 1 => {}
+            (_, None) if self.run_id.is_none() => {}
+            _ => {
+                self.hist.clear();
+                self.gap_pending = true;
+                self.gaps += 1;
+            }
+        }
+        self.run_id = Some(meas.run_id.clone());
+        self.last_seq = Some(meas.seq);
+
+        if self.hist.ready() {
+            let t0 = Instant::now();
+            // One atomic load; this Arc stays the posterior of this whole step.
+            let p = swap.load();
+            match self.predict(&p, meas) {
+                Ok(pred) => {
+                    self.latencies_us.push(t0.elapsed().as_secs_f64() * 1e6);
+                    self.preds_out += 1;
+                    self.gap_pending = false;
+                    out.pred = Some(pred);
+                }
+                Err(e) => self.warn_bad_sample(&format!("prediction for seq {}: {e}", meas.seq)),
+            }
+        }
+        if let Err(e) = self.hist.push(|name| meas.value(name)) {
+            // A sample without a needed variable cannot extend the history: start over.
+            self.warn_bad_sample(&format!("sample seq {}: {e}", meas.seq));
+            self.hist.clear();
+            self.gap_pending = true;
+            self.gaps += 1;
+            return out;
+        }
+        if self.hist.ready() {
+            let p = swap.load();
+            for (net, recent) in self.recent.iter_mut().enumerate() {
+                let mut r = Vec::new();
+                if self.hist.regressors_into(net, &mut r) {
+                    recent.push_back(r);
+                    while recent.len() > self.smoke_window {
+                        recent.pop_front();
+                    }
+                }
+            }
+            if meas.seq % 4 == 0 {
+                out.window = Some(SmokeWindow {
+                    rows: self
+                        .recent
+                        .iter()
+                        .map(|r| r.iter().flatten().copied().collect())
+                        .collect(),
+                });
+            }
+            if self.forecast_every > 0 && meas.seq % self.forecast_every == 0 {
+                match self.forecast(&p, meas) {
+                    Ok(f) => out.forecast = Some(f),
+                    Err(e) => self.warn_bad_sample(&format!("forecast at seq {}: {e}", meas.seq)),
+                }
+            }
+        }
+        out
+    }
+
+    fn predict(&mut self, p: &Posterior<T>, meas: &Meas) -> twin_core::Result<Pred> {
+        for (net, r) in self.regs.iter_mut().enumerate() {
+            self.hist.regressors_into(net, r);
+        }
+        let preds = self.ev.step(p, &self.regs)?;
+        let frozen = self.frozen_ev.step(&self.frozen, &self.regs)?;
+        let targets = p
+            .spec
+            .networks
+            .iter()
+            .enumerate()
+            .map(|(i, ns)| {
+                let b: Band = band(
+                    &preds[i],
+                    &p.spec.band,
+                    ns.noise_std,
+                    &mut self.band_scratch,
+                );
+                let measured = meas.value(&ns.target);
+                TargetPred {
+                    name: ns.target.clone(),
+                    mean: b.mean,
+                    lower: b.lower,
+                    upper: b.upper,
+                    measured,
+                    inside: measured.map(|y| b.contains(y)),
+                    frozen_mean: Some(frozen[i][0]),
+                }
+            })
+            .collect();
+        Ok(Pred {
+            schema_version: Pred::SCHEMA_VERSION,
+            run_id: meas.run_id.clone(),
+            seq: meas.seq,
+            t_s: meas.t_s,
+            posterior_version: p.spec.version,
+            gap: self.gap_pending,
+            targets,
+        })
+    }
+
+    fn forecast(&mut self, p: &Posterior<T>, meas: &Meas) -> twin_core::Result<Forecast> {
+        if self.members_for.0 != p.spec.version {
+            let kp = self.forecast_members.min(p.k);
+            self.members_for = (p.spec.version, random_subset(p.k, kp, p.spec.version)?);
+        }
+        let fr = free_run(p, &self.hist, self.horizon, Some(&self.members_for.1))?;
+        let targets = p
+            .spec
+            .networks
+            .iter()
+            .zip(&fr.bands)
+            .map(|(ns, bands)| TargetForecast {
+                name: ns.target.clone(),
+                mean: bands.iter().map(|b| b.mean).collect(),
+                lower: bands.iter().map(|b| b.lower).collect(),
+                upper: bands.iter().map(|b| b.upper).collect(),
+            })
+            .collect();
+        Ok(Forecast {
+            schema_version: Forecast::SCHEMA_VERSION,
+            run_id: meas.run_id.clone(),
+            seq: meas.seq,
+            t_s: meas.t_s,
+            dt_s: p.spec.dt_s,
+            posterior_version: p.spec.version,
+            targets,
+        })
+    }
+
+    fn warn_bad_sample(&mut self, msg: &str) {
+        // At most one warning a second: a broken feed at --speed max must not flood the log.
+        if self.warned_bad_sample.elapsed() >= Duration::from_secs(1) {
+            self.warned_bad_sample = Instant::now();
+            tracing::warn!("{msg}");
+        }
+    }
+}
+
+/// Push a posterior to a running twin and wait for its answer (tools and tests).
+pub fn push_posterior(bus: &Bus, bytes: Vec<u8>, timeout: Duration) -> anyhow::Result<PushOutcome> {
+    let key = bus.keys().twin_posterior();
+    let replies = bus
+        .session()
+        .get(key.clone())
+        .payload(bytes)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
+    while let Ok(reply) = replies.recv() {
+        match reply.result() {
+            Ok(sample) => {
+                let payload = sample.payload().to_bytes();
+                let r: PosteriorReply = bus::codec::decode(&payload)
+                    .map_err(|e| anyhow::anyhow!("decoding the reply from {key}: {e}"))?;
+                return Ok(r.outcome);
+            }
+            Err(e) => anyhow::bail!("{key} answered with an error: {:?}", e.payload().to_bytes()),
+        }
+    }
+    anyhow::bail!("no twin answered on {key} within {timeout:?}")
+}
