@@ -109,4 +109,6 @@ def test_diagonal_preconditioner_path_for_wide_networks() -> None:
     assert res.dense_preconditioner is False and res.step_size <= 0.1
     sd = np.sqrt(np.diag(cov))
     assert np.all(np.abs(res.mean - mean) < 0.2 * sd)
-    assert np.all(np.abs(np.sqrt(np.diag(res.cov)) / sd - 1) < 0.15)
+    # Wider than dense_max_params: only the variances are kept.
+    assert res.cov.shape == (4,)
+    assert np.all(np.abs(np.sqrt(res.cov) / sd - 1) < 0.15)
