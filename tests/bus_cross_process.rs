@@ -231,7 +231,7 @@ fn record_read_back_and_replay_the_same_payloads() {
             got.len(),
             r.messages.len()
         );
-        if let Ok(s) = sub.recv_timeout(Duration::from_millis(200)) {
+        if let Ok(Some(s)) = sub.recv_timeout(Duration::from_millis(200)) {
             got.push((
                 s.key_expr().as_str().to_string(),
                 s.payload().to_bytes().into_owned(),

@@ -48,7 +48,8 @@ def client_config(port: int) -> zenoh.Config:
         json.dumps(
             {
                 "mode": "client",
-                "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                # Wait for the plant (the hub) to listen, as the Rust spokes do.
+                "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"], "timeout_ms": -1},
                 "listen": {"endpoints": []},
                 "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             }
