@@ -6,4 +6,6 @@ pub mod dash;
 pub mod plant_daemon;
 pub mod record;
 pub mod replay;
+pub mod scenario_run;
 pub mod simulate;
+pub mod twin_daemon;

@@ -1,0 +1,23 @@
+//! `scenario`: a scenario end to end on a fresh loopback bus; see `gaslift_twin::scenario_run`.
+
+use std::process::ExitCode;
+
+use clap::Parser;
+use gaslift_twin::common::{init_tracing, report_error, shutdown_on_ctrl_c};
+use gaslift_twin::scenario_run::{ScenarioArgs, format_summary, run_scenario};
+
+fn main() -> ExitCode {
+    let args = ScenarioArgs::parse();
+    init_tracing();
+    let run = || -> anyhow::Result<()> {
+        let shutdown = shutdown_on_ctrl_c()?;
+        let summary = run_scenario(&args, shutdown)?;
+        print!("{}", format_summary(&summary));
+        println!("summary: {}", args.out.join("summary.json").display());
+        Ok(())
+    };
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => report_error(&e),
+    }
+}

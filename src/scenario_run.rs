@@ -1,0 +1,382 @@
+//! `scenario`: one scenario end to end on a fresh loopback bus: the plant, the twin and the
+//! recorder in one process, each on its own zenoh session exactly as the separate daemons
+//! would run, and a summary of how well the twin covered the plant.
+//!
+//! Topology: this process opens the hub session on a free loopback port; the plant, the twin,
+//! the recorder are zenoh clients of it (the default topology has the plant as the hub, but
+//! then whichever client subscribed first would start the plant and the others would miss its
+//! first samples). The twin and the recorder are declared and ready before the plant's first
+//! sample, so every sample is predicted and recorded.
+//!
+//! Outputs in `--out DIR`: `run.mcap` (every message of the run), `summary.json`, and the same
+//! table printed at the end.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use bus::msg::{Meas, Pred};
+use bus::{Bus, Role, SessionConfig};
+use serde::Serialize;
+
+use crate::common::CommonArgs;
+use crate::plant_daemon::{PlantConfig, PlantRun, run_plant};
+use crate::record::{RecordArgs, run_record};
+use crate::twin_daemon::{TwinConfig, TwinFileConfig, run_twin};
+
+/// Schema version of `summary.json`.
+pub const SUMMARY_SCHEMA_VERSION: u32 = 1;
+
+/// Flags of `scenario`.
+#[derive(Debug, Clone, clap::Parser)]
+#[command(
+    name = "scenario",
+    about = "Run a scenario with the plant, the twin and the recorder on a fresh loopback bus"
+)]
+pub struct ScenarioArgs {
+    /// Scenario file (docs/SCENARIOS.md).
+    #[arg(default_value = "scenarios/baseline.toml")]
+    pub scenario: PathBuf,
+    /// Output folder (created): run.mcap, summary.json.
+    #[arg(long, value_name = "DIR", default_value = "runs/latest")]
+    pub out: PathBuf,
+    /// Posterior the twin starts from.
+    #[arg(long, value_name = "FILE", default_value = "models/default.safetensors")]
+    pub model: PathBuf,
+    /// Plant pace: max (as fast as the twin keeps up; the bus blocks rather than drops), or N
+    /// times real time.
+    #[arg(long, value_name = "N|max", default_value = "max")]
+    pub speed: String,
+    /// Simulated seconds to run [default: the scenario's duration].
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+    /// Site name of the run's keys.
+    #[arg(long, default_value = bus::DEFAULT_SITE)]
+    pub site: String,
+    /// After the plant has finished, give up on the twin's last predictions when it has made
+    /// no progress for this long [s].
+    #[arg(long, default_value_t = 10.0, value_name = "S")]
+    pub drain_timeout: f64,
+}
+
+/// Per target: how often the band covered the measurement and how far off the means were.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct TargetSummary {
+    /// Predictions that had a measurement.
+    pub n: u64,
+    /// Fraction of measurements inside the band.
+    pub coverage: f64,
+    /// Mean absolute error of the twin's ensemble mean, in the target's unit.
+    pub mae_twin: f64,
+    /// Mean absolute error of the frozen initial mean network ("traditional model").
+    pub mae_frozen: Option<f64>,
+    /// Mean width of the band, in the target's unit.
+    pub mean_band_width: f64,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RunSummary {
+    pub schema_version: u32,
+    pub scenario: String,
+    pub model: String,
+    pub samples_published: u64,
+    pub measurements_seen: u64,
+    pub predictions: u64,
+    /// Samples after the first prediction that got none (should be 0).
+    pub missed_predictions: u64,
+    pub posterior_versions: Vec<u64>,
+    pub wall_s: f64,
+    pub simulated_s: f64,
+    pub recording: String,
+    pub recorded_messages: u64,
+    pub targets: BTreeMap<String, TargetSummary>,
+}
+
+#[derive(Default)]
+struct Acc {
+    n: u64,
+    inside: u64,
+    abs_err: f64,
+    abs_err_frozen: f64,
+    n_frozen: u64,
+    width: f64,
+}
+
+/// What the collector saw.
+#[derive(Default)]
+struct Collected {
+    meas: u64,
+    preds: u64,
+    first_pred_seq: Option<u64>,
+    last_pred_seq: Option<u64>,
+    versions: Vec<u64>,
+    acc: BTreeMap<String, Acc>,
+}
+
+impl Collected {
+    fn add(&mut self, p: &Pred) {
+        self.preds += 1;
+        self.first_pred_seq.get_or_insert(p.seq);
+        self.last_pred_seq = Some(p.seq);
+        if self.versions.last() != Some(&p.posterior_version) {
+            self.versions.push(p.posterior_version);
+        }
+        for t in &p.targets {
+            let a = self.acc.entry(t.name.clone()).or_default();
+            let Some(m) = t.measured else { continue };
+            a.n += 1;
+            a.inside += u64::from(t.inside == Some(true));
+            a.abs_err += (t.mean - m).abs();
+            a.width += t.upper - t.lower;
+            if let Some(f) = t.frozen_mean {
+                a.abs_err_frozen += (f - m).abs();
+                a.n_frozen += 1;
+            }
+        }
+    }
+
+    fn targets(&self) -> BTreeMap<String, TargetSummary> {
+        self.acc
+            .iter()
+            .map(|(k, a)| {
+                let n = a.n.max(1) as f64;
+                let s = TargetSummary {
+                    n: a.n,
+                    coverage: a.inside as f64 / n,
+                    mae_twin: a.abs_err / n,
+                    mae_frozen: (a.n_frozen > 0).then(|| a.abs_err_frozen / a.n_frozen as f64),
+                    mean_band_width: a.width / n,
+                };
+                (k.clone(), s)
+            })
+            .collect()
+    }
+}
+
+/// A zenoh JSON5 config that makes a daemon a loopback client of the run's hub.
+fn client_config(dir: &Path, port: u16) -> anyhow::Result<PathBuf> {
+    let path = dir.join("zenoh-client.json5");
+    let text = format!(
+        "// Written by `scenario`: a loopback client of the run's hub.\n\
+         {{ mode: \"client\", connect: {{ endpoints: [\"tcp/127.0.0.1:{port}\"], timeout_ms: -1 }},\n  \
+         listen: {{ endpoints: [] }},\n  \
+         scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},\n  \
+         adminspace: {{ enabled: false }} }}\n"
+    );
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+fn wait_flag(flag: &AtomicBool, what: &str, timeout: Duration, failed: &dyn Fn() -> bool) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    while !flag.load(Ordering::SeqCst) {
+        anyhow::ensure!(!failed(), "{what} stopped before it was ready");
+        anyhow::ensure!(t0.elapsed() < timeout, "{what} not ready after {timeout:?}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Ok(())
+}
+
+fn join<T>(h: JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow::Result<T> {
+    h.join()
+        .map_err(|_| anyhow::anyhow!("{what} thread panicked"))?
+        .with_context(|| format!("{what} failed"))
+}
+
+/// Run the scenario; `shutdown` (Ctrl-C) stops it early with the results so far.
+pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
+    anyhow::ensure!(
+        args.scenario.exists(),
+        "scenario file {} does not exist",
+        args.scenario.display()
+    );
+    anyhow::ensure!(
+        args.model.exists(),
+        "posterior {} does not exist (models/README.md says how the default is made)",
+        args.model.display()
+    );
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating output folder {}", args.out.display()))?;
+    let t0 = Instant::now();
+    let port = bus::session::free_port().context("finding a free loopback port")?;
+    let hub = Bus::open(&SessionConfig::hub_on_port(port), Role::Hub, &args.site)?;
+    let client = CommonArgs {
+        config: Some(client_config(&args.out, port)?),
+        site: args.site.clone(),
+        ..CommonArgs::default()
+    };
+    // The collector listens on the hub session itself; a deep queue so that it never slows
+    // the run (the typed subscription blocks the bus rather than dropping).
+    let preds = hub.subscribe::<Pred>(1 << 16)?;
+    let meas = hub.subscribe::<Meas>(1 << 16)?;
+
+    let stop_daemons = Arc::new(AtomicBool::new(false));
+    let mcap_path = args.out.join("run.mcap");
+    let rec_ready = Arc::new(AtomicBool::new(false));
+    let recorder = {
+        let rec_args = RecordArgs {
+            out: mcap_path.clone(),
+            flush_s: 1.0,
+            common: client.clone(),
+        };
+        let (stop, ready) = (Arc::clone(&stop_daemons), Arc::clone(&rec_ready));
+        std::thread::Builder::new()
+            .name("record".into())
+            .spawn(move || run_record(&rec_args, &stop, Some(&ready)))?
+    };
+    wait_flag(&rec_ready, "the recorder", Duration::from_secs(20), &|| recorder.is_finished())?;
+
+    let twin_ready = Arc::new(AtomicBool::new(false));
+    let twin = {
+        let cfg = TwinConfig {
+            session: client.session(),
+            site: args.site.clone(),
+            model: args.model.clone(),
+            state_dir: None,
+            settings: TwinFileConfig::default(),
+        };
+        let (stop, ready) = (Arc::clone(&stop_daemons), Arc::clone(&twin_ready));
+        std::thread::Builder::new()
+            .name("twin".into())
+            .spawn(move || run_twin(&cfg, &stop, Some(&ready)))?
+    };
+    wait_flag(&twin_ready, "the twin", Duration::from_secs(20), &|| twin.is_finished())?;
+    // Declarations travel client -> hub; give them a moment before the first sample.
+    std::thread::sleep(Duration::from_millis(300));
+
+    let plant = {
+        let run = PlantRun {
+            config: PlantConfig {
+                scenario: args.scenario.clone(),
+                speed: args.speed.clone(),
+                duration_s: args.duration,
+                ..PlantConfig::default()
+            },
+            common: client.clone(),
+        };
+        let stop = Arc::clone(&shutdown);
+        std::thread::Builder::new()
+            .name("plant".into())
+            .spawn(move || run_plant(&run, stop))?
+    };
+
+    let mut seen = Collected::default();
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} {elapsed} {msg}")
+            .expect("static template"),
+    );
+    let drain = |seen: &mut Collected| {
+        while meas.try_recv().is_some() {
+            seen.meas += 1;
+        }
+        while let Some(p) = preds.recv_timeout(Duration::from_millis(20)) {
+            seen.add(&p);
+        }
+    };
+    while !plant.is_finished() {
+        drain(&mut seen);
+        bar.set_message(format!(
+            "samples {} predictions {} versions {:?}",
+            seen.meas, seen.preds, seen.versions
+        ));
+        bar.tick();
+    }
+    let plant_summary = join(plant, "the plant")?;
+    // The twin answers each sample shortly after it; wait for the last one.
+    // The twin may lag the plant at --speed max (the bus blocks rather than drops); wait for
+    // its last prediction for as long as it keeps making progress.
+    let patience = Duration::from_secs_f64(args.drain_timeout.max(0.0));
+    let last_seq = plant_summary.samples.saturating_sub(1);
+    let mut progress = (seen.meas, seen.preds, Instant::now());
+    while seen.meas < plant_summary.samples || seen.last_pred_seq < Some(last_seq) {
+        drain(&mut seen);
+        if (seen.meas, seen.preds) != (progress.0, progress.1) {
+            progress = (seen.meas, seen.preds, Instant::now());
+        }
+        bar.set_message(format!(
+            "plant done; twin at {} of {} predictions",
+            seen.preds, plant_summary.samples
+        ));
+        bar.tick();
+        if shutdown.load(Ordering::SeqCst) || progress.2.elapsed() > patience {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    // Let the recorder see the twin's last messages before it closes the file.
+    std::thread::sleep(Duration::from_millis(300));
+    stop_daemons.store(true, Ordering::SeqCst);
+    join(twin, "the twin")?;
+    let rec = join(recorder, "the recorder")?;
+
+    let expected = match seen.first_pred_seq {
+        Some(first) => plant_summary.samples.saturating_sub(first),
+        None => 0,
+    };
+    let summary = RunSummary {
+        schema_version: SUMMARY_SCHEMA_VERSION,
+        scenario: args.scenario.display().to_string(),
+        model: args.model.display().to_string(),
+        samples_published: plant_summary.samples,
+        measurements_seen: seen.meas,
+        predictions: seen.preds,
+        missed_predictions: expected.saturating_sub(seen.preds),
+        posterior_versions: seen.versions.clone(),
+        wall_s: t0.elapsed().as_secs_f64(),
+        simulated_s: plant_summary.samples as f64,
+        recording: mcap_path.display().to_string(),
+        recorded_messages: rec.total,
+        targets: seen.targets(),
+    };
+    let path = args.out.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(summary)
+}
+
+/// The summary as a table, for the terminal.
+pub fn format_summary(s: &RunSummary) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{}: {} samples in {:.1} s wall ({:.0} samples/s), {} predictions, {} missed, posterior versions {:?}",
+        s.scenario,
+        s.samples_published,
+        s.wall_s,
+        s.samples_published as f64 / s.wall_s.max(1e-9),
+        s.predictions,
+        s.missed_predictions,
+        s.posterior_versions
+    );
+    let _ = writeln!(
+        out,
+        "{:<16} {:>8} {:>9} {:>12} {:>12} {:>12}",
+        "target", "n", "coverage", "mae_twin", "mae_frozen", "band_width"
+    );
+    for (name, t) in &s.targets {
+        let frozen = t.mae_frozen.map_or("-".into(), |v| format!("{v:.4e}"));
+        let _ = writeln!(
+            out,
+            "{:<16} {:>8} {:>8.1}% {:>12.4e} {:>12} {:>12.4e}",
+            name,
+            t.n,
+            100.0 * t.coverage,
+            t.mae_twin,
+            frozen,
+            t.mean_band_width
+        );
+    }
+    let _ = writeln!(
+        out,
+        "recording: {} ({} messages)",
+        s.recording, s.recorded_messages
+    );
+    out
+}
