@@ -25,7 +25,7 @@ def main() -> int:
     names = {p["id"]: p["name"] for p in meta["packages"]}
     nodes = {n["id"]: n for n in meta["resolve"]["nodes"]}
     failures = []
-    for node_id, node in nodes.items():
+    for node_id in nodes:
         if names[node_id] not in DOMAIN:
             continue
         seen, stack = set(), [node_id]
@@ -43,7 +43,9 @@ def main() -> int:
         if bad:
             failures.append(f"{names[node_id]} depends on {', '.join(bad)}")
         else:
-            print(f"ok: {names[node_id]} ({len(seen)} crates, none of {', '.join(FORBIDDEN)})")
+            print(
+                f"ok: {names[node_id]} ({len(seen)} crates, none of {', '.join(FORBIDDEN)})"
+            )
     for f in failures:
         print(f"error: domain crate {f}", file=sys.stderr)
     return 1 if failures else 0

@@ -45,7 +45,11 @@ pub struct ScenarioArgs {
     #[arg(long, value_name = "DIR", default_value = "runs/latest")]
     pub out: PathBuf,
     /// Posterior the twin starts from.
-    #[arg(long, value_name = "FILE", default_value = "models/default.safetensors")]
+    #[arg(
+        long,
+        value_name = "FILE",
+        default_value = "models/default.safetensors"
+    )]
     pub model: PathBuf,
     /// Plant pace: max (as fast as the twin keeps up; the bus blocks rather than drops), or N
     /// times real time.
@@ -172,7 +176,12 @@ fn client_config(dir: &Path, port: u16) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-fn wait_flag(flag: &AtomicBool, what: &str, timeout: Duration, failed: &dyn Fn() -> bool) -> anyhow::Result<()> {
+fn wait_flag(
+    flag: &AtomicBool,
+    what: &str,
+    timeout: Duration,
+    failed: &dyn Fn() -> bool,
+) -> anyhow::Result<()> {
     let t0 = Instant::now();
     while !flag.load(Ordering::SeqCst) {
         anyhow::ensure!(!failed(), "{what} stopped before it was ready");
@@ -229,7 +238,9 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
             .name("record".into())
             .spawn(move || run_record(&rec_args, &stop, Some(&ready)))?
     };
-    wait_flag(&rec_ready, "the recorder", Duration::from_secs(20), &|| recorder.is_finished())?;
+    wait_flag(&rec_ready, "the recorder", Duration::from_secs(20), &|| {
+        recorder.is_finished()
+    })?;
 
     let twin_ready = Arc::new(AtomicBool::new(false));
     let twin = {
@@ -245,7 +256,9 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
             .name("twin".into())
             .spawn(move || run_twin(&cfg, &stop, Some(&ready)))?
     };
-    wait_flag(&twin_ready, "the twin", Duration::from_secs(20), &|| twin.is_finished())?;
+    wait_flag(&twin_ready, "the twin", Duration::from_secs(20), &|| {
+        twin.is_finished()
+    })?;
     // Declarations travel client -> hub; give them a moment before the first sample.
     std::thread::sleep(Duration::from_millis(300));
 

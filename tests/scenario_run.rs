@@ -27,7 +27,10 @@ fn baseline_with_the_default_posterior_covers_every_sample() {
     for (name, t) in &s.targets {
         // No fault in the baseline: the trained band must cover the plant.
         assert!(t.coverage >= 0.95, "{name}: coverage {}", t.coverage);
-        assert!(t.mean_band_width > 0.0 && t.mae_twin.is_finite(), "{name}: {t:?}");
+        assert!(
+            t.mean_band_width > 0.0 && t.mae_twin.is_finite(),
+            "{name}: {t:?}"
+        );
     }
     // The recording holds at least every measurement and prediction.
     assert!(s.recorded_messages >= 400 + s.predictions, "{s:?}");

@@ -45,7 +45,10 @@ def client_config(port: int) -> zenoh.Config:
                 # Wait for the plant (the hub) to listen, as the Rust spokes do.
                 "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"], "timeout_ms": -1},
                 "listen": {"endpoints": []},
-                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                "scouting": {
+                    "multicast": {"enabled": False},
+                    "gossip": {"enabled": False},
+                },
             }
         )
     )
@@ -58,7 +61,10 @@ def test_zenoh_minor_version_matches_the_rust_crate():
     from importlib.metadata import version
 
     py_version = version("eclipse-zenoh")
-    assert py_version.split(".")[:2] == rust_version.split(".")[:2], (py_version, rust_version)
+    assert py_version.split(".")[:2] == rust_version.split(".")[:2], (
+        py_version,
+        rust_version,
+    )
 
 
 def test_python_subscriber_decodes_plant_meas():

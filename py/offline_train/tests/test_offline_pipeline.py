@@ -1,6 +1,7 @@
 """The quick pipeline end to end (CI), and torch vs twin_core on the exported posterior."""
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,9 @@ from offline_train.band import ensemble_predict
 from offline_train.pipeline import STAGES, run_pipeline
 
 native = pytest.importorskip("offline_train._native")
+
+# Slow (minutes on 2 cores) and not yet timed in its final form: opt in with GASLIFT_SLOW=1.
+pytestmark = pytest.mark.skipif(os.environ.get("GASLIFT_SLOW") != "1", reason="slow: set GASLIFT_SLOW=1 to run")
 
 
 @pytest.fixture(scope="module")
