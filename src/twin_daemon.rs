@@ -556,7 +556,7 @@ impl<T: Real> StepLoop<T> {
                     }
                 }
             }
-            if meas.seq % 4 == 0 {
+            if meas.seq.is_multiple_of(4) {
                 out.window = Some(SmokeWindow {
                     rows: self
                         .recent
@@ -565,7 +565,7 @@ impl<T: Real> StepLoop<T> {
                         .collect(),
                 });
             }
-            if self.forecast_every > 0 && meas.seq % self.forecast_every == 0 {
+            if self.forecast_every > 0 && meas.seq.is_multiple_of(self.forecast_every) {
                 match self.forecast(&p, meas) {
                     Ok(f) => out.forecast = Some(f),
                     Err(e) => self.warn_bad_sample(&format!("forecast at seq {}: {e}", meas.seq)),
@@ -664,16 +664,17 @@ pub fn push_posterior(bus: &Bus, bytes: Vec<u8>, timeout: Duration) -> anyhow::R
         .timeout(timeout)
         .wait()
         .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
-    while let Ok(reply) = replies.recv() {
-        match reply.result() {
-            Ok(sample) => {
-                let payload = sample.payload().to_bytes();
-                let r: PosteriorReply = bus::codec::decode(&payload)
-                    .map_err(|e| anyhow::anyhow!("decoding the reply from {key}: {e}"))?;
-                return Ok(r.outcome);
-            }
-            Err(e) => anyhow::bail!("{key} answered with an error: {:?}", e.payload().to_bytes()),
+    // One twin answers a push; the first reply decides.
+    let Ok(reply) = replies.recv() else {
+        anyhow::bail!("no twin answered on {key} within {timeout:?}")
+    };
+    match reply.result() {
+        Ok(sample) => {
+            let payload = sample.payload().to_bytes();
+            let r: PosteriorReply = bus::codec::decode(&payload)
+                .map_err(|e| anyhow::anyhow!("decoding the reply from {key}: {e}"))?;
+            Ok(r.outcome)
         }
+        Err(e) => anyhow::bail!("{key} answered with an error: {:?}", e.payload().to_bytes()),
     }
-    anyhow::bail!("no twin answered on {key} within {timeout:?}")
 }

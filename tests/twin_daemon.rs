@@ -200,19 +200,21 @@ fn drain<M>(s: &bus::Subscription<M>, into: &mut Vec<M>) {
 }
 
 #[test]
-#[ignore = "hangs: opens its spoke before the plant (the hub) listens, and a spoke blocks until then; reorder like tests/bus_cross_process.rs"]
 fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
     let port = free_port().unwrap();
     let site = "twinswap";
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model.safetensors");
     std::fs::write(&model, posterior_bytes(1)).unwrap();
+    let n_samples = 20000;
+    // The plant (the hub) first: it waits for a subscriber, and a spoke's open blocks until
+    // the hub listens. Whoever subscribes first starts it, so this test checks predictions
+    // from its own first one on.
+    let mut plant = plant(port, site, "max", &n_samples.to_string());
     let twin = InProcessTwin::start(twin_config(port, site, &model, None));
     let bus = spoke(port, site);
     let preds_sub = bus.subscribe::<Pred>(1 << 20).unwrap();
     let meas_sub = bus.subscribe::<Meas>(1 << 20).unwrap();
-    let n_samples = 20000;
-    let mut plant = plant(port, site, "max", &n_samples.to_string());
 
     let mut preds = Vec::new();
     let mut meas = Vec::new();
@@ -282,7 +284,11 @@ fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
     let mut checked = 0;
     for (i, p) in preds.iter().enumerate() {
         let boundary = i > 0 && preds[i - 1].posterior_version != p.posterior_version;
-        if !(boundary || i % 97 == 0) {
+        // Recomputing needs the prediction's whole regressor history in what this test saw.
+        let history_seen = meas
+            .first()
+            .is_some_and(|m| p.seq >= m.seq + spec.max_lag() as u64);
+        if !(boundary || i % 97 == 0) || !history_seen {
             continue;
         }
         let post = &posts[p.posterior_version as usize];
@@ -310,7 +316,6 @@ fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
 }
 
 #[test]
-#[ignore = "hangs: opens its spoke before the plant (the hub) listens, and a spoke blocks until then; reorder like tests/bus_cross_process.rs"]
 fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
     let port = free_port().unwrap();
     let site = "twinbad";
@@ -323,16 +328,18 @@ fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
         &model,
         Some(&dir.path().join("state")),
     ));
+    // The plant (the hub) before this test's spoke, whose open blocks until the hub listens.
+    let _plant = plant(port, site, "200", "100000");
     let bus = spoke(port, site);
     let preds_sub = bus.subscribe::<Pred>(1 << 16).unwrap();
     let meas_sub = bus.subscribe::<Meas>(1 << 16).unwrap();
-    let _plant = plant(port, site, "200", "100000");
     let first = preds_sub.recv_timeout(T).expect("predictions flow");
 
     let good = posterior_bytes(6);
     let st = safetensors::SafeTensors::deserialize(&good).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&good).unwrap();
-    let rebuild = |edit: &dyn Fn(&str, &[usize], &[u8]) -> (Vec<usize>, Vec<u8>)| {
+    type Edit<'a> = &'a dyn Fn(&str, &[usize], &[u8]) -> (Vec<usize>, Vec<u8>);
+    let rebuild = |edit: Edit| {
         let owned: Vec<(String, Vec<usize>, Vec<u8>)> = st
             .tensors()
             .into_iter()
@@ -428,7 +435,6 @@ fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
 }
 
 #[test]
-#[ignore = "hangs: opens its spoke before the plant (the hub) listens, and a spoke blocks until then; reorder like tests/bus_cross_process.rs"]
 fn killed_twin_resumes_the_last_accepted_version_and_a_plant_restart_is_a_gap() {
     let port = free_port().unwrap();
     let site = "twinrestart";
@@ -454,12 +460,13 @@ fn killed_twin_resumes_the_last_accepted_version_and_a_plant_restart_is_a_gap() 
                 .expect("starting twin"),
         )
     };
+    // The plant (the hub) before the spokes, whose open blocks until the hub listens.
+    let mut plant1 = plant(port, site, "100", "100000");
     let bus = spoke(port, site);
     let status = bus.subscribe::<TwinStatus>(1024).unwrap();
     let preds_sub = bus.subscribe::<Pred>(1 << 16).unwrap();
     let mut twin = spawn_twin();
     wait_status(&status, |s| s.posterior_version == 1);
-    let mut plant1 = plant(port, site, "100", "100000");
     let p = preds_sub.recv_timeout(T).expect("predictions flow");
     assert_eq!(p.posterior_version, 1);
     assert_eq!(

@@ -24,9 +24,10 @@ import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-# The recording fixture hung (no output within 200 s) the one time it ran: spokes block until
-# the hub listens, and the fixture's start order is suspect. Skipped until fixed.
-pytestmark = pytest.mark.skip(reason="recording fixture hangs; see the module comment")
+# Skipped until fixed: the first reader test fails on this fixture's recording (the plant at
+# --speed max finishes its 3000 samples in ~40 ms, before this process's session has put its
+# posterior bytes and malformed payload), and a earlier run hung in the fixture.
+pytestmark = pytest.mark.skip(reason="fixture races the plant; see the module comment")
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 TIMEOUT_S = 60.0

@@ -324,7 +324,7 @@ pub fn predict_batch<T: Real>(p: &Posterior<T>, net: usize, rows: &[f64]) -> Res
             problem: format!("index {net}, the posterior has {} networks", p.nets.len()),
         })?;
     let n0 = spec.n_inputs();
-    if rows.len() % n0 != 0 {
+    if !rows.len().is_multiple_of(n0) {
         return Err(TwinError::Argument {
             name: "rows".into(),
             problem: format!("length {} is not a multiple of {n0} regressors", rows.len()),
