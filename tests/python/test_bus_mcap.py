@@ -14,7 +14,6 @@ import os
 import pathlib
 import shutil
 import signal
-import socket
 import subprocess
 import time
 
@@ -29,40 +28,9 @@ from mcap.reader import NonSeekingReader, make_reader
 # posterior bytes and malformed payload), and a earlier run hung in the fixture.
 pytestmark = pytest.mark.skip(reason="fixture races the plant; see the module comment")
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-TIMEOUT_S = 60.0
+from busutil import ROOT, TIMEOUT_S, bin_path, client_config, free_port
+
 N_SAMPLES = 3000
-
-
-def bin_path(name: str) -> pathlib.Path:
-    d = pathlib.Path(os.environ.get("GASLIFT_BIN_DIR", ROOT / "target" / "debug"))
-    p = d / name
-    if not p.exists():
-        pytest.fail(f"{p} not found: run `cargo build --bins` or set GASLIFT_BIN_DIR")
-    return p
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def client_config(port: int) -> zenoh.Config:
-    return zenoh.Config.from_json5(
-        json.dumps(
-            {
-                "mode": "client",
-                # Wait for the plant (the hub) to listen, as the Rust spokes do.
-                "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"], "timeout_ms": -1},
-                "listen": {"endpoints": []},
-                "scouting": {
-                    "multicast": {"enabled": False},
-                    "gossip": {"enabled": False},
-                },
-            }
-        )
-    )
 
 
 def wait_for(pred, what: str, timeout: float = TIMEOUT_S) -> None:

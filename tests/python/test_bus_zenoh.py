@@ -9,49 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import pathlib
 import queue
-import socket
 import subprocess
 
 import jsonschema
 import pytest
 import zenoh
-
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-TIMEOUT_S = 60.0
-
-
-def bin_path(name: str) -> pathlib.Path:
-    d = pathlib.Path(os.environ.get("GASLIFT_BIN_DIR", ROOT / "target" / "debug"))
-    p = d / name
-    if not p.exists():
-        pytest.fail(f"{p} not found: run `cargo build --bins` or set GASLIFT_BIN_DIR")
-    return p
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def client_config(port: int) -> zenoh.Config:
-    """Client mode on loopback, no scouting: the same default the Rust spokes use."""
-    return zenoh.Config.from_json5(
-        json.dumps(
-            {
-                "mode": "client",
-                # Wait for the plant (the hub) to listen, as the Rust spokes do.
-                "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"], "timeout_ms": -1},
-                "listen": {"endpoints": []},
-                "scouting": {
-                    "multicast": {"enabled": False},
-                    "gossip": {"enabled": False},
-                },
-            }
-        )
-    )
+from busutil import ROOT, TIMEOUT_S, bin_path, client_config, free_port
 
 
 def test_zenoh_minor_version_matches_the_rust_crate():
