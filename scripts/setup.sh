@@ -24,7 +24,10 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "$want" >"$stamp"
 fi
 
-# The Python package and its pyo3 extension (built by maturin through pip).
+# The Python package and its pyo3 extension (built by maturin through pip). With
+# --no-build-isolation, maturin's PEP 517 hook runs the `maturin` executable from PATH, so the
+# venv's bin folder must be on it (CI does not activate the venv).
+export PATH="$PWD/.venv/bin:$PATH"
 if [ -f py/offline_train/pyproject.toml ]; then
   log "installing py/offline_train (builds the Rust extension)"
   .venv/bin/pip install -q --no-build-isolation ./py/offline_train
