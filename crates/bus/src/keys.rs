@@ -82,6 +82,10 @@ impl Keys {
     pub fn twin_posterior(&self) -> String {
         self.key("twin/posterior")
     }
+    /// The online-learning service's status, [`crate::msg::TrainerStatus`].
+    pub fn trainer_status(&self) -> String {
+        self.key("trainer/status")
+    }
     /// Twin status, [`crate::msg::TwinStatus`].
     pub fn twin_status(&self) -> String {
         self.key("twin/status")

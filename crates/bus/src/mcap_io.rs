@@ -443,17 +443,40 @@ pub struct ReplaySummary {
 
 /// Republish a recording on `site` (the recorded key's site part is replaced, so a recording
 /// of `lab` can be replayed onto `test`), pacing by log time scaled by `speed`, until done or
-/// `shutdown`.
+/// `shutdown`. First wait up to `wait_subscriber` for a subscriber to the site's keys, so that
+/// a replay started before its audience is not published into the void.
 pub fn replay(
     session: &zenoh::Session,
     keys: &Keys,
     path: &Path,
     speed: Speed,
+    wait_subscriber: Duration,
     shutdown: &AtomicBool,
 ) -> Result<ReplaySummary, BusError> {
     let rec = read_recording(path)?;
     if let Some(t) = &rec.truncated {
         tracing::warn!(path = %path.display(), "recording is cut short, replaying what is complete: {t}");
+    }
+    if !wait_subscriber.is_zero() {
+        // A publisher on the site's wildcard matches any subscriber to one of its keys.
+        let probe = session
+            .declare_publisher(keys.all())
+            .wait()
+            .map_err(|e| BusError::zenoh(format!("declare publisher on {}", keys.all()), e))?;
+        let start = Instant::now();
+        let matching = || {
+            probe
+                .matching_status()
+                .wait()
+                .map(|m| m.matching())
+                .unwrap_or(false)
+        };
+        while !matching() && start.elapsed() < wait_subscriber && !shutdown.load(Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if !matching() {
+            tracing::warn!(waited = ?wait_subscriber, "no subscriber to {}; replaying anyway", keys.all());
+        }
     }
     let mut pubs: HashMap<(String, String), zenoh::pubsub::Publisher<'static>> = HashMap::new();
     let start = Instant::now();

@@ -401,6 +401,11 @@ pub struct DoeRequest {
     /// Valve openings per well [1] held during the design; `null` uses the plant's current
     /// (true) openings, which is "the requested disturbance state" of an identified drift.
     pub v_o: Option<Vec<f64>>,
+    /// Openings per well at the end of a continuing degradation: when given, each
+    /// experiment's openings are drawn between `v_o` and `v_o_end` (a DoE "along the slope",
+    /// scenario 3); `null` holds `v_o`.
+    #[serde(default)]
+    pub v_o_end: Option<Vec<f64>>,
     /// Seed of the design and of the sensor noise.
     pub seed: u64,
     /// Sensor noise on (the default) or off.
@@ -423,6 +428,9 @@ bus_message!(DoeRequest, "gaslift.DoeRequest", 1, "plant/doe", |s, c| {
         .f(|| "experiment_s".into(), s.experiment_s);
     if let Some(v) = &s.v_o {
         c.v("v_o", v);
+    }
+    if let Some(v) = &s.v_o_end {
+        c.v("v_o_end", v);
     }
 });
 
@@ -591,6 +599,10 @@ pub struct Cognitive {
     pub trackers: Vec<Tracker>,
     /// Events at this sample (often empty).
     pub events: Vec<CognitiveEvent>,
+    /// The twin is holding a lockstep clock while it trains: this message reports events and
+    /// is not the go-ahead for the next sample (which follows, without it, after the swap).
+    #[serde(default)]
+    pub clock_held: bool,
 }
 
 /// The Heaviside count of one target over the moving horizon.
@@ -644,6 +656,15 @@ pub enum CognitiveEvent {
         /// Why.
         reason: String,
     },
+    /// A transition of the node's state machine, with its reason.
+    Transition {
+        /// State left.
+        from: String,
+        /// State entered (the same as `from` for a notification the node took note of).
+        to: String,
+        /// Why.
+        reason: String,
+    },
     /// Anything else, as text.
     Note {
         /// Free text.
@@ -654,7 +675,7 @@ pub enum CognitiveEvent {
 bus_message!(
     Cognitive,
     "gaslift.Cognitive",
-    1,
+    2,
     "twin/cognitive",
     |s, c| {
         c.f(|| "t_s".into(), s.t_s);
@@ -735,6 +756,53 @@ bus_message!(
                 }
             }
         }
+    }
+);
+
+/// What the online-learning service (`python -m offline_train serve`) is doing
+/// (`trainer/status`): alive, working on a request, done, or failed with the reason.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrainerStatus {
+    /// Wire format version, [`TrainerStatus::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// The trainer instance.
+    pub trainer_id: String,
+    /// The [`RetrainRequest::request_id`] this is about (`null` for `ready`).
+    pub request_id: Option<String>,
+    pub state: TrainerState,
+    /// Free text: the stage, or the reason of a failure.
+    #[serde(default)]
+    pub detail: String,
+    /// The accepted posterior version (`pushed`).
+    #[serde(default)]
+    pub version: Option<u64>,
+    /// Wall time from taking the request to this message [s].
+    #[serde(default)]
+    pub wall_s: Option<f64>,
+}
+
+/// States of a [`TrainerStatus`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainerState {
+    /// Idle and subscribed (repeated while idle).
+    Ready,
+    /// Took the request and is training.
+    Accepted,
+    /// The twin accepted the new posterior.
+    Pushed,
+    /// Gave up on the request (`detail` says why, including a rejection by the twin).
+    Failed,
+}
+
+bus_message!(
+    TrainerStatus,
+    "gaslift.TrainerStatus",
+    1,
+    "trainer/status",
+    |s, c| {
+        c.o(|| "wall_s".into(), s.wall_s);
     }
 );
 

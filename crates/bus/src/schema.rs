@@ -3,7 +3,7 @@
 
 use crate::msg::{
     BusMessage, Cognitive, DoeChunk, DoeRequest, Forecast, Meas, PlantCmd, PlantStatus,
-    PosteriorReply, Pred, RetrainRequest, TwinStatus,
+    PosteriorReply, Pred, RetrainRequest, TrainerStatus, TwinStatus,
 };
 
 /// The JSON Schema of `T`, pretty-printed, with a trailing newline.
@@ -47,6 +47,7 @@ pub fn all() -> Vec<SchemaEntry> {
         entry::<Cognitive>(),
         entry::<RetrainRequest>(),
         entry::<PosteriorReply>(),
+        entry::<TrainerStatus>(),
         entry::<TwinStatus>(),
     ]
 }
@@ -64,6 +65,7 @@ pub fn for_put_topic(topic: &str) -> Option<SchemaEntry> {
         "twin/cognitive" => entry::<Cognitive>(),
         "twin/retrain" => entry::<RetrainRequest>(),
         "twin/status" => entry::<TwinStatus>(),
+        "trainer/status" => entry::<TrainerStatus>(),
         _ => return None,
     })
 }
@@ -81,6 +83,7 @@ pub fn check_put_payload(topic: &str, payload: &[u8]) -> Option<Result<(), crate
         "twin/cognitive" => decode::<Cognitive>(payload).map(drop),
         "twin/retrain" => decode::<RetrainRequest>(payload).map(drop),
         "twin/status" => decode::<TwinStatus>(payload).map(drop),
+        "trainer/status" => decode::<TrainerStatus>(payload).map(drop),
         _ => return None,
     })
 }

@@ -85,13 +85,16 @@ fn spoke_to_spoke_through_the_hub_in_order() {
 
 /// A bad payload of each kind for a message whose good encoding is `good`.
 fn bad_payloads(good: &str) -> Vec<Vec<u8>> {
+    // The good message's own version field, whatever its version.
+    let v: serde_json::Value = serde_json::from_str(good).unwrap();
+    let field = format!(r#""schema_version":{}"#, v["schema_version"]);
     vec![
         b"{ this is not json".to_vec(),
         vec![0xff, 0xfe, 0x00],
-        good.replacen(r#""schema_version":1"#, r#""schema_version":99"#, 1)
+        good.replacen(&field, r#""schema_version":99"#, 1)
             .into_bytes(),
-        good.replacen(r#""schema_version":1,"#, "", 1).into_bytes(),
-        br#"{"schema_version":1}"#.to_vec(),
+        good.replacen(&format!("{field},"), "", 1).into_bytes(),
+        format!("{{{field}}}").into_bytes(),
         b"[1,2,3]".to_vec(),
     ]
 }
@@ -207,7 +210,7 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
         a,
         b,
         Cognitive {
-            schema_version: 1,
+            schema_version: 2,
             run_id: "r".into(),
             seq: 9,
             t_s: 9.0,
@@ -215,6 +218,7 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
             state: "monitoring".into(),
             trackers: vec![],
             events: vec![CognitiveEvent::Swapped { version: 2 }],
+            clock_held: false,
         },
     );
     check_key(
