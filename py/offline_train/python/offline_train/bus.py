@@ -60,16 +60,27 @@ def push_posterior(
     connect: str = "tcp/127.0.0.1:7447",
     site: str = "lab",
     timeout_s: float = 10.0,
+    session=None,
 ) -> int:
-    """Send a posterior to ``gaslift/<site>/twin/posterior``; return the accepted version."""
+    """Send a posterior to ``gaslift/<site>/twin/posterior``; return the accepted version.
+
+    ``session``: an open ``zenoh.Session`` to push through (a long-running caller such as the
+    online service keeps one, with its routes already known); ``None`` opens one to
+    ``connect`` for this push.
+    """
     import zenoh
 
     data = path_or_bytes if isinstance(path_or_bytes, bytes) else Path(path_or_bytes).read_bytes()
     key = f"gaslift/{site}/twin/posterior"
-    with zenoh.open(_session_config(connect)) as session:
-        replies = session.get(key, payload=data, timeout=timeout_s)
-        for reply in replies:
-            if reply.ok is not None:
-                return parse_reply(reply.ok.payload.to_bytes())
-            raise PushRejected(reply.err.payload.to_string())
+    if session is not None:
+        return _push(session, key, data, timeout_s, connect)
+    with zenoh.open(_session_config(connect)) as s:
+        return _push(s, key, data, timeout_s, connect)
+
+
+def _push(session, key: str, data: bytes, timeout_s: float, connect: str) -> int:
+    for reply in session.get(key, payload=data, timeout=timeout_s):
+        if reply.ok is not None:
+            return parse_reply(reply.ok.payload.to_bytes())
+        raise PushRejected(reply.err.payload.to_string())
     raise TimeoutError(f"no twin answered on {key} via {connect} within {timeout_s} s")

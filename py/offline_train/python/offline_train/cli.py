@@ -1,4 +1,5 @@
-"""``python -m offline_train`` / ``offline-train``: one subcommand per stage, and ``pipeline``."""
+"""``python -m offline_train`` / ``offline-train``: one subcommand per stage, ``pipeline``, ``push``,
+``serve`` (the online-learning service) and ``scenario-figure``."""
 
 from __future__ import annotations
 
@@ -25,8 +26,27 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("file", type=Path)
     q.add_argument("--connect", default="tcp/127.0.0.1:7447")
     q.add_argument("--site", default="lab")
+    q = sub.add_parser("serve", help="online learning: answer the twin's retrain requests with new posteriors")
+    q.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh endpoint (peer, no listen, no scouting)")
+    q.add_argument("--site", default="lab")
+    q.add_argument("--model", type=Path, default=Path("models/default.safetensors"), help="posterior to start from")
+    q.add_argument("--config", default="online", help="TOML file, or 'online' / 'quick' for the packaged ones")
+    q.add_argument("--once", action="store_true", help="exit after the first request (exit code 1 if it failed)")
+    q.add_argument("--workdir", type=Path, default=None, help="also write each new posterior and its provenance here")
+    q = sub.add_parser("scenario-figure", help="the paper's scenario figure from a scenario run folder")
+    q.add_argument("--run", type=Path, required=True, help="folder with trace.csv, events.json, scorecard.json")
+    q.add_argument("--out", type=Path, default=None, help="output PNG (default RUN/scenario.png)")
     args = ap.parse_args(argv)
     try:
+        if args.cmd == "serve":
+            from .serve import serve
+
+            return serve(args.connect, args.site, args.model, args.config, args.once, args.workdir)
+        if args.cmd == "scenario-figure":
+            from .scenario_figure import scenario_figure
+
+            print(f"wrote {scenario_figure(args.run, args.out)}")
+            return 0
         if args.cmd == "push":
             from .bus import push_posterior
 

@@ -18,15 +18,22 @@ from scipy.stats import qmc
 DESIGN_COLUMNS = ["well1.q_g_slpm", "well2.q_g_slpm", "well3.q_g_slpm", "p_pump_bar"]
 
 
-def lhs_design(n: int, q_g_bounds: Sequence[float], p_pump_bounds: Sequence[float], seed: int) -> np.ndarray:
-    """``[n, 4]`` Latin hypercube (scipy.stats.qmc) scaled to the bounds."""
+def lhs_design(
+    n: int, q_g_bounds: Sequence[float], p_pump_bounds: Sequence[float], seed: int, extra_dims: int = 0
+) -> np.ndarray:
+    """``[n, 4]`` Latin hypercube (scipy.stats.qmc) scaled to the bounds.
+
+    ``extra_dims`` more columns of the same hypercube follow, left in [0, 1] (the online
+    service draws each experiment's valve openings along a degradation with one).
+    """
     if n < 2:
         raise ValueError(f"doe.n_experiments must be >= 2, got {n}")
     (ql, qh), (pl, ph) = q_g_bounds, p_pump_bounds
     if not (0 < ql < qh and 0 < pl < ph):
         raise ValueError(f"doe bounds must be positive and increasing: Q_g {q_g_bounds}, P_pump {p_pump_bounds}")
-    u = qmc.LatinHypercube(d=4, seed=seed).random(n)
-    return qmc.scale(u, [ql, ql, ql, pl], [qh, qh, qh, ph])
+    u = qmc.LatinHypercube(d=4 + extra_dims, seed=seed).random(n)
+    u[:, :4] = qmc.scale(u[:, :4], [ql, ql, ql, pl], [qh, qh, qh, ph])
+    return u if extra_dims else u[:, :4]
 
 
 def correlation(design: np.ndarray) -> tuple[np.ndarray, float]:
@@ -37,7 +44,7 @@ def correlation(design: np.ndarray) -> tuple[np.ndarray, float]:
 
 def simulate(
     design: np.ndarray,
-    v_o: Sequence[float],
+    v_o: Sequence[float] | np.ndarray,
     duration_s: float,
     dt_s: float,
     sensor_noise: bool,
@@ -51,6 +58,7 @@ def simulate(
     Returns flat columns with CONTRACTS.md names plus ``experiment`` (int) and ``t_s`` as the
     time of the whole chained run.  Chunks exist only for the progress bar; each chunk's first
     experiment starts from the previous chunk's last design point, as in one batch.
+    ``v_o``: the three valve openings for every experiment, or ``[n, 3]``, one row each.
     """
     from . import _native
 
@@ -58,7 +66,10 @@ def simulate(
     t = round(duration_s / dt_s)
     if t < 2:
         raise ValueError(f"doe.duration_s must cover at least 2 samples, got {duration_s} s at {dt_s} s")
-    v = np.ascontiguousarray(np.tile(np.asarray(v_o, dtype=np.float64), (n, 1)))
+    v = np.asarray(v_o, dtype=np.float64)
+    v = np.ascontiguousarray(np.tile(v, (n, 1)) if v.ndim == 1 else v)
+    if v.shape != (n, 3):
+        raise ValueError(f"doe: v_o must hold 3 openings or one row of 3 per experiment, got shape {v.shape}")
     parts: dict[str, list[np.ndarray]] = {}
     for s in range(0, n, chunk):
         e = min(n, s + chunk)

@@ -61,7 +61,7 @@ class Trainer:
             loss = torch.mean((self.model(self.x_tr[idx]) - self.y_tr[idx]) ** 2)
             loss.backward()
             self.opt.step()
-            tot += float(loss) * len(idx)
+            tot += float(loss.detach()) * len(idx)
         val = self.val_loss()
         if not np.isfinite(val):
             val = float("inf")

@@ -1,0 +1,803 @@
+"""``python -m offline_train serve``: the online-learning service of the paper's cognitive loop.
+
+The twin asks for online learning on ``gaslift/<site>/twin/retrain``; the service answers with
+a new posterior pushed to ``twin/posterior`` (the same queryable ``push`` uses) and reports
+what it does on ``trainer/status``.  Per request, for each requested well:
+
+1. data: an offline DoE at the requested state through the plant model (the extension's
+   ``simulate_batch``, as the ``doe`` stage), or the inline process data (one long
+   experiment, cut into blocks so that the train/validation split is by block);
+2. transfer learning: the serving posterior's mean network (mean over K of each tensor)
+   fine-tuned with the ``train`` stage's Trainer, the spec's scalers kept so that the twin's
+   spec stays compatible;
+3. the ``mcmc`` stage's sampler around the fine-tuned weights for K draws, K that of the
+   serving posterior (every network of a file has the same K);
+4. ``noise_std`` recalibrated on the validation data to the band stage's coverage, with the
+   file's ``band.noise_k`` (shared by all networks) left alone.
+
+Networks of wells not requested keep their tensors byte for byte and their spec entries.
+The service holds one zenoh session; zenoh's callbacks only queue, the main thread trains.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+from tqdm.auto import tqdm
+
+from . import band as bandmod
+from . import bus, doe, export, mcmc, narx
+from .config import BandConfig, _fill
+from .msgs import (
+    DoeRequest,
+    Meas,
+    MessageError,
+    OfflineDoe,
+    ProcessData,
+    RetrainRequest,
+    TrainerStatus,
+    request_id_of,
+)
+from .train import Trainer
+
+# ---------------------------------------------------------------------------------------
+# Settings (configs/online.toml)
+
+
+@dataclass
+class FinetuneConfig:
+    epochs: int = 40
+    patience: int = 6
+    lr: float = 1e-3
+    batch_size: int = 512
+    min_steps: int = 2000
+    """At least this many Adam steps: a small dataset (process data) gets more epochs."""
+    val_fraction: float = 0.2
+    max_train_rows: int = 0
+
+
+@dataclass
+class ProcessConfig:
+    block_samples: int = 200
+
+
+@dataclass
+class OnlineBandConfig:
+    target_coverage: float = 0.0
+    """0: the serving posterior's own calibration target (provenance), else the band stage's."""
+
+
+@dataclass
+class ServiceConfig:
+    status_interval_s: float = 2.0
+    push_timeout_s: float = 30.0
+
+
+def _online_mcmc_default() -> mcmc.MCMCConfig:
+    return mcmc.MCMCConfig(
+        n_samples=1500, burn_in=500, batch_size=512, jac_rows=1024, mode_iters=50, trace_points=50, keep=4
+    )
+
+
+@dataclass
+class OnlineConfig:
+    name: str = "online"
+    seed: int = 0
+    torch_threads: int = 1
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    mcmc: mcmc.MCMCConfig = field(default_factory=_online_mcmc_default)
+    """``keep`` is not a setting here: it follows from the serving posterior's K."""
+    process: ProcessConfig = field(default_factory=ProcessConfig)
+    band: OnlineBandConfig = field(default_factory=OnlineBandConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
+
+    def validate(self, where: str) -> None:
+        f = self.finetune
+        if f.epochs < 1 or f.batch_size < 1 or f.patience < 1:
+            raise ValueError(f"{where}: finetune.epochs, finetune.batch_size and finetune.patience must be >= 1")
+        if not f.lr > 0:
+            raise ValueError(f"{where}: finetune.lr must be positive, got {f.lr}")
+        if not 0 < f.val_fraction < 1:
+            raise ValueError(f"{where}: finetune.val_fraction must be in (0, 1), got {f.val_fraction}")
+        if self.process.block_samples < 20:
+            raise ValueError(f"{where}: process.block_samples must be >= 20, got {self.process.block_samples}")
+        if not 0 <= self.band.target_coverage < 1:
+            raise ValueError(f"{where}: band.target_coverage must be in [0, 1), got {self.band.target_coverage}")
+        if not self.service.status_interval_s > 0 or not self.service.push_timeout_s > 0:
+            raise ValueError(f"{where}: service.status_interval_s and service.push_timeout_s must be positive")
+        try:
+            dataclasses.replace(self.mcmc, keep=min(4, self.mcmc.n_samples - self.mcmc.burn_in)).validate()
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from e
+
+
+def load_config(path: str | Path = "online") -> OnlineConfig:
+    """Read the service's settings: a TOML file, or a packaged one by name (``online`` or
+    ``online.toml``, ``quick`` = ``configs/online_quick.toml``); an unknown field is an error
+    naming it."""
+    p = Path(path)
+    packaged = None
+    # A bare name, or a packaged file's name (``online.toml``) that is not a file here.
+    if not p.exists() and p.parent == Path(".") and p.suffix in ("", ".toml"):
+        stem = p.stem if p.stem.startswith("online") else f"online_{p.stem}"
+        res = resources.files("offline_train") / "configs" / f"{stem}.toml"
+        if not res.is_file():
+            raise FileNotFoundError(f"{path}: no such file, and no packaged online config configs/{stem}.toml")
+        packaged = res
+    if packaged is not None:
+        text, where = packaged.read_text(), f"configs/{packaged.name}"
+    else:
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: config file not found")
+        text, where = p.read_text(), str(p)
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{where}: {e}") from e
+    if "keep" in table.get("mcmc", {}):
+        raise ValueError(
+            f"{where}.mcmc.keep: not a setting here (the draws kept follow from the serving posterior's K)"
+        )
+    cfg = OnlineConfig()
+    _fill(cfg, table, where)
+    cfg.validate(where)
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------
+# Training data
+
+
+@dataclass
+class TrainingData:
+    columns: dict[str, np.ndarray]
+    """CONTRACTS.md names plus ``experiment`` (contiguous ids)."""
+    description: str
+    detail: dict[str, Any]
+
+
+def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
+    """The requested DoE through the plant model; experiments leaving the envelope dropped."""
+    if d.v_o is None:
+        raise ValueError(
+            "data.doe.v_o is null: the trainer simulates its own copy of the plant model and needs the openings "
+            "of the requested state (3 values)"
+        )
+    v0 = np.asarray(d.v_o, dtype=np.float64)
+    if v0.shape != (narx.N_WELLS,):
+        raise ValueError(f"data.doe.v_o: expected {narx.N_WELLS} openings, got {len(d.v_o)}")
+    v_end = None if d.v_o_end is None else np.asarray(d.v_o_end, dtype=np.float64)
+    if v_end is not None and v_end.shape != (narx.N_WELLS,):
+        raise ValueError(f"data.doe.v_o_end: expected {narx.N_WELLS} openings, got {len(d.v_o_end or [])}")
+    for name, v in (("v_o", v0), ("v_o_end", v_end)):
+        if v is not None and not ((v > 0) & (v <= 1)).all():
+            raise ValueError(f"data.doe.{name}: openings must be in (0, 1], got {v.tolist()}")
+    if d.n_experiments < 2:
+        raise ValueError(f"data.doe.n_experiments must be >= 2, got {d.n_experiments}")
+    design = doe.lhs_design(d.n_experiments, d.q_g_slpm, d.p_pump_bar, d.seed, extra_dims=0 if v_end is None else 1)
+    if v_end is None:
+        v = v0
+    else:
+        # One more LHS dimension: where along the degradation each experiment sits.
+        v = v0 + design[:, 4:5] * (v_end - v0)
+        design = design[:, :4]
+    # Noise streams are per seed (a u64 on the bus) and experiment: fold into what simulate
+    # multiplies up without overflowing the extension's u64.
+    data = doe.simulate(design, v, d.experiment_s, dt_s, d.noise, d.seed % 2**32)
+    bad = doe.unphysical_experiments(data)
+    if len(bad):
+        data = doe.drop_experiments(data, bad)
+    if len(np.unique(data["experiment"])) < 2:
+        raise ValueError(f"data.doe: only {len(np.unique(data['experiment']))} experiment(s) left in the envelope")
+    along = "" if v_end is None else f" .. {v_end.tolist()} (drawn per experiment)"
+    desc = (
+        f"plant_sim LHS {d.n_experiments} x {d.experiment_s} s at v_o {v0.tolist()}{along}, "
+        f"Q_g {list(d.q_g_slpm)} sL/min, P_pump {list(d.p_pump_bar)} bar, seed {d.seed}, "
+        f"noise {'on' if d.noise else 'off'}; {len(bad)} experiment(s) dropped"
+    )
+    detail = {
+        "mode": "offline_doe",
+        "doe_request_id": d.request_id,
+        "n_experiments": d.n_experiments,
+        "experiment_s": d.experiment_s,
+        "v_o": v0.tolist(),
+        "v_o_end": None if v_end is None else v_end.tolist(),
+        "seed": d.seed,
+        "noise": d.noise,
+        "dropped_experiments": bad.tolist(),
+        "rows": len(data["experiment"]),
+    }
+    return TrainingData(data, desc, detail)
+
+
+def process_data(p: ProcessData, block_samples: int) -> TrainingData:
+    """Inline Meas samples -> columns; a seq gap (or a new run_id) starts a new experiment,
+    and each experiment is cut into blocks of ``block_samples`` for the split."""
+    if p.samples is None:
+        raise ValueError(
+            f"data.samples is null: this trainer reads process data inline only (recording {p.recording!r} is not read)"
+        )
+    if p.to_seq < p.from_seq:
+        raise ValueError(f"data.to_seq ({p.to_seq}) is before data.from_seq ({p.from_seq})")
+    samples = [(i, m) for i, m in enumerate(p.samples) if p.from_seq <= m.seq <= p.to_seq]
+    if len(samples) < 2 * block_samples:
+        raise ValueError(
+            f"data.samples: {len(samples)} sample(s) in seq {p.from_seq}..={p.to_seq}, need at least "
+            f"{2 * block_samples} (two blocks of process.block_samples)"
+        )
+    wells = sorted(w.well for w in samples[0][1].wells)
+    cols: dict[str, list[float]] = {"t_s": [], "p_pump_bar": []}
+    for w in wells:
+        for v in ("q_g_slpm", "q_l_lpm", "p_rh_bar", "m_g_kg", "m_l_kg", "v_o"):
+            cols[f"well{w}.{v}"] = []
+    seg = np.zeros(len(samples), dtype=np.int64)
+    prev: Meas | None = None
+    for j, (i, m) in enumerate(samples):
+        by_well = {w.well: w for w in m.wells}
+        if sorted(by_well) != wells:
+            raise ValueError(f"data.samples[{i}].wells: wells {sorted(by_well)}, the first sample has {wells}")
+        if prev is not None:
+            seg[j] = seg[j - 1] + (m.run_id != prev.run_id or m.seq != prev.seq + 1)
+        prev = m
+        cols["t_s"].append(m.t_s)
+        cols["p_pump_bar"].append(m.p_pump_bar)
+        for w in wells:
+            wm = by_well[w]
+            for v in ("q_g_slpm", "q_l_lpm", "p_rh_bar", "m_g_kg", "m_l_kg"):
+                cols[f"well{w}.{v}"].append(getattr(wm, v))
+            cols[f"well{w}.v_o"].append(math.nan if wm.v_o is None else wm.v_o)
+    data = {k: np.asarray(v, dtype=np.float64) for k, v in cols.items()}
+    # Block index inside each segment, then one id per (segment, block).
+    pos = narx.experiment_positions(seg)
+    key = seg * (len(seg) + 1) + pos // block_samples
+    data["experiment"] = np.cumsum(np.r_[0, key[1:] != key[:-1]]).astype(np.int64)
+    n_seg = int(seg[-1]) + 1
+    seqs = [m.seq for _, m in samples]
+    desc = (
+        f"process data run {samples[0][1].run_id!r} seq {min(seqs)}..={max(seqs)}: {len(samples)} samples in "
+        f"{n_seg} segment(s), split by {block_samples}-sample blocks"
+    )
+    detail = {
+        "mode": "process_data",
+        "from_seq": p.from_seq,
+        "to_seq": p.to_seq,
+        "samples": len(samples),
+        "outside_range": len(p.samples) - len(samples),
+        "segments": n_seg,
+        "blocks": int(data["experiment"][-1]) + 1,
+        "block_samples": block_samples,
+    }
+    return TrainingData(data, desc, detail)
+
+
+def split_train_val(exp: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded split of the distinct experiment ids into training and validation sets."""
+    ids = np.unique(exp)
+    if len(ids) < 2:
+        raise ValueError(f"need at least 2 experiments (or blocks) to split, got {len(ids)}")
+    ids = np.random.default_rng(seed).permutation(ids)
+    n_va = min(len(ids) - 1, max(1, round(val_fraction * len(ids))))
+    return np.sort(ids[n_va:]), np.sort(ids[:n_va])
+
+
+# ---------------------------------------------------------------------------------------
+# Transfer learning of one network
+
+
+def _load_flat(model: narx.MisoMLP, theta: np.ndarray) -> None:
+    """Set the model's weights in place (the optimizer keeps its references) from posterior order."""
+    off = 0
+    with torch.no_grad():
+        for lin in (m for m in model.net if isinstance(m, torch.nn.Linear)):
+            for prm in (lin.weight, lin.bias):
+                n = prm.numel()
+                prm.copy_(torch.as_tensor(theta[off : off + n], dtype=prm.dtype).view_as(prm))
+                off += n
+    if off != theta.size:
+        raise ValueError(f"parameter vector has {theta.size} entries, the network needs {off}")
+
+
+@dataclass
+class NetResult:
+    draws: np.ndarray
+    """``[K, P]`` float64 in posterior order."""
+    noise_std: float
+    info: dict[str, Any]
+    times: dict[str, float]
+
+
+def retrain_net(
+    spec: narx.NetSpec,
+    theta_parent: np.ndarray,
+    data: dict[str, np.ndarray],
+    train_ids: np.ndarray,
+    val_ids: np.ndarray,
+    band_spec: bandmod.BandSpec,
+    target_coverage: float,
+    cfg: OnlineConfig,
+    seed: int,
+) -> NetResult:
+    """Fine-tune from the posterior mean, sample K draws around it, recalibrate noise_std."""
+    k = theta_parent.shape[0]
+    exp = data["experiment"]
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    xy = {}
+    for name, ids in (("train", train_ids), ("val", val_ids)):
+        x, y, _ = narx.build_xy(data, exp, spec.regressors, spec.target, np.flatnonzero(np.isin(exp, ids)))
+        xy[name] = ((x - spec.x_mean) / spec.x_std, (y - spec.y_mean) / spec.y_std, x, y)
+    x_tr, y_tr, _, _ = xy["train"]
+    x_va, y_va, x_va_raw, y_va_raw = xy["val"]
+    if len(y_tr) < 50 or len(y_va) < 20:
+        raise ValueError(
+            f"{spec.name}: {len(y_tr)} training and {len(y_va)} validation rows after the lags, need 50 and 20"
+        )
+    if cfg.finetune.max_train_rows and len(y_tr) > cfg.finetune.max_train_rows:
+        sel = np.random.default_rng(seed).choice(len(y_tr), cfg.finetune.max_train_rows, replace=False)
+        x_tr, y_tr = x_tr[sel], y_tr[sel]
+
+    # 1. Fine-tune the mean network (the paper's transfer learning), scalers unchanged.
+    theta_mean = theta_parent.mean(axis=0)
+    f = cfg.finetune
+    tr = Trainer(x_tr, y_tr, x_va, y_va, spec.hidden, spec.activation, f.lr, f.batch_size, seed)
+    _load_flat(tr.model, theta_mean)
+    mse_before = tr.val_loss()
+    epochs = max(f.epochs, math.ceil(f.min_steps / math.ceil(len(y_tr) / f.batch_size)))
+    res = tr.fit(epochs, f.patience)
+    mse_after = tr.val_loss()
+    kept_parent = not mse_after < mse_before
+    if kept_parent:
+        # Training made validation worse (nothing to learn here): sample around the parent.
+        _load_flat(tr.model, theta_mean)
+        mse_after = mse_before
+    theta_ft = tr.model.flat()[0]
+    with torch.no_grad():
+        r = tr.model(torch.as_tensor(x_tr, dtype=torch.float32)).numpy() - y_tr
+    sigma_s = max(float(np.sqrt(np.mean(r**2))), 1e-6)
+    times["finetune"] = time.perf_counter() - t0
+
+    # 2. MCMC around the fine-tuned weights: K draws (pooled over chains, evenly thinned).
+    t0 = time.perf_counter()
+    keep = math.ceil(k / cfg.mcmc.n_chains)
+    if keep > cfg.mcmc.n_samples - cfg.mcmc.burn_in:
+        raise ValueError(
+            f"mcmc.n_samples - mcmc.burn_in = {cfg.mcmc.n_samples - cfg.mcmc.burn_in} steps cannot give "
+            f"{keep} draws per chain (K = {k} over {cfg.mcmc.n_chains} chains)"
+        )
+    mc = dataclasses.replace(cfg.mcmc, keep=max(4, keep), seed=seed)
+    sizes, act = spec.layer_sizes, spec.activation
+
+    def fwd(theta: torch.Tensor, xb: torch.Tensor) -> torch.Tensor:
+        return narx.mlp_forward(theta, xb, sizes, act)
+
+    post = mcmc.GaussianPosterior(
+        fwd,
+        torch.as_tensor(x_tr, dtype=torch.float32),
+        torch.as_tensor(y_tr, dtype=torch.float32),
+        sigma=sigma_s,
+        prior_std=mc.prior_std,
+    )
+    # The sampler's step cap comes from a few minibatches' curvature; on small datasets a
+    # chain can still hit a sharper batch and diverge after burn-in.  Retry with a tenth of the
+    # step (twice), recorded, before giving up on the request.
+    retries = 0
+    while True:
+        try:
+            mres = mcmc.sample(post, theta_ft, mc)
+            break
+        except FloatingPointError:
+            if retries == 2:
+                raise
+            retries += 1
+            mc = dataclasses.replace(mc, step_size=mc.step_size / 10)
+    pooled = mres.pooled.astype(np.float64)
+    draws = pooled[np.round(np.linspace(0, len(pooled) - 1, k)).astype(int)]
+    times["mcmc"] = time.perf_counter() - t0
+
+    # 3. noise_std: the smallest that gives the target coverage on validation with the file's
+    # noise_k (one for all networks), found as a multiple of the residual noise.
+    t0 = time.perf_counter()
+    preds = bandmod.ensemble_predict(spec, draws, x_va_raw)
+    sigma_phys = sigma_s * spec.y_std
+    if band_spec.noise_k > 0:
+        try:
+            k_rel = bandmod.calibrate_noise_k([preds], [y_va_raw], [sigma_phys], target_coverage, band_spec.kind)
+        except RuntimeError as e:
+            raise RuntimeError(f"{spec.name}: noise_std calibration: {e}") from e
+        noise_std = max(k_rel * sigma_phys / band_spec.noise_k, 1e-3 * sigma_phys)
+    else:
+        noise_std = sigma_phys
+    _, lo, hi = bandmod.band(preds, noise_std, band_spec)
+    mean_pred = preds.mean(axis=0)
+    times["calibrate"] = time.perf_counter() - t0
+    ys2 = spec.y_std**2
+    info = {
+        "rows_train": len(y_tr),
+        "rows_val": len(y_va),
+        "epochs": len(res.val_loss),
+        "best_epoch": res.best_epoch,
+        "kept_parent_mean": kept_parent,
+        "val_mse_before": mse_before * ys2,
+        "val_mse_after": mse_after * ys2,
+        "val_mse_ensemble_mean": float(np.mean((mean_pred - y_va_raw) ** 2)),
+        "val_coverage": bandmod.coverage(y_va_raw, lo, hi),
+        "noise_std_parent": spec.noise_std,
+        "noise_std": noise_std,
+        "mcmc": {
+            **{
+                kk: mres.diagnostics[kk]
+                for kk in ("rhat_max", "ess_bulk_min", "ess_bulk_median", "step_size", "wall_s")
+            },
+            "diverged_retries": retries,
+        },
+    }
+    return NetResult(draws, noise_std, info, times)
+
+
+# ---------------------------------------------------------------------------------------
+# One request, no bus
+
+
+@dataclass
+class RetrainResult:
+    blob: bytes
+    version: int
+    spec: dict[str, Any]
+    wall_s: dict[str, float]
+
+
+Progress = Callable[[str], None]
+
+
+def say(msg: str) -> None:
+    """One progress line (tqdm-safe), flushed: the scenario runner sends stdout to a log file."""
+    tqdm.write(msg, file=sys.stdout)
+    sys.stdout.flush()
+
+
+def _nets_of_wells(nets: list[narx.NetSpec], wells: list[int]) -> list[str]:
+    if not wells:
+        raise ValueError("wells: empty, nothing to retrain")
+    out = []
+    for w in dict.fromkeys(wells):
+        names = [n.name for n in nets if n.name.startswith(f"well{w}.")]
+        if not names:
+            have = sorted({n.name.split(".")[0] for n in nets})
+            raise ValueError(f"wells: well {w} has no network in the serving posterior (it has {', '.join(have)})")
+        out += names
+    return out
+
+
+def handle_request(
+    req: RetrainRequest, parent_bytes: bytes, cfg: OnlineConfig, progress: Progress | None = None
+) -> RetrainResult:
+    """Build the new posterior for ``req`` from the serving one (``parent_bytes``)."""
+    log = progress or say
+    tag = f"[retrain {req.request_id}]"
+    torch.set_num_threads(cfg.torch_threads)
+    t_all = time.perf_counter()
+    wall: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    try:
+        parent = export.read(parent_bytes)
+    except (ValueError, KeyError, json.JSONDecodeError) as e:
+        raise ValueError(f"serving posterior: {e}") from e
+    raw = st_load(parent_bytes)
+    header_len = int.from_bytes(parent_bytes[:8], "little")
+    meta = json.loads(parent_bytes[8 : 8 + header_len]).get("__metadata__", {})
+    k = parent.k
+    parent_version = int(parent.spec["version"])
+    todo = _nets_of_wells(parent.nets, req.wells)
+    band_spec = bandmod.BandSpec(**{kk: parent.spec["band"][kk] for kk in ("kind", "lower_q", "upper_q", "noise_k")})
+    prov_parent = parent.spec.get("provenance") or {}
+    target = cfg.band.target_coverage or float(
+        (prov_parent.get("band") or {}).get("target_coverage", BandConfig().target_coverage)
+    )
+    wall["load"] = time.perf_counter() - t0
+    log(f"{tag} load: posterior v{parent_version}, K = {k}, retraining {', '.join(todo)} ({wall['load']:.1f} s)")
+
+    t0 = time.perf_counter()
+    dt_s = float(parent.spec.get("dt_s", 1.0))
+    if isinstance(req.data, OfflineDoe):
+        td = doe_data(req.data.doe, dt_s)
+    else:
+        td = process_data(req.data, cfg.process.block_samples)
+    train_ids, val_ids = split_train_val(td.columns["experiment"], cfg.finetune.val_fraction, cfg.seed)
+    wall["data"] = time.perf_counter() - t0
+    log(
+        f"{tag} data: {td.description}; {len(td.columns['experiment'])} rows, "
+        f"{len(train_ids)}/{len(val_ids)} train/val experiments ({wall['data']:.1f} s)"
+    )
+
+    results: dict[str, NetResult] = {}
+    for j, name in enumerate(todo):
+        i = [n.name for n in parent.nets].index(name)
+        r = retrain_net(
+            parent.nets[i],
+            parent.thetas[i],
+            td.columns,
+            train_ids,
+            val_ids,
+            band_spec,
+            target,
+            cfg,
+            cfg.seed + 1000 * j + 1,
+        )
+        results[name] = r
+        for st, s in r.times.items():
+            wall[st] = wall.get(st, 0.0) + s
+        inf = r.info
+        log(
+            f"{tag} {name}: fine-tune {inf['epochs']} epochs, val MSE {inf['val_mse_before']:.3g} -> "
+            f"{inf['val_mse_after']:.3g} ({r.times['finetune']:.1f} s); mcmc {mcmc_label(cfg)}, "
+            f"R-hat max {inf['mcmc']['rhat_max']:.2f} ({r.times['mcmc']:.1f} s); noise_std "
+            f"{inf['noise_std_parent']:.3g} -> {r.noise_std:.3g}, val coverage {inf['val_coverage']:.3f}"
+        )
+
+    t0 = time.perf_counter()
+    version = max(parent_version, req.posterior_version) + 1
+    tensors = dict(raw)
+    dtype = next(iter(raw.values())).dtype
+    spec = copy.deepcopy(parent.spec)
+    for nd in spec["networks"]:
+        if nd["name"] not in results:
+            continue
+        ns = parent.nets[[n.name for n in parent.nets].index(nd["name"])]
+        parts = narx.unflatten(torch.as_tensor(results[nd["name"]].draws), ns.layer_sizes)
+        for pname, _ in narx.param_shapes(ns.layer_sizes):
+            key = f"{ns.name}.{pname}"
+            tensors[key] = np.ascontiguousarray(parts[pname].numpy().astype(dtype).reshape(raw[key].shape))
+        nd["noise_std"] = results[nd["name"]].noise_std
+    spec["version"] = version
+    wall["assemble"] = time.perf_counter() - t0
+    spec["provenance"] = {
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "parent_version": parent_version,
+        "retrain_request_id": req.request_id,
+        "run_id": req.run_id,
+        "request_seq": req.seq,
+        "request_t_s": req.t_s,
+        "wells": list(dict.fromkeys(req.wells)),
+        "data": td.description,
+        "data_detail": td.detail,
+        "sampler": (
+            f"{mcmc_label(cfg)} from the fine-tuned mean of v{parent_version}; K = {k} "
+            f"(pooled, evenly thinned); fine-tune Adam lr {cfg.finetune.lr}, <= {cfg.finetune.epochs} epochs"
+        ),
+        "seed": cfg.seed,
+        "config": cfg.name,
+        "retrained": {n: r.info for n, r in results.items()},
+        "unchanged": [n.name for n in parent.nets if n.name not in results],
+        "band": {"noise_k": band_spec.noise_k, "target_coverage": target},
+        "wall_s": wall,
+        "parent": {kk: prov_parent.get(kk) for kk in ("created_utc", "data", "retrain_request_id")},
+    }
+    wall["total_before_push"] = time.perf_counter() - t_all
+    meta = {**meta, "spec": json.dumps(spec)}
+    blob = st_save(tensors, metadata=meta)
+    try:
+        from . import _native
+
+        _native.Posterior.from_bytes(blob)
+    except ImportError:
+        pass
+    except Exception as e:
+        raise RuntimeError(f"the new posterior does not load in twin_core: {e}") from e
+    log(f"{tag} assemble: v{version}, {len(blob) / 1e6:.1f} MB ({time.perf_counter() - t0:.1f} s)")
+    return RetrainResult(blob, version, spec, wall)
+
+
+def mcmc_label(cfg: OnlineConfig) -> str:
+    m = cfg.mcmc
+    return f"{m.sampler} {m.n_chains} chains x {m.n_samples} steps ({m.burn_in} burn-in)"
+
+
+# ---------------------------------------------------------------------------------------
+# The service
+
+
+@dataclass
+class _Job:
+    request: RetrainRequest | None
+    request_id: str | None
+    error: str | None = None
+    """A request that failed before it was handled (undecodable, superseded)."""
+    superseded: bool = False
+
+
+class Service:
+    """One zenoh session: subscribers queue requests and posteriors, ``run`` trains and pushes."""
+
+    def __init__(
+        self,
+        connect: str,
+        site: str,
+        model: str | Path,
+        cfg: OnlineConfig,
+        once: bool = False,
+        workdir: str | Path | None = None,
+        progress: Progress | None = None,
+    ) -> None:
+        self.connect, self.site, self.cfg, self.once = connect, site, cfg, once
+        self.workdir = None if workdir is None else Path(workdir)
+        self.say = progress or say
+        p = Path(model)
+        if not p.is_file():
+            raise FileNotFoundError(f"--model {p}: no such file")
+        self._current = p.read_bytes()
+        self._current_src = str(p)
+        export.read(self._current)  # fail at start, not at the first request
+        self.trainer_id = f"trainer-{os.getpid()}"
+        self._cv = threading.Condition()
+        self._queue: list[_Job] = []
+        self._stop = threading.Event()
+        self.last_status: TrainerStatus | None = None
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+
+    def key(self, rel: str) -> str:
+        return f"gaslift/{self.site}/{rel}"
+
+    # Callbacks (zenoh's threads): decode and queue, nothing slow.
+    def _on_retrain(self, sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        try:
+            req = RetrainRequest.from_bytes(payload)
+        except MessageError as e:
+            job = _Job(None, request_id_of(payload), f"malformed retrain request: {e}")
+            with self._cv:
+                self._queue.append(job)
+                self._cv.notify_all()
+            return
+        with self._cv:
+            wells = sorted(set(req.wells))
+            for old in self._queue:
+                if old.request is not None and old.error is None and sorted(set(old.request.wells)) == wells:
+                    old.error = f"superseded by request {req.request_id} for the same wells {wells}"
+                    old.superseded = True
+            self._queue.append(_Job(req, req.request_id))
+            self._cv.notify_all()
+
+    def _on_posterior(self, sample: Any) -> None:
+        data = sample.payload.to_bytes()
+        try:
+            v = export.read(data).spec["version"]
+        except Exception as e:  # a bad announcement must not replace a good posterior
+            self.say(f"[serve] ignoring an unreadable posterior on {self.key('twin/posterior')}: {e}")
+            return
+        with self._cv:
+            self._current, self._current_src = data, f"twin/posterior v{v}"
+        self.say(f"[serve] current posterior: v{v} from the twin")
+
+    def _publish(self, pub: Any, state: str, request_id: str | None = None, **kw: Any) -> None:
+        st = TrainerStatus(self.trainer_id, state, request_id, **kw)
+        self.last_status = st
+        pub.put(st.to_bytes())
+
+    def run(self) -> int:
+        """Serve until stopped (SIGTERM, Ctrl-C, ``stop()``) or, with ``once``, one request.
+
+        Returns 0, or with ``once`` 1 when that request failed."""
+        import zenoh
+
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, _raise_interrupt)
+        rc = 0
+        try:
+            try:
+                session_cm = zenoh.open(bus._session_config(self.connect))
+            except Exception as e:  # zenoh.ZError: no endpoint, bad config
+                raise RuntimeError(f"zenoh session to {self.connect}: {e}") from e
+            with session_cm as session:
+                pub = session.declare_publisher(self.key("trainer/status"))
+                subs = [
+                    session.declare_subscriber(self.key("twin/retrain"), self._on_retrain),
+                    session.declare_subscriber(self.key("twin/posterior"), self._on_posterior),
+                ]
+                self.say(
+                    f"[serve] {self.trainer_id} on {self.connect}, site {self.site}: listening on "
+                    f"{self.key('twin/retrain')}; posterior from {self._current_src}; config {self.cfg.name}"
+                )
+                last_ready = -math.inf
+                while not self._stop.is_set():
+                    with self._cv:
+                        if not self._queue:
+                            wait = self.cfg.service.status_interval_s - (time.monotonic() - last_ready)
+                            if wait > 0:
+                                self._cv.wait(timeout=wait)
+                        job = self._queue.pop(0) if self._queue else None
+                    if self._stop.is_set():
+                        break
+                    if job is None:
+                        self._publish(pub, "ready", detail=f"posterior {self._current_src}")
+                        last_ready = time.monotonic()
+                        continue
+                    ok = self._handle(session, pub, job)
+                    last_ready = -math.inf
+                    # A superseded request does not end --once: the newer one is queued.
+                    if self.once and not job.superseded:
+                        rc = 0 if ok else 1
+                        break
+                for s in subs:
+                    s.undeclare()
+        except KeyboardInterrupt:
+            self.say("[serve] interrupted, shutting down")
+        return rc
+
+    def _handle(self, session: Any, pub: Any, job: _Job) -> bool:
+        if job.error is not None or job.request is None:
+            self.say(f"[serve] failed {job.request_id}: {job.error}")
+            self._publish(pub, "failed", job.request_id, detail=job.error or "")
+            return False
+        req = job.request
+        t0 = time.perf_counter()
+        mode = req.data.mode
+        self._publish(pub, "accepted", req.request_id, detail=f"wells {req.wells} from {mode}")
+        try:
+            with self._cv:
+                parent = self._current
+            res = handle_request(req, parent, self.cfg, self.say)
+            if self.workdir is not None:
+                self.workdir.mkdir(parents=True, exist_ok=True)
+                stem = f"posterior_v{res.version}"
+                export.write(self.workdir / f"{stem}.safetensors", res.blob)
+                (self.workdir / f"{stem}.json").write_text(json.dumps(res.spec["provenance"], indent=2))
+            tp = time.perf_counter()
+            version = bus.push_posterior(
+                res.blob, self.connect, self.site, timeout_s=self.cfg.service.push_timeout_s, session=session
+            )
+            with self._cv:
+                self._current, self._current_src = res.blob, f"pushed v{version}"
+            wall = time.perf_counter() - t0
+            self.say(
+                f"[retrain {req.request_id}] push: accepted as v{version} ({time.perf_counter() - tp:.1f} s); "
+                f"request to push {wall:.1f} s"
+            )
+            self._publish(pub, "pushed", req.request_id, detail=f"wells {req.wells}", version=version, wall_s=wall)
+            return True
+        except KeyboardInterrupt:
+            self._publish(pub, "failed", req.request_id, detail="the trainer is shutting down")
+            raise
+        except Exception as e:  # any failure is reported, and the service keeps serving
+            wall = time.perf_counter() - t0
+            reason = f"{type(e).__name__}: {e}"
+            self.say(f"[retrain {req.request_id}] failed after {wall:.1f} s: {reason}")
+            self._publish(pub, "failed", req.request_id, detail=reason, wall_s=wall)
+            return False
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def serve(
+    connect: str = "tcp/127.0.0.1:7447",
+    site: str = "lab",
+    model: str | Path = "models/default.safetensors",
+    config: str | Path = "online",
+    once: bool = False,
+    workdir: str | Path | None = None,
+) -> int:
+    return Service(connect, site, model, load_config(config), once=once, workdir=workdir).run()

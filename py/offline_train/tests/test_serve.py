@@ -1,0 +1,453 @@
+"""The online-learning service: the request handler on real plant data and torch, the message
+decoding, and the service over real zenoh on loopback against a Python stand-in for the twin."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from offline_train import doe, export, msgs, narx, serve
+from safetensors.numpy import load as st_load
+
+native = pytest.importorskip("offline_train._native")
+
+ROOT = Path(__file__).resolve().parents[3]
+MODEL = ROOT / "models" / "default.safetensors"
+# Well 1 runs at v_o = 0.8 in the default model's data; the drifted state closes it to 0.45.
+V_DRIFT = [0.45, 0.4, 0.6]
+SLOW = pytest.mark.skipif(os.environ.get("GASLIFT_SLOW") != "1", reason="slow: set GASLIFT_SLOW=1 to run")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def parent() -> bytes:
+    return MODEL.read_bytes()
+
+
+@pytest.fixture(scope="module")
+def quick() -> serve.OnlineConfig:
+    return serve.load_config("quick")
+
+
+def doe_request(n: int = 40, v_o=V_DRIFT, wells=(1,), rid: str = "twin-1-2/1", version: int = 1, **doe_kw) -> dict:
+    return {
+        "schema_version": 1,
+        "request_id": rid,
+        "run_id": "run-test",
+        "seq": 1900,
+        "t_s": 1900.0,
+        "posterior_version": version,
+        "wells": list(wells),
+        "data": {
+            "mode": "offline_doe",
+            "doe": {
+                "schema_version": 1,
+                "request_id": f"{rid}/doe",
+                "n_experiments": n,
+                "experiment_s": 100.0,
+                "q_g_slpm": [1.0, 5.0],
+                "p_pump_bar": [1.3, 4.0],
+                "v_o": list(v_o),
+                "v_o_end": None,
+                "seed": 7,
+                "noise": True,
+                "chunk_samples": None,
+                **doe_kw,
+            },
+        },
+    }
+
+
+def meas_series(n: int, v_o=V_DRIFT, seed: int = 3, s0: int = 2800) -> list[dict]:
+    """A simulated plant record of ``n`` samples (steps every 100 s) as Meas JSON objects."""
+    data = doe.simulate(doe.lhs_design(n // 100, [1.0, 5.0], [1.3, 4.0], seed), v_o, 100.0, 1.0, True, seed)
+    out = []
+    for k in range(len(data["t_s"])):
+        wells = [
+            {
+                "well": i,
+                **{v: float(data[f"well{i}.{v}"][k]) for v in msgs.WELL_FIELDS},
+                "v_o": float(data[f"well{i}.v_o"][k]),
+            }
+            for i in (1, 2, 3)
+        ]
+        out.append(
+            {
+                "schema_version": 1,
+                "run_id": "run-test",
+                "seq": s0 + k,
+                "t_s": float(s0 + k),
+                "p_pump_bar": float(data["p_pump_bar"][k]),
+                "wells": wells,
+            }
+        )
+    return out
+
+
+def process_request(samples: list[dict], rid: str = "twin-1-2/2") -> dict:
+    return {
+        "schema_version": 1,
+        "request_id": rid,
+        "run_id": "run-test",
+        "seq": samples[-1]["seq"] + 1,
+        "t_s": samples[-1]["t_s"] + 1,
+        "posterior_version": 1,
+        "wells": [1],
+        "data": {
+            "mode": "process_data",
+            "from_seq": samples[0]["seq"],
+            "to_seq": samples[-1]["seq"],
+            "recording": None,
+            "samples": samples,
+        },
+    }
+
+
+def fresh_mae(blob: bytes, net: str, v_o=V_DRIFT) -> float:
+    """One-step MAE of the ensemble mean (twin_core) on new DoE data at ``v_o``."""
+    data = doe.simulate(doe.lhs_design(20, [1.0, 5.0], [1.3, 4.0], 99), v_o, 100.0, 1.0, True, 99)
+    post = native.Posterior.from_bytes(blob)
+    spec = next(n for n in export.read(blob).nets if n.name == net)
+    x, y, _ = narx.build_xy(data, data["experiment"], spec.regressors, spec.target)
+    return float(np.mean(np.abs(post.predict_batch(net, np.ascontiguousarray(x)).mean(axis=1) - y)))
+
+
+def check_result(res: serve.RetrainResult, parent: bytes, rid: str) -> None:
+    new, old = native.Posterior.from_bytes(res.blob), native.Posterior.from_bytes(parent)
+    old_spec = json.loads(old.spec_json)
+    spec = json.loads(new.spec_json)
+    assert res.version == spec["version"] == old_spec["version"] + 1
+    prov = spec["provenance"]
+    assert prov["retrain_request_id"] == rid and prov["parent_version"] == old_spec["version"]
+    assert set(prov["retrained"]) == {"well1.m_g", "well1.m_l"}
+    for info in prov["retrained"].values():
+        assert info["val_mse_after"] < info["val_mse_before"]
+        assert info["val_coverage"] >= 0.98
+    assert {"data", "finetune", "mcmc", "calibrate"} <= set(prov["wall_s"])
+    assert new.k == old.k
+    t_new, t_old = st_load(res.blob), st_load(parent)
+    assert set(t_new) == set(t_old)
+    for key, a in t_old.items():
+        b = t_new[key]
+        assert a.dtype == b.dtype and a.shape == b.shape, key
+        if key.startswith(("well2.", "well3.")):
+            assert a.tobytes() == b.tobytes(), key
+        else:
+            assert a.tobytes() != b.tobytes(), key
+    by_name = {n["name"]: n for n in spec["networks"]}
+    for n in old_spec["networks"]:
+        if n["name"].startswith(("well2.", "well3.")):
+            assert by_name[n["name"]] == n
+        else:
+            for f in ("x_mean", "x_std", "y_mean", "y_std", "regressors", "hidden"):
+                assert by_name[n["name"]][f] == n[f], (n["name"], f)
+    assert spec["band"] == old_spec["band"]
+
+
+def test_offline_doe_request_retrains_well1_only(parent: bytes, quick: serve.OnlineConfig) -> None:
+    req = msgs.RetrainRequest.from_json(doe_request(40))
+    lines: list[str] = []
+    res = serve.handle_request(req, parent, quick, lines.append)
+    check_result(res, parent, req.request_id)
+    assert any("fine-tune" in s for s in lines) and any("data:" in s for s in lines)
+    before, after = fresh_mae(parent, "well1.m_l"), fresh_mae(res.blob, "well1.m_l")
+    assert after < 0.3 * before, (before, after)
+
+
+def test_offline_doe_along_a_degradation_slope(parent: bytes, quick: serve.OnlineConfig) -> None:
+    td = serve.doe_data(msgs.DoeRequest.from_json(doe_request(30, v_o_end=[0.3, 0.4, 0.6])["data"]["doe"]), 1.0)
+    v1 = np.array([td.columns["well1.v_o"][td.columns["experiment"] == e][0] for e in range(30)])
+    assert 0.3 <= v1.min() < 0.33 and 0.42 < v1.max() <= 0.45, (v1.min(), v1.max())
+    assert np.all(td.columns["well2.v_o"] == 0.4)
+    assert td.detail["v_o_end"] == [0.3, 0.4, 0.6]
+
+
+def test_process_data_request_retrains_well1_only(parent: bytes, quick: serve.OnlineConfig) -> None:
+    raw = json.dumps(process_request(meas_series(2000))).encode()
+    req = msgs.RetrainRequest.from_bytes(raw)
+    res = serve.handle_request(req, parent, quick, lambda _s: None)
+    check_result(res, parent, req.request_id)
+    assert res.spec["provenance"]["data_detail"]["samples"] == 2000
+    before, after = fresh_mae(parent, "well1.m_l"), fresh_mae(res.blob, "well1.m_l")
+    assert after < 0.3 * before, (before, after)
+
+
+def test_process_data_gaps_split_experiments() -> None:
+    s = meas_series(600)
+    del s[300:310]  # a gap in seq: two segments
+    td = serve.process_data(msgs.RetrainRequest.from_json(process_request(s)).data, 100)
+    assert td.detail["segments"] == 2 and td.detail["samples"] == 590
+    exp = td.columns["experiment"]
+    # Blocks never straddle the gap: 3 blocks of 100 before it, 290 after it in 3 blocks.
+    assert exp[299] != exp[300] and len(np.unique(exp)) == 6
+
+
+@pytest.mark.parametrize(
+    ("mutate", "match"),
+    [
+        (lambda r: r.update(extra=1), r"extra: unknown field"),
+        (lambda r: r.pop("wells"), r"wells: missing field"),
+        (lambda r: r.update(schema_version=2), r"schema_version: 2 is not supported"),
+        (lambda r: r.update(wells="1"), r"wells: expected a list"),
+        (lambda r: r["data"].update(mode="rsync"), r"data.mode: expected 'offline_doe' or 'process_data'"),
+        (lambda r: r["data"]["doe"].update(q_g_slpm=[1.0]), r"data.doe.q_g_slpm: expected 2 numbers"),
+        (lambda r: r["data"]["doe"].update(q_g_slpm=[1.0, float("nan")]), r"data.doe.q_g_slpm\[1\]: not finite"),
+        (lambda r: r["data"]["doe"].update(seed=-1), r"data.doe.seed: must be >= 0"),
+        (lambda r: r["data"]["doe"].update(noise="yes"), r"data.doe.noise: expected true/false"),
+        (lambda r: r.update(posterior_version=1.5), r"posterior_version: expected an integer"),
+    ],
+)
+def test_malformed_requests_name_the_field(mutate, match: str) -> None:
+    r = doe_request(10)
+    mutate(r)
+    with pytest.raises(msgs.MessageError, match=match):
+        msgs.RetrainRequest.from_bytes(json.dumps(r))
+
+
+def test_malformed_samples_and_payloads() -> None:
+    s = meas_series(200)
+    s[5]["wells"][1].pop("m_l_kg")
+    with pytest.raises(msgs.MessageError, match=r"data.samples\[5\].wells\[1\].m_l_kg: missing field"):
+        msgs.RetrainRequest.from_json(process_request(s))
+    with pytest.raises(msgs.MessageError, match="retrain request: not JSON"):
+        msgs.RetrainRequest.from_bytes(b"{nope")
+    assert msgs.request_id_of(b'{"request_id": "abc", "wells": 3}') == "abc"
+    assert msgs.request_id_of(b"[1, 2]") is None
+
+
+def test_requests_the_handler_refuses(parent: bytes, quick: serve.OnlineConfig) -> None:
+    def run(r: dict) -> None:
+        serve.handle_request(msgs.RetrainRequest.from_json(r), parent, quick, lambda _s: None)
+
+    with pytest.raises(ValueError, match=r"wells: well 9 has no network .*well1, well2, well3"):
+        run(doe_request(10, wells=[9]))
+    r = doe_request(10)
+    r["data"]["doe"]["v_o"] = None
+    with pytest.raises(ValueError, match=r"data.doe.v_o is null"):
+        run(r)
+    with pytest.raises(ValueError, match=r"data.doe.v_o: openings must be in \(0, 1\]"):
+        run(doe_request(10, v_o=[1.4, 0.4, 0.6]))
+    r = process_request(meas_series(200))
+    r["data"]["samples"] = None
+    r["data"]["recording"] = "run.mcap"
+    with pytest.raises(ValueError, match=r"data.samples is null.*'run.mcap'"):
+        run(r)
+    with pytest.raises(ValueError, match=r"need at least 200"):
+        run(process_request(meas_series(200)[:150]))
+    with pytest.raises(ValueError, match=r"serving posterior"):
+        serve.handle_request(msgs.RetrainRequest.from_json(doe_request(10)), b"\x08" + bytes(7) + b"{}", quick)
+
+
+def test_config_errors_name_the_field(tmp_path: Path) -> None:
+    assert serve.load_config("online").mcmc.n_chains >= 2
+    assert serve.load_config("online.toml").name == "online"
+    assert serve.load_config("quick").name == "online_quick"
+    p = tmp_path / "bad.toml"
+    p.write_text("[finetune]\nepoch = 3\n")
+    with pytest.raises(ValueError, match=r"bad.toml.finetune: unknown field 'epoch'"):
+        serve.load_config(p)
+    p.write_text("[mcmc]\nkeep = 10\n")
+    with pytest.raises(ValueError, match=r"mcmc.keep: not a setting here"):
+        serve.load_config(p)
+    p.write_text("[finetune]\nlr = 'fast'\n")
+    with pytest.raises(ValueError, match=r"finetune.lr: expected a number"):
+        serve.load_config(p)
+    p.write_text("[mcmc]\nn_chains = 1\n")
+    with pytest.raises(ValueError, match=r"mcmc.n_chains must be >= 2"):
+        serve.load_config(p)
+    with pytest.raises(FileNotFoundError, match=r"online_nope\.toml"):
+        serve.load_config("nope")
+
+
+def test_queue_supersedes_and_reports_malformed(quick: serve.OnlineConfig) -> None:
+    svc = serve.Service("tcp/127.0.0.1:1", "lab", MODEL, quick, progress=lambda _s: None)
+
+    def sample(obj) -> SimpleNamespace:
+        b = obj if isinstance(obj, bytes) else json.dumps(obj).encode()
+        return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: b))
+
+    svc._on_retrain(sample(doe_request(10, rid="a")))
+    svc._on_retrain(sample(doe_request(10, wells=[2], rid="b")))
+    svc._on_retrain(sample(doe_request(10, rid="c")))
+    svc._on_retrain(sample(b'{"request_id": "d", "schema_version": 1}'))
+    jobs = {j.request_id: j for j in svc._queue}
+    assert [j.request_id for j in svc._queue] == ["a", "b", "c", "d"]
+    assert "superseded by request c" in jobs["a"].error
+    assert jobs["b"].error is None and jobs["c"].error is None
+    assert "malformed retrain request" in jobs["d"].error and jobs["d"].request is None
+
+
+# ---------------------------------------------------------------------------------------
+# Over the bus: a Python peer plays the hub and the twin.
+
+zenoh = pytest.importorskip("zenoh")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class FakeTwin:
+    """Hub (listening peer) with the twin's posterior queryable and a trainer/status listener."""
+
+    def __init__(self, site: str, reject_first: bool = False) -> None:
+        self.port = _free_port()
+        self.site = site
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.statuses: queue.Queue[msgs.TrainerStatus] = queue.Queue()
+        self.pushes: list[bytes] = []
+        self.reject_first = reject_first
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        self.session = zenoh.open(conf)
+        self._q = self.session.declare_queryable(f"gaslift/{site}/twin/posterior", self._on_push)
+        self._s = self.session.declare_subscriber(
+            f"gaslift/{site}/trainer/status",
+            lambda s: self.statuses.put(msgs.TrainerStatus.from_bytes(s.payload.to_bytes())),
+        )
+
+    def _on_push(self, query) -> None:
+        blob = query.payload.to_bytes()
+        self.pushes.append(blob)
+        try:
+            v = json.loads(native.Posterior.from_bytes(blob).spec_json)["version"]
+            if self.reject_first and len(self.pushes) == 1:
+                raise ValueError("smoke prediction failed (test)")
+            out = {"status": "accepted", "version": v}
+        except (ValueError, native.NativeError) as e:
+            out = {"status": "rejected", "reason": str(e)}
+        query.reply(query.key_expr, json.dumps({"schema_version": 1, "outcome": out}))
+
+    def put(self, rel: str, payload: bytes) -> None:
+        self.session.put(f"gaslift/{self.site}/{rel}", payload)
+
+    def wait(self, state: str, timeout: float = 120.0, request_id: str | None = None) -> msgs.TrainerStatus:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                st = self.statuses.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if st.state == state and (request_id is None or st.request_id == request_id):
+                return st
+        pytest.fail(f"no '{state}' trainer status for {request_id} within {timeout} s")
+
+    def close(self) -> None:
+        self._q.undeclare()
+        self._s.undeclare()
+        self.session.close()
+
+
+def test_service_over_zenoh_reports_rejection_and_pushes(quick: serve.OnlineConfig, parent: bytes) -> None:
+    site = f"svc{os.getpid()}"
+    twin = FakeTwin(site, reject_first=True)
+    lines: list[str] = []
+    svc = serve.Service(twin.endpoint, site, MODEL, quick, progress=lines.append)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    try:
+        ready = twin.wait("ready", 60)
+        assert ready.trainer_id == f"trainer-{os.getpid()}" and ready.request_id is None
+        # The twin announces what it serves (here the same file, relabelled as version 3).
+        hdr = json.loads(parent[8 : 8 + int.from_bytes(parent[:8], "little")])
+        spec = json.loads(hdr["__metadata__"]["spec"])
+        spec["version"] = 3
+        tensors = st_load(parent)
+        from safetensors.numpy import save
+
+        twin.put("twin/posterior", save(tensors, metadata={**hdr["__metadata__"], "spec": json.dumps(spec)}))
+        twin.put("twin/retrain", b'{"request_id": "bad/1", "wells": [1]}')
+        failed = twin.wait("failed", 30, "bad/1")
+        assert "malformed retrain request" in failed.detail and "missing field" in failed.detail
+        twin.put("twin/retrain", json.dumps(doe_request(20, rid="r/1", version=3)).encode())
+        twin.wait("accepted", 30, "r/1")
+        failed = twin.wait("failed", 120, "r/1")
+        assert "smoke prediction failed (test)" in failed.detail
+        twin.put("twin/retrain", json.dumps(doe_request(20, rid="r/2", version=3)).encode())
+        pushed = twin.wait("pushed", 120, "r/2")
+        assert pushed.version == 4 and pushed.wall_s is not None and pushed.wall_s > 0
+        assert twin.wait("ready", 10).state == "ready"  # serving again
+        spec = json.loads(native.Posterior.from_bytes(twin.pushes[-1]).spec_json)
+        assert spec["version"] == 4 and spec["provenance"]["parent_version"] == 3
+        assert any("v3 from the twin" in s for s in lines)
+    finally:
+        svc.stop()
+        th.join(timeout=30)
+        twin.close()
+    assert not th.is_alive()
+
+
+def _python_env() -> dict[str, str]:
+    return {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def test_cli_serve_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
+    site = f"sig{os.getpid()}"
+    twin = FakeTwin(site)
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "offline_train", "serve"),
+            *("--connect", twin.endpoint, "--site", site, "--model", str(MODEL), "--config", "quick"),
+        ],
+        cwd=tmp_path,
+        env=_python_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        twin.wait("ready", 120)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        twin.close()
+    assert proc.returncode == 0, out.decode()
+    assert b"shutting down" in out
+
+
+@SLOW
+@pytest.mark.parametrize("mode", ["offline_doe", "process_data"])
+def test_turnaround_under_60_s(mode: str, tmp_path: Path) -> None:
+    """The service's target: request to push under 60 s (300 x 100 s DoE, or 5000 samples)."""
+    site = f"ta{os.getpid()}"
+    twin = FakeTwin(site)
+    cfg = serve.load_config("online")
+    svc = serve.Service(twin.endpoint, site, MODEL, cfg, once=True, workdir=tmp_path)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    try:
+        twin.wait("ready", 60)
+        req = doe_request(300, rid="ta/1") if mode == "offline_doe" else process_request(meas_series(5000), "ta/1")
+        t0 = time.perf_counter()
+        twin.put("twin/retrain", json.dumps(req).encode())
+        pushed = twin.wait("pushed", 180, "ta/1")
+        wall = time.perf_counter() - t0
+    finally:
+        svc.stop()
+        th.join(timeout=30)
+        twin.close()
+    stages = json.loads((tmp_path / "posterior_v2.json").read_text())["wall_s"]
+    print(f"\n{mode}: request to pushed status {wall:.1f} s (service: {pushed.wall_s:.1f} s); stages {stages}")
+    assert wall < 60.0
