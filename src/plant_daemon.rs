@@ -18,8 +18,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use bus::mcap_io::Speed;
 use bus::msg::{
-    BusMessage, CmdAction, Column, DoeChunk, DoeRequest, Meas, PlantCmd, PlantEvent, PlantStatus,
-    WellMeas,
+    BusMessage, CmdAction, Cognitive, Column, DoeChunk, DoeRequest, Meas, PlantCmd, PlantEvent,
+    PlantStatus, WellMeas,
 };
 use bus::{Bus, Role};
 use plant_sim::{
@@ -47,6 +47,12 @@ pub struct PlantConfig {
     pub heartbeat_s: f64,
     /// DoE service limits.
     pub doe: DoeConfig,
+    /// Lockstep clock: publish sample k+1 only once the twin has answered sample k on
+    /// `twin/cognitive`, so that a run is reproducible whatever the machine's speed.
+    pub lockstep: bool,
+    /// In lockstep, give up when the twin has not answered for this long [wall s] (a
+    /// training holds the answer, so this must exceed the twin's training timeout).
+    pub lockstep_timeout_s: f64,
 }
 
 /// Limits of the `plant/doe` service.
@@ -77,6 +83,8 @@ impl Default for PlantConfig {
             wait_subscriber_s: 0.0,
             heartbeat_s: 1.0,
             doe: DoeConfig::default(),
+            lockstep: false,
+            lockstep_timeout_s: 600.0,
         }
     }
 }
@@ -109,6 +117,10 @@ pub struct PlantDaemonArgs {
     /// Wait up to S seconds for a subscriber to plant/meas before the first sample [default: 0].
     #[arg(long, value_name = "S")]
     pub wait_subscriber: Option<f64>,
+    /// Lockstep clock: advance only when the twin has answered each sample (its
+    /// `twin/cognitive` message); --speed then only caps the pace.
+    #[arg(long)]
+    pub lockstep: bool,
     /// Bus flags.
     #[command(flatten)]
     pub common: CommonArgs,
@@ -155,6 +167,9 @@ impl PlantDaemonArgs {
         if let Some(w) = self.wait_subscriber {
             c.wait_subscriber_s = w;
         }
+        if self.lockstep {
+            c.lockstep = true;
+        }
         Ok(PlantRun {
             config: c,
             common: self.common.clone(),
@@ -188,6 +203,44 @@ fn check_config(c: &PlantConfig) -> anyhow::Result<Speed> {
         "doe.chunk_samples must be positive"
     );
     Ok(speed)
+}
+
+/// Lockstep: block until the twin has answered sample `seq` of this run.
+fn wait_for_twin(
+    acks: &bus::Subscription<Cognitive>,
+    run_id: &str,
+    seq: u64,
+    cfg: &PlantConfig,
+    shutdown: &AtomicBool,
+) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let mut warned = Instant::now();
+    loop {
+        if shutdown.load(Ordering::SeqCst) {
+            return Ok(());
+        }
+        if let Some(c) = acks.recv_timeout(Duration::from_millis(50))
+            && c.run_id == run_id
+            && c.seq >= seq
+            && !c.clock_held
+        {
+            return Ok(());
+        }
+        let waited = start.elapsed().as_secs_f64();
+        anyhow::ensure!(
+            waited < cfg.lockstep_timeout_s,
+            "lockstep: the twin has not answered sample {seq} within {} s",
+            cfg.lockstep_timeout_s
+        );
+        if warned.elapsed() >= Duration::from_secs(10) {
+            warned = Instant::now();
+            tracing::info!(
+                seq,
+                waited_s = waited as u64,
+                "lockstep: waiting for the twin"
+            );
+        }
+    }
 }
 
 /// A fresh id per plant start (time and process id: unique on one host, readable in logs).
@@ -287,6 +340,11 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
     let meas_pub = bus.publisher::<Meas>()?;
     let status_pub = bus.publisher::<PlantStatus>()?;
     let cmds = bus.subscribe::<PlantCmd>(1024)?;
+    let acks = if cfg.lockstep {
+        Some(bus.subscribe::<Cognitive>(4096)?)
+    } else {
+        None
+    };
 
     let doe_ctx = Arc::new(Mutex::new(DoeContext {
         scenario: scenario.clone(),
@@ -417,6 +475,11 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
         let meas = to_meas(&run_id, &sample);
         if let Err(e) = meas_pub.put_stamped(&meas) {
             break Err(anyhow::Error::new(e).context(format!("publishing sample {}", sample.seq)));
+        }
+        if let Some(acks) = &acks
+            && let Err(e) = wait_for_twin(acks, &run_id, sample.seq, cfg, &shutdown)
+        {
+            break Err(e);
         }
         summary.samples += 1;
         (seq, t_s) = (sample.seq, sample.t_s);
@@ -642,7 +705,28 @@ fn serve_doe(
         q_g_slpm: (req.q_g_slpm[0], req.q_g_slpm[1]),
         p_pump_bar: (req.p_pump_bar[0], req.p_pump_bar[1]),
     };
-    let design = lhs_design(req.n_experiments as usize, &bounds, start.v_o, req.seed);
+    let mut design = lhs_design(req.n_experiments as usize, &bounds, start.v_o, req.seed);
+    if let Some(end) = &req.v_o_end {
+        if end.len() != N_WELLS {
+            return Err(format!(
+                "v_o_end has {} entries, expected {N_WELLS} (one per well)",
+                end.len()
+            ));
+        }
+        for (i, &x) in end.iter().enumerate() {
+            lim.check(&format!("v_o_end[{i}]"), x)
+                .map_err(|e| e.to_string())?;
+        }
+        // A continuing degradation: openings stratified between now and the end of the
+        // horizon (one more Latin-hypercube dimension, shared by the wells so that a well
+        // that does not move keeps v_o_end = v_o).
+        let frac = plant_sim::batch::latin_hypercube(design.len(), 1, req.seed.wrapping_add(1));
+        for (u, f) in design.iter_mut().zip(&frac) {
+            for ((v, &v0), &v1) in u.v_o.iter_mut().zip(&start.v_o).zip(end) {
+                *v = v0 + (v1 - v0) * f[0];
+            }
+        }
+    }
     let experiments = doe_experiments(start, &design, hold);
     let opts = BatchOptions {
         dt_s: dt,
@@ -739,6 +823,7 @@ mod tests {
             q_g_slpm: [1.0, 5.0],
             p_pump_bar: [1.3, 2.0],
             v_o: Some(vec![0.5, 0.4, 0.3]),
+            v_o_end: None,
             seed: 7,
             noise: false,
             chunk_samples: Some(12),

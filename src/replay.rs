@@ -18,8 +18,8 @@ pub struct ReplayArgs {
     /// Pace: 1 = as recorded, N = N times faster, `max` = as fast as possible.
     #[arg(long, default_value = "1", value_name = "N|max")]
     pub speed: Speed,
-    /// Wait this long after the session opens before publishing [s], so that subscribers
-    /// connecting to this hub are in place.
+    /// Wait up to this long for a subscriber to the site's keys before publishing [s], so
+    /// that a replay started before its audience is not published into the void.
     #[arg(long, default_value_t = 1.0, value_name = "S")]
     pub wait_s: f64,
     /// Bus flags. By default replay takes the plant's place: it listens on the hub endpoint.
@@ -36,8 +36,8 @@ pub fn run_replay(args: &ReplayArgs, shutdown: &AtomicBool) -> anyhow::Result<Re
     );
     let keys = Keys::new(&args.common.site)?;
     let session = bus::session::open(&args.common.session(), Role::Hub)?;
-    std::thread::sleep(std::time::Duration::from_secs_f64(args.wait_s));
-    let summary = bus::mcap_io::replay(&session, &keys, &args.file, args.speed, shutdown)
+    let wait = std::time::Duration::from_secs_f64(args.wait_s);
+    let summary = bus::mcap_io::replay(&session, &keys, &args.file, args.speed, wait, shutdown)
         .with_context(|| format!("replaying {}", args.file.display()))?;
     tracing::info!(published = summary.published, "replay done");
     Ok(summary)

@@ -8,8 +8,18 @@
 //! first samples). The twin and the recorder are declared and ready before the plant's first
 //! sample, so every sample is predicted and recorded.
 //!
-//! Outputs in `--out DIR`: `run.mcap` (every message of the run), `summary.json`, and the same
-//! table printed at the end.
+//! With cognition (the default), the online-learning service `python -m offline_train serve`
+//! runs as a child process on the same bus: the twin's retrain requests are answered by real
+//! transfer learning and a posterior push, exactly as in a deployment.
+//!
+//! Clocks: `--clock lockstep` (default) makes the plant wait for the twin's answer to each
+//! sample and the twin hold that answer while a training is in flight, so a run is
+//! reproducible on any machine and training takes no plant time (its wall time is reported);
+//! `--clock realtime --speed N` runs the plant at its own pace as a real rig would.
+//!
+//! Outputs in `--out DIR`: `run.mcap` (every message of the run), `summary.json`,
+//! `scorecard.json`, `trace.csv`, `events.json`, `scenario.png` (the paper's figure, drawn by
+//! the Python package), `trainer.log`, and the same tables printed at the end.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -19,14 +29,34 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use bus::msg::{Meas, Pred};
+use bus::msg::{Cognitive, Meas, Pred, RetrainRequest, TrainerState, TrainerStatus};
 use bus::{Bus, Role, SessionConfig};
+use plant_sim::Scenario;
 use serde::Serialize;
 
 use crate::common::CommonArgs;
 use crate::plant_daemon::{PlantConfig, PlantRun, run_plant};
 use crate::record::{RecordArgs, run_record};
-use crate::twin_daemon::{TwinConfig, TwinFileConfig, run_twin};
+use crate::scenario_report::{Fault, Scorecard, Trace, scorecard};
+use crate::twin_daemon::{TwinConfig, TwinFileConfig, parse_on_off, run_twin};
+
+/// How plant time advances.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Clock {
+    /// The plant waits for the twin's answer to every sample; training stops plant time.
+    Lockstep,
+    /// The plant runs at `--speed` whatever the twin does.
+    Realtime,
+}
+
+impl Clock {
+    fn as_str(self) -> &'static str {
+        match self {
+            Clock::Lockstep => "lockstep",
+            Clock::Realtime => "realtime",
+        }
+    }
+}
 
 /// Schema version of `summary.json`.
 pub const SUMMARY_SCHEMA_VERSION: u32 = 1;
@@ -65,6 +95,91 @@ pub struct ScenarioArgs {
     /// no progress for this long [s].
     #[arg(long, default_value_t = 10.0, value_name = "S")]
     pub drain_timeout: f64,
+    /// lockstep (reproducible; training pauses plant time) or realtime (the plant at --speed).
+    #[arg(long, value_enum, default_value_t = Clock::Lockstep)]
+    pub clock: Clock,
+    /// Drift-source identification on or off (off: the paper's wait for process data).
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off, default_value = "on")]
+    pub identification: bool,
+    /// Run without the online-learning service (drift is detected, nothing is retrained).
+    #[arg(long)]
+    pub no_trainer: bool,
+    /// Python interpreter with the offline_train package [default: .venv/bin/python, else
+    /// python3; or $GASLIFT_PYTHON].
+    #[arg(long, value_name = "FILE")]
+    pub python: Option<PathBuf>,
+    /// Trainer settings (a TOML file or a packaged name) passed to `serve --config`.
+    #[arg(long, value_name = "FILE|NAME")]
+    pub trainer_config: Option<String>,
+    /// Do not draw scenario.png.
+    #[arg(long)]
+    pub no_figure: bool,
+}
+
+impl ScenarioArgs {
+    /// The defaults of every flag, for `scenario` and `out` (tests and tools).
+    pub fn new(scenario: impl Into<PathBuf>, out: impl Into<PathBuf>) -> Self {
+        Self {
+            scenario: scenario.into(),
+            out: out.into(),
+            model: PathBuf::from("models/default.safetensors"),
+            speed: "max".into(),
+            duration: None,
+            site: bus::DEFAULT_SITE.into(),
+            drain_timeout: 10.0,
+            clock: Clock::Lockstep,
+            identification: true,
+            no_trainer: false,
+            python: None,
+            trainer_config: None,
+            no_figure: false,
+        }
+    }
+
+    fn python(&self) -> PathBuf {
+        if let Some(p) = &self.python {
+            return p.clone();
+        }
+        if let Some(p) = std::env::var_os("GASLIFT_PYTHON") {
+            return p.into();
+        }
+        let venv = Path::new(".venv/bin/python");
+        if venv.exists() {
+            venv.to_path_buf()
+        } else {
+            PathBuf::from("python3")
+        }
+    }
+}
+
+/// The trainer child process; killed when dropped so that a failed run leaves none behind.
+struct Trainer {
+    child: std::process::Child,
+    log: PathBuf,
+}
+
+impl Trainer {
+    fn log_tail(&self) -> String {
+        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(15)..].join("\n")
+    }
+}
+
+impl Drop for Trainer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Everything a run produced.
+#[derive(Debug, Clone)]
+pub struct ScenarioOutcome {
+    pub summary: RunSummary,
+    pub scorecard: Scorecard,
+    /// scenario.png, when it was drawn.
+    pub figure: Option<PathBuf>,
 }
 
 /// Per target: how often the band covered the measurement and how far off the means were.
@@ -162,8 +277,9 @@ impl Collected {
     }
 }
 
-/// A zenoh JSON5 config that makes a daemon a loopback client of the run's hub.
-fn client_config(dir: &Path, port: u16) -> anyhow::Result<PathBuf> {
+/// A zenoh JSON5 config (`DIR/zenoh-client.json5`) that makes a daemon a loopback client of
+/// the hub on `port`.
+pub fn client_config(dir: &Path, port: u16) -> anyhow::Result<PathBuf> {
     let path = dir.join("zenoh-client.json5");
     let text = format!(
         "// Written by `scenario`: a loopback client of the run's hub.\n\
@@ -198,7 +314,10 @@ fn join<T>(h: JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow::Result<T> {
 }
 
 /// Run the scenario; `shutdown` (Ctrl-C) stops it early with the results so far.
-pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
+pub fn run_scenario(
+    args: &ScenarioArgs,
+    shutdown: Arc<AtomicBool>,
+) -> anyhow::Result<ScenarioOutcome> {
     anyhow::ensure!(
         args.scenario.exists(),
         "scenario file {} does not exist",
@@ -209,6 +328,17 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
         "posterior {} does not exist (models/README.md says how the default is made)",
         args.model.display()
     );
+    let scenario = Scenario::from_file(&args.scenario)?;
+    let fault = scenario
+        .events
+        .iter()
+        .filter(|e| e.target == plant_sim::scenario::Target::VO)
+        .find_map(|e| {
+            Some(Fault {
+                t_s: e.t_s,
+                well: e.well?,
+            })
+        });
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating output folder {}", args.out.display()))?;
     let t0 = Instant::now();
@@ -223,6 +353,9 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
     // the run (the typed subscription blocks the bus rather than dropping).
     let preds = hub.subscribe::<Pred>(1 << 16)?;
     let meas = hub.subscribe::<Meas>(1 << 16)?;
+    let cogs = hub.subscribe::<Cognitive>(1 << 16)?;
+    let trainer_status = hub.subscribe::<TrainerStatus>(1024)?;
+    let retrains = hub.subscribe::<RetrainRequest>(64)?;
 
     let stop_daemons = Arc::new(AtomicBool::new(false));
     let mcap_path = args.out.join("run.mcap");
@@ -244,12 +377,18 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
 
     let twin_ready = Arc::new(AtomicBool::new(false));
     let twin = {
+        let mut settings = TwinFileConfig::default();
+        let node = &mut settings.cognitive.node;
+        node.tracker.horizon_samples = scenario.tracker.mh;
+        node.tracker.sensitivity = scenario.tracker.sensitivity;
+        node.identification = args.identification;
+        settings.cognitive.lockstep_hold = args.clock == Clock::Lockstep;
         let cfg = TwinConfig {
             session: client.session(),
             site: args.site.clone(),
             model: args.model.clone(),
             state_dir: None,
-            settings: TwinFileConfig::default(),
+            settings,
         };
         let (stop, ready) = (Arc::clone(&stop_daemons), Arc::clone(&twin_ready));
         std::thread::Builder::new()
@@ -259,6 +398,11 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
     wait_flag(&twin_ready, "the twin", Duration::from_secs(20), &|| {
         twin.is_finished()
     })?;
+    let trainer = if args.no_trainer {
+        None
+    } else {
+        Some(start_trainer(args, port, &trainer_status, &shutdown)?)
+    };
     // Declarations travel client -> hub; give them a moment before the first sample.
     std::thread::sleep(Duration::from_millis(300));
 
@@ -268,6 +412,7 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
                 scenario: args.scenario.clone(),
                 speed: args.speed.clone(),
                 duration_s: args.duration,
+                lockstep: args.clock == Clock::Lockstep,
                 ..PlantConfig::default()
             },
             common: client.clone(),
@@ -279,23 +424,50 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
     };
 
     let mut seen = Collected::default();
+    let mut trace = Trace::default();
     let bar = indicatif::ProgressBar::new_spinner();
     bar.set_style(
         indicatif::ProgressStyle::with_template("{spinner} {elapsed} {msg}")
             .expect("static template"),
     );
-    let drain = |seen: &mut Collected| {
-        while meas.try_recv().is_some() {
+    let mut state = String::from("-");
+    let drain = |seen: &mut Collected, trace: &mut Trace, state: &mut String| {
+        while let Some(m) = meas.try_recv() {
             seen.meas += 1;
+            trace.add_meas(&m);
+        }
+        while let Some(c) = cogs.try_recv() {
+            c.state.clone_into(state);
+            trace.add_cognitive(&c, t0.elapsed().as_secs_f64());
+        }
+        while let Some(st) = trainer_status.try_recv() {
+            match st.state {
+                TrainerState::Failed => tracing::warn!(
+                    request = ?st.request_id,
+                    "the trainer failed: {}",
+                    st.detail
+                ),
+                TrainerState::Pushed => tracing::info!(
+                    request = ?st.request_id,
+                    version = ?st.version,
+                    wall_s = ?st.wall_s,
+                    "the trainer pushed a posterior"
+                ),
+                _ => {}
+            }
+        }
+        while let Some(r) = retrains.try_recv() {
+            tracing::info!(request = %r.request_id, wells = ?r.wells, seq = r.seq, "retrain requested");
         }
         while let Some(p) = preds.recv_timeout(Duration::from_millis(20)) {
             seen.add(&p);
+            trace.add_pred(&p);
         }
     };
     while !plant.is_finished() {
-        drain(&mut seen);
+        drain(&mut seen, &mut trace, &mut state);
         bar.set_message(format!(
-            "samples {} predictions {} versions {:?}",
+            "t {} s, predictions {}, node {state}, posterior versions {:?}",
             seen.meas, seen.preds, seen.versions
         ));
         bar.tick();
@@ -308,7 +480,7 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
     let last_seq = plant_summary.samples.saturating_sub(1);
     let mut progress = (seen.meas, seen.preds, Instant::now());
     while seen.meas < plant_summary.samples || seen.last_pred_seq < Some(last_seq) {
-        drain(&mut seen);
+        drain(&mut seen, &mut trace, &mut state);
         if (seen.meas, seen.preds) != (progress.0, progress.1) {
             progress = (seen.meas, seen.preds, Instant::now());
         }
@@ -324,6 +496,8 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
     bar.finish_and_clear();
     // Let the recorder see the twin's last messages before it closes the file.
     std::thread::sleep(Duration::from_millis(300));
+    drain(&mut seen, &mut trace, &mut state);
+    drop(trainer);
     stop_daemons.store(true, Ordering::SeqCst);
     join(twin, "the twin")?;
     let rec = join(recorder, "the recorder")?;
@@ -350,7 +524,117 @@ pub fn run_scenario(args: &ScenarioArgs, shutdown: Arc<AtomicBool>) -> anyhow::R
     let path = args.out.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
-    Ok(summary)
+    let card = scorecard(
+        &trace,
+        &scenario.name,
+        fault,
+        scenario.tracker.mh,
+        args.clock.as_str(),
+        args.identification,
+        t0.elapsed().as_secs_f64(),
+    );
+    let path = args.out.join("scorecard.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&card)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    trace.write_csv(&args.out.join("trace.csv"))?;
+    trace.write_events(&args.out.join("events.json"))?;
+    let figure = if args.no_figure {
+        None
+    } else {
+        draw_figure(args)
+    };
+    Ok(ScenarioOutcome {
+        summary,
+        scorecard: card,
+        figure,
+    })
+}
+
+/// Start `python -m offline_train serve` on the run's bus and wait until it says it is ready.
+fn start_trainer(
+    args: &ScenarioArgs,
+    port: u16,
+    status: &bus::Subscription<TrainerStatus>,
+    shutdown: &AtomicBool,
+) -> anyhow::Result<Trainer> {
+    let python = args.python();
+    let log = args.out.join("trainer.log");
+    let file =
+        std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+    let mut cmd = std::process::Command::new(&python);
+    cmd.args(["-m", "offline_train", "serve", "--connect"])
+        .arg(format!("tcp/127.0.0.1:{port}"))
+        .args(["--site", &args.site, "--model"])
+        .arg(&args.model)
+        .arg("--workdir")
+        .arg(args.out.join("trainer"));
+    if let Some(c) = &args.trainer_config {
+        cmd.args(["--config", c]);
+    }
+    let child = cmd
+        .stdout(file.try_clone()?)
+        .stderr(file)
+        .spawn()
+        .with_context(|| {
+            format!(
+                "starting the trainer with {} (run scripts/setup.sh, or pass --python or \
+                 --no-trainer)",
+                python.display()
+            )
+        })?;
+    let mut trainer = Trainer { child, log };
+    let t0 = Instant::now();
+    // Importing torch takes a few seconds; a loaded CI machine may take much longer.
+    let limit = Duration::from_secs(300);
+    loop {
+        if let Some(st) = status.recv_timeout(Duration::from_millis(100))
+            && st.state == TrainerState::Ready
+        {
+            tracing::info!(trainer = %st.trainer_id, wait_s = t0.elapsed().as_secs_f64(), "trainer ready");
+            return Ok(trainer);
+        }
+        if let Some(code) = trainer.child.try_wait()? {
+            anyhow::bail!(
+                "the trainer exited ({code}) before it was ready; {}:\n{}",
+                trainer.log.display(),
+                trainer.log_tail()
+            );
+        }
+        anyhow::ensure!(
+            !shutdown.load(Ordering::SeqCst),
+            "interrupted while the trainer started"
+        );
+        anyhow::ensure!(
+            t0.elapsed() < limit,
+            "the trainer was not ready after {limit:?}; {}:\n{}",
+            trainer.log.display(),
+            trainer.log_tail()
+        );
+    }
+}
+
+/// Draw scenario.png with the Python package; a failure is reported, not fatal (the data
+/// files are written already).
+fn draw_figure(args: &ScenarioArgs) -> Option<PathBuf> {
+    let python = args.python();
+    let out = std::process::Command::new(&python)
+        .args(["-m", "offline_train", "scenario-figure", "--run"])
+        .arg(&args.out)
+        .output();
+    match out {
+        Ok(o) if o.status.success() => Some(args.out.join("scenario.png")),
+        Ok(o) => {
+            tracing::warn!(
+                "scenario.png not drawn: {}",
+                String::from_utf8_lossy(&o.stderr).trim()
+            );
+            None
+        }
+        Err(e) => {
+            tracing::warn!("scenario.png not drawn: running {}: {e}", python.display());
+            None
+        }
+    }
 }
 
 /// The summary as a table, for the terminal.

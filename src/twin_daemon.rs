@@ -19,8 +19,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use arc_swap::ArcSwap;
 use bus::msg::{
-    BusMessage, Forecast, LatencyStats, Meas, PosteriorReply, Pred, PushOutcome, TargetForecast,
-    TargetPred, TwinStatus,
+    BusMessage, Cognitive, Forecast, LatencyStats, Meas, PosteriorReply, Pred, PushOutcome,
+    RetrainRequest, TargetForecast, TargetPred, TrainerStatus, TwinStatus,
 };
 use bus::{Bus, Role, SessionConfig};
 use serde::Deserialize;
@@ -31,6 +31,7 @@ use twin_core::{
 use zenoh::Wait;
 
 use crate::common::CommonArgs;
+use crate::twin_cognition::{CogOutput, Cognition, CognitionSettings};
 
 /// File name of the persisted posterior inside the state directory.
 pub const STATE_FILE: &str = "posterior.safetensors";
@@ -61,6 +62,22 @@ pub struct TwinArgs {
     /// Evaluate in f32 or f64 (overrides the config file).
     #[arg(long, value_name = "f32|f64")]
     pub precision: Option<Precision>,
+    /// Drift-source identification on or off (overrides the config file; off reproduces the
+    /// paper's unidentified scenario 2).
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off)]
+    pub identification: Option<bool>,
+    /// Run without the cognitive tracker and node (prediction only).
+    #[arg(long)]
+    pub no_cognition: bool,
+}
+
+/// `on`/`off` (also true/false) for switches that override a config file.
+pub fn parse_on_off(s: &str) -> Result<bool, String> {
+    match s {
+        "on" | "true" => Ok(true),
+        "off" | "false" => Ok(false),
+        _ => Err(format!("expected on or off, got {s:?}")),
+    }
 }
 
 /// Element type of the evaluation.
@@ -91,6 +108,8 @@ pub struct TwinFileConfig {
     /// Physical bounds per variable name, `[low, high]` in the variable's unit: a pushed
     /// posterior whose mean prediction on the recent window leaves them is rejected.
     pub bounds: BTreeMap<String, [f64; 2]>,
+    /// The cognitive tracker and node, the drift-source estimator, retrain requests.
+    pub cognitive: CognitionSettings,
 }
 
 impl Default for TwinFileConfig {
@@ -112,6 +131,7 @@ impl Default for TwinFileConfig {
             status_period_s: 1.0,
             smoke_window: 16,
             bounds,
+            cognitive: CognitionSettings::default(),
         }
     }
 }
@@ -140,7 +160,7 @@ impl TwinFileConfig {
         for (var, [lo, hi]) in &self.bounds {
             anyhow::ensure!(lo <= hi, "bounds.{var:?}: low {lo} above high {hi}");
         }
-        Ok(())
+        self.cognitive.validate()
     }
 }
 
@@ -163,6 +183,12 @@ impl TwinConfig {
         };
         if let Some(p) = args.precision {
             settings.precision = p;
+        }
+        if let Some(on) = args.identification {
+            settings.cognitive.node.identification = on;
+        }
+        if args.no_cognition {
+            settings.cognitive.enabled = false;
         }
         let state_dir = args
             .state_dir
@@ -242,6 +268,27 @@ fn initial_posterior<T: Real>(
     (model.clone(), model_bytes.to_vec())
 }
 
+/// What the queryable tells the step loop about a push (for the cognitive node).
+enum PushNote {
+    Accepted {
+        version: u64,
+        request_id: Option<String>,
+    },
+    Rejected {
+        version: u64,
+        request_id: Option<String>,
+        reason: String,
+    },
+}
+
+/// The `retrain_request_id` a trainer put into a posterior's provenance.
+fn request_id_of(spec: &twin_core::Spec) -> Option<String> {
+    spec.provenance
+        .get("retrain_request_id")
+        .and_then(|v| v.as_str())
+        .map(str::to_string)
+}
+
 /// Counters shared between the step loop and the queryable.
 #[derive(Debug, Default)]
 struct Counters {
@@ -281,10 +328,20 @@ fn run_typed<T: Real>(
     let pred_pub = bus.publisher::<Pred>()?;
     let forecast_pub = bus.publisher::<Forecast>()?;
     let status_pub = bus.publisher::<TwinStatus>()?;
+    let cognitive_pub = bus.publisher::<Cognitive>()?;
+    let retrain_pub = bus.publisher::<RetrainRequest>()?;
+    let trainer_sub = bus.subscribe::<TrainerStatus>(256)?;
+    let (note_tx, note_rx) = std::sync::mpsc::channel::<PushNote>();
     let posterior_key = bus.keys().twin_posterior();
+    // The control plane (the push queryable and its announcements) has a session of its own:
+    // at --speed max the data session's receive path blocks on the full measurement queue
+    // (the bus applies back-pressure rather than dropping), and a push queued behind it would
+    // never be answered.
+    let ctl = Bus::open(&config.session, Role::Spoke, &config.site)
+        .context("opening the twin's control session")?;
     // Announce the serving posterior on the key so that recordings hold it.
     let announce = {
-        let session = bus.session().clone();
+        let session = ctl.session().clone();
         let key = posterior_key.clone();
         move |bytes: Vec<u8>| {
             if let Err(e) = session.put(key.clone(), bytes).wait() {
@@ -304,7 +361,8 @@ fn run_typed<T: Real>(
         let state_dir = config.state_dir.clone();
         let key = posterior_key.clone();
         let announce = announce.clone();
-        bus.session()
+        let note_tx = Mutex::new(note_tx);
+        ctl.session()
             .declare_queryable(posterior_key.clone())
             .callback(move |query| {
                 let _g = push_lock.lock().unwrap_or_else(|e| e.into_inner());
@@ -314,17 +372,31 @@ fn run_typed<T: Real>(
                     .unwrap_or_default();
                 let outcome =
                     handle_push(&swap, &bytes, &window.load(), &bounds, state_dir.as_deref());
-                match &outcome {
+                let note = match &outcome {
                     PushOutcome::Accepted { version } => {
                         counters.pushes_accepted.fetch_add(1, Ordering::Relaxed);
                         tracing::info!(version, bytes = bytes.len(), "posterior accepted");
+                        let request_id = request_id_of(&swap.load().spec);
                         announce(bytes);
+                        PushNote::Accepted {
+                            version: *version,
+                            request_id,
+                        }
                     }
                     PushOutcome::Rejected { reason } => {
                         counters.pushes_rejected.fetch_add(1, Ordering::Relaxed);
                         tracing::warn!(bytes = bytes.len(), "posterior rejected: {reason}");
+                        // What the push claimed to be, if it reads at all.
+                        let spec = Posterior::<T>::from_bytes(&bytes).ok().map(|p| p.spec);
+                        PushNote::Rejected {
+                            version: spec.as_ref().map_or(0, |s| s.version),
+                            request_id: spec.as_ref().and_then(request_id_of),
+                            reason: reason.clone(),
+                        }
                     }
-                }
+                };
+                // The step loop may have stopped; then nobody needs the note.
+                let _ = note_tx.lock().unwrap_or_else(|e| e.into_inner()).send(note);
                 let reply = PosteriorReply {
                     schema_version: PosteriorReply::SCHEMA_VERSION,
                     outcome,
@@ -363,6 +435,51 @@ fn run_typed<T: Real>(
     );
     let status_period = Duration::from_secs_f64(s.status_period_s);
     let mut last_status = Instant::now() - status_period;
+    let started = Instant::now();
+    let clock = || started.elapsed().as_secs_f64();
+    let mut cog = if s.cognitive.enabled {
+        Some(Cognition::new(
+            s.cognitive.clone(),
+            &twin_run_id,
+            swap.version(),
+        )?)
+    } else {
+        None
+    };
+    let publish = |out: CogOutput| -> anyhow::Result<()> {
+        for r in &out.retrain {
+            tracing::info!(request = %r.request_id, wells = ?r.wells, "requesting online learning");
+            retrain_pub.put(r).context("publishing twin/retrain")?;
+        }
+        if let Some(c) = &out.cognitive {
+            cognitive_pub.put(c).context("publishing twin/cognitive")?;
+        }
+        Ok(())
+    };
+    // Trainer status and push outcomes, for the node.
+    let drain_notes = |cog: &mut Option<Cognition>| -> anyhow::Result<()> {
+        while let Some(st) = trainer_sub.try_recv() {
+            if let Some(c) = cog.as_mut() {
+                publish(c.on_trainer(clock(), &st))?;
+            }
+        }
+        while let Ok(note) = note_rx.try_recv() {
+            let Some(c) = cog.as_mut() else { continue };
+            let out = match note {
+                PushNote::Accepted {
+                    version,
+                    request_id,
+                } => c.on_swap(clock(), version, request_id.as_deref()),
+                PushNote::Rejected {
+                    version,
+                    request_id,
+                    reason,
+                } => c.on_rejected(clock(), version, request_id.as_deref(), &reason),
+            };
+            publish(out)?;
+        }
+        Ok(())
+    };
     while !shutdown.load(Ordering::SeqCst) {
         if last_status.elapsed() >= status_period {
             last_status = Instant::now();
@@ -387,12 +504,51 @@ fn run_typed<T: Real>(
                 tracing::warn!("publishing twin/status: {e}");
             }
         }
+        drain_notes(&mut cog)?;
         let Some(meas) = meas_sub.recv_timeout(Duration::from_millis(100)) else {
+            if let Some(c) = cog.as_mut() {
+                publish(c.tick(clock()))?;
+            }
             continue;
         };
         let out = lp.on_meas(&meas, &swap);
-        if let Some(pred) = out.pred {
-            pred_pub.put(&pred).context("publishing twin/pred")?;
+        if let Some(pred) = &out.pred {
+            pred_pub.put(pred).context("publishing twin/pred")?;
+        }
+        if let Some(c) = cog.as_mut() {
+            let mut o = c.on_meas(clock(), &meas, out.pred.as_ref());
+            let mut go_ahead = o.cognitive.take();
+            publish(o)?;
+            // Lockstep: plant time stands still while the trainer works; the node still
+            // hears the trainer and the pushes, and its clock times the training out. This
+            // sample's events go out now, marked as not the go-ahead; the go-ahead follows.
+            if c.holds_clock()
+                && let Some(g) = go_ahead.as_mut()
+            {
+                let mut now = g.clone();
+                now.clock_held = true;
+                cognitive_pub
+                    .put(&now)
+                    .context("publishing twin/cognitive")?;
+                g.events.clear();
+            }
+            let mut held = false;
+            while cog.as_ref().is_some_and(Cognition::holds_clock)
+                && !shutdown.load(Ordering::SeqCst)
+            {
+                held = true;
+                drain_notes(&mut cog)?;
+                if let Some(c) = cog.as_mut().filter(|c| c.holds_clock()) {
+                    publish(c.tick(clock()))?;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            if let (Some(mut g), Some(c)) = (go_ahead, cog.as_ref()) {
+                if held {
+                    c.restamp(&mut g);
+                }
+                cognitive_pub.put(&g).context("publishing twin/cognitive")?;
+            }
         }
         if let Some(f) = out.forecast {
             forecast_pub.put(&f).context("publishing twin/forecast")?;
@@ -657,11 +813,17 @@ impl<T: Real> StepLoop<T> {
 /// Push a posterior to a running twin and wait for its answer (tools and tests).
 pub fn push_posterior(bus: &Bus, bytes: Vec<u8>, timeout: Duration) -> anyhow::Result<PushOutcome> {
     let key = bus.keys().twin_posterior();
+    use zenoh::qos::{CongestionControl, Priority};
+    // A push must not queue behind (or, with the default Drop policy, be dropped by) a link
+    // saturated with measurements at --speed max: its own priority lane, and block rather
+    // than drop.
     let replies = bus
         .session()
         .get(key.clone())
         .payload(bytes)
         .timeout(timeout)
+        .congestion_control(CongestionControl::Block)
+        .priority(Priority::InteractiveHigh)
         .wait()
         .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
     // One twin answers a push; the first reply decides.

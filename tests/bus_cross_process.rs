@@ -109,6 +109,21 @@ fn recorder(port: u16, site: &str, out: &Path) -> Daemon {
 }
 
 /// Receive until `pred` holds on the last message, or fail after `T`.
+/// Wait until the recorder's `gaslift/<site>/**` subscription has reached `session`: a
+/// publisher on a key that only the recorder subscribes to matches exactly then (a session
+/// drops writes that match no subscriber it knows of).
+fn wait_for_recorder(session: &zenoh::Session, site: &str) {
+    let probe = session
+        .declare_publisher(format!("gaslift/{site}/probe/recorder"))
+        .wait()
+        .unwrap();
+    let start = Instant::now();
+    while !probe.matching_status().wait().unwrap().matching() {
+        assert!(start.elapsed() < T, "the recorder did not subscribe");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 fn recv_until<M>(s: &bus::Subscription<M>, mut pred: impl FnMut(&M) -> bool) -> M {
     let start = Instant::now();
     loop {
@@ -159,19 +174,33 @@ fn plant_at_max_speed_10000_samples_in_order_without_gap() {
 }
 
 #[test]
-#[ignore = "the replay half does not finish: under investigation (the record half passes)"]
 fn record_read_back_and_replay_the_same_payloads() {
     let dir = tmp();
     let out = dir.path().join("rec.mcap");
     let port = free_port().unwrap();
     let site = "xp2";
-    // The recorder and this test are both spokes of the plant; the plant starts at the first
-    // subscriber, so the later of the two may miss the first samples: compare the overlap.
-    let mut p = plant(port, site, "max", "2000");
-    let mut rec = recorder(port, site, &out);
-    let bus = spoke(port, site);
+    // This test is the hub (as in `scenario`), and the plant, at --speed max done in
+    // milliseconds, starts only once this test and the recorder are both subscribed: so
+    // both see every sample, and no spoke's open waits for a hub that has already gone.
+    let bus = Bus::open(&SessionConfig::hub_on_port(port), Role::Hub, site).unwrap();
     let status = bus.subscribe::<PlantStatus>(1000).unwrap();
     let meas = bus.subscribe::<Meas>(10_000).unwrap();
+    let mut rec = recorder(port, site, &out);
+    wait_for_recorder(bus.session(), site);
+    let client = gaslift_twin::scenario_run::client_config(dir.path(), port).unwrap();
+    let mut p = Daemon::spawn(
+        env!("CARGO_BIN_EXE_plant"),
+        &[
+            "--speed",
+            "max",
+            "--duration",
+            "2000",
+            "--site",
+            site,
+            "--config",
+            client.to_str().unwrap(),
+        ],
+    );
     let mut published = std::collections::BTreeMap::new();
     loop {
         let m = meas.recv_timeout(T).expect("sample missing");
@@ -196,13 +225,8 @@ fn record_read_back_and_replay_the_same_payloads() {
         .iter()
         .map(|m| serde_json::from_slice::<Meas>(&m.data).unwrap().seq)
         .collect();
-    // In order and without a gap from the recorder's first sample to the plant's last.
-    let first = seqs[0];
-    assert_eq!(seqs, (first..2000).collect::<Vec<_>>());
-    assert!(
-        first < 1000,
-        "the recorder started late: first sample {first}"
-    );
+    // Every sample, in order, without a gap.
+    assert_eq!(seqs, (0..2000).collect::<Vec<_>>());
     let mut overlap = 0;
     for (i, (m, seq)) in rec_meas.iter().zip(&seqs).enumerate() {
         if let Some(want) = published.get(seq) {
@@ -218,7 +242,7 @@ fn record_read_back_and_replay_the_same_payloads() {
             Some(("gaslift.Meas".to_string(), "jsonschema".to_string()))
         );
     }
-    assert!(overlap >= 1000, "only {overlap} samples seen by both");
+    assert_eq!(overlap, 2000, "samples seen by both");
     assert!(r.messages.iter().any(|m| {
         m.key.ends_with("plant/status")
             && m.schema
@@ -311,6 +335,7 @@ fn malformed_messages_on_every_key_leave_the_daemons_running() {
     let status = bus.subscribe::<PlantStatus>(10_000).unwrap();
     // Samples flow.
     let m0 = meas.recv_timeout(T).expect("no sample");
+    wait_for_recorder(bus.session(), site);
     let keys = bus.keys().clone();
     let every_key = [
         keys.plant_meas(),

@@ -230,6 +230,7 @@ fn dashboard_in_a_real_browser() {
                 request_id: "rq-dash-1".into(),
             },
         ],
+        clock_held: false,
     })
     .unwrap();
     page.step("marker drift well1.m_g_kg");

@@ -200,7 +200,6 @@ fn drain<M>(s: &bus::Subscription<M>, into: &mut Vec<M>) {
 }
 
 #[test]
-#[ignore = "fails at the first push (line ~231) since the hub-first reorder: to debug next session"]
 fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
     let port = free_port().unwrap();
     let site = "twinswap";
@@ -208,12 +207,27 @@ fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
     let model = dir.path().join("model.safetensors");
     std::fs::write(&model, posterior_bytes(1)).unwrap();
     let n_samples = 20000;
-    // The plant (the hub) first: it waits for a subscriber, and a spoke's open blocks until
-    // the hub listens. Whoever subscribes first starts it, so this test checks predictions
-    // from its own first one on.
-    let mut plant = plant(port, site, "max", &n_samples.to_string());
-    let twin = InProcessTwin::start(twin_config(port, site, &model, None));
+    // This test is the hub and the plant a client of it (as in `scenario`), so the routes
+    // outlive the plant. The plant runs at 1000x real time, a pace the debug-built twin keeps
+    // up with: at --speed max the plant is done in a fraction of a second and the twin works
+    // through a backlog under back-pressure, and zenoh closes a link whose Block message has
+    // waited 5 s (transport/link/tx/queue/congestion_control/block/wait_before_close), which
+    // loses the tail of the run (see the issue #4 note). The plant waits for a subscriber
+    // (the twin or this test), so this test checks predictions from its own first one on.
+    let _hub = Bus::open(&SessionConfig::hub_on_port(port), Role::Hub, site).unwrap();
     let bus = spoke(port, site);
+    let client = gaslift_twin::scenario_run::client_config(dir.path(), port).unwrap();
+    let twin = InProcessTwin::start(twin_config(port, site, &model, None));
+    let mut plant = Daemon(
+        Command::new(env!("CARGO_BIN_EXE_plant"))
+            .args(["--speed", "1000", "--duration", &n_samples.to_string()])
+            .args(["--wait-subscriber", "30", "--site", site, "--config"])
+            .arg(&client)
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("starting plant"),
+    );
     let preds_sub = bus.subscribe::<Pred>(1 << 20).unwrap();
     let meas_sub = bus.subscribe::<Meas>(1 << 20).unwrap();
 
@@ -235,9 +249,13 @@ fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
         accepted_at.push(preds.last().map(|p| p.seq).unwrap_or(0));
     }
     plant.wait();
-    // The plant has stopped; collect the tail.
-    while let Some(p) = preds_sub.recv_timeout(Duration::from_secs(2)) {
-        preds.push(p);
+    // The plant has stopped; the twin works through its backlog: collect the tail until the
+    // last sample's prediction (or until nothing comes for a while).
+    while preds.last().is_none_or(|p| p.seq + 1 < n_samples as u64) {
+        match preds_sub.recv_timeout(Duration::from_secs(10)) {
+            Some(p) => preds.push(p),
+            None => break,
+        }
     }
     drain(&meas_sub, &mut meas);
     twin.stop().unwrap();
@@ -317,21 +335,21 @@ fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
 }
 
 #[test]
-#[ignore = "the in-process twin does not become ready (line ~121) since the hub-first reorder: to debug next session"]
 fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
     let port = free_port().unwrap();
     let site = "twinbad";
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model.safetensors");
     std::fs::write(&model, posterior_bytes(5)).unwrap();
+    // The plant (the hub) first: the twin's and this test's spokes block in open until the
+    // hub listens, and the plant waits for the twin's subscription before its first sample.
+    let _plant = plant(port, site, "200", "100000");
     let twin = InProcessTwin::start(twin_config(
         port,
         site,
         &model,
         Some(&dir.path().join("state")),
     ));
-    // The plant (the hub) before this test's spoke, whose open blocks until the hub listens.
-    let _plant = plant(port, site, "200", "100000");
     let bus = spoke(port, site);
     let preds_sub = bus.subscribe::<Pred>(1 << 16).unwrap();
     let meas_sub = bus.subscribe::<Meas>(1 << 16).unwrap();

@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use gaslift_twin::common::{init_tracing, report_error, shutdown_on_ctrl_c};
+use gaslift_twin::scenario_report::format_scorecard;
 use gaslift_twin::scenario_run::{ScenarioArgs, format_summary, run_scenario};
 
 fn main() -> ExitCode {
@@ -11,9 +12,18 @@ fn main() -> ExitCode {
     init_tracing();
     let run = || -> anyhow::Result<()> {
         let shutdown = shutdown_on_ctrl_c()?;
-        let summary = run_scenario(&args, shutdown)?;
-        print!("{}", format_summary(&summary));
-        println!("summary: {}", args.out.join("summary.json").display());
+        let outcome = run_scenario(&args, shutdown)?;
+        print!("{}", format_summary(&outcome.summary));
+        print!("{}", format_scorecard(&outcome.scorecard));
+        println!(
+            "outputs: {} (summary.json, scorecard.json, trace.csv, events.json{})",
+            args.out.display(),
+            if outcome.figure.is_some() {
+                ", scenario.png"
+            } else {
+                ""
+            }
+        );
         Ok(())
     };
     match run() {

@@ -396,7 +396,7 @@ impl Window {
                     format!("rejected v{version}: {reason}"),
                     &mut out,
                 ),
-                CognitiveEvent::Note { .. } => {}
+                CognitiveEvent::Note { .. } | CognitiveEvent::Transition { .. } => {}
             }
         }
         let json = to_json(&Update::Cognitive {
@@ -563,6 +563,7 @@ fn to_json(u: &Update<'_>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bus::msg::BusMessage;
 
     fn meas(run: &str, seq: u64) -> Meas {
         Meas {
@@ -654,7 +655,7 @@ mod tests {
         );
         // The same swap reported as a cognitive event is not marked again.
         let c = Cognitive {
-            schema_version: 1,
+            schema_version: Cognitive::SCHEMA_VERSION,
             run_id: "a".into(),
             seq: 4,
             t_s: 4.0,
@@ -667,6 +668,7 @@ mod tests {
                     request_id: "r1".into(),
                 },
             ],
+            clock_held: false,
         };
         let out = w.on_cognitive(&c);
         assert_eq!(out.len(), 2, "{out:?}");

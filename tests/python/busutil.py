@@ -45,3 +45,36 @@ def client_config(port: int) -> zenoh.Config:
             }
         )
     )
+
+
+def _client_dict(port: int) -> dict:
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"], "timeout_ms": -1},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+
+
+def hub_config(port: int) -> zenoh.Config:
+    """A peer listening on loopback: the test itself is the hub, so that daemons that come and
+    go (a plant at --speed max is done in milliseconds) never take the routes with them."""
+    return zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "peer",
+                "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                "connect": {"endpoints": []},
+                "scouting": {
+                    "multicast": {"enabled": False},
+                    "gossip": {"enabled": False},
+                },
+            }
+        )
+    )
+
+
+def client_config_file(path: pathlib.Path, port: int) -> pathlib.Path:
+    """The client config as a zenoh JSON5 file, for a binary's --config."""
+    path.write_text(json.dumps(_client_dict(port)))
+    return path

@@ -20,15 +20,9 @@ import time
 import jsonschema
 import pytest
 import zenoh
+from busutil import ROOT, TIMEOUT_S, bin_path, client_config_file, free_port, hub_config
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
-
-# Skipped until fixed: the first reader test fails on this fixture's recording (the plant at
-# --speed max finishes its 3000 samples in ~40 ms, before this process's session has put its
-# posterior bytes and malformed payload), and a earlier run hung in the fixture.
-pytestmark = pytest.mark.skip(reason="fixture races the plant; see the module comment")
-
-from busutil import ROOT, TIMEOUT_S, bin_path, client_config, free_port
 
 N_SAMPLES = 3000
 
@@ -63,40 +57,44 @@ def recording(tmp_path_factory) -> pathlib.Path:
     site = f"pymcap{os.getpid()}"
     # The recorder starts first and retries until the plant (the hub) is up; the plant waits
     # for a subscriber to plant/meas (the recorder) before its first sample.
-    rec = subprocess.Popen(
-        [
-            str(bin_path("record")),
-            "--out",
-            str(out),
-            "--connect",
-            f"tcp/127.0.0.1:{port}",
-        ]
-        + ["--site", site],
-        cwd=ROOT,
-    )
-    plant = subprocess.Popen(
-        [str(bin_path("plant")), "--speed", "max", "--duration", str(N_SAMPLES)]
-        + [
-            "--wait-subscriber",
-            "30",
-            "--listen",
-            f"tcp/127.0.0.1:{port}",
-            "--site",
-            site,
-        ],
-        cwd=ROOT,
-    )
+    # This test is the hub: the recorder subscribes, then the plant (a client too) starts and
+    # waits for that subscriber; this session puts its posterior bytes and a malformed payload
+    # once the recorder's subscription has reached it (a session drops writes that match no
+    # subscriber it knows of).
+    client = client_config_file(out.parent / "client.json5", port)
+    procs: list[subprocess.Popen] = []
     try:
-        with zenoh.open(client_config(port)) as session:
+        with zenoh.open(hub_config(port)) as session:
+            posterior_pub = session.declare_publisher(f"gaslift/{site}/twin/posterior")
+            meas_pub = session.declare_publisher(f"gaslift/{site}/plant/meas")
+            rec = subprocess.Popen(
+                [str(bin_path("record")), "--out", str(out), "--config", str(client)]
+                + ["--site", site],
+                cwd=ROOT,
+            )
+            procs.append(rec)
+            wait_for(
+                lambda: (
+                    posterior_pub.matching_status.matching
+                    and meas_pub.matching_status.matching
+                ),
+                "the recorder's subscription",
+            )
             for b in POSTERIOR_BYTES:
-                session.put(f"gaslift/{site}/twin/posterior", b)
-            session.put(f"gaslift/{site}/plant/meas", b"{ not json")
+                posterior_pub.put(b)
+            meas_pub.put(b"{ not json")
+            plant = subprocess.Popen(
+                [str(bin_path("plant")), "--speed", "max", "--duration", str(N_SAMPLES)]
+                + ["--wait-subscriber", "30", "--config", str(client), "--site", site],
+                cwd=ROOT,
+            )
+            procs.append(plant)
             assert plant.wait(timeout=TIMEOUT_S) == 0
             # Let the last samples reach the recorder before stopping it.
             time.sleep(1.5)
-        assert stop(rec) == 0
+            assert stop(rec) == 0
     finally:
-        for p in (plant, rec):
+        for p in procs:
             if p.poll() is None:
                 p.kill()
     return out
@@ -187,7 +185,9 @@ def read_streaming(path: pathlib.Path) -> tuple[list[int], str | None]:
         reader = make_reader(io.BufferedReader(_Unseekable(f)), validate_crcs=True)
         assert isinstance(reader, NonSeekingReader)
         try:
-            for _, channel, message in reader.iter_messages():
+            # Not log_time_order: ordering buffers every message, and the damaged end would
+            # then discard them all.
+            for _, channel, message in reader.iter_messages(log_time_order=False):
                 if (
                     channel.topic.endswith("/plant/meas")
                     and channel.message_encoding == "json"

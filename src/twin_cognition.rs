@@ -1,0 +1,509 @@
+//! The twin's cognitive side: the pure `cognitive` crate (trackers, node, drift-source
+//! estimator) wired to bus messages. No IO here either: the daemon hands in what arrived
+//! (measurements with their predictions, trainer status, push outcomes) and publishes what
+//! comes back (`twin/cognitive` every sample, `twin/retrain` requests).
+
+use std::collections::VecDeque;
+
+use bus::msg::{
+    BusMessage, Cognitive, CognitiveEvent, DoeRequest, Meas, Pred, RetrainData, RetrainRequest,
+    Tracker, TrainerState, TrainerStatus,
+};
+use cognitive::identify::{Identifier, IdentifierConfig, RigSample, WellReading};
+use cognitive::model::RigParams;
+use cognitive::node::{
+    Action, CognitiveNode, Event, EventDetail, Input, NodeConfig, NodeState, RetrainMode, Sample,
+};
+use cognitive::tracker::{TargetSample, TargetStatus};
+use serde::Deserialize;
+
+/// The DoE the twin asks the trainer for when the drift source is identified.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RetrainDoe {
+    /// Experiments in the design (the paper's offline design has 4000; transfer learning
+    /// needs far fewer).
+    pub n_experiments: u32,
+    /// Duration of each experiment [s].
+    pub experiment_s: f64,
+    /// Gas-lift injection bounds [sL/min].
+    pub q_g_slpm: [f64; 2],
+    /// Pump pressure bounds [bar a].
+    pub p_pump_bar: [f64; 2],
+    /// Seed of the design (the request id is added so that two requests differ).
+    pub seed: u64,
+    pub noise: bool,
+}
+
+impl Default for RetrainDoe {
+    fn default() -> Self {
+        Self {
+            n_experiments: 300,
+            experiment_s: 100.0,
+            // The offline design's bounds (PLANT_MODEL.md), so that the retrained networks
+            // cover the operating envelope the first posterior did.
+            q_g_slpm: [1.0, 5.0],
+            p_pump_bar: [1.3, 4.0],
+            seed: 7,
+            noise: true,
+        }
+    }
+}
+
+/// `[cognitive]` in the twin's config file.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CognitionSettings {
+    /// Run the tracker and node at all (off: the twin only predicts).
+    pub enabled: bool,
+    /// The node: tracker (MH, sensitivity), identification switch, waits, refractory period,
+    /// training timeout.
+    pub node: NodeConfig,
+    /// The drift-source estimator's tuning.
+    pub identifier: IdentifierConfig,
+    /// The DoE of an identified-source request.
+    pub doe: RetrainDoe,
+    /// Lockstep clock: while training, hold this sample's `twin/cognitive` message (the
+    /// plant's go-ahead) until the swap or the failure, so that plant time stands still.
+    pub lockstep_hold: bool,
+}
+
+impl Default for CognitionSettings {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            node: NodeConfig::default(),
+            identifier: IdentifierConfig::default(),
+            doe: RetrainDoe::default(),
+            lockstep_hold: false,
+        }
+    }
+}
+
+impl CognitionSettings {
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.node
+            .validate()
+            .map_err(|e| anyhow::anyhow!("cognitive.node: {e}"))?;
+        self.identifier
+            .validate()
+            .map_err(|e| anyhow::anyhow!("cognitive.identifier: {e}"))?;
+        let d = &self.doe;
+        anyhow::ensure!(
+            d.n_experiments >= 1,
+            "cognitive.doe.n_experiments must be >= 1"
+        );
+        anyhow::ensure!(
+            d.experiment_s.is_finite() && d.experiment_s > 0.0,
+            "cognitive.doe.experiment_s must be > 0, is {}",
+            d.experiment_s
+        );
+        for (name, b) in [("q_g_slpm", d.q_g_slpm), ("p_pump_bar", d.p_pump_bar)] {
+            anyhow::ensure!(
+                b[0].is_finite() && b[1].is_finite() && b[0] < b[1],
+                "cognitive.doe.{name}: [{}, {}] must be finite with low below high",
+                b[0],
+                b[1]
+            );
+        }
+        Ok(())
+    }
+}
+
+/// What one input produced.
+#[derive(Debug, Default)]
+pub struct CogOutput {
+    /// Publish on `twin/cognitive` (every sample; for other inputs only when something
+    /// happened).
+    pub cognitive: Option<Cognitive>,
+    /// Publish on `twin/retrain`.
+    pub retrain: Vec<RetrainRequest>,
+}
+
+/// The cognitive node, the estimator and the process-data buffer of one twin.
+#[derive(Debug)]
+pub struct Cognition {
+    settings: CognitionSettings,
+    node: CognitiveNode,
+    ident: Option<Identifier>,
+    twin_run_id: String,
+    /// The current run's recent samples, for process-data requests.
+    history: VecDeque<Meas>,
+    run_id: String,
+    seq: u64,
+    t_s: f64,
+    version: u64,
+    trackers: Vec<Tracker>,
+    warned: std::time::Instant,
+}
+
+impl Cognition {
+    pub fn new(
+        settings: CognitionSettings,
+        twin_run_id: &str,
+        version: u64,
+    ) -> anyhow::Result<Self> {
+        settings.validate()?;
+        let node = CognitiveNode::new(settings.node.clone())
+            .map_err(|e| anyhow::anyhow!("cognitive node: {e}"))?
+            .with_posterior_version(version);
+        let ident = if settings.node.identification {
+            Some(
+                Identifier::new(settings.identifier.clone(), &RigParams::default())
+                    .map_err(|e| anyhow::anyhow!("drift-source estimator: {e}"))?,
+            )
+        } else {
+            None
+        };
+        Ok(Self {
+            node,
+            ident,
+            twin_run_id: twin_run_id.to_string(),
+            history: VecDeque::new(),
+            run_id: String::new(),
+            seq: 0,
+            t_s: 0.0,
+            version,
+            trackers: Vec::new(),
+            warned: std::time::Instant::now() - std::time::Duration::from_secs(10),
+            settings,
+        })
+    }
+
+    pub fn state(&self) -> NodeState {
+        self.node.state()
+    }
+
+    /// Whether the twin should hold the plant (lockstep) until this training ends.
+    pub fn holds_clock(&self) -> bool {
+        self.settings.lockstep_hold && self.node.state() == NodeState::Training
+    }
+
+    /// The request id on the bus of node request `id`.
+    pub fn request_id(&self, id: u64) -> String {
+        format!("{}/{id}", self.twin_run_id)
+    }
+
+    /// Node request id of a bus request id of this twin.
+    fn node_id(&self, request_id: &str) -> Option<u64> {
+        let (prefix, id) = request_id.rsplit_once('/')?;
+        (prefix == self.twin_run_id).then(|| id.parse().ok())?
+    }
+
+    fn warn(&mut self, msg: &str) {
+        if self.warned.elapsed() >= std::time::Duration::from_secs(1) {
+            self.warned = std::time::Instant::now();
+            tracing::warn!("{msg}");
+        }
+    }
+
+    /// One measurement, with the twin's prediction for it when there is one. Always returns
+    /// a `twin/cognitive` message: in lockstep mode it is the plant's go-ahead.
+    pub fn on_meas(&mut self, clock_s: f64, meas: &Meas, pred: Option<&Pred>) -> CogOutput {
+        let mut out = CogOutput::default();
+        let mut events = Vec::new();
+        let restarted = !self.run_id.is_empty() && self.run_id != meas.run_id;
+        let hole = !restarted && !self.run_id.is_empty() && meas.seq != self.seq + 1;
+        if restarted || hole || pred.is_some_and(|p| p.gap) {
+            self.history.clear();
+            if let Some(id) = &mut self.ident {
+                id.gap();
+            }
+            let reason = if restarted {
+                "the plant restarted"
+            } else {
+                "samples were lost"
+            };
+            self.feed(
+                clock_s,
+                &Input::Gap {
+                    reason: reason.into(),
+                },
+                &mut out,
+                &mut events,
+            );
+        }
+        self.run_id = meas.run_id.clone();
+        self.seq = meas.seq;
+        self.t_s = meas.t_s;
+        self.history.push_back(meas.clone());
+        let keep = self.settings.node.data_wait_samples + 64;
+        while self.history.len() > keep {
+            self.history.pop_front();
+        }
+        let report = match &mut self.ident {
+            Some(id) => match id.update(&rig_sample(meas)) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    self.warn(&format!("drift-source estimator at seq {}: {e}", meas.seq));
+                    None
+                }
+            },
+            None => None,
+        };
+        if let Some(p) = pred {
+            self.version = p.posterior_version;
+            let targets: Vec<TargetSample> = p
+                .targets
+                .iter()
+                .filter_map(|t| {
+                    Some(TargetSample {
+                        target: t.name.clone(),
+                        measured: t.measured?,
+                        lower: t.lower,
+                        upper: t.upper,
+                    })
+                })
+                .collect();
+            let input = Input::Sample(Sample {
+                seq: meas.seq,
+                t_s: meas.t_s,
+                targets,
+                identification: report,
+            });
+            if let Some(trackers) = self.feed(clock_s, &input, &mut out, &mut events) {
+                self.trackers = trackers.iter().map(|s| self.tracker(s)).collect();
+            }
+        }
+        out.cognitive = Some(self.message(events));
+        out
+    }
+
+    /// A trainer's status about one of this twin's requests.
+    pub fn on_trainer(&mut self, clock_s: f64, st: &TrainerStatus) -> CogOutput {
+        let mut out = CogOutput::default();
+        let Some(id) = st.request_id.as_deref().and_then(|r| self.node_id(r)) else {
+            return out;
+        };
+        let input = match st.state {
+            TrainerState::Accepted => Input::RetrainAccepted { id },
+            TrainerState::Failed => Input::RetrainFailed {
+                id,
+                reason: if st.detail.is_empty() {
+                    "the trainer gave no reason".into()
+                } else {
+                    st.detail.clone()
+                },
+            },
+            TrainerState::Ready | TrainerState::Pushed => return out,
+        };
+        self.notify(clock_s, &input, &mut out);
+        out
+    }
+
+    /// A push was accepted: `version` serves now; `request_id` from its provenance.
+    pub fn on_swap(&mut self, clock_s: f64, version: u64, request_id: Option<&str>) -> CogOutput {
+        let mut out = CogOutput::default();
+        self.version = version;
+        let id = request_id.and_then(|r| self.node_id(r));
+        self.notify(clock_s, &Input::PosteriorSwapped { version, id }, &mut out);
+        out
+    }
+
+    /// A push was rejected; it answers the request in flight if its provenance says so.
+    pub fn on_rejected(
+        &mut self,
+        clock_s: f64,
+        version: u64,
+        request_id: Option<&str>,
+        reason: &str,
+    ) -> CogOutput {
+        let mut out = CogOutput::default();
+        let mut events = vec![CognitiveEvent::Rejected {
+            version,
+            reason: reason.to_string(),
+        }];
+        if let Some(id) = request_id.and_then(|r| self.node_id(r)) {
+            let input = Input::PosteriorRejected {
+                id,
+                reason: reason.to_string(),
+            };
+            self.feed(clock_s, &input, &mut out, &mut events);
+        }
+        out.cognitive = Some(self.message(events));
+        out
+    }
+
+    /// Time passes without a sample (a held lockstep clock): a training may time out.
+    pub fn tick(&mut self, clock_s: f64) -> CogOutput {
+        let mut out = CogOutput::default();
+        self.notify(clock_s, &Input::Tick, &mut out);
+        out
+    }
+
+    fn notify(&mut self, clock_s: f64, input: &Input, out: &mut CogOutput) {
+        let mut events = Vec::new();
+        self.feed(clock_s, input, out, &mut events);
+        if !events.is_empty() {
+            out.cognitive = Some(self.message(events));
+        }
+    }
+
+    /// Feed the node; turn its events into bus events and its actions into requests.
+    fn feed(
+        &mut self,
+        clock_s: f64,
+        input: &Input,
+        out: &mut CogOutput,
+        events: &mut Vec<CognitiveEvent>,
+    ) -> Option<Vec<TargetStatus>> {
+        let step = match self.node.handle(clock_s, input) {
+            Ok(s) => s,
+            Err(e) => {
+                self.warn(&format!("cognitive node: {e}"));
+                return None;
+            }
+        };
+        for e in &step.events {
+            events.extend(self.bus_events(e));
+        }
+        for a in step.actions {
+            match a {
+                Action::RequestRetrain(plan) => {
+                    let request_id = self.request_id(plan.id);
+                    let data = match &plan.mode {
+                        RetrainMode::OfflineDoe { states, v_o } => {
+                            let mut end = v_o.clone();
+                            for s in states {
+                                if let Some(x) = end.get_mut(s.well.wrapping_sub(1)) {
+                                    *x = s.v_o_end;
+                                }
+                            }
+                            let d = &self.settings.doe;
+                            RetrainData::OfflineDoe {
+                                doe: DoeRequest {
+                                    schema_version: DoeRequest::SCHEMA_VERSION,
+                                    request_id: request_id.clone(),
+                                    n_experiments: d.n_experiments,
+                                    experiment_s: d.experiment_s,
+                                    q_g_slpm: d.q_g_slpm,
+                                    p_pump_bar: d.p_pump_bar,
+                                    v_o_end: (end != *v_o).then_some(end),
+                                    v_o: Some(v_o.clone()),
+                                    seed: d.seed.wrapping_add(plan.id),
+                                    noise: d.noise,
+                                    chunk_samples: None,
+                                },
+                            }
+                        }
+                        RetrainMode::ProcessData { from_seq, to_seq } => {
+                            let samples: Vec<Meas> = self
+                                .history
+                                .iter()
+                                .filter(|m| (*from_seq..=*to_seq).contains(&m.seq))
+                                .cloned()
+                                .collect();
+                            RetrainData::ProcessData {
+                                from_seq: *from_seq,
+                                to_seq: *to_seq,
+                                recording: None,
+                                samples: Some(samples),
+                            }
+                        }
+                    };
+                    out.retrain.push(RetrainRequest {
+                        schema_version: RetrainRequest::SCHEMA_VERSION,
+                        request_id,
+                        run_id: self.run_id.clone(),
+                        seq: plan.seq,
+                        t_s: plan.t_s,
+                        posterior_version: plan.parent_version.unwrap_or(self.version),
+                        wells: plan.wells.iter().map(|&w| w as u32).collect(),
+                        data,
+                    });
+                }
+                Action::CancelRetrain { id, reason } => events.push(CognitiveEvent::Note {
+                    text: format!(
+                        "retrain request {} cancelled: {reason}",
+                        self.request_id(id)
+                    ),
+                }),
+                Action::SetIdentifierReference { well, v_o } => {
+                    if let Some(id) = &mut self.ident
+                        && let Err(e) = id.set_reference(well, v_o)
+                    {
+                        tracing::warn!("rebasing the estimator on well {well}: {e}");
+                    }
+                }
+            }
+        }
+        Some(step.trackers)
+    }
+
+    fn bus_events(&self, e: &Event) -> Vec<CognitiveEvent> {
+        let mut v = vec![CognitiveEvent::Transition {
+            from: e.from.as_str().to_string(),
+            to: e.to.as_str().to_string(),
+            reason: e.reason.clone(),
+        }];
+        match &e.detail {
+            Some(EventDetail::Drift { fired }) => v.push(CognitiveEvent::Drift {
+                targets: fired.iter().map(|s| s.target.clone()).collect(),
+            }),
+            Some(EventDetail::Identified { estimates }) => {
+                v.extend(estimates.iter().map(|w| CognitiveEvent::SourceIdentified {
+                    well: w.well as u32,
+                    variable: format!("well{}.v_o", w.well),
+                    estimate: w.estimate,
+                }))
+            }
+            Some(EventDetail::RetrainRequested { plan }) => {
+                v.push(CognitiveEvent::RetrainRequested {
+                    request_id: self.request_id(plan.id),
+                })
+            }
+            Some(EventDetail::Swapped { version, .. }) => {
+                v.push(CognitiveEvent::Swapped { version: *version })
+            }
+            Some(EventDetail::Failed { .. }) | None => {}
+        }
+        v
+    }
+
+    fn tracker(&self, s: &TargetStatus) -> Tracker {
+        Tracker {
+            name: s.target.clone(),
+            outside: s.z as u32,
+            horizon: self.settings.node.tracker.horizon_samples as u32,
+            threshold: self.settings.node.tracker.sensitivity as u32,
+            fired: s.fired,
+        }
+    }
+
+    /// Bring a held message up to date (state and version after a held training).
+    pub fn restamp(&self, msg: &mut Cognitive) {
+        msg.state = self.node.state().as_str().to_string();
+        msg.posterior_version = self.version;
+    }
+
+    fn message(&self, events: Vec<CognitiveEvent>) -> Cognitive {
+        Cognitive {
+            schema_version: Cognitive::SCHEMA_VERSION,
+            run_id: self.run_id.clone(),
+            seq: self.seq,
+            t_s: self.t_s,
+            posterior_version: self.version,
+            state: self.node.state().as_str().to_string(),
+            trackers: self.trackers.clone(),
+            events,
+            clock_held: false,
+        }
+    }
+}
+
+fn rig_sample(m: &Meas) -> RigSample {
+    RigSample {
+        seq: m.seq,
+        t_s: m.t_s,
+        p_pump_bar: m.p_pump_bar,
+        wells: m
+            .wells
+            .iter()
+            .map(|w| WellReading {
+                q_g_slpm: w.q_g_slpm,
+                q_l_lpm: w.q_l_lpm,
+                p_rh_bar: w.p_rh_bar,
+            })
+            .collect(),
+    }
+}
