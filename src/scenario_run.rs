@@ -99,7 +99,8 @@ pub struct ScenarioArgs {
     #[arg(long, value_enum, default_value_t = Clock::Lockstep)]
     pub clock: Clock,
     /// Drift-source identification on or off (off: the paper's wait for process data).
-    #[arg(long, value_name = "on|off", value_parser = parse_on_off, default_value = "on")]
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off, default_value = "on",
+          action = clap::ArgAction::Set)]
     pub identification: bool,
     /// Run without the online-learning service (drift is detected, nothing is retrained).
     #[arg(long)]

@@ -107,3 +107,19 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         assert!(dir.path().join("run").join(f).exists(), "{f} missing");
     }
 }
+
+#[test]
+fn identification_is_switched_with_on_or_off() {
+    use clap::Parser;
+    let a =
+        ScenarioArgs::try_parse_from(["scenario", "s.toml", "--identification", "off"]).unwrap();
+    assert!(!a.identification);
+    let a = ScenarioArgs::try_parse_from(["scenario", "s.toml"]).unwrap();
+    assert!(a.identification);
+    let e = ScenarioArgs::try_parse_from(["scenario", "--identification", "maybe"]).unwrap_err();
+    assert!(e.to_string().contains("on or off"), "{e}");
+    let t =
+        gaslift_twin::twin_daemon::TwinArgs::try_parse_from(["twin", "--identification", "off"])
+            .unwrap();
+    assert_eq!(t.identification, Some(false));
+}
