@@ -334,17 +334,24 @@ def sample(
             g_b = post.lik_grad(theta, idx)
             g_hat_b = post.lik_grad(theta_hat.unsqueeze(0), idx)
             grad = grad_hat_full + (n / b) * (g_b - g_hat_b) + theta / cfg.prior_std**2
+            prev = theta
             theta = theta - 0.5 * eps * pre.apply(grad) + sq * noise()
-            if step % 64 == 0 and not torch.isfinite(theta).all():
-                if step >= cfg.burn_in:
+            # Checked every step (2 x p numbers: cheap), so that no non-finite draw is kept.
+            if not torch.isfinite(theta).all():
+                # A sharper minibatch than the curvature estimate saw: continue with a quarter
+                # of the step, during burn-in from the mode, after it from the last finite
+                # state (the chain stays a chain; the restarts are recorded).
+                restarts += 1
+                if restarts > 12:
                     raise FloatingPointError(
-                        f"pcsgld diverged at step {step} after burn-in: lower mcmc.step_size (now {eps})"
+                        f"pcsgld diverged {restarts} times (last at step {step}): lower mcmc.step_size (now {eps})"
                     )
-                # During burn-in: restart from the mode with a quarter of the step (recorded).
                 eps /= 4.0
                 sq = math.sqrt(eps)
-                restarts += 1
-                theta = theta_hat.unsqueeze(0).repeat(c, 1) + sq * noise()
+                if step < cfg.burn_in:
+                    theta = theta_hat.unsqueeze(0).repeat(c, 1) + sq * noise()
+                else:
+                    theta = torch.where(torch.isfinite(prev), prev, theta_hat.unsqueeze(0))
             next_keep, next_trace = _record(
                 step,
                 theta,
@@ -415,7 +422,7 @@ def sample(
     # dense_max_params a P x P matrix would run to gigabytes, so only the variances are kept.
     res.cov = np.cov(pooled, rowvar=False) if p <= cfg.dense_max_params else pooled.var(axis=0, ddof=1)
     res.diagnostics = diagnostics(res, c)
-    res.diagnostics["burn_in_restarts"] = float(restarts) if cfg.sampler == "pcsgld" else 0.0
+    res.diagnostics["divergence_restarts"] = float(restarts) if cfg.sampler == "pcsgld" else 0.0
     res.diagnostics["grad_norm_trained"] = g_before
     res.diagnostics["grad_norm_mode"] = g_after
     return res
