@@ -15,6 +15,7 @@ Uses `cargo run --release -p plant_sim --example trajectory` (honours CARGO_TARG
 from __future__ import annotations
 
 import argparse
+import hashlib
 import subprocess
 import sys
 import tempfile
@@ -113,8 +114,26 @@ def main() -> None:
         f"scipy Radau rtol 1e-8: {wall_sp:.2f} s wall (ratio {wall_sp / wall_rs:.0f}x)",
         flush=True,
     )
+    # The tight reference takes minutes (about 470 s for 10,000 s here); it depends only on
+    # the inputs and the initial state, so it is cached under runs/ by those.
+    digest = hashlib.sha256(
+        np.asarray(x0, dtype=np.float64).tobytes() + u.tobytes()
+    ).hexdigest()[:16]
+    key = f"d{args.duration}-h{args.hold}-s{args.seed}-{digest}"
+    cache = (
+        Path(__file__).resolve().parent.parent
+        / "runs"
+        / "bench_cache"
+        / f"tight-{key}.npy"
+    )
     t0 = time.perf_counter()
-    tight, _ = ref.integrate(u, 1e-10, (1e-17, 1e-13), x_init=x0)
+    if cache.exists():
+        tight = np.load(cache)
+        print(f"tight reference read from {cache}")
+    else:
+        tight, _ = ref.integrate(u, 1e-10, (1e-17, 1e-13), x_init=x0)
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.save(cache, tight)
     wall_tight = time.perf_counter() - t0
 
     q_tight, _ = ref.readings(u, tight)
