@@ -687,19 +687,23 @@ fn serve_doe(
                 .map_err(|e| format!("{name} bounds: {e}"))?;
         }
     }
+    // One opening per well, each within the limits; the field is named in errors.
+    let openings = |name: &str, v: &[f64]| -> Result<[f64; N_WELLS], String> {
+        let arr: [f64; N_WELLS] = v.try_into().map_err(|_| {
+            format!(
+                "{name} has {} entries, expected {N_WELLS} (one per well)",
+                v.len()
+            )
+        })?;
+        for (i, &x) in arr.iter().enumerate() {
+            lim.check(&format!("{name}[{i}]"), x)
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(arr)
+    };
     let mut start = current;
     if let Some(v) = &req.v_o {
-        if v.len() != N_WELLS {
-            return Err(format!(
-                "v_o has {} entries, expected {N_WELLS} (one per well)",
-                v.len()
-            ));
-        }
-        for (i, &x) in v.iter().enumerate() {
-            lim.check(&format!("v_o[{i}]"), x)
-                .map_err(|e| e.to_string())?;
-            start.v_o[i] = x;
-        }
+        start.v_o = openings("v_o", v)?;
     }
     let bounds = DoeBounds {
         q_g_slpm: (req.q_g_slpm[0], req.q_g_slpm[1]),
@@ -707,22 +711,13 @@ fn serve_doe(
     };
     let mut design = lhs_design(req.n_experiments as usize, &bounds, start.v_o, req.seed);
     if let Some(end) = &req.v_o_end {
-        if end.len() != N_WELLS {
-            return Err(format!(
-                "v_o_end has {} entries, expected {N_WELLS} (one per well)",
-                end.len()
-            ));
-        }
-        for (i, &x) in end.iter().enumerate() {
-            lim.check(&format!("v_o_end[{i}]"), x)
-                .map_err(|e| e.to_string())?;
-        }
+        let end = openings("v_o_end", end)?;
         // A continuing degradation: openings stratified between now and the end of the
         // horizon (one more Latin-hypercube dimension, shared by the wells so that a well
         // that does not move keeps v_o_end = v_o).
         let frac = plant_sim::batch::latin_hypercube(design.len(), 1, req.seed.wrapping_add(1));
         for (u, f) in design.iter_mut().zip(&frac) {
-            for ((v, &v0), &v1) in u.v_o.iter_mut().zip(&start.v_o).zip(end) {
+            for ((v, &v0), &v1) in u.v_o.iter_mut().zip(&start.v_o).zip(&end) {
                 *v = v0 + (v1 - v0) * f[0];
             }
         }

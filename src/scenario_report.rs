@@ -248,6 +248,22 @@ pub struct Fault {
     pub well: usize,
 }
 
+impl Fault {
+    /// The fault of a scenario file: its first valve event (none for a no-fault run).
+    pub fn of(scenario: &plant_sim::Scenario) -> Option<Self> {
+        scenario
+            .events
+            .iter()
+            .filter(|e| e.target == plant_sim::scenario::Target::VO)
+            .find_map(|e| {
+                Some(Fault {
+                    t_s: e.t_s,
+                    well: e.well?,
+                })
+            })
+    }
+}
+
 /// The identified source, as the scorecard reports it.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Identified {

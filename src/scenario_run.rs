@@ -330,16 +330,7 @@ pub fn run_scenario(
         args.model.display()
     );
     let scenario = Scenario::from_file(&args.scenario)?;
-    let fault = scenario
-        .events
-        .iter()
-        .filter(|e| e.target == plant_sim::scenario::Target::VO)
-        .find_map(|e| {
-            Some(Fault {
-                t_s: e.t_s,
-                well: e.well?,
-            })
-        });
+    let fault = Fault::of(&scenario);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating output folder {}", args.out.display()))?;
     let t0 = Instant::now();

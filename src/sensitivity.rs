@@ -14,6 +14,8 @@ use anyhow::Context;
 use bus::msg::Pred;
 use cognitive::tracker::{TargetSample, TrackerBank, TrackerConfig};
 use plant_sim::Scenario;
+
+use crate::scenario_report::Fault;
 use serde::Serialize;
 
 /// Flags of `sensitivity`.
@@ -81,6 +83,11 @@ pub fn grid(
     mhs: &[usize],
     sens: &[usize],
 ) -> anyhow::Result<Vec<GridPoint>> {
+    // The same samples for every grid point: built once.
+    let samples: Vec<(f64, u64, Vec<TargetSample>)> = preds
+        .iter()
+        .map(|p| (p.t_s, p.seq, crate::twin_cognition::target_samples(p)))
+        .collect();
     let mut out = Vec::new();
     for &mh in mhs {
         for &s in sens {
@@ -90,27 +97,15 @@ pub fn grid(
             })
             .map_err(|e| anyhow::anyhow!("MH {mh}, sensitivity {s}: {e}"))?;
             let (mut was, mut delay, mut false_triggers) = (false, None, 0);
-            for p in preds {
-                let samples: Vec<TargetSample> = p
-                    .targets
-                    .iter()
-                    .filter_map(|t| {
-                        Some(TargetSample {
-                            target: t.name.clone(),
-                            measured: t.measured?,
-                            lower: t.lower,
-                            upper: t.upper,
-                        })
-                    })
-                    .collect();
+            for (t_s, seq, targets) in &samples {
                 let st = bank
-                    .update(&samples)
-                    .map_err(|e| anyhow::anyhow!("seq {}: {e}", p.seq))?;
+                    .update(targets)
+                    .map_err(|e| anyhow::anyhow!("seq {seq}: {e}"))?;
                 let fired = st.iter().any(|t| t.fired);
                 if fired && !was {
                     match fault_t_s {
-                        Some(ft) if p.t_s >= ft => {
-                            delay.get_or_insert(p.t_s - ft);
+                        Some(ft) if *t_s >= ft => {
+                            delay.get_or_insert(t_s - ft);
                         }
                         _ => false_triggers += 1,
                     }
@@ -131,11 +126,7 @@ pub fn grid(
 /// The whole command: read, run the grid, print (and write) the table.
 pub fn run_sensitivity(args: &SensitivityArgs) -> anyhow::Result<(Vec<GridPoint>, String)> {
     let fault = match &args.scenario {
-        Some(p) => Scenario::from_file(p)?
-            .events
-            .iter()
-            .find(|e| e.target == plant_sim::scenario::Target::VO)
-            .map(|e| e.t_s),
+        Some(p) => Fault::of(&Scenario::from_file(p)?).map(|f| f.t_s),
         None => None,
     };
     let preds = predictions(&args.recording)?;

@@ -243,22 +243,10 @@ impl Cognition {
         };
         if let Some(p) = pred {
             self.version = p.posterior_version;
-            let targets: Vec<TargetSample> = p
-                .targets
-                .iter()
-                .filter_map(|t| {
-                    Some(TargetSample {
-                        target: t.name.clone(),
-                        measured: t.measured?,
-                        lower: t.lower,
-                        upper: t.upper,
-                    })
-                })
-                .collect();
             let input = Input::Sample(Sample {
                 seq: meas.seq,
                 t_s: meas.t_s,
-                targets,
+                targets: target_samples(p),
                 identification: report,
             });
             if let Some(trackers) = self.feed(clock_s, &input, &mut out, &mut events) {
@@ -489,6 +477,22 @@ impl Cognition {
             clock_held: false,
         }
     }
+}
+
+/// The tracker's view of a prediction: band and measurement of every target that has a
+/// measurement.
+pub fn target_samples(p: &Pred) -> Vec<TargetSample> {
+    p.targets
+        .iter()
+        .filter_map(|t| {
+            Some(TargetSample {
+                target: t.name.clone(),
+                measured: t.measured?,
+                lower: t.lower,
+                upper: t.upper,
+            })
+        })
+        .collect()
 }
 
 fn rig_sample(m: &Meas) -> RigSample {
