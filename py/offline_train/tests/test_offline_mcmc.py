@@ -33,16 +33,17 @@ def _problem(n: int = 4000, seed: int = 1):
 
 
 @pytest.mark.parametrize(
-    ("sampler", "n_samples", "step"),
-    [("pcsgld", 20_000, 0.1), ("rwm", 20_000, 1.0)],
+    ("sampler", "n_samples", "burn_in", "step"),
+    [("pcn", 2300, 300, 0.5), ("phmc", 2300, 300, 0.3), ("pcsgld", 20_000, 2000, 0.1), ("rwm", 20_000, 2000, 1.0)],
 )
-def test_recovers_linear_regression_posterior(sampler: str, n_samples: int, step: float) -> None:
+def test_recovers_linear_regression_posterior(sampler: str, n_samples: int, burn_in: int, step: float) -> None:
     post, mean, cov = _problem()
     theta_hat = torch.tensor(mean) + 0.0
     cfg = MCMCConfig(
         sampler=sampler,
         n_samples=n_samples,
-        burn_in=2000,
+        burn_in=burn_in,
+        leapfrog_steps=3,
         n_chains=4,
         batch_size=200,
         step_size=step,
@@ -64,6 +65,38 @@ def test_recovers_linear_regression_posterior(sampler: str, n_samples: int, step
     assert res.diagnostics["rhat_max"] < 1.02
     assert res.diagnostics["ess_bulk_min"] > 300
     assert res.draws.shape == (4, 2000, 5)
+    if sampler == "pcn":
+        # A Gaussian posterior is its own Laplace surrogate (up to the preconditioner's
+        # damping): nearly every proposal is accepted at long strides.
+        assert res.diagnostics["accept_rate"] > 0.9
+        assert res.step_size > 1.0
+    if sampler == "phmc":
+        # Dual averaging brought the acceptance near its target (the averaged step it ends on
+        # is a little shorter than the last iterate), and no proposal was lost.
+        assert 0.6 < res.diagnostics["accept_rate"] < 0.95
+        assert res.diagnostics["divergence_restarts"] == 0
+
+
+@pytest.mark.parametrize("sampler", ["phmc", "pcn"])
+def test_non_finite_proposals_are_rejected_and_sampling_goes_on(sampler: str) -> None:
+    # A model that overflows in part of the space (as a network's float32 squares do far from
+    # the data), and a first step far too large: every proposal into that part has an inf
+    # energy and must be rejected (the chain stays where it was), and the chain goes on.
+    post, mean, cov = _problem(n=500)
+    edge = mean[0] + 0.5 * np.sqrt(cov[0, 0])
+
+    def overflowing(theta: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return torch.where(theta[:, :1] > edge, torch.inf, linear_forward(theta, x))
+
+    post.forward = overflowing
+    cfg = MCMCConfig(
+        sampler=sampler, n_samples=600, burn_in=300, n_chains=2, keep=100, trace_points=20, step_size=1e3, seed=2
+    )
+    res = sample(post, torch.tensor(mean), cfg)
+    assert res.diagnostics["divergence_restarts"] > 0
+    assert np.isfinite(res.draws).all() and np.isfinite(res.trace_loglik).all()
+    assert (res.draws[..., 0] <= edge).all()
+    assert res.diagnostics["accept_rate"] > 0.2
 
 
 def test_chains_start_apart_and_burn_in_is_recorded() -> None:
@@ -80,11 +113,16 @@ def test_bad_config_is_rejected() -> None:
         MCMCConfig(n_chains=1).validate()
     with pytest.raises(ValueError, match="burn_in"):
         MCMCConfig(n_samples=10, burn_in=10).validate()
+    with pytest.raises(ValueError, match="leapfrog_steps"):
+        MCMCConfig(leapfrog_steps=0).validate()
+    with pytest.raises(ValueError, match="sampler"):
+        MCMCConfig(sampler="nuts").validate()
 
 
-def test_diagonal_preconditioner_path_for_wide_networks() -> None:
-    # Above dense_max_params the preconditioner is diagonal with a power-iteration step cap;
-    # on a well-conditioned regression it must still recover the posterior.
+@pytest.mark.parametrize(("sampler", "n_samples"), [("pcsgld", 20_000), ("phmc", 2300), ("pcn", 2300)])
+def test_diagonal_preconditioner_path_for_wide_networks(sampler: str, n_samples: int) -> None:
+    # Above dense_max_params the preconditioner is diagonal (pcsgld: with a power-iteration
+    # step cap); on a well-conditioned regression it must still recover the posterior.
     rng = np.random.default_rng(5)
     n = 3000
     x = rng.normal(size=(n, 3)) * np.array([1.0, 5.0, 0.2])
@@ -95,8 +133,10 @@ def test_diagonal_preconditioner_path_for_wide_networks() -> None:
     mean = cov @ (xa.T @ y / sigma**2)
     post = GaussianPosterior(linear_forward, torch.tensor(x), torch.tensor(y), sigma=sigma, prior_std=prior_std)
     cfg = MCMCConfig(
-        n_samples=20_000,
-        burn_in=2000,
+        sampler=sampler,
+        n_samples=n_samples,
+        burn_in=n_samples // 8,
+        leapfrog_steps=3,
         n_chains=2,
         batch_size=300,
         step_size=0.1,
@@ -106,7 +146,9 @@ def test_diagonal_preconditioner_path_for_wide_networks() -> None:
         seed=1,
     )
     res = sample(post, torch.tensor(mean), cfg)
-    assert res.dense_preconditioner is False and res.step_size <= 0.1
+    assert res.dense_preconditioner is False
+    if sampler == "pcsgld":
+        assert res.step_size <= 0.1
     sd = np.sqrt(np.diag(cov))
     assert np.all(np.abs(res.mean - mean) < 0.2 * sd)
     # Wider than dense_max_params: only the variances are kept.

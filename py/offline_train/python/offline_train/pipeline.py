@@ -377,8 +377,13 @@ def stage_mcmc(cfg: Config, run: Path) -> dict[str, Any]:
 
         post = mcmc.GaussianPosterior(fwd, xs, ys, sigma=m["sigma_scaled"], prior_std=cfg.mcmc.prior_std)
         mc = mcmc.MCMCConfig(**{**cfg.mcmc.__dict__, "seed": cfg.seed + j})
+        # Prediction diagnostics on 200 validation rows (the same rows for every network).
+        xv, _ = _split_xy(cfg, data, spec, "val", 200)
+        x_check = torch.as_tensor((xv - spec.x_mean) / spec.x_std, dtype=torch.float32)
         with tqdm(total=mc.n_samples, desc=f"mcmc {net}", unit="step", mininterval=1.0) as bar:
-            res = mcmc.sample(post, torch.as_tensor(m["theta"][0]), mc, progress=lambda _s: bar.update(1))
+            res = mcmc.sample(
+                post, torch.as_tensor(m["theta"][0]), mc, progress=lambda _s: bar.update(1), x_check=x_check
+            )
         np.savez_compressed(run / f"mcmc_{net}.npz", draws=res.draws, mean=res.mean, cov=res.cov)
         diag[net] = {
             **res.diagnostics,
