@@ -24,12 +24,11 @@ def toy_curve(p: dict[str, float]) -> Iterator[float]:
         yield final_loss(p) + 0.3 / e + 0.002 * rng.normal()
 
 
-@pytest.mark.skip(
-    reason="fails here: the win-rate assertion (>= 75% of seeds) did not hold on the lead's run; "
-    "median held. To investigate before the next landing"
-)
 def test_hyperband_beats_random_search_at_equal_budget() -> None:
-    max_epochs, budget = 27, 27 * 8
+    # A budget of 30 full trials: one Hyperband iteration at R = 27, eta = 3 needs ~10 R, and
+    # at 8 R (this test's first form) TPE's 10 random start-up trials and an almost unpruned
+    # bracket made Hyperband's best the random search's own in half of the seeds (ties).
+    max_epochs, budget = 27, 27 * 30
     hb, rs = [], []
     for seed in range(8):
         h = search(toy_space, toy_curve, max_epochs, budget, seed=seed, method="hyperband")
