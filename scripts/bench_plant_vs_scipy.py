@@ -7,7 +7,13 @@ are piecewise constant: a new random point every 100 s (Q_g,i in [1, 5] sL/min, 
 sides), their ratio, simulated seconds per wall second, and both solvers' max relative
 errors in m_l and Q_l against a tight scipy solution (Radau, rtol 1e-10).
 
-    python scripts/bench_plant_vs_scipy.py [--duration 10000] [--seed 0]
+plant_sim runs at each pair of ``--substeps`` (Radau IIA steps per 1 s sample) and
+``--layer-levels`` (graded steps after an input change); the last line gives the ratio at
+equal accuracy: the fastest setting whose errors in both m_l and Q_l are at or below
+scipy's, against scipy's wall time.
+
+    python scripts/bench_plant_vs_scipy.py [--duration 10000] [--seed 0] \
+        [--substeps 1,2,4,8] [--layer-levels 7,10]
 
 Uses `cargo run --release -p plant_sim --example trajectory` (honours CARGO_TARGET_DIR).
 """
@@ -41,25 +47,31 @@ def make_inputs(duration: int, hold: int, seed: int) -> np.ndarray:
     return np.repeat(seg, hold, axis=0)[:duration]
 
 
-def run_plant_sim(inputs: np.ndarray, binary: Path | None) -> tuple[np.ndarray, float]:
+def run_plant_sim(
+    inputs: np.ndarray, binary: Path | None, substeps: int = 1, levels: int = 7
+) -> tuple[np.ndarray, float]:
     root = ref.ROOT
     with tempfile.TemporaryDirectory() as d:
         fin, fout = Path(d) / "in.csv", Path(d) / "out.csv"
         header = "q_g1,q_g2,q_g3,p_pump_pa,v_o1,v_o2,v_o3"
         np.savetxt(fin, inputs, delimiter=",", header=header, comments="", fmt="%.17g")
-        cmd = [
-            "cargo",
-            "run",
-            "--quiet",
-            "--release",
-            "-p",
-            "plant_sim",
-            "--example",
-            "trajectory",
-            "--",
-        ]
+        cmd = (
+            [str(binary)]
+            if binary
+            else [
+                "cargo",
+                "run",
+                "--quiet",
+                "--release",
+                "-p",
+                "plant_sim",
+                "--example",
+                "trajectory",
+                "--",
+            ]
+        )
         out = subprocess.run(
-            [*cmd, str(fin), str(fout)],
+            [*cmd, str(fin), str(fout), str(substeps), str(levels)],
             cwd=root,
             check=True,
             capture_output=True,
@@ -96,24 +108,61 @@ def main() -> None:
     ap.add_argument(
         "--binary", type=Path, help="a built trajectory example (default: cargo run)"
     )
+    ap.add_argument(
+        "--substeps",
+        default="1,2,3,4,6,8",
+        help="comma-separated Radau steps per sample to run plant_sim at",
+    )
+    ap.add_argument(
+        "--layer-levels",
+        default="7",
+        help="comma-separated graded-start levels after input changes (plant_sim's default: 7)",
+    )
+    ap.add_argument(
+        "--scipy-rtol",
+        default="1e-8,1e-6,1e-5",
+        help="scipy Radau rtols, the first the issue's (ratios in the table are against it)",
+    )
     args = ap.parse_args()
+
+    def int_list(flag: str, text: str, low: int) -> list[int]:
+        try:
+            vals = sorted({int(v) for v in text.split(",")})
+        except ValueError:
+            ap.error(f"{flag}: comma-separated integers, got {text!r}")
+        if not vals or vals[0] < low:
+            ap.error(f"{flag}: each value must be >= {low}")
+        return vals
+
+    substeps = int_list("--substeps", args.substeps, 1)
+    try:
+        scipy_rtols = [float(v) for v in args.scipy_rtol.split(",")]
+    except ValueError:
+        ap.error(f"--scipy-rtol: comma-separated numbers, got {args.scipy_rtol!r}")
+    levels = int_list("--layer-levels", args.layer_levels, 0)
 
     u = make_inputs(args.duration, args.hold, args.seed)
     n = u.shape[0]
     print(f"trajectory: {n} s of 3 wells, inputs changing every {args.hold} s")
 
-    ours, wall_rs = run_plant_sim(u, args.binary)
-    print(
-        f"plant_sim: {wall_rs:.4f} s wall, {n / wall_rs:.0f} simulated s per wall s",
-        flush=True,
-    )
+    runs = {}
+    for m in substeps:
+        for lv in levels:
+            runs[(m, lv)] = run_plant_sim(u, args.binary, m, lv)
+            print(
+                f"plant_sim substeps {m} levels {lv}: {runs[(m, lv)][1]:.4f} s wall, "
+                f"{n / runs[(m, lv)][1]:.0f} simulated s per wall s",
+                flush=True,
+            )
+    ours = next(iter(runs.values()))[0]
     x0 = [(ours[0, 1 + 3 * i], ours[0, 2 + 3 * i]) for i in range(3)]
 
-    scipy8, wall_sp = ref.integrate(u, 1e-8, (5e-12, 1e-8), x_init=x0)
-    print(
-        f"scipy Radau rtol 1e-8: {wall_sp:.2f} s wall (ratio {wall_sp / wall_rs:.0f}x)",
-        flush=True,
-    )
+    scipy_runs = {}
+    for rtol in scipy_rtols:
+        # atol scaled with rtol as at the issue's rtol 1e-8 (m_g ~1e-3 kg, m_l ~1 kg).
+        st, w = ref.integrate(u, rtol, (5e-4 * rtol, rtol), x_init=x0)
+        scipy_runs[rtol] = (st, w)
+        print(f"scipy Radau rtol {rtol:g}: {w:.2f} s wall", flush=True)
     # The tight reference takes minutes (about 470 s for 10,000 s here); it depends only on
     # the inputs and the initial state, so it is cached under runs/ by those.
     digest = hashlib.sha256(
@@ -137,27 +186,56 @@ def main() -> None:
     wall_tight = time.perf_counter() - t0
 
     q_tight, _ = ref.readings(u, tight)
-    q_sp, _ = ref.readings(u, scipy8)
     # Samples 0..n-1 (Q_l at t_k is the left limit; both sides use the same convention).
     ml_tight = tight[:n, :, 1]
-    err = {
-        "plant_sim": (
-            max_rel(ours[:n, [2, 5, 8]], ml_tight),
-            max_rel(ours[:n, [3, 6, 9]], q_tight),
-        ),
-        "scipy Radau rtol 1e-8": (
-            max_rel(scipy8[:n, :, 1], ml_tight),
-            max_rel(q_sp, q_tight),
-        ),
-    }
+    rows = [
+        (
+            f"plant_sim s{m} L{lv}",
+            wall,
+            max_rel(data[:n, [2, 5, 8]], ml_tight),
+            max_rel(data[:n, [3, 6, 9]], q_tight),
+        )
+        for (m, lv), (data, wall) in runs.items()
+    ]
+    sp_rows = []
+    for rtol, (st, w) in scipy_runs.items():
+        q_sp, _ = ref.readings(u, st)
+        sp_rows.append(
+            (
+                f"scipy Radau rtol {rtol:g}",
+                w,
+                max_rel(st[:n, :, 1], ml_tight),
+                max_rel(q_sp, q_tight),
+            )
+        )
+    wall_ref = sp_rows[0][1]
     print(f"tight reference (scipy Radau rtol 1e-10) took {wall_tight:.1f} s")
     print(
-        f"{'solver':<24}{'wall [s]':>12}{'sim s / wall s':>16}{'max rel err m_l':>18}{'max rel err Q_l':>18}"
+        f"{'solver':<24}{'wall [s]':>12}{'sim s / wall s':>16}{'max rel err m_l':>18}"
+        f"{'max rel err Q_l':>18}{'vs ' + sp_rows[0][0][12:]:>14}"
     )
-    for name, wall in [("plant_sim", wall_rs), ("scipy Radau rtol 1e-8", wall_sp)]:
-        e_ml, e_ql = err[name]
-        print(f"{name:<24}{wall:>12.4f}{n / wall:>16.0f}{e_ml:>18.2e}{e_ql:>18.2e}")
-    print(f"wall-time ratio scipy / plant_sim: {wall_sp / wall_rs:.0f}x")
+    for name, wall, e_ml, e_ql in rows + sp_rows:
+        print(
+            f"{name:<24}{wall:>12.4f}{n / wall:>16.0f}{e_ml:>18.2e}{e_ql:>18.2e}"
+            f"{wall_ref / wall:>13.0f}x"
+        )
+    # Equal accuracy: per scipy setting, the fastest plant_sim setting whose errors in both
+    # m_l and Q_l are at or below that scipy run's.
+    for sp_name, sp_wall, e_ml_sp, e_ql_sp in sp_rows:
+        equal = sorted(
+            (r for r in rows if r[2] <= e_ml_sp and r[3] <= e_ql_sp), key=lambda r: r[1]
+        )
+        if equal:
+            name, wall, _, _ = equal[0]
+            print(
+                f"equal or better accuracy than {sp_name}: {name}, "
+                f"{sp_wall / wall:.0f}x faster"
+            )
+        else:
+            print(
+                f"no plant_sim setting (substeps {substeps} x levels {levels}) is as "
+                f"accurate as {sp_name}"
+            )
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 //! Simulate a three-well trajectory of per-sample inputs and time it (for
 //! scripts/bench_plant_vs_scipy.py).
 //!
-//! `cargo run --release -p plant_sim --example trajectory -- INPUTS.csv OUT.csv [SUBSTEPS]`
+//! `cargo run --release -p plant_sim --example trajectory -- INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS]]`
 //!
 //! INPUTS.csv: a header, then one row per 1 s sample: `q_g1,q_g2,q_g3,p_pump_pa,v_o1,v_o2,v_o3`
 //! (sL/min, Pa, 1), applied over [t_k, t_k+1). The plant starts at the steady state of row 0.
@@ -23,15 +23,20 @@ fn main() {
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    if !(3..=4).contains(&args.len()) {
-        return Err("usage: trajectory INPUTS.csv OUT.csv [SUBSTEPS]".into());
+    if !(3..=5).contains(&args.len()) {
+        return Err("usage: trajectory INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS]]".into());
     }
+    let defaults = IntegratorOptions::default();
     let integrator = IntegratorOptions {
         substeps: match args.get(3) {
             Some(s) => s.parse().map_err(|e| format!("SUBSTEPS {s:?}: {e}"))?,
-            None => 1,
+            None => defaults.substeps,
         },
-        ..Default::default()
+        layer_levels: match args.get(4) {
+            Some(s) => s.parse().map_err(|e| format!("LAYER_LEVELS {s:?}: {e}"))?,
+            None => defaults.layer_levels,
+        },
+        ..defaults
     };
     let text = std::fs::read_to_string(&args[1])?;
     let mut inputs = Vec::new();
