@@ -812,31 +812,5 @@ impl<T: Real> StepLoop<T> {
 
 /// Push a posterior to a running twin and wait for its answer (tools and tests).
 pub fn push_posterior(bus: &Bus, bytes: Vec<u8>, timeout: Duration) -> anyhow::Result<PushOutcome> {
-    let key = bus.keys().twin_posterior();
-    use zenoh::qos::{CongestionControl, Priority};
-    // A push must not queue behind (or, with the default Drop policy, be dropped by) a link
-    // saturated with measurements at --speed max: its own priority lane, and block rather
-    // than drop.
-    let replies = bus
-        .session()
-        .get(key.clone())
-        .payload(bytes)
-        .timeout(timeout)
-        .congestion_control(CongestionControl::Block)
-        .priority(Priority::InteractiveHigh)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("querying {key}: {e}"))?;
-    // One twin answers a push; the first reply decides.
-    let Ok(reply) = replies.recv() else {
-        anyhow::bail!("no twin answered on {key} within {timeout:?}")
-    };
-    match reply.result() {
-        Ok(sample) => {
-            let payload = sample.payload().to_bytes();
-            let r: PosteriorReply = bus::codec::decode(&payload)
-                .map_err(|e| anyhow::anyhow!("decoding the reply from {key}: {e}"))?;
-            Ok(r.outcome)
-        }
-        Err(e) => anyhow::bail!("{key} answered with an error: {:?}", e.payload().to_bytes()),
-    }
+    Ok(bus.push_posterior(bytes, timeout)?)
 }

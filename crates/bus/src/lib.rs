@@ -34,4 +34,4 @@ pub mod session;
 pub use error::{BusError, DecodeError};
 pub use keys::{DEFAULT_SITE, Keys};
 pub use pubsub::{Bus, Publisher, Subscription};
-pub use session::{DEFAULT_ENDPOINT, Role, SessionConfig};
+pub use session::{DEFAULT_ENDPOINT, Role, SessionConfig, open_tool};

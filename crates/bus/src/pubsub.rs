@@ -10,12 +10,12 @@ use std::time::Duration;
 
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
-use zenoh::qos::CongestionControl;
+use zenoh::qos::{CongestionControl, Priority};
 
 use crate::codec::{Decoder, encode};
 use crate::error::BusError;
 use crate::keys::Keys;
-use crate::msg::BusMessage;
+use crate::msg::{BusMessage, PosteriorReply, PushOutcome};
 use crate::session::{Role, SessionConfig, open};
 
 /// A session with its site keys and decoder.
@@ -49,6 +49,49 @@ impl Bus {
     /// The site's keys.
     pub fn keys(&self) -> &Keys {
         &self.keys
+    }
+
+    /// Push a posterior (safetensors bytes) to the twin's `twin/posterior` queryable and wait
+    /// up to `timeout` for its answer: accepted with the version now serving, or rejected
+    /// with the reason (the old posterior keeps serving). No twin answering is an error.
+    pub fn push_posterior(
+        &self,
+        bytes: Vec<u8>,
+        timeout: Duration,
+    ) -> Result<PushOutcome, BusError> {
+        let key = self.keys.twin_posterior();
+        let query_err = |reason: String| BusError::Query {
+            key: key.to_string(),
+            reason,
+        };
+        // A push must not queue behind (or, with the default Drop policy, be dropped by) a
+        // link saturated with measurements at --speed max: its own priority lane, and block
+        // rather than drop.
+        let replies = self
+            .session
+            .get(key.clone())
+            .payload(bytes)
+            .timeout(timeout)
+            .congestion_control(CongestionControl::Block)
+            .priority(Priority::InteractiveHigh)
+            .wait()
+            .map_err(|e| BusError::zenoh(format!("query {key}"), e))?;
+        // One twin answers a push; the first reply decides.
+        let Ok(reply) = replies.recv() else {
+            return Err(query_err(format!("no twin answered within {timeout:?}")));
+        };
+        match reply.result() {
+            Ok(sample) => {
+                let payload = sample.payload().to_bytes();
+                let r: PosteriorReply = crate::codec::decode(&payload)
+                    .map_err(|e| query_err(format!("undecodable reply: {e}")))?;
+                Ok(r.outcome)
+            }
+            Err(e) => Err(query_err(format!(
+                "error reply: {}",
+                String::from_utf8_lossy(&e.payload().to_bytes())
+            ))),
+        }
     }
     /// The shared decoder (counters of every subscription of this bus).
     pub fn decoder(&self) -> &Arc<Decoder> {

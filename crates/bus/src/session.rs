@@ -24,6 +24,7 @@
 //! `--listen`/`--connect` still apply on top of a file.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use zenoh::Wait;
 
@@ -151,6 +152,23 @@ pub fn open(opts: &SessionConfig, role: Role) -> Result<zenoh::Session, BusError
     zenoh::open(cfg)
         .wait()
         .map_err(|e| BusError::zenoh("open session", e))
+}
+
+/// A short-lived client session for a tool (a posterior push): connects to `connect` and
+/// fails after `timeout` when nothing listens there, instead of waiting for a hub forever as
+/// a daemon's spoke does.
+pub fn open_tool(connect: &str, timeout: Duration) -> Result<zenoh::Session, BusError> {
+    let opts = SessionConfig {
+        connect: vec![connect.to_string()],
+        ..SessionConfig::default()
+    };
+    let mut cfg = zenoh_config(&opts, Role::Spoke)?;
+    let ms = timeout.as_millis().clamp(1, i64::MAX as u128);
+    insert(&mut cfg, "connect/timeout_ms", &ms.to_string())?;
+    insert(&mut cfg, "connect/exit_on_failure", "true")?;
+    zenoh::open(cfg)
+        .wait()
+        .map_err(|e| BusError::zenoh(format!("connect to {connect}"), e))
 }
 
 /// A TCP port on 127.0.0.1 that was free a moment ago (bind port 0, read it, close). Tests

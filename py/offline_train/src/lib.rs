@@ -6,9 +6,12 @@
 //!   in parallel, into one float64 numpy column per variable.
 //! - [`PyPosterior`] (`Posterior` in Python): twin_core's posterior loader and batched
 //!   ensemble evaluator, for parity tests against torch and offline analysis.
+//! - [`push_posterior`]: the bus crate's client for the twin's `twin/posterior` queryable.
 //!
 //! Every error from Rust is raised as `offline_train._native.NativeError` carrying the Rust
-//! error's message (it names the field, tensor or experiment and the problem).
+//! error's message (it names the field, tensor or experiment and the problem); a push the twin
+//! refuses raises its subclass `PushRejected` with the twin's reason, no twin answering raises
+//! `TimeoutError`, and nothing listening at the endpoint `ConnectionError`.
 
 use std::path::PathBuf;
 
@@ -27,6 +30,13 @@ create_exception!(
     NativeError,
     PyException,
     "An error reported by the Rust side (plant simulation or posterior)."
+);
+
+create_exception!(
+    _native,
+    PushRejected,
+    NativeError,
+    "The twin refused a posterior push; the message is its reason (the old posterior keeps serving)."
 );
 
 fn err(e: impl std::fmt::Display) -> PyErr {
@@ -215,9 +225,57 @@ impl PyPosterior {
     }
 }
 
+/// Push a posterior to a running twin and return the version it now serves.
+///
+/// `path_or_bytes`: a safetensors file path or its bytes. Connects to `connect` (a zenoh
+/// endpoint, `tcp/HOST:PORT`), queries `gaslift/<site>/twin/posterior` and waits up to
+/// `timeout_s` for the answer. Raises `PushRejected` with the twin's reason, `TimeoutError`
+/// when nothing listens at `connect` or no twin answers, `NativeError` otherwise.
+#[pyfunction]
+#[pyo3(signature = (path_or_bytes, connect = bus::DEFAULT_ENDPOINT, site = bus::DEFAULT_SITE, timeout_s = 10.0))]
+fn push_posterior(
+    py: Python<'_>,
+    path_or_bytes: &Bound<'_, PyAny>,
+    connect: &str,
+    site: &str,
+    timeout_s: f64,
+) -> PyResult<u64> {
+    if !(timeout_s.is_finite() && timeout_s > 0.0) {
+        return Err(err(format!("timeout_s must be positive, got {timeout_s}")));
+    }
+    let bytes: Vec<u8> = if let Ok(b) = path_or_bytes.cast::<pyo3::types::PyBytes>() {
+        b.as_bytes().to_vec()
+    } else {
+        let path: PathBuf = path_or_bytes
+            .extract()
+            .map_err(|_| err("path_or_bytes: expected bytes or a path (str or os.PathLike)"))?;
+        py.detach(|| std::fs::read(&path))
+            .map_err(|e| err(format!("{}: {e}", path.display())))?
+    };
+    let timeout = std::time::Duration::from_secs_f64(timeout_s);
+    let keys = bus::Keys::new(site).map_err(err)?;
+    let outcome = py.detach(|| -> Result<bus::msg::PushOutcome, bus::BusError> {
+        let session = bus::open_tool(connect, timeout)?;
+        bus::Bus::from_session(session, keys).push_posterior(bytes, timeout)
+    });
+    match outcome {
+        Ok(bus::msg::PushOutcome::Accepted { version }) => Ok(version),
+        Ok(bus::msg::PushOutcome::Rejected { reason }) => Err(PushRejected::new_err(reason)),
+        Err(e @ bus::BusError::Query { .. }) => {
+            Err(pyo3::exceptions::PyTimeoutError::new_err(e.to_string()))
+        }
+        Err(e @ bus::BusError::Zenoh { .. }) => {
+            Err(pyo3::exceptions::PyConnectionError::new_err(e.to_string()))
+        }
+        Err(e) => Err(err(e)),
+    }
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("NativeError", m.py().get_type::<NativeError>())?;
+    m.add("PushRejected", m.py().get_type::<PushRejected>())?;
+    m.add_function(wrap_pyfunction!(push_posterior, m)?)?;
     m.add_function(wrap_pyfunction!(simulate_batch, m)?)?;
     m.add_class::<PyPosterior>()?;
     Ok(())

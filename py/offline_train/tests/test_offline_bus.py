@@ -76,3 +76,26 @@ def test_push_posterior_round_trip() -> None:
             push_posterior(_posterior(9, nan=True), connect=ep)
         q.undeclare()
     assert serving["version"] == 5
+
+
+def test_native_push_reports_a_missing_hub_and_a_missing_twin(tmp_path) -> None:
+    # Nothing listens on the port: the Rust client gives up after its timeout.
+    dead = f"tcp/127.0.0.1:{_free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match="connect to"):
+        native.push_posterior(_posterior(2), connect=dead, timeout_s=1.0)
+    assert time.monotonic() - t0 < 15
+    # A hub without a twin's queryable: the query times out, naming the key.
+    port = _free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf):
+        with pytest.raises(TimeoutError, match="twin/posterior"):
+            native.push_posterior(_posterior(2), connect=f"tcp/127.0.0.1:{port}", timeout_s=1.0)
+    # Paths work as well as bytes, and a missing file names itself.
+    with pytest.raises(native.NativeError, match=r"nope\.safetensors"):
+        native.push_posterior(tmp_path / "nope.safetensors", connect=dead)
+    with pytest.raises(native.NativeError, match="bytes or a path"):
+        native.push_posterior(42, connect=dead)

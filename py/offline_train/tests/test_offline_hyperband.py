@@ -4,7 +4,6 @@ from collections.abc import Iterator
 
 import numpy as np
 import optuna
-import pytest
 from offline_train.hyperband import paper_space, search
 
 

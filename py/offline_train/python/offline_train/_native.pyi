@@ -8,6 +8,21 @@ import numpy.typing as npt
 class NativeError(Exception):
     """An error reported by the Rust side (plant simulation or posterior)."""
 
+class PushRejected(NativeError):
+    """The twin refused a posterior push; the message is its reason."""
+
+def push_posterior(
+    path_or_bytes: bytes | str | PathLike[str],
+    connect: str = "tcp/127.0.0.1:7447",
+    site: str = "lab",
+    timeout_s: float = 10.0,
+) -> int:
+    """Push a posterior to the twin's ``twin/posterior`` queryable; the version now serving.
+
+    Raises ``PushRejected`` (the twin's reason), ``TimeoutError`` (no twin answered),
+    ``ConnectionError`` (nothing listens at ``connect``) or ``NativeError``.
+    """
+
 def simulate_batch(
     q_g_slpm: npt.NDArray[np.float64],
     p_pump_bar: npt.NDArray[np.float64],

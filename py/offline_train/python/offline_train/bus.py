@@ -1,9 +1,12 @@
 """Push a posterior to a running twin over zenoh (the `twin/posterior` queryable).
 
-Written with the ``eclipse-zenoh`` Python package (same wire protocol and minor version as
-the Rust bus crate).  The twin answers a push with a ``bus::msg::PosteriorReply`` JSON
-document (accepted with the version now serving, or rejected with the reason); a plain-text
-``accepted N`` / ``rejected REASON`` reply is understood too.
+A push on its own session goes through the Rust extension (``_native.push_posterior``: the
+bus crate's client, the one the twin's own tests use).  A caller that keeps a session open
+(the online service) pushes through the ``eclipse-zenoh`` Python package (same wire protocol
+and minor version as the Rust bus crate) with ``session=``.  The twin answers a push with a
+``bus::msg::PosteriorReply`` JSON document (accepted with the version now serving, or
+rejected with the reason); a plain-text ``accepted N`` / ``rejected REASON`` reply is
+understood too.
 """
 
 from __future__ import annotations
@@ -65,17 +68,19 @@ def push_posterior(
     """Send a posterior to ``gaslift/<site>/twin/posterior``; return the accepted version.
 
     ``session``: an open ``zenoh.Session`` to push through (a long-running caller such as the
-    online service keeps one, with its routes already known); ``None`` opens one to
-    ``connect`` for this push.
+    online service keeps one, with its routes already known); ``None``: the Rust client
+    connects to ``connect`` for this push (``ConnectionError`` when nothing listens there).
     """
-    import zenoh
-
     data = path_or_bytes if isinstance(path_or_bytes, bytes) else Path(path_or_bytes).read_bytes()
     key = f"gaslift/{site}/twin/posterior"
     if session is not None:
         return _push(session, key, data, timeout_s, connect)
-    with zenoh.open(_session_config(connect)) as s:
-        return _push(s, key, data, timeout_s, connect)
+    from . import _native
+
+    try:
+        return _native.push_posterior(data, connect=connect, site=site, timeout_s=timeout_s)
+    except _native.PushRejected as e:
+        raise PushRejected(str(e)) from None
 
 
 def _push(session, key: str, data: bytes, timeout_s: float, connect: str) -> int:
