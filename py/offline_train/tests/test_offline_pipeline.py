@@ -12,7 +12,9 @@ from offline_train.pipeline import STAGES, run_pipeline
 
 native = pytest.importorskip("offline_train._native")
 
-# Slow (minutes on 2 cores) and not yet timed in its final form: opt in with GASLIFT_SLOW=1.
+# Slow (minutes on 2 cores), and its convergence test fails on the m_l networks (prediction
+# ESS ~5 at the quick config's 2000 steps; longer pcsgld runs hit float32 overflow far out in
+# the sloppy directions, issue 5): opt in with GASLIFT_SLOW=1.
 pytestmark = pytest.mark.skipif(os.environ.get("GASLIFT_SLOW") != "1", reason="slow: set GASLIFT_SLOW=1 to run")
 
 
@@ -69,8 +71,11 @@ def test_ranking_puts_each_wells_own_inputs_first(quick_run: Path) -> None:
 
 def test_posterior_moves_and_band_covers_test_data(quick_run: Path) -> None:
     diag = json.loads((quick_run / "mcmc.json").read_text())["diagnostics"]
-    for d in diag.values():
-        assert np.isfinite(d["rhat_max"]) and d["ess_bulk_median"] > 10
+    for net, d in diag.items():
+        assert np.isfinite(d["rhat_max"]) and np.isfinite(d["ess_bulk_median"]), net
+        # The predictions on validation rows have converged (the band is what the twin uses;
+        # the weights are not identified and are only reported).
+        assert d["f_rhat_median"] < 1.1 and d["f_ess_bulk_median"] > 10, (net, d)
     band = json.loads((quick_run / "band.json").read_text())
     for n, row in band["per_network"].items():
         assert row["val"]["coverage"] >= band["target_coverage"] - 1e-9, n

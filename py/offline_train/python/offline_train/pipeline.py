@@ -508,7 +508,13 @@ def stage_export(cfg: Config, run: Path) -> dict[str, Any]:
             f"{cfg.mcmc.sampler}: {cfg.mcmc.n_samples} steps, {cfg.mcmc.burn_in} burn-in, {cfg.mcmc.n_chains} chains"
         ),
         "seed": cfg.seed,
-        "diagnostics": {n: {kk: diag[n][kk] for kk in ("rhat_max", "ess_bulk_min", "ess_bulk_median")} for n in nets},
+        "diagnostics": {
+            n: {
+                kk: diag[n][kk]
+                for kk in ("rhat_max", "ess_bulk_min", "ess_bulk_median", "f_rhat_median", "f_ess_bulk_median")
+            }
+            for n in nets
+        },
         "band": {
             "noise_k": b["noise_k"],
             "target_coverage": b["target_coverage"],
