@@ -24,6 +24,13 @@ pub struct IntegratorOptions {
     /// order tau_fast/tau_slow, which the valve law amplifies in Q_l (0.5 % after a
     /// P_pump step). Resolving the layer costs L extra steps per input change. 0 turns it off.
     pub layer_levels: u32,
+    /// Switching refinement: a step over which a valve opens or closes (the sign of its root
+    /// variable q_l or q_t changes) is redone as two halves, recursively down to h/2^S, so
+    /// that the step holding the switch is short. The valve law bends within about 10 Pa
+    /// of pressure drop, crossed in ~0.1 ms: to a step it is a kink, where Radau's order
+    /// collapses (a reservoir valve reopening 25 ms after a P_pump step left m_l 2.5e-6 off
+    /// at every substeps setting). Costs up to 2S extra steps per switch. 0 turns it off.
+    pub switch_levels: u32,
     /// Newton settings.
     pub newton: NewtonOptions,
 }
@@ -34,6 +41,7 @@ impl Default for IntegratorOptions {
             substeps: 1,
             max_halvings: 6,
             layer_levels: 7,
+            switch_levels: 12,
             newton: NewtonOptions::default(),
         }
     }
@@ -173,13 +181,14 @@ impl Plant {
             let mut t = self.t_s;
             let levels = if changed { self.opts.layer_levels } else { 0 };
             let mut sub = |h: f64, t: f64| {
-                step_split(
+                step_switch(
                     &mut well.solver,
                     &model,
                     &mut well.y,
                     t,
                     h,
                     self.opts.max_halvings,
+                    self.opts.switch_levels,
                 )
                 .map_err(|(t, residual)| SimError::NewtonDiverged {
                     t,
@@ -265,6 +274,35 @@ impl Plant {
 }
 
 /// One step of size `h`, split recursively into halves when Newton fails.
+/// Signs of the valves' root variables (q_l, q_t): a change over a step is a switch.
+fn valve_signs(y: &SVector<f64, N_DAE>) -> [bool; 2] {
+    [y[3] > 0.0, y[5] > 0.0]
+}
+
+/// [`step_split`], redone in halves (down to `levels` deep) when a valve switched over it.
+fn step_switch(
+    solver: &mut Radau<N_DAE>,
+    model: &WellModel<'_>,
+    y: &mut SVector<f64, N_DAE>,
+    t: f64,
+    h: f64,
+    halvings: u32,
+    levels: u32,
+) -> Result<(), (f64, f64)> {
+    let y0 = *y;
+    step_split(solver, model, y, t, h, halvings)?;
+    if levels == 0 || valve_signs(y) == valve_signs(&y0) {
+        return Ok(());
+    }
+    *y = y0;
+    // The extrapolated start and the factorisation belong to the step just undone.
+    solver.invalidate();
+    step_switch(solver, model, y, t, h / 2.0, halvings, levels - 1)?;
+    step_switch(solver, model, y, t + h / 2.0, h / 2.0, halvings, levels - 1)?;
+    solver.invalidate();
+    Ok(())
+}
+
 fn step_split(
     solver: &mut Radau<N_DAE>,
     model: &WellModel<'_>,

@@ -299,6 +299,16 @@ impl Scenario {
         if ig.substeps == 0 {
             return Err(invalid("integrator.substeps", "must be >= 1"));
         }
+        // Beyond 2^-30 of a sample a step is below a nanosecond: refinement past it only
+        // costs, and layer_levels indexes a shift.
+        for (name, v) in [
+            ("integrator.layer_levels", ig.layer_levels),
+            ("integrator.switch_levels", ig.switch_levels),
+        ] {
+            if v > 30 {
+                return Err(invalid(name, format!("must be <= 30, got {v}")));
+            }
+        }
         if !(ig.newton.tol.is_finite() && ig.newton.tol > 0.0) {
             return Err(invalid("integrator.newton.tol", "must be > 0"));
         }

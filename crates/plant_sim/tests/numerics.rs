@@ -163,3 +163,55 @@ fn extreme_inputs_stay_finite() {
         }
     }
 }
+
+/// A P_pump step below P_bi closes well 2's reservoir valve, which reopens ~25 ms later as
+/// P_bi falls (the bench trajectory's worst sample before the switching refinement).
+fn valve_reopening(opts: IntegratorOptions) -> (f64, f64, bool) {
+    let before = Inputs {
+        q_g_slpm: [1.595, 4.891, 4.56],
+        p_pump_pa: 191_460.839,
+        v_o: [0.696, 0.99, 0.6],
+    };
+    let after = Inputs {
+        q_g_slpm: [4.289, 2.92, 1.929],
+        p_pump_pa: 132_881.584,
+        v_o: [0.89, 0.357, 0.913],
+    };
+    let mut plant = Plant::at_steady_state(PlantParams::default(), before, 1.0, opts).unwrap();
+    let w = plant.well(1);
+    let closes = w.alg.p_bi > after.p_pump_pa;
+    plant.step(&after).unwrap();
+    let w = plant.well(1);
+    (w.m_g, w.m_l, closes)
+}
+
+#[test]
+fn a_valve_that_switches_within_a_step_is_resolved_by_the_switch_refinement() {
+    let fine = IntegratorOptions {
+        substeps: 4096,
+        layer_levels: 0,
+        switch_levels: 0,
+        ..tight(1)
+    };
+    let (mg_ref, ml_ref, closes) = valve_reopening(fine);
+    assert!(closes, "the step must close the reservoir valve");
+    let err = |switch_levels: u32| {
+        let (mg, ml, _) = valve_reopening(IntegratorOptions {
+            switch_levels,
+            ..tight(1)
+        });
+        ((mg / mg_ref - 1.0).abs(), (ml / ml_ref - 1.0).abs())
+    };
+    let (mg0, ml0) = err(0);
+    let (mg12, ml12) = err(12);
+    // Without the refinement the switch costs Radau its order (1e-5 in m_g, 2.7e-6 in m_l);
+    // with it the one sample is 10x better in both.
+    assert!(
+        mg0 > 1e-6 && ml0 > 5e-7,
+        "the case no longer switches within a step: {mg0:e} {ml0:e}"
+    );
+    assert!(
+        mg12 < mg0 / 10.0 && ml12 < ml0 / 10.0,
+        "m_g {mg0:e} -> {mg12:e}, m_l {ml0:e} -> {ml12:e}"
+    );
+}

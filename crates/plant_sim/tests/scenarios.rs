@@ -164,4 +164,10 @@ fn broken_files_fail_with_clear_messages() {
 
     let m = broken(("[tracker]", "[twin_extra]\nx = 1\n[tracker]"));
     assert!(m.contains("twin_extra"), "{m}");
+
+    let m = broken(("[tracker]", "[integrator]\nswitch_levels = 40\n[tracker]"));
+    assert!(
+        m.contains("integrator.switch_levels") && m.contains("<= 30"),
+        "{m}"
+    );
 }
