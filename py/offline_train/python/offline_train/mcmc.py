@@ -425,13 +425,9 @@ def sample(
     ll_idx = torch.randperm(post.n, generator=gen)[: min(post.n, 20_000)]
     ll_scale = post.n / len(ll_idx)
 
-    next_keep = 0
-    next_trace = 0
-    accepted = 0
-    proposals = 0
+    rec = _Recorder(post, ll_idx, ll_scale, keep_steps, trace_steps, draws, trace, trace_ll)
     t0 = time.perf_counter()
     if cfg.sampler in ("phmc", "pcn"):
-        rec = _Recorder(post, ll_idx, ll_scale, keep_steps, trace_steps, draws, trace, trace_ll)
         if cfg.sampler == "phmc":
             eps, restarts = _run_phmc(post, theta, pre, cfg, gen, rec, progress)
         else:
@@ -466,20 +462,7 @@ def sample(
                     theta = theta_hat.unsqueeze(0).repeat(c, 1) + sq * noise()
                 else:
                     theta = torch.where(torch.isfinite(prev), prev, theta_hat.unsqueeze(0))
-            next_keep, next_trace = _record(
-                step,
-                theta,
-                post,
-                ll_idx,
-                ll_scale,
-                keep_steps,
-                trace_steps,
-                draws,
-                trace,
-                trace_ll,
-                next_keep,
-                next_trace,
-            )
+            rec(step, theta)
             if progress is not None:
                 progress(step)
         accept_rate = None
@@ -498,25 +481,12 @@ def sample(
                 # Robbins-Monro on the log scale towards the optimal 0.234 for random walks.
                 log_s += (acc.to(torch.float64) - 0.234) / math.sqrt(step + 1.0)
             else:
-                accepted += int(acc.sum())
-                proposals += c
-            next_keep, next_trace = _record(
-                step,
-                theta,
-                post,
-                ll_idx,
-                ll_scale,
-                keep_steps,
-                trace_steps,
-                draws,
-                trace,
-                trace_ll,
-                next_keep,
-                next_trace,
-            )
+                rec.accepted += int(acc.sum())
+                rec.proposals += c
+            rec(step, theta)
             if progress is not None:
                 progress(step)
-        accept_rate = accepted / max(1, proposals)
+        accept_rate = rec.accepted / max(1, rec.proposals)
     wall = time.perf_counter() - t0
     res = MCMCResult(
         draws=draws,
@@ -547,18 +517,47 @@ def sample(
 
 
 class _Recorder:
-    """Keeps the thinned draws and the trace points; counts phmc's acceptances."""
+    """Keeps the thinned draws and the trace points; counts the Metropolis acceptances."""
 
     def __init__(self, post, ll_idx, ll_scale, keep_steps, trace_steps, draws, trace, trace_ll) -> None:
-        self.args = (post, ll_idx, ll_scale, keep_steps, trace_steps, draws, trace, trace_ll)
+        self.post, self.ll_idx, self.ll_scale = post, ll_idx, ll_scale
+        self.keep_steps, self.trace_steps = keep_steps, trace_steps
+        self.draws, self.trace, self.trace_ll = draws, trace, trace_ll
         self.nk = self.nt = 0
         self.accepted = self.proposals = 0
 
     def __call__(self, step: int, theta: torch.Tensor) -> None:
-        post, ll_idx, ll_scale, keep_steps, trace_steps, draws, trace, trace_ll = self.args
-        self.nk, self.nt = _record(
-            step, theta, post, ll_idx, ll_scale, keep_steps, trace_steps, draws, trace, trace_ll, self.nk, self.nt
-        )
+        if self.nk < len(self.keep_steps) and step == self.keep_steps[self.nk]:
+            self.draws[:, self.nk] = theta.detach().numpy()
+            self.nk += 1
+        if self.nt < len(self.trace_steps) and step == self.trace_steps[self.nt]:
+            self.trace[:, self.nt] = theta.detach().numpy()
+            with torch.no_grad():
+                self.trace_ll[:, self.nt] = -(self.post.lik_sum(theta, self.ll_idx) * self.ll_scale).numpy()
+            self.nt += 1
+
+
+def _metropolis(
+    log_ratio: torch.Tensor,
+    ok: torch.Tensor,
+    step: int,
+    cfg: MCMCConfig,
+    gen: torch.Generator,
+    da: _DualAveraging,
+    rec: _Recorder,
+) -> torch.Tensor:
+    """Accept per chain with min(1, exp(log_ratio)) (never where ``ok`` is false); in burn-in
+    the mean acceptance probability tunes ``da``, after it the decisions are counted."""
+    log_alpha = torch.where(ok, torch.clamp(log_ratio, max=0.0), torch.full_like(log_ratio, -math.inf))
+    acc = torch.log(torch.rand(log_ratio.shape[0], generator=gen, dtype=torch.float64)) < log_alpha
+    if step < cfg.burn_in:
+        da.update(float(torch.exp(log_alpha).mean()))
+        if step == cfg.burn_in - 1:
+            da.finish()
+    else:
+        rec.accepted += int(acc.sum())
+        rec.proposals += log_ratio.shape[0]
+    return acc
 
 
 def _run_phmc(
@@ -602,19 +601,10 @@ def _run_phmc(
         h1 = u_new + 0.5 * (rr.to(torch.float64) ** 2).sum(dim=1)
         ok = torch.isfinite(h1) & finite_th
         nonfinite += int((~ok).sum())
-        log_alpha = torch.where(ok, torch.clamp(h0 - h1, max=0.0), torch.full_like(h1, -math.inf))
-        alpha = torch.exp(log_alpha)
-        acc = torch.log(torch.rand(c, generator=gen, dtype=torch.float64)) < log_alpha
+        acc = _metropolis(h0 - h1, ok, step, cfg, gen, da, rec)
         theta = torch.where(acc.unsqueeze(1), th, theta)
         u = torch.where(acc, u_new, u)
         g = torch.where(acc.unsqueeze(1), g_new, g)
-        if step < cfg.burn_in:
-            da.update(float(alpha.mean()))
-            if step == cfg.burn_in - 1:
-                da.finish()
-        else:
-            rec.accepted += int(acc.sum())
-            rec.proposals += c
         rec(step, theta)
         if progress is not None:
             progress(step)
@@ -684,34 +674,14 @@ def _run_pcn(
         phi1 = u1 - 0.5 * (z1.to(torch.float64) ** 2).sum(dim=1)
         ok = torch.isfinite(phi1)
         nonfinite += int((~ok).sum())
-        log_alpha = torch.where(ok, torch.clamp(phi - phi1, max=0.0), torch.full_like(phi1, -math.inf))
-        acc = torch.log(torch.rand(c, generator=gen, dtype=torch.float64)) < log_alpha
+        acc = _metropolis(phi - phi1, ok, step, cfg, gen, da, rec)
         z = torch.where(acc.unsqueeze(1), z1, z)
         theta = torch.where(acc.unsqueeze(1), th1, theta)
         phi = torch.where(acc, phi1, phi)
-        if step < cfg.burn_in:
-            da.update(float(torch.exp(log_alpha).mean()))
-            if step == cfg.burn_in - 1:
-                da.finish()
-        else:
-            rec.accepted += int(acc.sum())
-            rec.proposals += c
         rec(step, theta)
         if progress is not None:
             progress(step)
     return da.step, nonfinite
-
-
-def _record(step, theta, post, ll_idx, ll_scale, keep_steps, trace_steps, draws, trace, trace_ll, nk, nt):
-    if nk < len(keep_steps) and step == keep_steps[nk]:
-        draws[:, nk] = theta.detach().numpy()
-        nk += 1
-    if nt < len(trace_steps) and step == trace_steps[nt]:
-        trace[:, nt] = theta.detach().numpy()
-        with torch.no_grad():
-            trace_ll[:, nt] = -(post.lik_sum(theta, ll_idx) * ll_scale).numpy()
-        nt += 1
-    return nk, nt
 
 
 def prediction_diagnostics(f: np.ndarray) -> dict[str, float]:
