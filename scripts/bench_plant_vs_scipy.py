@@ -7,13 +7,14 @@ are piecewise constant: a new random point every 100 s (Q_g,i in [1, 5] sL/min, 
 sides), their ratio, simulated seconds per wall second, and both solvers' max relative
 errors in m_l and Q_l against a tight scipy solution (Radau, rtol 1e-10).
 
-plant_sim runs at each pair of ``--substeps`` (Radau IIA steps per 1 s sample) and
-``--layer-levels`` (graded steps after an input change); the last line gives the ratio at
-equal accuracy: the fastest setting whose errors in both m_l and Q_l are at or below
-scipy's, against scipy's wall time.
+plant_sim runs at each combination of ``--substeps`` (Radau IIA steps per 1 s sample),
+``--layer-levels`` and ``--layer-ratios`` (the graded restart after an input change: first
+step h/2^L, each next one `ratio` times longer); the last lines give the ratio at equal
+accuracy: the fastest setting whose errors in both m_l and Q_l are at or below scipy's,
+against scipy's wall time.
 
     python scripts/bench_plant_vs_scipy.py [--duration 10000] [--seed 0] \
-        [--substeps 1,2,4,8] [--layer-levels 7,10]
+        [--substeps 1,2,4,8] [--layer-levels 7,10] [--layer-ratios 2,1.1,1.08]
 
 Uses `cargo run --release -p plant_sim --example trajectory` (honours CARGO_TARGET_DIR).
 """
@@ -48,7 +49,11 @@ def make_inputs(duration: int, hold: int, seed: int) -> np.ndarray:
 
 
 def run_plant_sim(
-    inputs: np.ndarray, binary: Path | None, substeps: int = 1, levels: int = 7
+    inputs: np.ndarray,
+    binary: Path | None,
+    substeps: int = 1,
+    levels: int = 7,
+    ratio: float = 2.0,
 ) -> tuple[np.ndarray, float]:
     root = ref.ROOT
     with tempfile.TemporaryDirectory() as d:
@@ -71,7 +76,7 @@ def run_plant_sim(
             ]
         )
         out = subprocess.run(
-            [*cmd, str(fin), str(fout), str(substeps), str(levels)],
+            [*cmd, str(fin), str(fout), str(substeps), str(levels), repr(ratio)],
             cwd=root,
             check=True,
             capture_output=True,
@@ -119,6 +124,11 @@ def main() -> None:
         help="comma-separated graded-start levels after input changes (plant_sim's default: 7)",
     )
     ap.add_argument(
+        "--layer-ratios",
+        default="2,1.1,1.08",
+        help="comma-separated growth factors of the graded restart's steps (default 2)",
+    )
+    ap.add_argument(
         "--scipy-rtol",
         default="1e-8,1e-6,1e-5",
         help="scipy Radau rtols, the first the issue's (ratios in the table are against it)",
@@ -140,6 +150,12 @@ def main() -> None:
     except ValueError:
         ap.error(f"--scipy-rtol: comma-separated numbers, got {args.scipy_rtol!r}")
     levels = int_list("--layer-levels", args.layer_levels, 0)
+    try:
+        ratios = sorted({float(v) for v in args.layer_ratios.split(",")}, reverse=True)
+    except ValueError:
+        ap.error(f"--layer-ratios: comma-separated numbers, got {args.layer_ratios!r}")
+    if not ratios or not all(1.01 <= r <= 4.0 for r in ratios):
+        ap.error("--layer-ratios: each value must lie in [1.01, 4]")
 
     u = make_inputs(args.duration, args.hold, args.seed)
     n = u.shape[0]
@@ -148,12 +164,14 @@ def main() -> None:
     runs = {}
     for m in substeps:
         for lv in levels:
-            runs[(m, lv)] = run_plant_sim(u, args.binary, m, lv)
-            print(
-                f"plant_sim substeps {m} levels {lv}: {runs[(m, lv)][1]:.4f} s wall, "
-                f"{n / runs[(m, lv)][1]:.0f} simulated s per wall s",
-                flush=True,
-            )
+            for r in ratios:
+                runs[(m, lv, r)] = run_plant_sim(u, args.binary, m, lv, r)
+                print(
+                    f"plant_sim substeps {m} levels {lv} ratio {r:g}: "
+                    f"{runs[(m, lv, r)][1]:.4f} s wall, "
+                    f"{n / runs[(m, lv, r)][1]:.0f} simulated s per wall s",
+                    flush=True,
+                )
     ours = next(iter(runs.values()))[0]
     x0 = [(ours[0, 1 + 3 * i], ours[0, 2 + 3 * i]) for i in range(3)]
 
@@ -190,12 +208,12 @@ def main() -> None:
     ml_tight = tight[:n, :, 1]
     rows = [
         (
-            f"plant_sim s{m} L{lv}",
+            f"plant_sim s{m} L{lv} r{r:g}",
             wall,
             max_rel(data[:n, [2, 5, 8]], ml_tight),
             max_rel(data[:n, [3, 6, 9]], q_tight),
         )
-        for (m, lv), (data, wall) in runs.items()
+        for (m, lv, r), (data, wall) in runs.items()
     ]
     sp_rows = []
     for rtol, (st, w) in scipy_runs.items():
@@ -233,7 +251,8 @@ def main() -> None:
             )
         else:
             print(
-                f"no plant_sim setting (substeps {substeps} x levels {levels}) is as "
+                f"no plant_sim setting (substeps {substeps} x levels {levels} x ratios "
+                f"{ratios}) is as "
                 f"accurate as {sp_name}"
             )
 

@@ -1,7 +1,7 @@
 //! Simulate a three-well trajectory of per-sample inputs and time it (for
 //! scripts/bench_plant_vs_scipy.py).
 //!
-//! `cargo run --release -p plant_sim --example trajectory -- INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS]]`
+//! `cargo run --release -p plant_sim --example trajectory -- INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS [LAYER_RATIO]]]`
 //!
 //! INPUTS.csv: a header, then one row per 1 s sample: `q_g1,q_g2,q_g3,p_pump_pa,v_o1,v_o2,v_o3`
 //! (sL/min, Pa, 1), applied over [t_k, t_k+1). The plant starts at the steady state of row 0.
@@ -23,8 +23,10 @@ fn main() {
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    if !(3..=5).contains(&args.len()) {
-        return Err("usage: trajectory INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS]]".into());
+    if !(3..=6).contains(&args.len()) {
+        return Err(
+            "usage: trajectory INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS [LAYER_RATIO]]]".into(),
+        );
     }
     let defaults = IntegratorOptions::default();
     let integrator = IntegratorOptions {
@@ -35,6 +37,10 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         layer_levels: match args.get(4) {
             Some(s) => s.parse().map_err(|e| format!("LAYER_LEVELS {s:?}: {e}"))?,
             None => defaults.layer_levels,
+        },
+        layer_ratio: match args.get(5) {
+            Some(s) => s.parse().map_err(|e| format!("LAYER_RATIO {s:?}: {e}"))?,
+            None => defaults.layer_ratio,
         },
         ..defaults
     };

@@ -18,12 +18,19 @@ pub struct IntegratorOptions {
     /// When Newton fails on a step even with a fresh Jacobian, the step is split in two,
     /// recursively, this many times before the failure is reported.
     pub max_halvings: u32,
-    /// Graded start after an input change: the first step h is replaced by steps
-    /// h/2^L, h/2^L, h/2^(L-1), ..., h/2 (L + 1 steps). An input step starts a layer in the
-    /// fast gas-pressure mode (tau 14-80 ms); a 1 s step treats it only to an accuracy of
-    /// order tau_fast/tau_slow, which the valve law amplifies in Q_l (0.5 % after a
-    /// P_pump step). Resolving the layer costs L extra steps per input change. 0 turns it off.
+    /// Graded restart after an input change: the steps start at h/2^L and grow by
+    /// `layer_ratio` per step, across sample boundaries, until they reach h = dt/substeps.
+    /// An input step starts a layer in the fast gas-pressure mode (tau 14-80 ms) and a
+    /// slower holdup transient (tau ~1-3 s, up to 80 % of m_g); a fixed 1 s step treats the
+    /// layer only to an accuracy of order tau_fast/tau_slow, which the valve law amplifies
+    /// in Q_l (0.5 % after a P_pump step). Costs about L ln 2 / ln(ratio) steps per input
+    /// change. 0 turns it off.
     pub layer_levels: u32,
+    /// Growth factor of the graded restart's steps, in [1.01, 4]. The error a step leaves
+    /// in a decaying mode scales as (ratio - 1)^6: 2 (the default) meets the 1e-4 target
+    /// cheaply; 1.08 with 10 levels matches scipy's Radau at rtol 1e-8 on the bench
+    /// trajectory (scripts/bench_plant_vs_scipy.py).
+    pub layer_ratio: f64,
     /// Switching refinement: a step over which a valve opens or closes (the sign of its root
     /// variable q_l or q_t changes) is redone as two halves, recursively down to h/2^S, so
     /// that the step holding the switch is short. The valve law bends within about 10 Pa
@@ -41,6 +48,7 @@ impl Default for IntegratorOptions {
             substeps: 1,
             max_halvings: 6,
             layer_levels: 7,
+            layer_ratio: 2.0,
             switch_levels: 12,
             newton: NewtonOptions::default(),
         }
@@ -53,6 +61,9 @@ struct WellSim {
     /// `(m_g, m_l, P_bi, w_l, P_rh, w_tot)`, SI.
     y: SVector<f64, N_DAE>,
     solver: Radau<N_DAE>,
+    /// Length of the next step of the restart after an input change (infinite once the
+    /// restart has reached the fixed step `dt / substeps`); it carries across samples.
+    h_next: f64,
 }
 
 /// The three-well plant integrated with fixed steps.
@@ -141,9 +152,17 @@ impl Plant {
                 problem: "must be >= 1".to_string(),
             });
         }
+        // Below 1.01 a graded restart takes thousands of steps (and at 1 never ends).
+        if !(opts.layer_ratio.is_finite() && (1.01..=4.0).contains(&opts.layer_ratio)) {
+            return Err(SimError::InvalidConfig {
+                field: "integrator.layer_ratio".to_string(),
+                problem: format!("must lie in [1.01, 4], got {}", opts.layer_ratio),
+            });
+        }
         let wells = ys.map(|y| WellSim {
             y,
             solver: Radau::new(opts.newton),
+            h_next: f64::INFINITY,
         });
         Ok(Plant {
             params,
@@ -178,38 +197,41 @@ impl Plant {
                 well.y = model.consistent(well.y[0], well.y[1]);
                 well.solver.invalidate();
             }
-            let mut t = self.t_s;
-            let levels = if changed { self.opts.layer_levels } else { 0 };
-            let mut sub = |h: f64, t: f64| {
-                step_switch(
-                    &mut well.solver,
-                    &model,
-                    &mut well.y,
-                    t,
-                    h,
-                    self.opts.max_halvings,
-                    self.opts.switch_levels,
-                )
-                .map_err(|(t, residual)| SimError::NewtonDiverged {
-                    t,
-                    well: i + 1,
-                    residual,
-                })
+            if changed && self.opts.layer_levels > 0 {
+                well.h_next = h / f64::from(1u32 << self.opts.layer_levels);
+            }
+            let err = |t: f64, residual: f64| SimError::NewtonDiverged {
+                t,
+                well: i + 1,
+                residual,
             };
-            for j in 0..self.opts.substeps {
-                if j == 0 && levels > 0 {
-                    let mut hk = h / f64::from(1u32 << levels);
-                    sub(hk, t)?;
-                    t += hk;
-                    for _ in 0..levels {
-                        sub(hk, t)?;
-                        t += hk;
-                        hk *= 2.0;
-                    }
-                } else {
-                    sub(h, t)?;
+            let (halvings, levels) = (self.opts.max_halvings, self.opts.switch_levels);
+            if well.h_next >= h {
+                let mut t = self.t_s;
+                for _ in 0..self.opts.substeps {
+                    step_switch(
+                        &mut well.solver,
+                        &model,
+                        &mut well.y,
+                        t,
+                        h,
+                        halvings,
+                        levels,
+                    )
+                    .map_err(|(t, r)| err(t, r))?;
                     t += h;
                 }
+            } else {
+                well.h_next = restart(
+                    well,
+                    &model,
+                    self.t_s,
+                    self.dt_s,
+                    h,
+                    self.opts.layer_ratio,
+                    (halvings, levels),
+                )
+                .map_err(|(t, r)| err(t, r))?;
             }
         }
         self.inputs = *inputs;
@@ -271,6 +293,52 @@ impl Plant {
         }
         s
     }
+}
+
+/// The graded restart over one sample `[t0, t0 + dt]`, from the step length `well.h_next`:
+/// each step `ratio` times the last, up to `h`. The sample's end is met exactly (a
+/// remainder shorter than two steps is split in two equal ones rather than leaving a
+/// sliver). Returns the next step's length, or infinity once it has reached `h`.
+fn restart(
+    well: &mut WellSim,
+    model: &WellModel<'_>,
+    t0: f64,
+    dt: f64,
+    h: f64,
+    ratio: f64,
+    (halvings, levels): (u32, u32),
+) -> Result<f64, (f64, f64)> {
+    let t_end = t0 + dt;
+    let mut t = t0;
+    let mut hk = well.h_next;
+    loop {
+        let rem = t_end - t;
+        if rem <= hk * (1.0 + 1e-9) {
+            step_switch(
+                &mut well.solver,
+                model,
+                &mut well.y,
+                t,
+                rem,
+                halvings,
+                levels,
+            )?;
+            break;
+        }
+        let hs = if rem < 2.0 * hk { rem / 2.0 } else { hk };
+        step_switch(
+            &mut well.solver,
+            model,
+            &mut well.y,
+            t,
+            hs,
+            halvings,
+            levels,
+        )?;
+        t += hs;
+        hk = (hk * ratio).min(h);
+    }
+    Ok(if hk >= h { f64::INFINITY } else { hk })
 }
 
 /// One step of size `h`, split recursively into halves when Newton fails.

@@ -149,12 +149,13 @@ pub fn radau_eigen() -> (f64, f64, f64) {
 }
 
 /// Lagrange weights that extrapolate the last step's collocation polynomial (nodes 0, c1,
-/// c2, 1 with values 0, Z1, Z2, Z3) to the next step's nodes 1 + c_i.
-fn extrapolation_weights() -> [[f64; 3]; 3] {
+/// c2, 1 with values 0, Z1, Z2, Z3) to the next step's nodes 1 + r c_i, for a next step
+/// `r` times the last (as RADAU5 does when the step changes).
+fn extrapolation_weights(r: f64) -> [[f64; 3]; 3] {
     let nodes = [0.0, C1, C2, 1.0];
     let mut w = [[0.0; 3]; 3];
     for (i, &ci) in [C1, C2, 1.0].iter().enumerate() {
-        let s = 1.0 + ci;
+        let s = 1.0 + r * ci;
         for j in 1..4 {
             let mut l = 1.0;
             for m in 0..4 {
@@ -169,6 +170,10 @@ fn extrapolation_weights() -> [[f64; 3]; 3] {
 }
 
 type Vect<const N: usize> = SVector<f64, N>;
+
+/// Longest next step, relative to the last, that starts Newton from the last step's
+/// extrapolated collocation polynomial (the graded restart grows steps by at most 4).
+const MAX_EXTRAPOLATION_RATIO: f64 = 4.0;
 
 /// Solver state for one DAE system: the cached Jacobian and factorisations, and the last
 /// step's stage increments for the Newton starting guess.
@@ -188,7 +193,9 @@ where
     /// Refresh the Jacobian before the next step.
     jac_stale: bool,
     z_prev: Option<([Vect<N>; 3], f64)>,
+    /// Extrapolation weights for the step ratio `ext_r`.
     ext_w: [[f64; 3]; 3],
+    ext_r: f64,
     eig: (f64, f64, f64),
     /// Work counters.
     pub stats: SolverStats,
@@ -209,7 +216,8 @@ where
             jac_current: false,
             jac_stale: true,
             z_prev: None,
-            ext_w: extrapolation_weights(),
+            ext_w: extrapolation_weights(1.0),
+            ext_r: 1.0,
             eig: radau_eigen(),
             stats: SolverStats::default(),
         }
@@ -362,8 +370,14 @@ where
             z = zs;
         } else if self.opts.extrapolate
             && let Some((zp, hp)) = &self.z_prev
-            && *hp == h
+            // Far beyond the last step the polynomial is no better a guess than zero.
+            && h <= MAX_EXTRAPOLATION_RATIO * *hp
         {
+            let r = h / *hp;
+            if r != self.ext_r {
+                self.ext_w = extrapolation_weights(r);
+                self.ext_r = r;
+            }
             let w = &self.ext_w;
             for i in 0..3 {
                 z[i] = zp[0] * w[i][0] + zp[1] * w[i][1] + zp[2] * w[i][2] - zp[2];

@@ -309,6 +309,12 @@ impl Scenario {
                 return Err(invalid(name, format!("must be <= 30, got {v}")));
             }
         }
+        if !(ig.layer_ratio.is_finite() && (1.01..=4.0).contains(&ig.layer_ratio)) {
+            return Err(invalid(
+                "integrator.layer_ratio",
+                format!("must lie in [1.01, 4], got {}", ig.layer_ratio),
+            ));
+        }
         if !(ig.newton.tol.is_finite() && ig.newton.tol > 0.0) {
             return Err(invalid("integrator.newton.tol", "must be > 0"));
         }

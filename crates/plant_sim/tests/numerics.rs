@@ -215,3 +215,65 @@ fn a_valve_that_switches_within_a_step_is_resolved_by_the_switch_refinement() {
         "m_g {mg0:e} -> {mg12:e}, m_l {ml0:e} -> {ml12:e}"
     );
 }
+
+/// The bench trajectory's hardest input change (t = 4100 s): well 3's valve opens from
+/// 0.40 to 0.83 while P_pump steps up 0.84 bar, and m_g falls by 80 % with tau ~2.5 s.
+/// Max relative error in m_g, m_l over the 15 samples after it, against `reference`.
+fn after_hard_step(opts: IntegratorOptions) -> Vec<f64> {
+    let before = Inputs {
+        q_g_slpm: [2.377, 2.721, 4.864],
+        p_pump_pa: 131_457.583,
+        v_o: [0.507, 0.702, 0.400],
+    };
+    let after = Inputs {
+        q_g_slpm: [3.249, 2.035, 1.967],
+        p_pump_pa: 215_559.236,
+        v_o: [0.310, 0.604, 0.834],
+    };
+    let mut plant = Plant::at_steady_state(PlantParams::default(), before, 1.0, opts).unwrap();
+    (0..15)
+        .flat_map(|_| {
+            plant.step(&after).unwrap();
+            (0..3)
+                .flat_map(|i| [plant.well(i).m_g, plant.well(i).m_l])
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+#[test]
+fn the_graded_restart_resolves_the_transient_after_an_input_step() {
+    let reference = after_hard_step(IntegratorOptions {
+        substeps: 256,
+        layer_levels: 8,
+        layer_ratio: 1.1,
+        ..tight(1)
+    });
+    let err = |layer_levels: u32, layer_ratio: f64| {
+        max_rel_err(
+            &after_hard_step(IntegratorOptions {
+                layer_levels,
+                layer_ratio,
+                ..tight(1)
+            }),
+            &reference,
+        )
+    };
+    let (e_off, e_2, e_fine) = (err(0, 2.0), err(7, 2.0), err(10, 1.08));
+    eprintln!(
+        "max rel. error over 15 s: no restart {e_off:e}, L7 r2 {e_2:e}, L10 r1.08 {e_fine:e}"
+    );
+    // A fixed 1 s step through the transient is far off; the default restart is within the
+    // 1e-4 target; the fine one is at the level of scipy's Radau at rtol 1e-8.
+    assert!(
+        e_off > 1e-4,
+        "the case no longer has a hard transient: {e_off:e}"
+    );
+    assert!(e_2 < 1e-4 && e_2 < e_off / 10.0, "{e_off:e} -> {e_2:e}");
+    // (Measured: 1.2e-3, 4.8e-6, 4.6e-9; the reference agrees with a 1024-substep one to
+    // 1e-14.)
+    assert!(
+        e_fine < 1e-8 && e_fine < e_2 / 100.0,
+        "{e_2:e} -> {e_fine:e}"
+    );
+}

@@ -170,4 +170,10 @@ fn broken_files_fail_with_clear_messages() {
         m.contains("integrator.switch_levels") && m.contains("<= 30"),
         "{m}"
     );
+
+    let m = broken(("[tracker]", "[integrator]\nlayer_ratio = 1.0\n[tracker]"));
+    assert!(
+        m.contains("integrator.layer_ratio") && m.contains("[1.01, 4]"),
+        "{m}"
+    );
 }
