@@ -1,7 +1,11 @@
 """Time one twin step (6 networks, 14-60-1, K = 100 / 1,000 / 10,000, f32 and f64, one
 thread) in Rust (twin_core on faer) and in torch, side by side in one run, and print the ratios
-and the ratio to the memory-bandwidth limit (weight bytes / streaming-read bandwidth measured
-by the Rust side in the same run).
+and the ratio to two memory-bandwidth limits measured by the Rust side in the same run: the
+DRAM streaming limit (weight bytes / read bandwidth of a 512 MiB buffer) and the hot limit
+(the fastest read of a buffer of exactly the weight bytes, read again and again: where the
+weights live between steps, L2, L3 or DRAM). No single-thread step that reads every weight once
+beats the hot limit, so torch / hot limit is the largest speed-up over torch any implementation
+could show here; the last column prints it.
 
 torch gets its best of three formulations of the same math (scaling, layer 1, bias, relu,
 output layer, unscaling): batched bmm over the 6 networks, einsum, and torch.func.vmap over
@@ -115,7 +119,8 @@ def main() -> None:
     print(f"streaming read bandwidth (Rust, same run): {bw / 1e9:.2f} GB/s")
     header = (
         f"{'dtype':5} {'K':>6} {'rust best':>10} {'rust med':>10} {'torch best':>10} {'torch med':>10} "
-        f"{'torch impl':>10} {'torch/rust':>10} {'bw limit':>10} {'rust/limit':>10}"
+        f"{'torch impl':>10} {'torch/rust':>10} {'bw limit':>10} {'rust/limit':>10} "
+        f"{'hot limit':>10} {'rust/hot':>10} {'torch/hot':>10}"
     )
     print(header)
     with torch.inference_mode():
@@ -138,10 +143,12 @@ def main() -> None:
                 t_best, t_med = results[best_name]
                 r = rust[(dtype_name, k)]
                 limit = r["bandwidth_limit_s"]
+                hot = r["hot_limit_s"]
                 print(
                     f"{dtype_name:5} {k:>6} {r['best_s'] * 1e6:>8.1f}us {r['median_s'] * 1e6:>8.1f}us "
                     f"{t_best * 1e6:>8.1f}us {t_med * 1e6:>8.1f}us {best_name:>10} "
-                    f"{t_best / r['best_s']:>9.2f}x {limit * 1e6:>8.1f}us {r['best_s'] / limit:>9.2f}x"
+                    f"{t_best / r['best_s']:>9.2f}x {limit * 1e6:>8.1f}us {r['best_s'] / limit:>9.2f}x "
+                    f"{hot * 1e6:>8.1f}us {r['best_s'] / hot:>9.2f}x {t_best / hot:>9.2f}x"
                 )
                 del w
 

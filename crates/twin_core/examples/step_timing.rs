@@ -10,27 +10,40 @@ use std::time::Instant;
 use twin_core::testing::{persistence_posterior, rig_spec};
 use twin_core::{Evaluator, History, Real};
 
-// Lane-indexed loop over a fixed [f64; 8] accumulator, for the vectoriser.
+/// Sum of `buf`, 64 independent lanes so that the adds' latency does not bound the read
+/// (the read, not the arithmetic, is what is measured).
+// Lane-indexed loop over a fixed accumulator array, for the vectoriser.
 #[allow(clippy::needless_range_loop)]
-/// Best-of-5 streaming read (sum of a 512 MiB f64 buffer, far beyond any cache), in bytes/s.
-fn stream_read_bandwidth() -> f64 {
-    let n = 64 << 20;
+fn sum_lanes(buf: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 64];
+    for c in buf.chunks_exact(64) {
+        for i in 0..64 {
+            acc[i] += c[i];
+        }
+    }
+    acc.iter().sum::<f64>()
+}
+
+/// Best-of-`reps` read bandwidth, in bytes/s, of a buffer of `bytes` read again and again:
+/// with `bytes` the weights of one step this is where those weights live between steps
+/// (L2, L3 or DRAM), the limit a step that reads every weight once cannot beat.
+fn read_bandwidth(bytes: usize, reps: usize) -> f64 {
+    let n = (bytes / 8).div_ceil(64) * 64;
     let buf: Vec<f64> = (0..n).map(|i| i as f64).collect();
     let mut best = f64::INFINITY;
     let mut sink = 0.0;
-    for _ in 0..5 {
+    for _ in 0..reps {
         let t = Instant::now();
-        let mut acc = [0.0f64; 8];
-        for c in buf.chunks_exact(8) {
-            for i in 0..8 {
-                acc[i] += c[i];
-            }
-        }
-        sink += acc.iter().sum::<f64>();
+        sink += sum_lanes(std::hint::black_box(&buf));
         best = best.min(t.elapsed().as_secs_f64());
     }
     std::hint::black_box(sink);
     (n * 8) as f64 / best
+}
+
+/// Streaming read from DRAM: a 512 MiB buffer, far beyond any cache, best of 5.
+fn stream_read_bandwidth() -> f64 {
+    read_bandwidth(512 << 20, 5)
 }
 
 fn time_step<T: Real>(k: usize, bw: f64) {
@@ -67,12 +80,15 @@ fn time_step<T: Real>(k: usize, bw: f64) {
     }
     times.sort_by(f64::total_cmp);
     let bytes = p.weight_bytes();
+    // The same bytes, hot: read as often as the step ran (at least 20 times).
+    let hot_bw = read_bandwidth(bytes, reps.max(20));
     println!(
-        "{{\"impl\":\"rust-faer\",\"dtype\":\"{}\",\"k\":{k},\"best_s\":{:e},\"median_s\":{:e},\"weight_bytes\":{bytes},\"stream_bw_bytes_per_s\":{bw:e},\"bandwidth_limit_s\":{:e}}}",
+        "{{\"impl\":\"rust-faer\",\"dtype\":\"{}\",\"k\":{k},\"best_s\":{:e},\"median_s\":{:e},\"weight_bytes\":{bytes},\"stream_bw_bytes_per_s\":{bw:e},\"bandwidth_limit_s\":{:e},\"hot_bw_bytes_per_s\":{hot_bw:e},\"hot_limit_s\":{:e}}}",
         T::NAME.to_lowercase(),
         times[0],
         times[reps / 2],
-        bytes as f64 / bw
+        bytes as f64 / bw,
+        bytes as f64 / hot_bw
     );
 }
 
