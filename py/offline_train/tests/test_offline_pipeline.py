@@ -1,4 +1,4 @@
-"""The quick pipeline end to end (CI), and torch vs twin_core on the exported posterior."""
+"""The quick pipeline end to end (in CI), and torch vs twin_core on the exported posterior."""
 
 import json
 import os
@@ -12,10 +12,14 @@ from offline_train.pipeline import STAGES, run_pipeline
 
 native = pytest.importorskip("offline_train._native")
 
-# Slow (minutes on 2 cores), and its convergence test fails on the m_l networks (prediction
-# ESS ~5 at the quick config's 2000 steps; longer pcsgld runs hit float32 overflow far out in
-# the sloppy directions, issue 5): opt in with GASLIFT_SLOW=1.
-pytestmark = pytest.mark.skipif(os.environ.get("GASLIFT_SLOW") != "1", reason="slow: set GASLIFT_SLOW=1 to run")
+# The quick pipeline takes about 2.5 minutes on 2 cores and runs in CI. Only the
+# convergence bar is opt-in (GASLIFT_SLOW=1): it fails on the m_l networks (prediction ESS
+# ~5 at the quick config's 2000 steps; longer pcsgld runs hit float32 overflow far out in
+# the sloppy directions, issue 5).
+slow = pytest.mark.skipif(
+    os.environ.get("GASLIFT_SLOW") != "1",
+    reason="known to fail at the quick config's length: set GASLIFT_SLOW=1 to run",
+)
 
 
 @pytest.fixture(scope="module")
@@ -71,17 +75,25 @@ def test_ranking_puts_each_wells_own_inputs_first(quick_run: Path) -> None:
 
 def test_posterior_moves_and_band_covers_test_data(quick_run: Path) -> None:
     diag = json.loads((quick_run / "mcmc.json").read_text())["diagnostics"]
+    assert len(diag) == 6
     for net, d in diag.items():
-        assert np.isfinite(d["rhat_max"]) and np.isfinite(d["ess_bulk_median"]), net
-        # The predictions on validation rows have converged (the band is what the twin uses;
-        # the weights are not identified and are only reported).
-        assert d["f_rhat_median"] < 1.1 and d["f_ess_bulk_median"] > 10, (net, d)
+        for key in ("rhat_max", "ess_bulk_median", "f_rhat_median", "f_ess_bulk_median"):
+            assert np.isfinite(d[key]), (net, key, d)
     band = json.loads((quick_run / "band.json").read_text())
     for n, row in band["per_network"].items():
         assert row["val"]["coverage"] >= band["target_coverage"] - 1e-9, n
         assert row["test"]["coverage"] > 0.95, (n, row)
     draws = np.load(quick_run / "mcmc_well1.m_l.npz")["draws"]
     assert draws.reshape(-1, draws.shape[-1]).std(axis=0).max() > 0
+
+
+@slow
+def test_predictions_have_converged(quick_run: Path) -> None:
+    # The predictions on validation rows have converged (the band is what the twin uses; the
+    # weights are not identified and are only reported).
+    diag = json.loads((quick_run / "mcmc.json").read_text())["diagnostics"]
+    for net, d in diag.items():
+        assert d["f_rhat_median"] < 1.1 and d["f_ess_bulk_median"] > 10, (net, d)
 
 
 def test_torch_and_twin_core_agree_on_the_exported_posterior(quick_run: Path) -> None:
