@@ -441,8 +441,9 @@ def sample(
         n, b = post.n, min(cfg.batch_size, post.n)
         for step in range(cfg.n_samples):
             idx = torch.randint(0, n, (b,), generator=gen)
-            g_b = post.lik_grad(theta, idx)
-            g_hat_b = post.lik_grad(theta_hat.unsqueeze(0), idx)
+            # The chains and the control variate's mode in one pass (one backward, not two).
+            g_all = post.lik_grad(torch.cat([theta, theta_hat.unsqueeze(0)]), idx)
+            g_b, g_hat_b = g_all[:c], g_all[c:]
             grad = grad_hat_full + (n / b) * (g_b - g_hat_b) + theta / cfg.prior_std**2
             prev = theta
             theta = theta - 0.5 * eps * pre.apply(grad) + sq * noise()
