@@ -394,9 +394,11 @@ impl Dae<N_DAE> for WellModel<'_> {
         out[0] = self.w_gin(rho_g) - m_g / m * w_tot;
         out[1] = w_l - m_l / m * w_tot;
         out[2] = rho_g * (v - m_l / p.rho_l_kg_m3) - m_g;
-        out[3] = q_l * q_l.hypot(e) - p.rho_l_kg_m3 * (self.u.p_pump_pa - p_bi);
+        // sqrt(q^2 + e^2) rather than hypot: libm's hypot (overflow-safe, exactly rounded)
+        // was 9 % of the plant's time, and q here is below 1e5 (q^2 cannot overflow).
+        out[3] = q_l * (q_l * q_l + e * e).sqrt() - p.rho_l_kg_m3 * (self.u.p_pump_pa - p_bi);
         out[4] = p_bi - p_rh - self.riser_drop(rho_mix, w_l);
-        out[5] = q_t * q_t.hypot(e) - rho_mix * (p_rh - p.p_atm_pa);
+        out[5] = q_t * (q_t * q_t + e * e).sqrt() - rho_mix * (p_rh - p.p_atm_pa);
     }
 
     /// The algebraic chain is explicit in the holdups: solve it exactly.

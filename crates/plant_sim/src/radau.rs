@@ -4,7 +4,7 @@
 //! The stacked stage equations are solved by simplified Newton in the transformed form of
 //! Hairer & Wanner's RADAU5: the 3N x 3N iteration matrix `I - h A (x) J` decouples, through
 //! the eigenvectors of A^-1, into one real N x N system `(gamma/h M - J)` and one complex
-//! N x N system `((alpha + i beta)/h M - J)`, each factorised once with nalgebra's LU and
+//! N x N system `((alpha + i beta)/h M - J)`, each factorised once (crate::smalllu) and
 //! reused across Newton iterations and across steps while it keeps converging fast.
 //! The Jacobian is a forward finite difference (N+1 residual evaluations, cheap next to a
 //! factorisation for the small per-well systems here).
@@ -12,8 +12,10 @@
 //! The solver works in scaled variables `y/Y_SCALE`, `F/R_SCALE` so that one Newton
 //! tolerance fits quantities from 1e-4 kg to 1e5 Pa.
 
-use nalgebra::{Complex, Const, DimMin, SMatrix, SVector, linalg::LU};
+use nalgebra::{Complex, Const, DimMin, SMatrix, SVector};
 use serde::{Deserialize, Serialize};
+
+use crate::smalllu::SmallLu;
 
 /// A semi-explicit DAE `M y' = F(y)`: differential rows have `M_ii = 1`, algebraic rows 0.
 pub trait Dae<const N: usize> {
@@ -184,8 +186,8 @@ where
 {
     opts: NewtonOptions,
     jac: SMatrix<f64, N, N>,
-    lu_real: Option<LU<f64, Const<N>, Const<N>>>,
-    lu_cplx: Option<LU<Complex<f64>, Const<N>, Const<N>>>,
+    lu_real: Option<SmallLu<f64, N>>,
+    lu_cplx: Option<SmallLu<Complex<f64>, N>>,
     /// Step size the factorisations were made for.
     h_lu: f64,
     /// Whether `jac` is evaluated at the current step's start (a retry cannot improve it).
@@ -271,8 +273,8 @@ where
                 e2[(k, k)] += Complex::new(alpha / h, beta / h);
             }
         }
-        let l1 = e1.lu();
-        let l2 = e2.lu();
+        let l1 = SmallLu::new(&e1);
+        let l2 = SmallLu::new(&e2);
         self.stats.factorizations += 1;
         let ok = l1.is_invertible() && l2.is_invertible();
         self.lu_real = Some(l1);
