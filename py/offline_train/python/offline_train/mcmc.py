@@ -378,6 +378,10 @@ def refine_mode(post: GaussianPosterior, theta: torch.Tensor, iters: int) -> tup
     return th.detach().squeeze(0), g0, grad_norm()
 
 
+# pcsgld: steps between the snapshots a diverged chain restarts from.
+_SNAP = 100
+
+
 def sample(
     post: GaussianPosterior,
     theta_hat: torch.Tensor,
@@ -439,19 +443,24 @@ def sample(
         sq = math.sqrt(eps)
         restarts = 0
         n, b = post.n, min(cfg.batch_size, post.n)
+        # Snapshots every SNAP steps: a divergence is an instability that grows over some steps
+        # (a direction where step x curvature > 2), so the state just before the overflow is
+        # already far out, and a chain restarted there diverges again at any step. The older
+        # snapshot (SNAP to 2 SNAP steps back) predates it.
+        snap = snap_old = theta.clone()
         for step in range(cfg.n_samples):
             idx = torch.randint(0, n, (b,), generator=gen)
             # The chains and the control variate's mode in one pass (one backward, not two).
             g_all = post.lik_grad(torch.cat([theta, theta_hat.unsqueeze(0)]), idx)
             g_b, g_hat_b = g_all[:c], g_all[c:]
             grad = grad_hat_full + (n / b) * (g_b - g_hat_b) + theta / cfg.prior_std**2
-            prev = theta
             theta = theta - 0.5 * eps * pre.apply(grad) + sq * noise()
             # Checked every step (2 x p numbers: cheap), so that no non-finite draw is kept.
-            if not torch.isfinite(theta).all():
-                # A sharper minibatch than the curvature estimate saw: continue with a quarter
-                # of the step, during burn-in from the mode, after it from the last finite
-                # state (the chain stays a chain; the restarts are recorded).
+            bad = ~torch.isfinite(theta).all(dim=1)
+            if bool(bad.any()):
+                # Continue with a quarter of the step: during burn-in every chain from the
+                # mode, after it the diverged chains from their older snapshot (the chain stays
+                # a chain; the restarts are recorded).
                 restarts += 1
                 if restarts > 12:
                     raise FloatingPointError(
@@ -461,8 +470,12 @@ def sample(
                 sq = math.sqrt(eps)
                 if step < cfg.burn_in:
                     theta = theta_hat.unsqueeze(0).repeat(c, 1) + sq * noise()
+                    snap = snap_old = theta.clone()
                 else:
-                    theta = torch.where(torch.isfinite(prev), prev, theta_hat.unsqueeze(0))
+                    theta = torch.where(bad.unsqueeze(1), snap_old, theta)
+                    snap = snap_old.clone()
+            elif step % _SNAP == _SNAP - 1:
+                snap_old, snap = snap, theta.clone()
             rec(step, theta)
             if progress is not None:
                 progress(step)
