@@ -539,14 +539,28 @@ fn killed_twin_resumes_the_last_accepted_version_and_a_plant_restart_is_a_gap() 
             break p;
         }
     };
-    assert!(
-        next.gap,
-        "first prediction after the plant restart is flagged"
-    );
-    assert_eq!(next.seq, rig_spec(1, HIDDEN).max_lag() as u64);
+    // The plant is the bus's hub: its restart drops every spoke's connection, and the twin's
+    // first prediction of the new run can be routed before this subscriber's declaration has
+    // reached the new hub (seen once in CI under load). So the first prediction this test sees
+    // is checked as the new run's first when it is one (seq = the largest lag); in any case
+    // none comes before the regressors refilled, and the twin counts the gap.
+    let max_lag = rig_spec(1, HIDDEN).max_lag() as u64;
+    if next.seq == max_lag {
+        assert!(
+            next.gap,
+            "first prediction after the plant restart is flagged"
+        );
+    } else {
+        assert!(
+            next.seq > max_lag,
+            "prediction at seq {} before the regressors refilled",
+            next.seq
+        );
+    }
     let after = preds_sub.recv_timeout(T).unwrap();
     assert!(!after.gap);
     assert_eq!(after.seq, next.seq + 1);
+    wait_status(&status, |s| s.gaps >= 1);
     twin.kill();
     twin.wait();
 }
