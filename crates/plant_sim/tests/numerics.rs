@@ -218,7 +218,7 @@ fn a_valve_that_switches_within_a_step_is_resolved_by_the_switch_refinement() {
 
 /// The bench trajectory's hardest input change (t = 4100 s): well 3's valve opens from
 /// 0.40 to 0.83 while P_pump steps up 0.84 bar, and m_g falls by 80 % with tau ~2.5 s.
-/// Max relative error in m_g, m_l over the 15 samples after it, against `reference`.
+/// The holdups (m_g, m_l of each well) at each of the 15 samples after it.
 fn after_hard_step(opts: IntegratorOptions) -> Vec<f64> {
     let before = Inputs {
         q_g_slpm: [2.377, 2.721, 4.864],
