@@ -11,10 +11,12 @@ plant_sim runs at each combination of ``--substeps`` (Radau IIA steps per 1 s sa
 ``--layer-levels`` and ``--layer-ratios`` (the graded restart after an input change: first
 step h/2^L, each next one `ratio` times longer); the last lines give the ratio at equal
 accuracy: the fastest setting whose errors in both m_l and Q_l are at or below scipy's,
-against scipy's wall time.
+against scipy's wall time. ``--formulations state_space,dae`` also runs the DAE form of the
+stage equations (rows `dae ...`; `ss ...` is the default state-space form).
 
     python scripts/bench_plant_vs_scipy.py [--duration 10000] [--seed 0] \
-        [--substeps 1,2,4,8] [--layer-levels 7,10] [--layer-ratios 2,1.1,1.08]
+        [--substeps 1,2,4,8] [--layer-levels 7,10] [--layer-ratios 2,1.1,1.08] \
+        [--formulations state_space,dae]
 
 Uses `cargo run --release -p plant_sim --example trajectory` (honours CARGO_TARGET_DIR).
 """
@@ -54,6 +56,7 @@ def run_plant_sim(
     substeps: int = 1,
     levels: int = 7,
     ratio: float = 2.0,
+    formulation: str = "state_space",
 ) -> tuple[np.ndarray, float]:
     root = ref.ROOT
     with tempfile.TemporaryDirectory() as d:
@@ -76,7 +79,15 @@ def run_plant_sim(
             ]
         )
         out = subprocess.run(
-            [*cmd, str(fin), str(fout), str(substeps), str(levels), repr(ratio)],
+            [
+                *cmd,
+                str(fin),
+                str(fout),
+                str(substeps),
+                str(levels),
+                repr(ratio),
+                formulation,
+            ],
             cwd=root,
             check=True,
             capture_output=True,
@@ -129,6 +140,11 @@ def main() -> None:
         help="comma-separated growth factors of the graded restart's steps (default 2)",
     )
     ap.add_argument(
+        "--formulations",
+        default="state_space",
+        help="comma-separated stage unknowns: state_space (the default), dae",
+    )
+    ap.add_argument(
         "--scipy-rtol",
         default="1e-8,1e-6,1e-5",
         help="scipy Radau rtols, the first the issue's (ratios in the table are against it)",
@@ -156,22 +172,27 @@ def main() -> None:
         ap.error(f"--layer-ratios: comma-separated numbers, got {args.layer_ratios!r}")
     if not ratios or not all(1.01 <= r <= 4.0 for r in ratios):
         ap.error("--layer-ratios: each value must lie in [1.01, 4]")
+    forms = args.formulations.split(",")
+    if not forms or not set(forms) <= {"state_space", "dae"}:
+        ap.error("--formulations: comma-separated state_space, dae")
 
     u = make_inputs(args.duration, args.hold, args.seed)
     n = u.shape[0]
     print(f"trajectory: {n} s of 3 wells, inputs changing every {args.hold} s")
 
     runs = {}
-    for m in substeps:
-        for lv in levels:
-            for r in ratios:
-                runs[(m, lv, r)] = run_plant_sim(u, args.binary, m, lv, r)
-                print(
-                    f"plant_sim substeps {m} levels {lv} ratio {r:g}: "
-                    f"{runs[(m, lv, r)][1]:.4f} s wall, "
-                    f"{n / runs[(m, lv, r)][1]:.0f} simulated s per wall s",
-                    flush=True,
-                )
+    for f in forms:
+        for m in substeps:
+            for lv in levels:
+                for r in ratios:
+                    k = (f, m, lv, r)
+                    runs[k] = run_plant_sim(u, args.binary, m, lv, r, f)
+                    print(
+                        f"plant_sim {f} substeps {m} levels {lv} ratio {r:g}: "
+                        f"{runs[k][1]:.4f} s wall, "
+                        f"{n / runs[k][1]:.0f} simulated s per wall s",
+                        flush=True,
+                    )
     ours = next(iter(runs.values()))[0]
     x0 = [(ours[0, 1 + 3 * i], ours[0, 2 + 3 * i]) for i in range(3)]
 
@@ -208,12 +229,12 @@ def main() -> None:
     ml_tight = tight[:n, :, 1]
     rows = [
         (
-            f"plant_sim s{m} L{lv} r{r:g}",
+            f"{'dae' if f == 'dae' else 'ss'} s{m} L{lv} r{r:g}",
             wall,
             max_rel(data[:n, [2, 5, 8]], ml_tight),
             max_rel(data[:n, [3, 6, 9]], q_tight),
         )
-        for (m, lv, r), (data, wall) in runs.items()
+        for (f, m, lv, r), (data, wall) in runs.items()
     ]
     sp_rows = []
     for rtol, (st, w) in scipy_runs.items():

@@ -1,7 +1,7 @@
 //! Simulate a three-well trajectory of per-sample inputs and time it (for
 //! scripts/bench_plant_vs_scipy.py).
 //!
-//! `cargo run --release -p plant_sim --example trajectory -- INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS [LAYER_RATIO]]]`
+//! `cargo run --release -p plant_sim --example trajectory -- INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS [LAYER_RATIO [FORMULATION]]]]`
 //!
 //! INPUTS.csv: a header, then one row per 1 s sample: `q_g1,q_g2,q_g3,p_pump_pa,v_o1,v_o2,v_o3`
 //! (sL/min, Pa, 1), applied over [t_k, t_k+1). The plant starts at the steady state of row 0.
@@ -12,7 +12,7 @@
 use std::io::Write;
 use std::time::Instant;
 
-use plant_sim::{Inputs, IntegratorOptions, Plant, PlantParams};
+use plant_sim::{Formulation, Inputs, IntegratorOptions, Plant, PlantParams};
 
 fn main() {
     if let Err(e) = run() {
@@ -23,9 +23,9 @@ fn main() {
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    if !(3..=6).contains(&args.len()) {
+    if !(3..=7).contains(&args.len()) {
         return Err(
-            "usage: trajectory INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS [LAYER_RATIO]]]".into(),
+            "usage: trajectory INPUTS.csv OUT.csv [SUBSTEPS [LAYER_LEVELS [LAYER_RATIO [FORMULATION]]]]".into(),
         );
     }
     let defaults = IntegratorOptions::default();
@@ -41,6 +41,11 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         layer_ratio: match args.get(5) {
             Some(s) => s.parse().map_err(|e| format!("LAYER_RATIO {s:?}: {e}"))?,
             None => defaults.layer_ratio,
+        },
+        formulation: match args.get(6).map(String::as_str) {
+            None | Some("state_space") => Formulation::StateSpace,
+            Some("dae") => Formulation::Dae,
+            Some(s) => return Err(format!("FORMULATION {s:?}: expected state_space or dae").into()),
         },
         ..defaults
     };

@@ -49,9 +49,9 @@ pub use batch::{
     lhs_design, simulate_batch,
 };
 pub use error::{InputError, ScenarioError, SimError};
-pub use model::{Algebraic, Inputs, Limits, N_WELLS, WellInputs};
+pub use model::{Algebraic, HoldupOde, Inputs, Limits, N_WELLS, WellInputs};
 pub use params::{GasConversion, PlantParams, WellParams};
-pub use plant::{IntegratorOptions, Plant, WellState};
+pub use plant::{Formulation, IntegratorOptions, Plant, WellState};
 pub use radau::{NewtonOptions, SolverStats};
 pub use scenario::{
     Command, Event, EventKind, OperatingPoint, RunOptions, Scenario, ScenarioRun, Target,

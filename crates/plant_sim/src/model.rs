@@ -407,6 +407,31 @@ impl Dae<N_DAE> for WellModel<'_> {
     }
 }
 
+/// One well in state-space form: the holdups `(m_g, m_l)` alone, with the algebraic chain
+/// solved explicitly inside the right-hand side ([`WellModel::derivatives`]).
+///
+/// For an index-1 DAE and a stiffly accurate method such as Radau IIA this is the same
+/// collocation solution as the DAE form: there the algebraic stage values solve `g = 0`, here
+/// they are `G(y)` with `g(y, G(y)) = 0` (Hairer & Wanner II, VI.1, the state-space form
+/// approach). What changes is the cost: Newton runs on 2 unknowns per stage, with 2 x 2
+/// iteration matrices in place of 6 x 6 ones, whose factorisations and solves were most of the
+/// plant's time.
+#[derive(Clone, Copy, Debug)]
+pub struct HoldupOde<'a>(pub WellModel<'a>);
+
+impl Dae<2> for HoldupOde<'_> {
+    const DIFFERENTIAL: [bool; 2] = [true, true];
+    const Y_SCALE: [f64; 2] = [Y_SCALE[0], Y_SCALE[1]];
+    const R_SCALE: [f64; 2] = [R_SCALE[0], R_SCALE[1]];
+
+    #[inline]
+    fn residual(&self, y: &SVector<f64, 2>, out: &mut SVector<f64, 2>) {
+        let d = self.0.derivatives(y[0], y[1]);
+        out[0] = d[0];
+        out[1] = d[1];
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

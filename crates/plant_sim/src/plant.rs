@@ -4,9 +4,23 @@ use nalgebra::SVector;
 use serde::{Deserialize, Serialize};
 
 use crate::error::SimError;
-use crate::model::{Algebraic, Inputs, N_DAE, N_WELLS, WellModel};
+use crate::model::{Algebraic, HoldupOde, Inputs, N_DAE, N_WELLS, WellModel};
 use crate::params::PlantParams;
-use crate::radau::{NewtonOptions, Radau, SolverStats};
+use crate::radau::{NewtonOptions, Radau, SolverStats, StepFailure};
+
+/// Which unknowns the integrator's Newton iteration solves for.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Formulation {
+    /// The holdups alone, the algebraic chain solved explicitly at every stage value
+    /// ([`HoldupOde`]): the same Radau IIA solution as `dae` to the Newton tolerance, with
+    /// 2 x 2 iteration matrices. The default.
+    #[default]
+    StateSpace,
+    /// The semi-explicit DAE's six unknowns `(m_g, m_l, P_bi, q_l, P_rh, q_t)` in the stacked
+    /// stage equations. Kept as the general path (and the check of the state-space one).
+    Dae,
+}
 
 /// Integrator settings.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -40,6 +54,8 @@ pub struct IntegratorOptions {
     pub switch_levels: u32,
     /// Newton settings.
     pub newton: NewtonOptions,
+    /// Unknowns of the stage equations: `state_space` (default) or `dae`.
+    pub formulation: Formulation,
 }
 
 impl Default for IntegratorOptions {
@@ -51,6 +67,7 @@ impl Default for IntegratorOptions {
             layer_ratio: 2.0,
             switch_levels: 12,
             newton: NewtonOptions::default(),
+            formulation: Formulation::default(),
         }
     }
 }
@@ -60,7 +77,7 @@ impl Default for IntegratorOptions {
 struct WellSim {
     /// `(m_g, m_l, P_bi, w_l, P_rh, w_tot)`, SI.
     y: SVector<f64, N_DAE>,
-    solver: Radau<N_DAE>,
+    solver: WellSolver,
     /// Length of the next step of the restart after an input change (infinite once the
     /// restart has reached the fixed step `dt / substeps`); it carries across samples.
     h_next: f64,
@@ -68,8 +85,9 @@ struct WellSim {
 
 /// The three-well plant integrated with fixed steps.
 ///
-/// Wells are independent given P_pump, so each has its own 6-unknown DAE and solver: three
-/// small factorisations are far cheaper than one of the stacked 18-unknown system.
+/// Wells are independent given P_pump, so each has its own DAE and solver: three small
+/// factorisations are far cheaper than one of the stacked 18-unknown system. By default each
+/// solver's Newton runs on the well's two holdups ([`Formulation::StateSpace`]).
 #[derive(Clone, Debug)]
 pub struct Plant {
     params: PlantParams,
@@ -161,7 +179,7 @@ impl Plant {
         }
         let wells = ys.map(|y| WellSim {
             y,
-            solver: Radau::new(opts.newton),
+            solver: WellSolver::new(opts),
             h_next: f64::INFINITY,
         });
         Ok(Plant {
@@ -286,12 +304,64 @@ impl Plant {
     pub fn stats(&self) -> SolverStats {
         let mut s = SolverStats::default();
         for w in &self.wells {
-            s.steps += w.solver.stats.steps;
-            s.newton_iters += w.solver.stats.newton_iters;
-            s.jacobians += w.solver.stats.jacobians;
-            s.factorizations += w.solver.stats.factorizations;
+            let ws = w.solver.stats();
+            s.steps += ws.steps;
+            s.newton_iters += ws.newton_iters;
+            s.jacobians += ws.jacobians;
+            s.factorizations += ws.factorizations;
         }
         s
+    }
+}
+
+/// One well's Radau IIA solver in the chosen [`Formulation`]. Either way the well's state is
+/// the full, consistent DAE vector between steps.
+#[derive(Clone, Debug)]
+// One per well, held for the plant's life: the size difference costs nothing, and a box
+// would put the per-step solver behind a pointer.
+#[allow(clippy::large_enum_variant)]
+enum WellSolver {
+    StateSpace(Radau<2>),
+    Dae(Radau<N_DAE>),
+}
+
+impl WellSolver {
+    fn new(opts: IntegratorOptions) -> Self {
+        match opts.formulation {
+            Formulation::StateSpace => WellSolver::StateSpace(Radau::new(opts.newton)),
+            Formulation::Dae => WellSolver::Dae(Radau::new(opts.newton)),
+        }
+    }
+
+    fn step(
+        &mut self,
+        model: &WellModel<'_>,
+        y: &mut SVector<f64, N_DAE>,
+        h: f64,
+    ) -> Result<(), StepFailure> {
+        match self {
+            WellSolver::Dae(s) => s.step(model, y, h),
+            WellSolver::StateSpace(s) => {
+                let mut x = SVector::from([y[0], y[1]]);
+                s.step(&HoldupOde(*model), &mut x, h)?;
+                *y = model.consistent(x[0], x[1]);
+                Ok(())
+            }
+        }
+    }
+
+    fn invalidate(&mut self) {
+        match self {
+            WellSolver::Dae(s) => s.invalidate(),
+            WellSolver::StateSpace(s) => s.invalidate(),
+        }
+    }
+
+    fn stats(&self) -> SolverStats {
+        match self {
+            WellSolver::Dae(s) => s.stats,
+            WellSolver::StateSpace(s) => s.stats,
+        }
     }
 }
 
@@ -349,7 +419,7 @@ fn valve_signs(y: &SVector<f64, N_DAE>) -> [bool; 2] {
 
 /// [`step_split`], redone in halves (down to `levels` deep) when a valve switched over it.
 fn step_switch(
-    solver: &mut Radau<N_DAE>,
+    solver: &mut WellSolver,
     model: &WellModel<'_>,
     y: &mut SVector<f64, N_DAE>,
     t: f64,
@@ -372,7 +442,7 @@ fn step_switch(
 }
 
 fn step_split(
-    solver: &mut Radau<N_DAE>,
+    solver: &mut WellSolver,
     model: &WellModel<'_>,
     y: &mut SVector<f64, N_DAE>,
     t: f64,

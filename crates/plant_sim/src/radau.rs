@@ -53,7 +53,11 @@ pub struct NewtonOptions {
 impl Default for NewtonOptions {
     fn default() -> Self {
         NewtonOptions {
-            tol: 1e-10,
+            // 1e-12, not 1e-10: a simplified Newton stopped at the tolerance leaves an error of
+            // one sign step after step, and at 1e-10 it added up to 1e-8 in m_l over the bench's
+            // 10,000 steps in the state-space form (the method's own error there is 1.5e-9).
+            // The extra iterations cost about 10 % (scripts/bench_plant_vs_scipy.py).
+            tol: 1e-12,
             max_iter: 10,
             refresh_theta: 0.05,
             extrapolate: true,

@@ -797,8 +797,13 @@ v_o = [0.8, 0.4, 0.6]
         assert!(bad.field.contains("well"), "{bad}");
         let second = run.next_sample().unwrap().unwrap();
         assert_eq!(second.wells[0].q_g_slpm, 4.0);
-        // The command acts on [t_1, t_2): the state at t_1 is still the steady state.
-        assert_eq!(second.wells[0].m_l_kg, first.wells[0].m_l_kg);
+        // The command acts on [t_1, t_2): the state at t_1 is still the steady state (to
+        // rounding: the steady state's derivatives are zero only to ~1e-16 relative).
+        let drift = (second.wells[0].m_l_kg / first.wells[0].m_l_kg - 1.0).abs();
+        assert!(
+            drift < 1e-12,
+            "m_l moved by {drift:e} before the command acted"
+        );
         let mut n = 2;
         while let Some(x) = run.next_sample().unwrap() {
             assert_eq!(x.seq, n);

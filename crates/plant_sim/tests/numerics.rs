@@ -2,7 +2,7 @@
 //! the edges of the input box.
 
 use plant_sim::model::WellModel;
-use plant_sim::{Inputs, IntegratorOptions, NewtonOptions, Plant, PlantParams};
+use plant_sim::{Formulation, Inputs, IntegratorOptions, NewtonOptions, Plant, PlantParams};
 
 fn stepped() -> Inputs {
     Inputs {
@@ -276,4 +276,53 @@ fn the_graded_restart_resolves_the_transient_after_an_input_step() {
         e_fine < 1e-8 && e_fine < e_2 / 100.0,
         "{e_2:e} -> {e_fine:e}"
     );
+}
+
+#[test]
+fn the_state_space_and_dae_formulations_give_the_same_solution() {
+    // The same Radau IIA collocation solution either way (the algebraic stage values solve
+    // g = 0 in both), so they agree to the Newton tolerance, through the hard transient, a
+    // valve that closes and reopens within a step, and the extreme-input cycle.
+    let opts = |formulation| IntegratorOptions {
+        formulation,
+        ..tight(1)
+    };
+    let (ss, dae) = (opts(Formulation::StateSpace), opts(Formulation::Dae));
+    let e_hard = max_rel_err(&after_hard_step(ss), &after_hard_step(dae));
+    let (a, b) = (valve_reopening(ss), valve_reopening(dae));
+    let e_valve = (a.0 / b.0 - 1.0).abs().max((a.1 / b.1 - 1.0).abs());
+    let cycle = |opts: IntegratorOptions| {
+        let hi = Inputs {
+            q_g_slpm: [1.0, 5.0, 3.0],
+            p_pump_pa: 4.0e5,
+            v_o: [0.1, 1.0, 0.5],
+        };
+        let lo = Inputs {
+            q_g_slpm: [5.0, 1.0, 1.0],
+            p_pump_pa: 1.3e5,
+            v_o: [0.1, 1.0, 0.5],
+        };
+        let mut plant = Plant::at_steady_state(PlantParams::default(), hi, 1.0, opts).unwrap();
+        let mut out = Vec::new();
+        for k in 0..200 {
+            plant
+                .step(if (k / 50) % 2 == 0 { &lo } else { &hi })
+                .unwrap();
+            out.extend((0..3).flat_map(|i| [plant.well(i).m_g, plant.well(i).m_l]));
+        }
+        out
+    };
+    let e_cycle = max_rel_err(&cycle(ss), &cycle(dae));
+    eprintln!("state space vs DAE: hard step {e_hard:e}, valve {e_valve:e}, cycle {e_cycle:e}");
+    // Both converge Newton to 1e-13 (scaled); the method's own error here is ~1e-8. In the
+    // cycle, where P_pump swings through P_bi every 50 s and a valve nearly shut (v_o 0.1)
+    // closes and reopens, the holdups are sensitive to the switching times and the Newton
+    // residue grows to a few 1e-10 (measured 1.3e-11, 1.7e-13, 3.1e-10).
+    for (case, e, bound) in [
+        ("hard step", e_hard, 1e-10),
+        ("valve", e_valve, 1e-10),
+        ("cycle", e_cycle, 3e-9),
+    ] {
+        assert!(e < bound, "{case}: {e:e}");
+    }
 }

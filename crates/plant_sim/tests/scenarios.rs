@@ -176,4 +176,13 @@ fn broken_files_fail_with_clear_messages() {
         m.contains("integrator.layer_ratio") && m.contains("[1.01, 4]"),
         "{m}"
     );
+
+    let m = broken((
+        "[tracker]",
+        "[integrator]\nformulation = \"ode\"\n[tracker]",
+    ));
+    assert!(
+        m.contains("formulation") && m.contains("`state_space` or `dae`"),
+        "{m}"
+    );
 }
