@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from offline_train import config, export
 from offline_train.band import ensemble_predict
-from offline_train.pipeline import STAGES, run_pipeline
+from offline_train.pipeline import STAGES, run_pipeline, run_stage
 
 native = pytest.importorskip("offline_train._native")
 
@@ -124,3 +124,24 @@ def test_free_run_and_one_step_errors_are_reported(quick_run: Path) -> None:
         assert row["test_free_run"]["mae_phys"] >= 0
         # Scaled one-step error well below the target's spread: the network learnt something.
         assert row["test_one_step"]["mse_scaled"] < 0.1, net
+
+
+def test_mcmc_draws_do_not_depend_on_the_number_of_workers(quick_run: Path, tmp_path: Path) -> None:
+    # Short chains on copies of the quick run: the stage in this process, then in two
+    # worker processes; one seed per network makes the draws the same bit for bit.
+    import shutil
+
+    draws = {}
+    for workers in (1, 2):
+        run = tmp_path / f"workers{workers}"
+        shutil.copytree(quick_run, run)
+        cfg = config.load("quick")
+        cfg.workers = workers
+        cfg.mcmc.n_samples, cfg.mcmc.burn_in, cfg.mcmc.keep, cfg.mcmc.trace_points = 300, 100, 50, 50
+        cfg.mcmc.validate()
+        assert run_stage("mcmc", cfg, run)["workers"] == workers
+        draws[workers] = {p.name: np.load(p)["draws"] for p in sorted(run.glob("mcmc_*.npz"))}
+    assert len(draws[1]) == 6 and draws[1].keys() == draws[2].keys()
+    for name, d in draws[1].items():
+        assert d.shape[1] == 50, name
+        np.testing.assert_array_equal(d, draws[2][name], err_msg=name)

@@ -102,6 +102,10 @@ class Config:
     torch_threads: int = 1
     """1 by default: on a shared 2-core machine torch's second OpenMP thread spin-waits and
     made a training step 18x slower (581 vs 32 ms) under load; raise it on a free machine."""
+    workers: int = 2
+    """Processes for the mcmc stage, each sampling whole networks (the six are independent):
+    2 uses both cores of the target machine with ``torch_threads = 1`` each; 1 samples them in
+    this process, one after another. The draws do not depend on it (one seed per network)."""
     doe: DoeConfig = field(default_factory=DoeConfig)
     rank: RankConfig = field(default_factory=RankConfig)
     lipschitz: LipschitzConfig = field(default_factory=LipschitzConfig)
@@ -154,5 +158,7 @@ def load(path: str | Path) -> Config:
         raise ValueError(f"{where}: {e}") from e
     cfg = Config()
     _fill(cfg, table, where)
+    if cfg.workers < 1:
+        raise ValueError(f"{where}: workers must be >= 1, got {cfg.workers}")
     cfg.mcmc.validate()
     return cfg

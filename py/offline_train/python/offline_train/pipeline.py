@@ -8,8 +8,10 @@ a JSON summary (``<stage>.json``, with its wall time) and a PNG figure.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import time
 from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -360,43 +362,94 @@ def _split_xy(
     return x, y
 
 
-def stage_mcmc(cfg: Config, run: Path) -> dict[str, Any]:
+def _mcmc_network(
+    cfg: Config, run: Path, j: int, net: str, progress: Callable[[int], None]
+) -> tuple[dict[str, Any], mcmc.MCMCResult]:
+    """Sample the posterior of network ``net`` (the j-th): its diagnostics and draws."""
     data = _dataset(run)
-    models = _load_models(run)
-    diag: dict[str, Any] = {}
-    traces: dict[str, Any] = {}
-    for j, (net, m) in enumerate(models.items()):
-        spec = m["spec"]
-        x, y = _split_xy(cfg, data, spec, "train")
-        xs = torch.as_tensor((x - spec.x_mean) / spec.x_std, dtype=torch.float32)
-        ys = torch.as_tensor((y - spec.y_mean) / spec.y_std, dtype=torch.float32)
-        sizes, act = spec.layer_sizes, spec.activation
+    m = _load_models(run)[net]
+    spec = m["spec"]
+    x, y = _split_xy(cfg, data, spec, "train")
+    xs = torch.as_tensor((x - spec.x_mean) / spec.x_std, dtype=torch.float32)
+    ys = torch.as_tensor((y - spec.y_mean) / spec.y_std, dtype=torch.float32)
+    sizes, act = spec.layer_sizes, spec.activation
 
-        def fwd(theta: torch.Tensor, xb: torch.Tensor, _s=sizes, _a=act) -> torch.Tensor:
-            return narx.mlp_forward(theta, xb, _s, _a)
+    def fwd(theta: torch.Tensor, xb: torch.Tensor, _s=sizes, _a=act) -> torch.Tensor:
+        return narx.mlp_forward(theta, xb, _s, _a)
 
-        post = mcmc.GaussianPosterior(fwd, xs, ys, sigma=m["sigma_scaled"], prior_std=cfg.mcmc.prior_std)
-        mc = mcmc.MCMCConfig(**{**cfg.mcmc.__dict__, "seed": cfg.seed + j})
-        # Prediction diagnostics on 200 validation rows (the same rows for every network).
-        xv, _ = _split_xy(cfg, data, spec, "val", 200)
-        x_check = torch.as_tensor((xv - spec.x_mean) / spec.x_std, dtype=torch.float32)
-        with tqdm(total=mc.n_samples, desc=f"mcmc {net}", unit="step", mininterval=1.0) as bar:
-            res = mcmc.sample(
-                post, torch.as_tensor(m["theta"][0]), mc, progress=lambda _s: bar.update(1), x_check=x_check
-            )
-        np.savez_compressed(run / f"mcmc_{net}.npz", draws=res.draws, mean=res.mean, cov=res.cov)
-        diag[net] = {
-            **res.diagnostics,
-            "n_params": int(res.draws.shape[-1]),
-            "rows": len(y),
-            "sampler": mc.sampler,
-            "n_samples": mc.n_samples,
-            "burn_in": mc.burn_in,
-            "chains": mc.n_chains,
-        }
-        traces[net] = res
-    figures.trace_figure(traces, run / "mcmc_trace.png")
-    return {"diagnostics": diag}
+    post = mcmc.GaussianPosterior(fwd, xs, ys, sigma=m["sigma_scaled"], prior_std=cfg.mcmc.prior_std)
+    mc = mcmc.MCMCConfig(**{**cfg.mcmc.__dict__, "seed": cfg.seed + j})
+    # Prediction diagnostics on 200 validation rows (the same rows for every network).
+    xv, _ = _split_xy(cfg, data, spec, "val", 200)
+    x_check = torch.as_tensor((xv - spec.x_mean) / spec.x_std, dtype=torch.float32)
+    res = mcmc.sample(post, torch.as_tensor(m["theta"][0]), mc, progress=lambda _s: progress(1), x_check=x_check)
+    np.savez_compressed(run / f"mcmc_{net}.npz", draws=res.draws, mean=res.mean, cov=res.cov)
+    diag = {
+        **res.diagnostics,
+        "n_params": int(res.draws.shape[-1]),
+        "rows": len(y),
+        "sampler": mc.sampler,
+        "n_samples": mc.n_samples,
+        "burn_in": mc.burn_in,
+        "chains": mc.n_chains,
+    }
+    return diag, res
+
+
+_PROGRESS: Any = None
+
+
+def _init_mcmc_worker(queue: Any, threads: int) -> None:
+    global _PROGRESS
+    _PROGRESS = queue
+    torch.set_num_threads(threads)
+
+
+def _mcmc_in_worker(cfg: Config, run: Path, j: int, net: str) -> tuple[dict[str, Any], mcmc.MCMCResult]:
+    pending = 0
+
+    def progress(n: int) -> None:
+        # Batched: a queue message per step would cost more than a small network's step.
+        nonlocal pending
+        pending += n
+        if pending >= 50:
+            _PROGRESS.put(pending)
+            pending = 0
+
+    out = _mcmc_network(cfg, run, j, net, progress)
+    _PROGRESS.put(pending)
+    return out
+
+
+def stage_mcmc(cfg: Config, run: Path) -> dict[str, Any]:
+    nets = list(_load_models(run))
+    workers = min(cfg.workers, len(nets))
+    results: dict[str, tuple[dict[str, Any], mcmc.MCMCResult]] = {}
+    total = cfg.mcmc.n_samples * len(nets)
+    with tqdm(total=total, desc=f"mcmc ({len(nets)} networks, {workers} workers)", unit="step", mininterval=1.0) as bar:
+        if workers == 1:
+            for j, net in enumerate(nets):
+                results[net] = _mcmc_network(cfg, run, j, net, bar.update)
+        else:
+            # spawn, not fork: a forked child inherits torch's thread pools mid-state.
+            ctx = mp.get_context("spawn")
+            queue = ctx.Queue()
+            with ProcessPoolExecutor(
+                workers, mp_context=ctx, initializer=_init_mcmc_worker, initargs=(queue, cfg.torch_threads)
+            ) as pool:
+                futures = {pool.submit(_mcmc_in_worker, cfg, run, j, net): net for j, net in enumerate(nets)}
+                pending = set(futures)
+                while pending:
+                    done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                    while not queue.empty():
+                        bar.update(queue.get())
+                    for f in done:
+                        results[futures[f]] = f.result()
+                while not queue.empty():
+                    bar.update(queue.get())
+    diag = {net: results[net][0] for net in nets}
+    figures.trace_figure({net: results[net][1] for net in nets}, run / "mcmc_trace.png")
+    return {"diagnostics": diag, "workers": workers}
 
 
 def _ensemble(run: Path, models: dict[str, Any]) -> dict[str, np.ndarray]:
