@@ -42,7 +42,6 @@ pub mod plant;
 pub mod radau;
 pub mod scenario;
 pub mod sensors;
-pub mod smalllu;
 
 pub use batch::{
     BatchOptions, Dataset, DoeBounds, Experiment, Segment, doe_experiments, latin_hypercube,
