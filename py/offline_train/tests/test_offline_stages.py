@@ -122,6 +122,19 @@ def test_export_rejects_mismatched_k_and_nan() -> None:
 def test_packaged_configs_parse_and_unknown_fields_fail(tmp_path) -> None:
     assert config.load("quick").doe.n_experiments < config.load("paper").doe.n_experiments
     assert config.load("paper").mcmc.n_samples == 50_000
+    # paper_net: the paper's sizes, with the paper's network instead of a search.
+    pn, paper = config.load("paper_net"), config.load("paper")
+    assert (pn.doe.n_experiments, pn.mcmc.n_samples, pn.mcmc.burn_in) == (
+        paper.doe.n_experiments,
+        paper.mcmc.n_samples,
+        paper.mcmc.burn_in,
+    )
+    assert not pn.hyperband.enabled and pn.hyperband.hidden == [60] and pn.hyperband.activation == "relu"
+    assert (pn.lipschitz.n_a, pn.lipschitz.n_b) == (5, 2)
+    f = tmp_path / "workers.toml"
+    f.write_text("workers = 0\n")
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        config.load(f)
     f = tmp_path / "bad.toml"
     f.write_text("[mcmc]\nstepsize = 0.1\n")
     with pytest.raises(ValueError, match=r"bad.toml.mcmc: unknown field 'stepsize'"):
