@@ -54,6 +54,42 @@ def test_batched_mlp_matches_torch_module() -> None:
     torch.testing.assert_close(y, m(x).detach(), rtol=1e-5, atol=1e-6)
 
 
+def test_ensemble_predict_is_the_same_in_any_chunking() -> None:
+    # The default chunk follows K x width (64 rows at the floor here); rows are independent,
+    # so any chunking gives the same predictions (to float32 rounding: the batched matmuls
+    # may sum in another order for another shape).
+    rng = np.random.default_rng(3)
+    spec = narx.NetSpec(
+        name="n",
+        target="t",
+        regressors=narx.gaslift_regressors(1, 5, 2),
+        hidden=[30, 20],
+        activation="tanh",
+        x_mean=rng.normal(size=14),
+        x_std=rng.uniform(0.5, 2.0, size=14),
+        y_mean=0.3,
+        y_std=2.0,
+    )
+    theta = rng.normal(size=(40, narx.n_params(spec.layer_sizes))) * 0.3
+    x = rng.normal(size=(1000, 14))
+    whole = bandmod.ensemble_predict(spec, theta, x, chunk=1000)
+    y = (
+        spec.y_mean
+        + spec.y_std
+        * narx.mlp_forward(
+            torch.as_tensor(theta, dtype=torch.float32),
+            torch.as_tensor((x - spec.x_mean) / spec.x_std, dtype=torch.float32),
+            spec.layer_sizes,
+            "tanh",
+        ).numpy()
+    )
+    np.testing.assert_allclose(whole, y, rtol=1e-6, atol=1e-6)
+    for chunk in (None, 1, 7, 333):
+        np.testing.assert_allclose(bandmod.ensemble_predict(spec, theta, x, chunk=chunk), whole, rtol=1e-6, atol=1e-5)
+    with pytest.raises(ValueError, match="chunk must be >= 1"):
+        bandmod.ensemble_predict(spec, theta, x, chunk=0)
+
+
 def test_noise_k_calibration_hits_the_target_on_data() -> None:
     rng = np.random.default_rng(0)
     n = 5000

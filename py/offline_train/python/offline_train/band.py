@@ -16,9 +16,23 @@ import torch
 
 from .narx import NetSpec, mlp_forward
 
+# Hidden activations per chunk of rows (K x rows x widest layer), in float32 numbers: 256 MB.
+# The batched forward pass is bound by memory traffic through this intermediate; at a fixed
+# 20,000 rows, K = 2000 members of a 60-unit network made it 4.8 GB, and one ensemble
+# prediction over 10,000 rows took 49 s instead of 9 s (and 4 x 100 units would not fit).
+_CHUNK_FLOATS = 1 << 26
 
-def ensemble_predict(spec: NetSpec, theta: np.ndarray, x_raw: np.ndarray, chunk: int = 20_000) -> np.ndarray:
-    """Predictions ``[K, N]`` in physical units of K members ``theta [K, P]`` on raw regressors."""
+
+def ensemble_predict(spec: NetSpec, theta: np.ndarray, x_raw: np.ndarray, chunk: int | None = None) -> np.ndarray:
+    """Predictions ``[K, N]`` in physical units of K members ``theta [K, P]`` on raw regressors.
+
+    ``chunk``: rows per batched forward pass; by default as many as keep the hidden
+    activations of all K members within 256 MB.
+    """
+    if chunk is None:
+        chunk = max(64, _CHUNK_FLOATS // (max(1, theta.shape[0]) * max(spec.hidden, default=1)))
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1 row, got {chunk}")
     xs = torch.as_tensor((x_raw - spec.x_mean) / spec.x_std, dtype=torch.float32)
     th = torch.as_tensor(theta, dtype=torch.float32)
     out = np.empty((theta.shape[0], x_raw.shape[0]))
