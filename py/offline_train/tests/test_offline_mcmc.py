@@ -154,3 +154,23 @@ def test_diagonal_preconditioner_path_for_wide_networks(sampler: str, n_samples:
     # Wider than dense_max_params: only the variances are kept.
     assert res.cov.shape == (4,)
     assert np.all(np.abs(np.sqrt(res.cov) / sd - 1) < 0.15)
+
+
+def test_per_row_jacobians_are_the_networks_jacobian() -> None:
+    # The preconditioner and the minibatch step cap rest on per-row gradients (vmap of grad);
+    # they must be the rows of the Jacobian of the batch's predictions.
+    from offline_train import narx
+    from offline_train.mcmc import _row_jacobians
+
+    torch.manual_seed(0)
+    sizes = [6, 20, 10, 1]
+    x = torch.randn(300, 6)
+    theta = narx.MisoMLP(6, [20, 10], "tanh").flat()[0]
+    post = GaussianPosterior(
+        lambda th, xb: narx.mlp_forward(th, xb, sizes, "tanh"), x, torch.zeros(300), sigma=1.0, prior_std=10.0
+    )
+    rows = torch.tensor([5, 0, 299, 5, 17])
+    jac = _row_jacobians(post, theta, rows)
+    ref = torch.func.jacrev(lambda th: narx.mlp_forward(th.unsqueeze(0), x[rows], sizes, "tanh")[0])(theta)
+    assert jac.shape == (5, narx.n_params(sizes))
+    torch.testing.assert_close(jac, ref, rtol=1e-5, atol=1e-6)

@@ -255,12 +255,10 @@ def _minibatch_curvature(
     scale = (post.n / b) / post.sigma**2
     worst = 0.0
     for _ in range(n_batches):
-        xs = post.x[torch.randint(0, post.n, (b,), generator=gen)]
-
-        def f(th: torch.Tensor, _xs: torch.Tensor = xs) -> torch.Tensor:
-            return post.forward(th.unsqueeze(0), _xs).squeeze(0)
-
-        jac = precondition(torch.func.jacrev(f)(theta_hat.detach()).to(torch.float64))
+        rows = torch.randint(0, post.n, (b,), generator=gen)
+        # Per-row gradients (b x P work; jacrev over the batch's outputs was b^2 x P: 63 s of
+        # a 31,000-weight network's 140 s set-up).
+        jac = precondition(_row_jacobians(post, theta_hat, rows).to(torch.float64))
         worst = max(worst, _power_max(lambda v, _j=jac: scale * (_j.T @ (_j @ v)), jac.shape[1], gen))
     return worst
 
