@@ -14,10 +14,9 @@
 //! The solver works in scaled variables `y/Y_SCALE`, `F/R_SCALE` so that one Newton
 //! tolerance fits quantities from 1e-4 kg to 1e5 Pa.
 
+use nalgebra::linalg::LU;
 use nalgebra::{Complex, Const, DimMin, SMatrix, SVector};
 use serde::{Deserialize, Serialize};
-
-use nalgebra::linalg::LU;
 
 /// A semi-explicit DAE `M y' = F(y)`: differential rows have `M_ii = 1`, algebraic rows 0.
 pub trait Dae<const N: usize> {

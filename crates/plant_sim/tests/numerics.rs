@@ -135,11 +135,10 @@ fn halving_the_step_reduces_the_error_by_the_method_order() {
     );
 }
 
-#[test]
-fn extreme_inputs_stay_finite() {
-    // Valve nearly shut, pump near the before-injection pressure, and the pump stepping
-    // from the top of the DoE box to its bottom (a valve's pressure drop changes sign).
-    let params = PlantParams::default();
+/// Valve nearly shut, pump near the before-injection pressure, and the pump stepping from
+/// the top of the DoE box to its bottom every 50 s (a valve's pressure drop changes sign):
+/// `visit(k, plant)` after each of `steps` samples.
+fn extreme_cycle(opts: IntegratorOptions, steps: usize, mut visit: impl FnMut(usize, &Plant)) {
     let hi = Inputs {
         q_g_slpm: [1.0, 5.0, 3.0],
         p_pump_pa: 4.0e5,
@@ -150,10 +149,18 @@ fn extreme_inputs_stay_finite() {
         p_pump_pa: 1.3e5,
         v_o: [0.1, 1.0, 0.5],
     };
-    let mut plant = Plant::at_steady_state(params, hi, 1.0, IntegratorOptions::default()).unwrap();
-    for k in 0..300 {
-        let u = if (k / 50) % 2 == 0 { lo } else { hi };
-        plant.step(&u).unwrap();
+    let mut plant = Plant::at_steady_state(PlantParams::default(), hi, 1.0, opts).unwrap();
+    for k in 0..steps {
+        plant
+            .step(if (k / 50) % 2 == 0 { &lo } else { &hi })
+            .unwrap();
+        visit(k, &plant);
+    }
+}
+
+#[test]
+fn extreme_inputs_stay_finite() {
+    extreme_cycle(IntegratorOptions::default(), 300, |k, plant| {
         for i in 0..3 {
             let w = plant.well(i);
             assert!(
@@ -161,7 +168,7 @@ fn extreme_inputs_stay_finite() {
                 "k {k} well {i}: {w:?}"
             );
         }
-    }
+    });
 }
 
 /// A P_pump step below P_bi closes well 2's reservoir valve, which reopens ~25 ms later as
@@ -292,24 +299,10 @@ fn the_state_space_and_dae_formulations_give_the_same_solution() {
     let (a, b) = (valve_reopening(ss), valve_reopening(dae));
     let e_valve = (a.0 / b.0 - 1.0).abs().max((a.1 / b.1 - 1.0).abs());
     let cycle = |opts: IntegratorOptions| {
-        let hi = Inputs {
-            q_g_slpm: [1.0, 5.0, 3.0],
-            p_pump_pa: 4.0e5,
-            v_o: [0.1, 1.0, 0.5],
-        };
-        let lo = Inputs {
-            q_g_slpm: [5.0, 1.0, 1.0],
-            p_pump_pa: 1.3e5,
-            v_o: [0.1, 1.0, 0.5],
-        };
-        let mut plant = Plant::at_steady_state(PlantParams::default(), hi, 1.0, opts).unwrap();
         let mut out = Vec::new();
-        for k in 0..200 {
-            plant
-                .step(if (k / 50) % 2 == 0 { &lo } else { &hi })
-                .unwrap();
+        extreme_cycle(opts, 200, |_, plant| {
             out.extend((0..3).flat_map(|i| [plant.well(i).m_g, plant.well(i).m_l]));
-        }
+        });
         out
     };
     let e_cycle = max_rel_err(&cycle(ss), &cycle(dae));
