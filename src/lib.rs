@@ -3,6 +3,7 @@
 
 pub mod common;
 pub mod dash;
+pub mod false_alarm;
 pub mod plant_daemon;
 pub mod record;
 pub mod replay;

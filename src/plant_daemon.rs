@@ -18,8 +18,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use bus::mcap_io::Speed;
 use bus::msg::{
-    BusMessage, CmdAction, Cognitive, Column, DoeChunk, DoeRequest, Meas, PlantCmd, PlantEvent,
-    PlantStatus, WellMeas,
+    BusMessage, CmdAction, Cognitive, Column, DoeChunk, DoeRequest, GroundTruth, Meas, PlantCmd,
+    PlantEvent, PlantStatus, WellMeas, WellTruth,
 };
 use bus::{Bus, Role};
 use plant_sim::{
@@ -53,6 +53,9 @@ pub struct PlantConfig {
     /// In lockstep, give up when the twin has not answered for this long [wall s] (a
     /// training holds the answer, so this must exceed the twin's training timeout).
     pub lockstep_timeout_s: f64,
+    /// Publish the sensors only, as a real rig's data acquisition does: no ground-truth part
+    /// (holdups, valve openings) on `plant/meas`.
+    pub sensors_only: bool,
 }
 
 /// Limits of the `plant/doe` service.
@@ -85,6 +88,7 @@ impl Default for PlantConfig {
             doe: DoeConfig::default(),
             lockstep: false,
             lockstep_timeout_s: 600.0,
+            sensors_only: false,
         }
     }
 }
@@ -121,6 +125,9 @@ pub struct PlantDaemonArgs {
     /// `twin/cognitive` message); --speed then only caps the pace.
     #[arg(long)]
     pub lockstep: bool,
+    /// Publish the sensors only (no ground-truth part on plant/meas), as a real rig would.
+    #[arg(long)]
+    pub sensors_only: bool,
     /// Bus flags.
     #[command(flatten)]
     pub common: CommonArgs,
@@ -169,6 +176,9 @@ impl PlantDaemonArgs {
         }
         if self.lockstep {
             c.lockstep = true;
+        }
+        if self.sensors_only {
+            c.sensors_only = true;
         }
         Ok(PlantRun {
             config: c,
@@ -248,7 +258,10 @@ fn new_run_id() -> String {
     format!("{:x}-{:x}", bus::mcap_io::now_ns(), std::process::id())
 }
 
-fn to_meas(run_id: &str, s: &Sample) -> Meas {
+/// The `plant/meas` message of a sample; `truth`: with the virtual plant's ground-truth part
+/// (a real data source has none). The batch false-alarm analysis builds its samples here too,
+/// so that its twin sees exactly what the daemon's does.
+pub fn sample_to_meas(run_id: &str, s: &Sample, truth: bool) -> Meas {
     Meas {
         schema_version: Meas::SCHEMA_VERSION,
         run_id: run_id.to_string(),
@@ -264,11 +277,21 @@ fn to_meas(run_id: &str, s: &Sample) -> Meas {
                 q_g_slpm: w.q_g_slpm,
                 q_l_lpm: w.q_l_lpm,
                 p_rh_bar: w.p_rh_bar,
-                m_g_kg: w.m_g_kg,
-                m_l_kg: w.m_l_kg,
-                v_o: Some(w.v_o),
             })
             .collect(),
+        truth: truth.then(|| GroundTruth {
+            wells: s
+                .wells
+                .iter()
+                .enumerate()
+                .map(|(i, w)| WellTruth {
+                    well: i as u32 + 1,
+                    m_g_kg: w.m_g_kg,
+                    m_l_kg: w.m_l_kg,
+                    v_o: w.v_o,
+                })
+                .collect(),
+        }),
     }
 }
 
@@ -472,7 +495,7 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
                 break Err(err);
             }
         };
-        let meas = to_meas(&run_id, &sample);
+        let meas = sample_to_meas(&run_id, &sample, !cfg.sensors_only);
         if let Err(e) = meas_pub.put_stamped(&meas) {
             break Err(anyhow::Error::new(e).context(format!("publishing sample {}", sample.seq)));
         }

@@ -169,7 +169,9 @@ impl Trace {
     pub fn write_csv(&self, path: &Path) -> anyhow::Result<()> {
         let mut s = String::from("seq,t_s,posterior_version,p_pump_bar");
         for i in 1..=3 {
-            let _ = write!(s, ",well{i}_q_g_slpm,well{i}_v_o");
+            // The valve opening is the virtual plant's ground truth (scoring and figures only),
+            // named so in the column.
+            let _ = write!(s, ",well{i}_q_g_slpm,truth_well{i}_v_o");
         }
         let prefixes: Vec<String> = self
             .target_names
@@ -202,11 +204,16 @@ impl Trace {
             );
             for i in 0..3 {
                 let w = r.meas.as_ref().and_then(|m| m.wells.get(i));
+                let truth = r
+                    .meas
+                    .as_ref()
+                    .and_then(|m| m.truth.as_ref())
+                    .and_then(|t| t.wells.get(i));
                 let _ = write!(
                     s,
                     ",{},{}",
                     opt(w.map(|w| w.q_g_slpm)),
-                    opt(w.and_then(|w| w.v_o))
+                    opt(truth.map(|w| w.v_o))
                 );
             }
             for name in &self.target_names {

@@ -115,6 +115,11 @@ pub struct ScenarioArgs {
     /// Do not draw scenario.png.
     #[arg(long)]
     pub no_figure: bool,
+    /// The plant publishes its sensors only (no ground-truth part on plant/meas), as a real
+    /// rig would; the scorecard then has no true openings to show (the fault time and well
+    /// come from the scenario file either way).
+    #[arg(long)]
+    pub sensors_only: bool,
 }
 
 impl ScenarioArgs {
@@ -134,6 +139,7 @@ impl ScenarioArgs {
             python: None,
             trainer_config: None,
             no_figure: false,
+            sensors_only: false,
         }
     }
 
@@ -405,6 +411,7 @@ pub fn run_scenario(
                 speed: args.speed.clone(),
                 duration_s: args.duration,
                 lockstep: args.clock == Clock::Lockstep,
+                sensors_only: args.sensors_only,
                 ..PlantConfig::default()
             },
             common: client.clone(),

@@ -1,6 +1,12 @@
-//! `sensitivity`: replay a recording's predictions through the cognitive tracker over a grid
-//! of (MH, sensitivity) and tabulate the detection delay and the false triggers, so that the
-//! tracker's settings can be chosen from data (the paper fixes MH = 100, sensitivity 1).
+//! `sensitivity`: choose the band level and the tracker's (MH, sensitivity) from data (the
+//! paper fixes MH = 100, sensitivity 1). Two modes:
+//!
+//! - `sensitivity batch` ([`crate::false_alarm`]): months of no-fault plant time with noise
+//!   and an operator's moves, and the fault scenarios, through the same twin and tracker code
+//!   without a bus: false alarms per 24 h, the average run length to a false alarm and the
+//!   detection delays of every setting, and the recommended one by a stated rule.
+//! - `sensitivity replay RUN.mcap`: a recording's predictions through the tracker over a grid
+//!   of (MH, sensitivity), with the detection delay and the false triggers of that one run.
 //!
 //! The recorded bands are those the twin served, swaps included: a setting that would have
 //! fired at another moment would have changed when the twin retrained, which a replay cannot
@@ -18,12 +24,29 @@ use plant_sim::Scenario;
 use crate::scenario_report::Fault;
 use serde::Serialize;
 
-/// Flags of `sensitivity`.
+/// `sensitivity`'s command line.
 #[derive(Debug, Clone, clap::Parser)]
 #[command(
     name = "sensitivity",
-    about = "Replay a recording through the tracker over a grid of (MH, sensitivity)"
+    about = "Choose the band level and the tracker's (MH, sensitivity) from false alarms and detection delays"
 )]
+pub struct SensitivityCli {
+    #[command(subcommand)]
+    pub mode: Mode,
+}
+
+/// The two modes.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum Mode {
+    /// Long no-fault runs and the fault scenarios without a bus: false alarms per 24 h, ARL,
+    /// detection delays, the recommended setting.
+    Batch(crate::false_alarm::BatchArgs),
+    /// A recording's predictions through the tracker over a grid of (MH, sensitivity).
+    Replay(SensitivityArgs),
+}
+
+/// Flags of `sensitivity replay`.
+#[derive(Debug, Clone, clap::Args)]
 pub struct SensitivityArgs {
     /// Recording of a run (run.mcap from `scenario` or `record`).
     pub recording: PathBuf,

@@ -226,7 +226,8 @@ impl Cognition {
         self.run_id = meas.run_id.clone();
         self.seq = meas.seq;
         self.t_s = meas.t_s;
-        self.history.push_back(meas.clone());
+        // Process-data requests send the sensors only, whatever the caller handed in.
+        self.history.push_back(meas.clone().into_sensors());
         let keep = self.settings.node.data_wait_samples + 64;
         while self.history.len() > keep {
             self.history.pop_front();

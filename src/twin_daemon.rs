@@ -116,9 +116,7 @@ impl Default for TwinFileConfig {
     fn default() -> Self {
         let mut bounds = BTreeMap::new();
         for i in 1..=3 {
-            // Holdups of the rig's risers (about 1.3 L each): generous physical envelopes.
-            bounds.insert(format!("well{i}.m_g_kg"), [0.0, 0.05]);
-            bounds.insert(format!("well{i}.m_l_kg"), [0.0, 2.0]);
+            // Generous physical envelopes of the rig's measured outputs.
             bounds.insert(format!("well{i}.q_l_lpm"), [0.0, 60.0]);
             bounds.insert(format!("well{i}.p_rh_bar"), [0.5, 10.0]);
         }
@@ -268,6 +266,27 @@ fn initial_posterior<T: Real>(
     (model.clone(), model_bytes.to_vec())
 }
 
+/// The twin runs from sensors alone: every regressor and target of the posterior must be a
+/// sensor variable of `plant/meas`. The paper's holdup networks (`well1.m_g_kg`, ...) need the
+/// virtual plant's ground truth and serve fidelity studies offline only. (A push must match
+/// the serving spec's variables, so checking the model file covers every posterior served.)
+fn sensors_only(spec: &twin_core::Spec) -> anyhow::Result<()> {
+    for n in &spec.networks {
+        let vars = std::iter::once(&n.target).chain(n.regressors.iter().map(|r| &r.var));
+        for v in vars {
+            anyhow::ensure!(
+                Meas::is_sensor_var(v),
+                "network {} uses {v}, which no sensor measures (the twin takes {} and the \
+                 well sensors {}); a holdup posterior is for offline fidelity studies",
+                n.name,
+                "p_pump_bar",
+                Meas::WELL_VARS.join(", ")
+            );
+        }
+    }
+    Ok(())
+}
+
 /// What the queryable tells the step loop about a push (for the cognitive node).
 enum PushNote {
     Accepted {
@@ -306,6 +325,7 @@ fn run_typed<T: Real>(
         .with_context(|| format!("reading the model {}", config.model.display()))?;
     let model = Posterior::<T>::from_bytes(&model_bytes)
         .with_context(|| format!("loading the model {}", config.model.display()))?;
+    sensors_only(&model.spec).with_context(|| format!("the model {}", config.model.display()))?;
     // The paper's "traditional AI model": the initial posterior's mean network, frozen.
     let frozen = model.mean_network();
     let (initial, initial_bytes) = initial_posterior(config, &model, &model_bytes);
@@ -511,6 +531,9 @@ fn run_typed<T: Real>(
             }
             continue;
         };
+        // A virtual plant's ground-truth part is dropped on arrival: from here on the twin
+        // sees exactly what a real rig's data acquisition publishes.
+        let meas = meas.into_sensors();
         let out = lp.on_meas(&meas, &swap);
         if let Some(pred) = &out.pred {
             pred_pub.put(pred).context("publishing twin/pred")?;

@@ -200,10 +200,10 @@ fn dashboard_in_a_real_browser() {
     let cog = bus.publisher::<Cognitive>().unwrap();
     let m = latest_meas(&meas);
     let trackers = (1..=3)
-        .flat_map(|i| ["m_g_kg", "m_l_kg"].map(|t| format!("well{i}.{t}")))
+        .flat_map(|i| ["q_l_lpm", "p_rh_bar"].map(|t| format!("well{i}.{t}")))
         .map(|name| Tracker {
-            fired: name == "well1.m_g_kg",
-            outside: if name == "well1.m_g_kg" { 31 } else { 2 },
+            fired: name == "well1.q_l_lpm",
+            outside: if name == "well1.q_l_lpm" { 31 } else { 2 },
             name,
             horizon: 100,
             threshold: 25,
@@ -219,7 +219,7 @@ fn dashboard_in_a_real_browser() {
         trackers,
         events: vec![
             CognitiveEvent::Drift {
-                targets: vec!["well1.m_g_kg".into()],
+                targets: vec!["well1.q_l_lpm".into()],
             },
             CognitiveEvent::SourceIdentified {
                 well: 1,
@@ -233,7 +233,7 @@ fn dashboard_in_a_real_browser() {
         clock_held: false,
     })
     .unwrap();
-    page.step("marker drift well1.m_g_kg");
+    page.step("marker drift well1.q_l_lpm");
     page.step("marker source well1.v_o");
     page.step("marker retrain rq-dash-1");
 

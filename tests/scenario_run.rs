@@ -63,9 +63,63 @@ fn a_missing_model_is_a_clear_error() {
     assert!(format!("{e:#}").contains("nope.safetensors"), "{e:#}");
 }
 
-/// Issue #6's CI check: scenario 1 (step degradation of CV101) in lockstep with the real
-/// trainer. The twin must detect the drift, name well 1, have a new posterior swapped in, and
-/// cover the plant again, with the frozen model clearly worse after the fault.
+/// The trace and the events of a run with everything that is ground truth or wall time left
+/// out: what the twin and its cognition produced, sample by sample.
+fn twin_output(run: &std::path::Path) -> (Vec<String>, Vec<serde_json::Value>) {
+    let csv = std::fs::read_to_string(run.join("trace.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !header[i].starts_with("truth_"))
+        .collect();
+    assert!(keep.len() < header.len(), "trace.csv has no ground-truth column");
+    let rows = lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
+        })
+        .collect();
+    let events: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("events.json")).unwrap()).unwrap();
+    let events = events["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| {
+            let mut e = e.clone();
+            e.as_object_mut().unwrap().remove("wall_s");
+            // Request ids carry the twin's run id (process id and start time).
+            serde_json::from_str(&without_twin_run_id(&e.to_string())).unwrap()
+        })
+        .collect();
+    (rows, events)
+}
+
+/// `s` with every `twin-<pid>-<millis>` replaced by `twin-X`.
+fn without_twin_run_id(s: &str) -> String {
+    let mut out = String::new();
+    let mut rest = s;
+    while let Some(i) = rest.find("twin-") {
+        out.push_str(&rest[..i + 5]);
+        rest = &rest[i + 5..];
+        let n = rest
+            .find(|c: char| !(c.is_ascii_digit() || c == '-'))
+            .unwrap_or(rest.len());
+        if n > 0 {
+            out.push('X');
+            rest = &rest[n..];
+        }
+    }
+    out.push_str(rest);
+    out
+}
+
+/// Issue #6's CI check, on the sensor-only twin (issue #12): scenario 1 (step degradation of
+/// CV101) in lockstep with the real trainer, the plant publishing its sensors only, as a real
+/// rig. The twin must detect the drift, name well 1, have a new posterior swapped in, and
+/// cover the plant again, with the frozen model clearly worse after the fault. The same run
+/// with the plant's ground truth on the bus gives the same twin output, sample for sample:
+/// nothing in the loop reads it.
 #[test]
 fn scenario1_detects_identifies_retrains_and_recovers() {
     let dir = tempfile::tempdir().unwrap();
@@ -75,6 +129,8 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         site: "scenario1test".into(),
         drain_timeout: 30.0,
         trainer_config: Some("quick".into()),
+        sensors_only: true,
+        no_figure: true,
         ..ScenarioArgs::new("scenarios/scenario1.toml", dir.path().join("run"))
     };
     let out = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
@@ -91,21 +147,37 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         c.recovery_time_s.is_some(),
         "coverage not recovered: {c:#?}"
     );
-    for t in ["well1.m_g_kg", "well1.m_l_kg"] {
+    for t in ["well1.q_l_lpm", "well1.p_rh_bar"] {
         let cov = c.coverage_after_swap[t];
         assert!(cov >= 0.9, "{t}: coverage after the swap {cov}");
-        let m = &c.mae_after_fault[t];
-        let frozen = m.frozen.unwrap();
-        assert!(
-            frozen > 2.0 * m.twin,
-            "{t}: frozen {frozen} vs twin {}",
-            m.twin
-        );
     }
+    // Q_l carries the fault (the valve law); the frozen model, one step ahead on measured
+    // lags, is clearly worse there.
+    let m = &c.mae_after_fault["well1.q_l_lpm"];
+    let frozen = m.frozen.unwrap();
+    assert!(frozen > 1.5 * m.twin, "Q_l: frozen {frozen} vs twin {}", m.twin);
     assert_eq!(out.summary.missed_predictions, 0);
     for f in ["scorecard.json", "trace.csv", "events.json", "run.mcap"] {
         assert!(dir.path().join("run").join(f).exists(), "{f} missing");
     }
+
+    let with_truth = ScenarioArgs {
+        sensors_only: false,
+        site: "scenario1truth".into(),
+        out: dir.path().join("truth"),
+        ..args.clone()
+    };
+    run_scenario(&with_truth, Arc::new(AtomicBool::new(false))).unwrap();
+    let (rows_a, events_a) = twin_output(&dir.path().join("run"));
+    let (rows_b, events_b) = twin_output(&dir.path().join("truth"));
+    assert_eq!(rows_a.len(), rows_b.len());
+    for (k, (a, b)) in rows_a.iter().zip(&rows_b).enumerate() {
+        assert_eq!(a, b, "trace row {k} differs between sensors-only and ground truth");
+    }
+    assert_eq!(events_a, events_b);
+    // The ground-truth run did carry the truth (the check above is not vacuous).
+    let csv = std::fs::read_to_string(dir.path().join("truth/trace.csv")).unwrap();
+    assert!(csv.lines().nth(10).unwrap().split(',').nth(5).is_some_and(|c| !c.is_empty()));
 }
 
 #[test]

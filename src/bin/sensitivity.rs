@@ -1,17 +1,27 @@
-//! `sensitivity RUN.mcap --scenario FILE`: see `gaslift_twin::sensitivity`.
+//! `sensitivity batch` and `sensitivity replay RUN.mcap --scenario FILE`: see
+//! `gaslift_twin::sensitivity` and `gaslift_twin::false_alarm`.
 
 use std::process::ExitCode;
 
 use clap::Parser;
 use gaslift_twin::common::{init_tracing, report_error};
-use gaslift_twin::sensitivity::{SensitivityArgs, run_sensitivity};
+use gaslift_twin::false_alarm::run_batch;
+use gaslift_twin::sensitivity::{Mode, SensitivityCli, run_sensitivity};
 
 fn main() -> ExitCode {
-    let args = SensitivityArgs::parse();
+    let cli = SensitivityCli::parse();
     init_tracing();
-    match run_sensitivity(&args) {
-        Ok((_, table)) => {
-            print!("{table}");
+    let table = match &cli.mode {
+        Mode::Batch(args) => run_batch(args).map(|(r, table)| {
+            eprintln!("wrote {}", args.out.join("false_alarm.json").display());
+            let _ = r;
+            table
+        }),
+        Mode::Replay(args) => run_sensitivity(args).map(|(_, table)| table),
+    };
+    match table {
+        Ok(t) => {
+            print!("{t}");
             ExitCode::SUCCESS
         }
         Err(e) => report_error(&e),

@@ -577,10 +577,8 @@ mod tests {
                 q_g_slpm: 2.5,
                 q_l_lpm: 7.8,
                 p_rh_bar: 1.02,
-                m_g_kg: 4e-4,
-                m_l_kg: 0.95,
-                v_o: Some(0.1),
             }],
+            truth: None,
         }
     }
 
@@ -689,10 +687,10 @@ mod tests {
     #[test]
     fn posterior_header_is_read_and_bad_bytes_named() {
         let spec =
-            r#"{"version":7,"networks":[{"target":"well1.m_g_kg"}],"provenance":{"seed":3}}"#;
+            r#"{"version":7,"networks":[{"target":"well1.q_l_lpm"}],"provenance":{"seed":3}}"#;
         let header = serde_json::json!({
             "__metadata__": {"format": "gaslift-twin-posterior", "spec": spec},
-            "well1.m_g.b2": {"dtype": "F32", "shape": [50], "data_offsets": [0, 200]},
+            "well1.q_l.b2": {"dtype": "F32", "shape": [50], "data_offsets": [0, 200]},
         })
         .to_string();
         let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
@@ -700,7 +698,7 @@ mod tests {
         bytes.extend(std::iter::repeat_n(0u8, 200));
         let info = read_posterior_header(&bytes).unwrap();
         assert_eq!((info.version, info.k, info.dtype.as_str()), (7, 50, "F32"));
-        assert_eq!(info.targets, ["well1.m_g_kg"]);
+        assert_eq!(info.targets, ["well1.q_l_lpm"]);
         assert_eq!(info.provenance["seed"], 3);
 
         let e = read_posterior_header(b"abc").unwrap_err().to_string();

@@ -50,7 +50,7 @@ const liveWithData = () => {
   if (!d) return { ok: false, why: "no __dash" };
   const drawn = Object.fromEntries(d.drawn.map((c) => [c.id, c.points]));
   const ok = d.state === "live" && d.counts.meas > 0 && d.counts.pred > 0
-    && drawn["well1-m_g_kg"] > 0 && drawn["well1-m_l_kg"] > 0 && drawn["inputs-ppump"] > 0;
+    && drawn["well1-q_l_lpm"] > 0 && drawn["well1-p_rh_bar"] > 0 && drawn["inputs-ppump"] > 0;
   return { ok, state: d.state, counts: d.counts, rows: d.rows, span: d.span, drawn, snapshots: d.snapshots, posterior: d.posterior };
 };
 

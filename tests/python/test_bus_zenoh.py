@@ -80,7 +80,10 @@ def test_python_subscriber_decodes_plant_meas():
     for m in msgs:
         assert m["t_s"] == pytest.approx(m["seq"] * dt)
         assert [w["well"] for w in m["wells"]] == [1, 2, 3]
-        # The rig's operating region: pressures above atmosphere, holdups positive.
+        # The rig's operating region: pressures above atmosphere, liquid flowing; the
+        # simulator's ground truth in its own part (holdups positive, openings in (0, 1]).
         assert m["p_pump_bar"] > 1.0
         for w in m["wells"]:
-            assert w["p_rh_bar"] > 0.9 and w["m_l_kg"] > 0 and w["q_l_lpm"] > 0
+            assert w["p_rh_bar"] > 0.9 and w["q_l_lpm"] > 0 and set(w) == {"well", "q_g_slpm", "q_l_lpm", "p_rh_bar"}
+        for w in m["truth"]["wells"]:
+            assert w["m_l_kg"] > 0 and w["m_g_kg"] > 0 and 0 < w["v_o"] <= 1

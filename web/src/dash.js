@@ -6,9 +6,9 @@
 "use strict";
 
 const WELLS = [1, 2, 3];
+// The twin's targets: what the rig measures (the sensor-only twin predicts these), each
+// plotted against its band.
 const WELL_VARS = [
-  ["m_g_kg", "m_g [kg]"],
-  ["m_l_kg", "m_l [kg]"],
   ["q_l_lpm", "Q_l [L/min]"],
   ["p_rh_bar", "P_rh [bar a]"],
 ];
@@ -217,9 +217,9 @@ function buildCharts() {
   for (const i of WELLS) {
     const tr = (r, v) => r.cog?.trackers.find((x) => x.name === `well${i}.${v}`);
     makeChart(sec, `tracker${i}`, `Well ${i}: Z`, [
-      { label: "Z m_g", stroke: "#1565c0", get: (r) => tr(r, "m_g_kg")?.outside ?? null },
-      { label: "Z m_l", stroke: "#6a1b9a", get: (r) => tr(r, "m_l_kg")?.outside ?? null },
-      { label: "threshold", stroke: "#c62828", dash: [6, 3], get: (r) => tr(r, "m_g_kg")?.threshold ?? tr(r, "m_l_kg")?.threshold ?? null },
+      { label: "Z Q_l", stroke: "#1565c0", get: (r) => tr(r, "q_l_lpm")?.outside ?? null },
+      { label: "Z P_rh", stroke: "#6a1b9a", get: (r) => tr(r, "p_rh_bar")?.outside ?? null },
+      { label: "threshold", stroke: "#c62828", dash: [6, 3], get: (r) => tr(r, "q_l_lpm")?.threshold ?? tr(r, "p_rh_bar")?.threshold ?? null },
     ], [], 3);
   }
   h = document.createElement("h3");
@@ -237,9 +237,11 @@ function buildCharts() {
   makeChart(sec, "inputs-ppump", "P_pump [bar a]", [
     { label: "P_pump", stroke: "#111", get: (r) => r.meas?.p_pump_bar ?? null },
   ], [], 3);
-  makeChart(sec, "inputs-vo", "v_o [1] (disturbance, virtual plant)", WELLS.map((i) => ({
+  // The virtual plant's ground truth (meas.truth): shown for the operator of a simulation,
+  // never seen by the twin; empty for a real rig or `plant --sensors-only`.
+  makeChart(sec, "inputs-vo", "v_o [1] (ground truth, virtual plant only)", WELLS.map((i) => ({
     label: `well ${i}`, stroke: colors[i - 1],
-    get: (r) => r.meas?.wells.find((x) => x.well === i)?.v_o ?? null,
+    get: (r) => r.meas?.truth?.wells.find((x) => x.well === i)?.v_o ?? null,
   })), [], 3);
 }
 

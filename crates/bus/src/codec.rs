@@ -184,11 +184,11 @@ impl Decoder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msg::{CmdAction, Meas, PlantCmd, WellMeas};
+    use crate::msg::{BusMessage, CmdAction, Meas, PlantCmd, WellMeas};
 
     fn meas() -> Meas {
         Meas {
-            schema_version: 1,
+            schema_version: Meas::SCHEMA_VERSION,
             run_id: "r".into(),
             seq: 3,
             t_s: 3.0,
@@ -198,10 +198,8 @@ mod tests {
                 q_g_slpm: 2.5,
                 q_l_lpm: 7.8,
                 p_rh_bar: 1.02,
-                m_g_kg: 4e-4,
-                m_l_kg: 0.95,
-                v_o: None,
             }],
+            truth: None,
         }
     }
 
@@ -235,10 +233,10 @@ mod tests {
             ("{not json".into(), "malformed"),
             ("\u{0}\u{1}".into(), "malformed"),
             (
-                good.replace(r#""schema_version":1"#, r#""schema_version":2"#),
+                good.replace(r#""schema_version":2"#, r#""schema_version":1"#),
                 "schema",
             ),
-            (good.replace(r#""schema_version":1,"#, ""), "missing"),
+            (good.replace(r#""schema_version":2,"#, ""), "missing"),
             (good.replace(r#""seq":3,"#, ""), "missing"),
             (
                 good.replace(r#""p_pump_bar":1.3"#, r#""p_pump_bar":null"#),

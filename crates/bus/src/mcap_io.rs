@@ -537,11 +537,11 @@ pub fn remap_site(key: &str, site: &str) -> String {
 mod tests {
     use super::*;
     use crate::codec::encode;
-    use crate::msg::{Meas, WellMeas};
+    use crate::msg::{BusMessage, Meas, WellMeas};
 
     fn meas(seq: u64) -> Meas {
         Meas {
-            schema_version: 1,
+            schema_version: Meas::SCHEMA_VERSION,
             run_id: "r".into(),
             seq,
             t_s: seq as f64,
@@ -551,10 +551,8 @@ mod tests {
                 q_g_slpm: 2.5,
                 q_l_lpm: 7.8,
                 p_rh_bar: 1.02,
-                m_g_kg: 4e-4,
-                m_l_kg: 0.95,
-                v_o: Some(0.8),
             }],
+            truth: None,
         }
     }
 

@@ -82,6 +82,12 @@ macro_rules! bus_message {
 // plant/meas
 
 /// One sample of the plant (`plant/meas`), published every sample with `seq` without gaps.
+///
+/// `wells` and `p_pump_bar` are what the rig's sensors read, and all that a real data source
+/// publishes. `truth` is the virtual plant's ground truth (holdups, valve openings): optional,
+/// typed apart, and for scoring only. Nothing that predicts, detects, identifies, retrains or
+/// decides reads it: the twin drops it on arrival ([`Meas::into_sensors`]), and
+/// `scripts/check_ground_truth.py` (run by the tests) fails if code on those paths names it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Meas {
@@ -96,11 +102,15 @@ pub struct Meas {
     pub t_s: f64,
     /// Pump outlet pressure PI104 [bar a].
     pub p_pump_bar: f64,
-    /// One entry per well, in well order.
+    /// One entry per well, in well order: the sensors.
     pub wells: Vec<WellMeas>,
+    /// Ground truth of a virtual plant, for scoring only; absent from a real data source and
+    /// from `plant --sensors-only`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth: Option<GroundTruth>,
 }
 
-/// The readings of one well in a [`Meas`].
+/// The sensor readings of one well in a [`Meas`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WellMeas {
@@ -112,55 +122,104 @@ pub struct WellMeas {
     pub q_l_lpm: f64,
     /// Riser-head pressure PI10i [bar a].
     pub p_rh_bar: f64,
+}
+
+/// What only a virtual plant knows (`Meas::truth`): for scoring code, never for the twin.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GroundTruth {
+    /// One entry per well, in well order.
+    pub wells: Vec<WellTruth>,
+}
+
+/// Ground truth of one well.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WellTruth {
+    /// Well number, 1-based.
+    pub well: u32,
     /// Gas holdup, a virtual-plant state [kg].
     pub m_g_kg: f64,
     /// Liquid holdup, a virtual-plant state [kg].
     pub m_l_kg: f64,
-    /// Reservoir valve opening [1]: the unmeasured disturbance, known only in the virtual
-    /// plant (`null` from a real rig).
-    pub v_o: Option<f64>,
+    /// Reservoir valve opening [1] applied over `[t_k, t_k+1)`: the unmeasured disturbance.
+    pub v_o: f64,
 }
 
-bus_message!(Meas, "gaslift.Meas", 1, "plant/meas", |s, c| {
+bus_message!(Meas, "gaslift.Meas", 2, "plant/meas", |s, c| {
     c.f(|| "t_s".into(), s.t_s)
         .f(|| "p_pump_bar".into(), s.p_pump_bar);
     for (i, w) in s.wells.iter().enumerate() {
         c.f(|| format!("wells[{i}].q_g_slpm"), w.q_g_slpm)
             .f(|| format!("wells[{i}].q_l_lpm"), w.q_l_lpm)
-            .f(|| format!("wells[{i}].p_rh_bar"), w.p_rh_bar)
-            .f(|| format!("wells[{i}].m_g_kg"), w.m_g_kg)
-            .f(|| format!("wells[{i}].m_l_kg"), w.m_l_kg)
-            .o(|| format!("wells[{i}].v_o"), w.v_o);
+            .f(|| format!("wells[{i}].p_rh_bar"), w.p_rh_bar);
+    }
+    for (i, w) in s.truth.iter().flat_map(|t| t.wells.iter()).enumerate() {
+        c.f(|| format!("truth.wells[{i}].m_g_kg"), w.m_g_kg)
+            .f(|| format!("truth.wells[{i}].m_l_kg"), w.m_l_kg)
+            .f(|| format!("truth.wells[{i}].v_o"), w.v_o);
     }
 });
 
+/// Splits a CONTRACTS.md name `well{i}.{var}` into (i, var).
+fn well_name(name: &str) -> Option<(u32, &str)> {
+    let (well, var) = name.strip_prefix("well")?.split_once('.')?;
+    Some((well.parse().ok()?, var))
+}
+
 impl Meas {
-    /// The value of a variable by its CONTRACTS.md name: `t_s`, `p_pump_bar`, or
-    /// `well{i}.{q_g_slpm|q_l_lpm|p_rh_bar|m_g_kg|m_l_kg|v_o}`. `None` for an unknown name,
-    /// a well that is not in this message, or a `v_o` that is not known.
+    /// The value of a measured variable by its CONTRACTS.md name: `t_s`, `p_pump_bar`, or
+    /// `well{i}.{q_g_slpm|q_l_lpm|p_rh_bar}`. `None` for an unknown name, a well that is not
+    /// in this message, or a ground-truth variable (those are [`GroundTruth::value`]'s).
     pub fn value(&self, name: &str) -> Option<f64> {
         match name {
             "t_s" => return Some(self.t_s),
             "p_pump_bar" => return Some(self.p_pump_bar),
             _ => {}
         }
-        let (well, var) = name.strip_prefix("well")?.split_once('.')?;
-        let well: u32 = well.parse().ok()?;
+        let (well, var) = well_name(name)?;
         let w = self.wells.iter().find(|w| w.well == well)?;
         match var {
             "q_g_slpm" => Some(w.q_g_slpm),
             "q_l_lpm" => Some(w.q_l_lpm),
             "p_rh_bar" => Some(w.p_rh_bar),
-            "m_g_kg" => Some(w.m_g_kg),
-            "m_l_kg" => Some(w.m_l_kg),
-            "v_o" => w.v_o,
             _ => None,
         }
     }
 
-    /// The per-well variable names [`Meas::value`] knows, without the `well{i}.` prefix.
-    pub const WELL_VARS: [&'static str; 6] =
-        ["q_g_slpm", "q_l_lpm", "p_rh_bar", "m_g_kg", "m_l_kg", "v_o"];
+    /// The per-well variable names [`Meas::value`] knows (the sensors), without the
+    /// `well{i}.` prefix.
+    pub const WELL_VARS: [&'static str; 3] = ["q_g_slpm", "q_l_lpm", "p_rh_bar"];
+
+    /// Whether `name` is a sensor variable of this message type (whatever the well number):
+    /// what a twin may take as a regressor or a target.
+    pub fn is_sensor_var(name: &str) -> bool {
+        matches!(name, "t_s" | "p_pump_bar")
+            || well_name(name).is_some_and(|(_, v)| Self::WELL_VARS.contains(&v))
+    }
+
+    /// The sample as a real data source would publish it: the ground truth dropped.
+    pub fn into_sensors(mut self) -> Self {
+        self.truth = None;
+        self
+    }
+}
+
+impl GroundTruth {
+    /// A ground-truth variable by its CONTRACTS.md name `well{i}.{m_g_kg|m_l_kg|v_o}`.
+    pub fn value(&self, name: &str) -> Option<f64> {
+        let (well, var) = well_name(name)?;
+        let w = self.wells.iter().find(|w| w.well == well)?;
+        match var {
+            "m_g_kg" => Some(w.m_g_kg),
+            "m_l_kg" => Some(w.m_l_kg),
+            "v_o" => Some(w.v_o),
+            _ => None,
+        }
+    }
+
+    /// The per-well names [`GroundTruth::value`] knows.
+    pub const WELL_VARS: [&'static str; 3] = ["m_g_kg", "m_l_kg", "v_o"];
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -941,11 +1000,18 @@ mod tests {
                     q_g_slpm: 2.5,
                     q_l_lpm: 7.0 + w as f64,
                     p_rh_bar: 1.02,
-                    m_g_kg: 4.3e-4,
-                    m_l_kg: 0.94,
-                    v_o: Some(0.1 * w as f64),
                 })
                 .collect(),
+            truth: Some(GroundTruth {
+                wells: (1..=3)
+                    .map(|w| WellTruth {
+                        well: w,
+                        m_g_kg: 4.3e-4,
+                        m_l_kg: 0.94,
+                        v_o: 0.1 * w as f64,
+                    })
+                    .collect(),
+            }),
         }
     }
 
@@ -955,16 +1021,38 @@ mod tests {
         assert_eq!(m.value("t_s"), Some(7.0));
         assert_eq!(m.value("p_pump_bar"), Some(1.298));
         assert_eq!(m.value("well2.q_l_lpm"), Some(9.0));
-        assert_eq!(m.value("well3.v_o"), Some(0.1 * 3.0));
         assert_eq!(m.value("well4.q_l_lpm"), None);
         assert_eq!(m.value("well1.bogus"), None);
         assert_eq!(m.value("q_l_lpm"), None);
+        // Ground truth is not a measurement, even when the message carries it.
+        assert_eq!(m.value("well3.v_o"), None);
+        assert_eq!(m.value("well1.m_l_kg"), None);
+        let truth = m.truth.as_ref().unwrap();
+        assert_eq!(truth.value("well3.v_o"), Some(0.1 * 3.0));
+        assert_eq!(truth.value("well1.m_l_kg"), Some(0.94));
+        assert_eq!(truth.value("well1.q_l_lpm"), None);
+        assert!(Meas::is_sensor_var("well2.p_rh_bar") && Meas::is_sensor_var("p_pump_bar"));
+        assert!(!Meas::is_sensor_var("well2.m_g_kg") && !Meas::is_sensor_var("well1.v_o"));
+        assert_eq!(m.into_sensors().truth, None);
+    }
+
+    #[test]
+    fn the_truth_part_is_optional_on_the_wire() {
+        let m = meas(3);
+        let json = serde_json::to_string(&m.clone().into_sensors()).unwrap();
+        assert!(!json.contains("truth"), "{json}");
+        let back: Meas = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, m.clone().into_sensors());
+        let json = serde_json::to_string(&m).unwrap();
+        assert_eq!(serde_json::from_str::<Meas>(&json).unwrap(), m);
     }
 
     #[test]
     fn non_finite_names_the_field() {
         let mut m = meas(0);
         assert_eq!(m.non_finite(), None);
+        m.truth.as_mut().unwrap().wells[2].v_o = f64::NAN;
+        assert_eq!(m.non_finite().as_deref(), Some("truth.wells[2].v_o"));
         m.wells[1].p_rh_bar = f64::NAN;
         assert_eq!(m.non_finite().as_deref(), Some("wells[1].p_rh_bar"));
         let mut f = Forecast {

@@ -56,11 +56,9 @@ fn meas(seq: u64) -> Meas {
                 q_g_slpm: 2.5,
                 q_l_lpm: 7.0,
                 p_rh_bar: 1.02,
-                m_g_kg: 4.3e-4,
-                m_l_kg: 0.94,
-                v_o: Some(0.8),
             })
             .collect(),
+        truth: None,
     }
 }
 

@@ -10,10 +10,10 @@ fn regressors(spec: &twin_core::Spec) -> Vec<Vec<f64>> {
     let mut h = History::new(spec);
     for t in 0..5 {
         h.push(|v| {
-            Some(if v.ends_with("m_l_kg") {
-                0.93
-            } else if v.ends_with("m_g_kg") {
-                4.5e-4
+            Some(if v.ends_with("q_l_lpm") {
+                7.5
+            } else if v.ends_with("p_rh_bar") {
+                1.02
             } else {
                 2.0 + t as f64 * 0.1
             })

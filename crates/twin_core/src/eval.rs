@@ -115,6 +115,9 @@ pub(crate) fn forward<T: Real>(
         }
         return;
     }
+    if kb == 1 && tb == 1 {
+        return forward_member(net, a, k_total, m0, x, bufs, out);
+    }
     // Layer 1, all kb members at once: bias broadcast into dst, then dst += W1 x.
     {
         let l = &net.layers[0];
@@ -183,6 +186,53 @@ pub(crate) fn forward<T: Real>(
                 );
         }
     }
+}
+
+/// [`forward`] for one member on one input column, as plain loops: a free run evaluates
+/// members one by one on their own trajectories (100 members x 60 steps x 6 networks per
+/// forecast), where a general matrix product's set-up per call cost more than its work (it
+/// was most of the twin's time per sample). Every update is an axpy over a contiguous
+/// column, which the compiler vectorises.
+fn forward_member<T: Real>(
+    net: &NetWeights<T>,
+    a: Activation,
+    k_total: usize,
+    m: usize,
+    x: &[T],
+    bufs: &mut [Vec<T>],
+    out: &mut [T],
+) {
+    let nl = net.layers.len();
+    let l = &net.layers[0];
+    let n1 = l.n_out;
+    let h = &mut bufs[0][..n1];
+    h.copy_from_slice(&l.b[m * n1..(m + 1) * n1]);
+    for (c, &xc) in x[..l.n_in].iter().enumerate() {
+        let col = &l.w[c * k_total * n1 + m * n1..c * k_total * n1 + (m + 1) * n1];
+        for (hv, &w) in h.iter_mut().zip(col) {
+            *hv += w * xc;
+        }
+    }
+    for li in 1..nl - 1 {
+        let l = &net.layers[li];
+        let (n_in, n_out) = (l.n_in, l.n_out);
+        let (prev, rest) = bufs.split_at_mut(li);
+        let prev = &mut prev[li - 1][..n_in];
+        for v in prev.iter_mut() {
+            *v = act(a, *v);
+        }
+        let cur = &mut rest[0][..n_out];
+        cur.copy_from_slice(&l.b[m * n_out..(m + 1) * n_out]);
+        let w = &l.w[m * n_out * n_in..(m + 1) * n_out * n_in];
+        for (c, &pc) in prev.iter().enumerate() {
+            for (cv, &wv) in cur.iter_mut().zip(&w[c * n_out..(c + 1) * n_out]) {
+                *cv += wv * pc;
+            }
+        }
+    }
+    let l = &net.layers[nl - 1];
+    let n_in = l.n_in;
+    out[0] = l.b[m] + act_dot(a, &l.w[m * n_in..(m + 1) * n_in], &bufs[nl - 2][..n_in]);
 }
 
 /// Scale raw regressors into `dst`, checking their number and finiteness.

@@ -21,12 +21,12 @@
 //! let post = testing::persistence_posterior::<f64>(&spec, 8, 0, 0.05);
 //! let mut hist = History::new(&spec);
 //! for _ in 0..5 {
-//!     hist.push(|var| Some(if var.ends_with("m_l_kg") { 0.93 } else if var.ends_with("m_g_kg") { 4.5e-4 } else { 2.0 })).unwrap();
+//!     hist.push(|var| Some(if var.ends_with("q_l_lpm") { 7.5 } else if var.ends_with("p_rh_bar") { 1.02 } else { 2.0 })).unwrap();
 //! }
 //! let regs: Vec<Vec<f64>> = (0..6).map(|n| { let mut r = Vec::new(); hist.regressors_into(n, &mut r); r }).collect();
 //! let mut ev = Evaluator::new(&post);
 //! let preds = ev.step(&post, &regs).unwrap();
-//! assert_eq!(preds[1].len(), 8); // K predictions of well1.m_l_kg
+//! assert_eq!(preds[1].len(), 8); // K predictions of well1.p_rh_bar
 //! ```
 
 pub mod band;

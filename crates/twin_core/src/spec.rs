@@ -31,9 +31,9 @@ pub struct Regressor {
 /// One MISO network of the ensemble.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NetworkSpec {
-    /// Tensor prefix, e.g. `well1.m_g`.
+    /// Tensor prefix, e.g. `well1.q_l`.
     pub name: String,
-    /// Variable the network predicts, e.g. `well1.m_g_kg`.
+    /// Variable the network predicts, e.g. `well1.q_l_lpm`.
     pub target: String,
     pub activation: Activation,
     pub hidden: Vec<usize>,

@@ -1,5 +1,6 @@
 //! Known test posteriors shared by tests, benches and the daemon's tests: the rig's NARX spec
-//! (6 networks, 14 regressors each) and a seeded generator of posteriors for any K.
+//! of the sensor-only twin (6 networks, 14 regressors each) and a seeded generator of
+//! posteriors for any K.
 //!
 //! The generated networks are a persistence model plus per-member jitter: two hidden units
 //! carry `relu(x) - relu(-x)` of the target's own lag-1 regressor, so every member predicts
@@ -21,21 +22,22 @@ fn scale_of(var: &str) -> (f64, f64) {
         (2.5, 1.0)
     } else if var == "p_pump_bar" {
         (1.3, 0.2)
-    } else if var.ends_with("m_g_kg") {
-        (4.5e-4, 5e-5)
-    } else if var.ends_with("m_l_kg") {
-        (0.93, 0.03)
+    } else if var.ends_with("q_l_lpm") {
+        (7.5, 1.0)
+    } else if var.ends_with("p_rh_bar") {
+        (1.02, 0.005)
     } else {
         (0.0, 1.0)
     }
 }
 
-/// The rig's spec: per well i, networks `well{i}.m_g` and `well{i}.m_l` reading
-/// `well{i}.q_g_slpm` and `p_pump_bar` at lags 1..=5 and both holdups at lags 1, 2.
+/// The rig's spec of the sensor-only twin: per well i, networks `well{i}.q_l` and
+/// `well{i}.p_rh` reading `well{i}.q_g_slpm` and `p_pump_bar` at lags 1..=5 and both
+/// measured outputs at lags 1, 2.
 pub fn rig_spec(version: u64, hidden: usize) -> Spec {
     let mut networks = Vec::new();
     for i in 1..=3 {
-        for t in ["m_g", "m_l"] {
+        for (t, unit) in [("q_l", "lpm"), ("p_rh", "bar")] {
             let regressors = vec![
                 Regressor {
                     var: format!("well{i}.q_g_slpm"),
@@ -46,11 +48,11 @@ pub fn rig_spec(version: u64, hidden: usize) -> Spec {
                     lags: vec![1, 2, 3, 4, 5],
                 },
                 Regressor {
-                    var: format!("well{i}.m_g_kg"),
+                    var: format!("well{i}.q_l_lpm"),
                     lags: vec![1, 2],
                 },
                 Regressor {
-                    var: format!("well{i}.m_l_kg"),
+                    var: format!("well{i}.p_rh_bar"),
                     lags: vec![1, 2],
                 },
             ];
@@ -63,7 +65,7 @@ pub fn rig_spec(version: u64, hidden: usize) -> Spec {
                     x_std.push(s);
                 }
             }
-            let target = format!("well{i}.{t}_kg");
+            let target = format!("well{i}.{t}_{unit}");
             let (y_mean, y_std) = scale_of(&target);
             networks.push(NetworkSpec {
                 name: format!("well{i}.{t}"),

@@ -44,10 +44,10 @@ fn with_tensor(bytes: &[u8], name: &str, shape: Vec<usize>, values: Vec<f64>) ->
 
 fn rig_value(var: &str, t: usize) -> f64 {
     let wiggle = (t as f64 * 0.3).sin();
-    if var.ends_with("m_g_kg") {
-        4.5e-4 + 2e-5 * wiggle
-    } else if var.ends_with("m_l_kg") {
-        0.93 + 0.01 * wiggle
+    if var.ends_with("p_rh_bar") {
+        1.02 + 2e-3 * wiggle
+    } else if var.ends_with("q_l_lpm") {
+        7.5 + 0.3 * wiggle
     } else if var == "p_pump_bar" {
         1.3
     } else {
@@ -78,8 +78,8 @@ fn window(spec: &Spec, hist: &History) -> SmokeWindow {
 fn rig_bounds() -> PhysicalBounds {
     let mut b = PhysicalBounds::default();
     for i in 1..=3 {
-        b.0.insert(format!("well{i}.m_g_kg"), (0.0, 0.01));
-        b.0.insert(format!("well{i}.m_l_kg"), (0.0, 1.5));
+        b.0.insert(format!("well{i}.q_l_lpm"), (0.0, 30.0));
+        b.0.insert(format!("well{i}.p_rh_bar"), (0.9, 1.5));
     }
     b
 }
@@ -91,7 +91,7 @@ fn errors_name_the_tensor_and_shapes() {
 
     let bad = with_tensor(
         &bytes,
-        "well2.m_l.w1",
+        "well2.p_rh.w1",
         vec![4, 12, 13],
         vec![0.1; 4 * 12 * 13],
     );
@@ -99,28 +99,28 @@ fn errors_name_the_tensor_and_shapes() {
     assert_eq!(
         e,
         TwinError::Shape {
-            tensor: "well2.m_l.w1".into(),
+            tensor: "well2.p_rh.w1".into(),
             expected: vec![4, 12, 14],
             found: vec![4, 12, 13]
         }
     );
-    assert!(e.to_string().contains("well2.m_l.w1") && e.to_string().contains("[4, 12, 13]"));
+    assert!(e.to_string().contains("well2.p_rh.w1") && e.to_string().contains("[4, 12, 13]"));
 
     let mut vals = vec![0.1; 4 * 12];
     vals[7] = f64::NAN;
-    let e = Posterior::<f64>::from_bytes(&with_tensor(&bytes, "well1.m_g.b1", vec![4, 12], vals))
+    let e = Posterior::<f64>::from_bytes(&with_tensor(&bytes, "well1.q_l.b1", vec![4, 12], vals))
         .unwrap_err();
     assert!(
-        matches!(e, TwinError::NonFinite { ref tensor, index: 7, .. } if tensor == "well1.m_g.b1"),
+        matches!(e, TwinError::NonFinite { ref tensor, index: 7, .. } if tensor == "well1.q_l.b1"),
         "{e}"
     );
 
     // A K that disagrees between networks.
     let e =
-        Posterior::<f64>::from_bytes(&with_tensor(&bytes, "well3.m_g.b2", vec![5], vec![0.0; 5]))
+        Posterior::<f64>::from_bytes(&with_tensor(&bytes, "well3.q_l.b2", vec![5], vec![0.0; 5]))
             .unwrap_err();
     assert!(
-        e.to_string().contains("well3.m_g.b2") && e.to_string().contains("[4]"),
+        e.to_string().contains("well3.q_l.b2") && e.to_string().contains("[4]"),
         "{e}"
     );
 
@@ -136,7 +136,7 @@ fn spec_errors_name_the_field() {
     spec.networks[2].x_std[3] = 0.0;
     let e = Spec::from_json(&spec.to_json()).unwrap_err();
     assert!(
-        e.to_string().contains("networks[2] (well2.m_g).x_std"),
+        e.to_string().contains("networks[2] (well2.q_l).x_std"),
         "{e}"
     );
     let mut spec = rig_spec(1, 12);
@@ -164,7 +164,7 @@ fn history_builds_lagged_columns_and_rejects_bad_samples() {
     assert!(h.ready());
     let mut r = Vec::new();
     assert!(h.regressors_into(0, &mut r));
-    // q_g lags 1..5 (newest t=4 first), p_pump lags 1..5, m_g lags 1,2, m_l lags 1,2.
+    // q_g lags 1..5 (newest t=4 first), p_pump lags 1..5, q_l lags 1,2, p_rh lags 1,2.
     assert_eq!(
         r,
         vec![
@@ -172,9 +172,9 @@ fn history_builds_lagged_columns_and_rejects_bad_samples() {
         ]
     );
     let e = h
-        .push(|v| if v == "well2.m_l_kg" { None } else { Some(1.0) })
+        .push(|v| if v == "well2.p_rh_bar" { None } else { Some(1.0) })
         .unwrap_err();
-    assert!(e.to_string().contains("well2.m_l_kg"), "{e}");
+    assert!(e.to_string().contains("well2.p_rh_bar"), "{e}");
     let e = h
         .push(|v| {
             Some(if v == "p_pump_bar" {
@@ -217,7 +217,7 @@ fn step_batch_and_single_member_paths_agree_in_f32_and_f64() {
         }
     }
     // Persistence posterior: every member near the last measured value.
-    let last = rig_value("well1.m_l_kg", 19);
+    let last = rig_value("well1.p_rh_bar", 19);
     let mean = s64[1].iter().sum::<f64>() / 50.0;
     assert!((mean - last).abs() < 0.05, "mean {mean} last {last}");
 }
@@ -319,16 +319,16 @@ fn hot_swap_accepts_newer_and_rejects_bad_pushes() {
         .try_swap(&to_safetensors(&p, &other).unwrap(), &w, &bounds)
         .unwrap_err();
     assert!(
-        matches!(e, TwinError::SpecMismatch { ref field, .. } if field == "well1.m_g.regressors"),
+        matches!(e, TwinError::SpecMismatch { ref field, .. } if field == "well1.q_l.regressors"),
         "{e}"
     );
 
     // Finite but absurd weights: the smoke prediction leaves the physical bounds.
     let (_, v3) = rig_bytes(3, 8, 0);
-    let huge = with_tensor(&v3, "well1.m_l.b2", vec![8], vec![1e6; 8]);
+    let huge = with_tensor(&v3, "well1.p_rh.b2", vec![8], vec![1e6; 8]);
     let e = hs.try_swap(&huge, &w, &bounds).unwrap_err();
     assert!(
-        matches!(e, TwinError::Smoke { ref network, .. } if network == "well1.m_l"),
+        matches!(e, TwinError::Smoke { ref network, .. } if network == "well1.p_rh"),
         "{e}"
     );
 

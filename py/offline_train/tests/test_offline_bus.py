@@ -17,8 +17,8 @@ native = pytest.importorskip("offline_train._native")
 def test_parse_reply_understands_the_bus_message() -> None:
     ok = json.dumps({"schema_version": 1, "outcome": {"status": "accepted", "version": 7}}).encode()
     assert parse_reply(ok) == 7
-    bad = json.dumps({"schema_version": 1, "outcome": {"status": "rejected", "reason": "tensor well1.m_g.w1: NaN"}})
-    with pytest.raises(PushRejected, match=r"well1.m_g.w1: NaN"):
+    bad = json.dumps({"schema_version": 1, "outcome": {"status": "rejected", "reason": "tensor well1.q_l.w1: NaN"}})
+    with pytest.raises(PushRejected, match=r"well1.q_l.w1: NaN"):
         parse_reply(bad.encode())
     with pytest.raises(PushRejected, match="unrecognised"):
         parse_reply(b'{"foo": 1}')
@@ -32,7 +32,7 @@ def _free_port() -> int:
 
 def _posterior(version: int, nan: bool = False) -> bytes:
     regs = narx.gaslift_regressors(1, 5, 2)
-    spec = narx.NetSpec("well1.m_g", "well1.m_g_kg", regs, [8], "relu", np.zeros(14), np.ones(14), 4e-4, 1e-4, 2e-6)
+    spec = narx.NetSpec("well1.q_l", "well1.q_l_lpm", regs, [8], "relu", np.zeros(14), np.ones(14), 7.5, 1.0, 0.2)
     th = np.random.default_rng(0).normal(size=(4, narx.n_params(spec.layer_sizes)))
     blob = export.to_bytes([spec], [th], version, bandmod.BandSpec(), {})
     if nan:

@@ -67,10 +67,14 @@ def test_dataset_has_unit_named_columns(quick_run: Path) -> None:
 
 
 def test_ranking_puts_each_wells_own_inputs_first(quick_run: Path) -> None:
+    # On noisy measured data: the pump pressure drives every output most; the riser-head
+    # pressure feels its own well's gas injection next. (Q_l's response to Q_g is about 1 %
+    # of its value, at the sensor noise's level, so its second place is not asserted.)
     rank = json.loads((quick_run / "rank.json").read_text())["per_output"]
     for i in (1, 2, 3):
-        top2 = set(list(rank[f"well{i}.m_l"]["by_variable"])[:2])
-        assert top2 == {f"well{i}.q_g_slpm", "p_pump_bar"}, rank[f"well{i}.m_l"]["by_variable"]
+        assert list(rank[f"well{i}.q_l"]["by_variable"])[0] == "p_pump_bar", rank[f"well{i}.q_l"]
+        top2 = set(list(rank[f"well{i}.p_rh"]["by_variable"])[:2])
+        assert top2 == {f"well{i}.q_g_slpm", "p_pump_bar"}, rank[f"well{i}.p_rh"]["by_variable"]
 
 
 def test_posterior_moves_and_band_covers_test_data(quick_run: Path) -> None:
@@ -83,7 +87,7 @@ def test_posterior_moves_and_band_covers_test_data(quick_run: Path) -> None:
     for n, row in band["per_network"].items():
         assert row["val"]["coverage"] >= band["target_coverage"] - 1e-9, n
         assert row["test"]["coverage"] > 0.95, (n, row)
-    draws = np.load(quick_run / "mcmc_well1.m_l.npz")["draws"]
+    draws = np.load(quick_run / "mcmc_well1.q_l.npz")["draws"]
     assert draws.reshape(-1, draws.shape[-1]).std(axis=0).max() > 0
 
 
@@ -102,7 +106,7 @@ def test_torch_and_twin_core_agree_on_the_exported_posterior(quick_run: Path) ->
     back = export.read(path)
     rust = native.Posterior.from_file(path)
     assert rust.k == back.k == red["k_chosen"]
-    assert rust.net_names == [f"well{i}.{t}" for i in (1, 2, 3) for t in ("m_g", "m_l")]
+    assert rust.net_names == [f"well{i}.{t}" for i in (1, 2, 3) for t in ("q_l", "p_rh")]
     rng = np.random.default_rng(0)
     for spec, theta in zip(back.nets, back.thetas, strict=True):
         # Raw regressors around the training data's scale.
@@ -112,9 +116,9 @@ def test_torch_and_twin_core_agree_on_the_exported_posterior(quick_run: Path) ->
         scale = np.abs(p_torch).max()
         assert np.max(np.abs(p_rust - p_torch)) / scale < 1e-5, spec.name
     with pytest.raises(native.NativeError, match="no network named"):
-        rust.predict_batch("well9.m_g", np.zeros((1, 14)))
+        rust.predict_batch("well9.q_l", np.zeros((1, 14)))
     with pytest.raises(native.NativeError, match="regressors"):
-        rust.predict_batch("well1.m_g", np.zeros((1, 3)))
+        rust.predict_batch("well1.q_l", np.zeros((1, 3)))
 
 
 def test_free_run_and_one_step_errors_are_reported(quick_run: Path) -> None:

@@ -32,16 +32,25 @@ def test_regressor_columns_follow_the_contract_and_stay_in_experiment() -> None:
     data = {
         "well1.q_g_slpm": np.arange(20.0),
         "p_pump_bar": 100 + np.arange(20.0),
-        "well1.m_g_kg": 200 + np.arange(20.0),
-        "well1.m_l_kg": 300 + np.arange(20.0),
+        "well1.q_l_lpm": 200 + np.arange(20.0),
+        "well1.p_rh_bar": 300 + np.arange(20.0),
     }
     regs = narx.gaslift_regressors(1, 3, 2)
-    x, y, idx = narx.build_xy(data, exp, regs, "well1.m_l_kg")
+    x, y, idx = narx.build_xy(data, exp, regs, "well1.p_rh_bar")
     assert x.shape == (2 * 7, 3 + 3 + 2 + 2)
     assert idx[0] == 3 and 10 not in idx and 12 not in idx and idx[7] == 13
-    # Row for k = 3: q_g at lags 1..3, p_pump 1..3, m_g 1..2, m_l 1..2.
+    # Row for k = 3: q_g at lags 1..3, p_pump 1..3, measured q_l 1..2, p_rh 1..2.
     assert list(x[0]) == [2, 1, 0, 102, 101, 100, 202, 201, 302, 301]
     assert y[0] == 303
+
+
+def test_target_kinds() -> None:
+    # The default twin predicts what the rig measures; the paper's holdups are a named option.
+    assert [t for _, t, w in narx.gaslift_targets() if w == 2] == ["well2.q_l_lpm", "well2.p_rh_bar"]
+    assert [n for n, _, _ in narx.gaslift_targets("holdups")][:2] == ["well1.m_g", "well1.m_l"]
+    assert [r.var for r in narx.gaslift_regressors(3, 2, 1, "holdups")][2:] == ["well3.m_g_kg", "well3.m_l_kg"]
+    with pytest.raises(ValueError, match="model.targets must be one of measured, holdups"):
+        narx.gaslift_targets("flows")
 
 
 def test_batched_mlp_matches_torch_module() -> None:
@@ -119,23 +128,23 @@ def test_reduction_finds_the_smallest_k_and_adds_25_percent() -> None:
     assert rc.k_chosen == int(np.ceil(1.25 * rc.k_min))
 
 
-def _spec(name: str = "well1.m_g") -> narx.NetSpec:
+def _spec(name: str = "well1.q_l") -> narx.NetSpec:
     regs = narx.gaslift_regressors(1, 5, 2)
-    return narx.NetSpec(name, "well1.m_g_kg", regs, [60], "relu", np.zeros(14), np.ones(14), 4e-4, 1e-4, 2e-6)
+    return narx.NetSpec(name, "well1.q_l_lpm", regs, [60], "relu", np.zeros(14), np.ones(14), 7.5, 1.0, 0.2)
 
 
 def test_export_writes_the_contract_layout() -> None:
-    specs = [_spec("well1.m_g"), _spec("well1.m_l")]
+    specs = [_spec("well1.q_l"), _spec("well1.p_rh")]
     p = narx.n_params(specs[0].layer_sizes)
     assert p == 961
     thetas = [np.random.default_rng(i).normal(size=(7, p)) for i in range(2)]
     blob = export.to_bytes(specs, thetas, 3, bandmod.BandSpec(), {"seed": 0}, "float32")
     header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])
-    assert header["well1.m_g.w1"]["shape"] == [7, 60, 14]
-    assert header["well1.m_g.b1"]["shape"] == [7, 60]
-    assert header["well1.m_g.w2"]["shape"] == [7, 60]
-    assert header["well1.m_g.b2"]["shape"] == [7]
-    assert header["well1.m_l.w1"]["dtype"] == "F32"
+    assert header["well1.q_l.w1"]["shape"] == [7, 60, 14]
+    assert header["well1.q_l.b1"]["shape"] == [7, 60]
+    assert header["well1.q_l.w2"]["shape"] == [7, 60]
+    assert header["well1.q_l.b2"]["shape"] == [7]
+    assert header["well1.p_rh.w1"]["dtype"] == "F32"
     meta = header["__metadata__"]
     assert meta["format"] == "gaslift-twin-posterior" and meta["schema_version"] == "1"
     spec = json.loads(meta["spec"])

@@ -10,7 +10,7 @@ import pytest
 from offline_train.cli import main
 from offline_train.scenario_figure import TARGET_COLUMNS, scenario_figure
 
-TARGETS = [f"well{i}.{t}_kg" for i in (1, 2, 3) for t in ("m_g", "m_l")]
+TARGETS = [f"well{i}.{t}" for i in (1, 2, 3) for t in ("q_l_lpm", "p_rh_bar")]
 
 
 def write_run(run: Path, n: int = 600, well: int | None = 2, fault_t: float | None = 200.0) -> Path:
@@ -20,7 +20,7 @@ def write_run(run: Path, n: int = 600, well: int | None = 2, fault_t: float | No
     t = np.arange(n, dtype=float)
     w = well or 1
     head = ["seq", "t_s", "posterior_version", "p_pump_bar"]
-    head += [f"well{i}_{c}" for i in (1, 2, 3) for c in ("q_g_slpm", "v_o")]
+    head += [c for i in (1, 2, 3) for c in (f"well{i}_q_g_slpm", f"truth_well{i}_v_o")]
     head += [f"{tg.replace('.', '_')}_{c}" for tg in TARGETS for c in TARGET_COLUMNS]
     lines = [",".join(head)]
     rng = np.random.default_rng(0)
@@ -31,7 +31,7 @@ def write_run(run: Path, n: int = 600, well: int | None = 2, fault_t: float | No
             v = 0.4 if (i == w and fault) else 0.8
             row += ["2.5", f"{v}"]
         for tg in TARGETS:
-            base = 0.6 if "m_l" in tg else 2.2e-4
+            base = 7.5 if "q_l" in tg else 1.02
             meas = base * (1.2 if (fault and tg.startswith(f"well{w}.")) else 1.0) * (1 + 0.01 * rng.normal())
             mean = base * (1.2 if (k > 450 and tg.startswith(f"well{w}.")) else 1.0)
             if k < 5:
@@ -42,7 +42,7 @@ def write_run(run: Path, n: int = 600, well: int | None = 2, fault_t: float | No
         lines.append(",".join(row))
     (run / "trace.csv").write_text("\n".join(lines) + "\n")
     events = [
-        {"seq": 240, "t_s": 240.0, "kind": "drift", "text": "drift: well2.m_l_kg"},
+        {"seq": 240, "t_s": 240.0, "kind": "drift", "text": "drift: well2.q_l_lpm"},
         {"seq": 250, "t_s": 250.0, "kind": "source_identified", "text": "well2.v_o = 0.41", "well": 2},
         {"seq": 251, "t_s": 251.0, "kind": "retrain_requested", "text": "retrain r/1", "request_id": "r/1"},
         {"seq": 451, "t_s": 451.0, "kind": "swapped", "text": "posterior v2", "value": 2.0, "wall_s": 20.0},
@@ -92,20 +92,20 @@ def test_errors_name_the_file_and_the_column(tmp_path: Path, capsys: pytest.Capt
     csv = run / "trace.csv"
     good = csv.read_text()
 
-    csv.write_text(good.replace("well2_m_l_kg_upper", "well2_m_l_kg_top"))
-    with pytest.raises(ValueError, match=r"trace\.csv: missing column 'well2_m_l_kg_upper'"):
+    csv.write_text(good.replace("well2_p_rh_bar_upper", "well2_p_rh_bar_top"))
+    with pytest.raises(ValueError, match=r"trace\.csv: missing column 'well2_p_rh_bar_upper'"):
         scenario_figure(run)
 
     lines = good.splitlines()
     head = lines[0].split(",")
     cells = lines[3].split(",")
-    cells[head.index("well2_m_g_kg_mean")] = "abc"
+    cells[head.index("well2_q_l_lpm_mean")] = "abc"
     csv.write_text("\n".join([lines[0], lines[1], lines[2], ",".join(cells), *lines[4:]]) + "\n")
-    with pytest.raises(ValueError, match=r"trace\.csv: line 4, column 'well2_m_g_kg_mean': not a number: 'abc'"):
+    with pytest.raises(ValueError, match=r"trace\.csv: line 4, column 'well2_q_l_lpm_mean': not a number: 'abc'"):
         scenario_figure(run)
     # The CLI prints the same and exits with 2.
     assert main(["scenario-figure", "--run", str(run)]) == 2
-    assert "well2_m_g_kg_mean" in capsys.readouterr().err
+    assert "well2_q_l_lpm_mean" in capsys.readouterr().err
     csv.write_text(good)
 
     (run / "events.json").write_text(json.dumps({"schema_version": 1, "events": [{"kind": "drift", "t_s": "x"}]}))

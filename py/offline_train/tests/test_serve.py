@@ -79,17 +79,10 @@ def meas_series(n: int, v_o=V_DRIFT, seed: int = 3, s0: int = 2800) -> list[dict
     data = doe.simulate(doe.lhs_design(n // 100, [1.0, 5.0], [1.3, 4.0], seed), v_o, 100.0, 1.0, True, seed)
     out = []
     for k in range(len(data["t_s"])):
-        wells = [
-            {
-                "well": i,
-                **{v: float(data[f"well{i}.{v}"][k]) for v in msgs.WELL_FIELDS},
-                "v_o": float(data[f"well{i}.v_o"][k]),
-            }
-            for i in (1, 2, 3)
-        ]
+        wells = [{"well": i, **{v: float(data[f"well{i}.{v}"][k]) for v in msgs.WELL_FIELDS}} for i in (1, 2, 3)]
         out.append(
             {
-                "schema_version": 1,
+                "schema_version": msgs.MEAS_SCHEMA_VERSION,
                 "run_id": "run-test",
                 "seq": s0 + k,
                 "t_s": float(s0 + k),
@@ -135,7 +128,7 @@ def check_result(res: serve.RetrainResult, parent: bytes, rid: str) -> None:
     assert res.version == spec["version"] == old_spec["version"] + 1
     prov = spec["provenance"]
     assert prov["retrain_request_id"] == rid and prov["parent_version"] == old_spec["version"]
-    assert set(prov["retrained"]) == {"well1.m_g", "well1.m_l"}
+    assert set(prov["retrained"]) == {"well1.q_l", "well1.p_rh"}
     for info in prov["retrained"].values():
         assert info["val_mse_after"] < info["val_mse_before"]
         assert info["val_coverage"] >= 0.98
@@ -166,7 +159,7 @@ def test_offline_doe_request_retrains_well1_only(parent: bytes, quick: serve.Onl
     res = serve.handle_request(req, parent, quick, lines.append)
     check_result(res, parent, req.request_id)
     assert any("fine-tune" in s for s in lines) and any("data:" in s for s in lines)
-    before, after = fresh_mae(parent, "well1.m_l"), fresh_mae(res.blob, "well1.m_l")
+    before, after = fresh_mae(parent, "well1.q_l"), fresh_mae(res.blob, "well1.q_l")
     assert after < 0.3 * before, (before, after)
 
 
@@ -184,7 +177,7 @@ def test_process_data_request_retrains_well1_only(parent: bytes, quick: serve.On
     res = serve.handle_request(req, parent, quick, lambda _s: None)
     check_result(res, parent, req.request_id)
     assert res.spec["provenance"]["data_detail"]["samples"] == 2000
-    before, after = fresh_mae(parent, "well1.m_l"), fresh_mae(res.blob, "well1.m_l")
+    before, after = fresh_mae(parent, "well1.q_l"), fresh_mae(res.blob, "well1.q_l")
     assert after < 0.3 * before, (before, after)
 
 
@@ -222,8 +215,13 @@ def test_malformed_requests_name_the_field(mutate, match: str) -> None:
 
 def test_malformed_samples_and_payloads() -> None:
     s = meas_series(200)
-    s[5]["wells"][1].pop("m_l_kg")
-    with pytest.raises(msgs.MessageError, match=r"data.samples\[5\].wells\[1\].m_l_kg: missing field"):
+    s[5]["wells"][1].pop("q_l_lpm")
+    with pytest.raises(msgs.MessageError, match=r"data.samples\[5\].wells\[1\].q_l_lpm: missing field"):
+        msgs.RetrainRequest.from_json(process_request(s))
+    # A sample from an old plant, holdups among the sensors, is refused with the field named.
+    s = meas_series(200)
+    s[3]["wells"][0]["m_l_kg"] = 0.9
+    with pytest.raises(msgs.MessageError, match=r"data.samples\[3\].wells\[0\].m_l_kg: unknown field"):
         msgs.RetrainRequest.from_json(process_request(s))
     with pytest.raises(msgs.MessageError, match="retrain request: not JSON"):
         msgs.RetrainRequest.from_bytes(b"{nope")

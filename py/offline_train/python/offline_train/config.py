@@ -8,6 +8,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from . import narx
 from .mcmc import MCMCConfig
 
 
@@ -20,6 +21,14 @@ class DoeConfig:
     p_pump_bounds_bar: list[float] = field(default_factory=lambda: [1.3, 4.0])
     v_o: list[float] = field(default_factory=lambda: [0.8, 0.4, 0.6])
     sensor_noise: bool = True
+
+
+@dataclass
+class ModelConfig:
+    targets: str = "measured"
+    """What the networks predict: ``measured`` (Q_l,i and P_rh,i from the rig's sensors, the
+    default twin) or ``holdups`` (the paper's m_g,i and m_l,i, simulator states no sensor
+    reads: for fidelity studies on simulated data, never served online)."""
 
 
 @dataclass
@@ -72,6 +81,9 @@ class BandConfig:
     kind: str = "minmax"
     lower_q: float = 0.025
     upper_q: float = 0.975
+    levels: list[float] = field(default_factory=lambda: [0.99, 0.995, 0.999, 0.9995, 0.9999])
+    """Coverage levels whose noise_k the band stage also records (provenance ``band.levels``),
+    so that the false-alarm analysis can compare band levels."""
     max_rows: int = 10_000
     """Rows (random, seeded) of the validation and test splits used for bands and reduction:
     K members x rows predictions per network is the cost of these stages."""
@@ -106,6 +118,7 @@ class Config:
     """Processes for the mcmc stage, each sampling whole networks (the six are independent):
     2 uses both cores of the target machine with ``torch_threads = 1`` each; 1 samples them in
     this process, one after another. The draws do not depend on it (one seed per network)."""
+    model: ModelConfig = field(default_factory=ModelConfig)
     doe: DoeConfig = field(default_factory=DoeConfig)
     rank: RankConfig = field(default_factory=RankConfig)
     lipschitz: LipschitzConfig = field(default_factory=LipschitzConfig)
@@ -161,4 +174,8 @@ def load(path: str | Path) -> Config:
     if cfg.workers < 1:
         raise ValueError(f"{where}: workers must be >= 1, got {cfg.workers}")
     cfg.mcmc.validate()
+    try:
+        narx.gaslift_targets(cfg.model.targets)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from e
     return cfg

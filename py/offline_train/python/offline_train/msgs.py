@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from typing import Any
 
 SCHEMA_VERSION = 1
+MEAS_SCHEMA_VERSION = 2
+"""``gaslift.Meas`` 2: the sensors per well, the virtual plant's ground truth apart (``truth``)."""
 
 
 class MessageError(ValueError):
@@ -68,10 +70,10 @@ def _floats(v: Any, where: str, n: int | None = None) -> list[float]:
     return [_float(x, f"{where}[{i}]") for i, x in enumerate(v)]
 
 
-def _version(d: dict[str, Any], where: str) -> None:
+def _version(d: dict[str, Any], where: str, expected: int = SCHEMA_VERSION) -> None:
     v = _int(d["schema_version"], f"{where}.schema_version" if where else "schema_version")
-    if v != SCHEMA_VERSION:
-        raise MessageError(f"{where + '.' if where else ''}schema_version: {v} is not supported (expected 1)")
+    if v != expected:
+        raise MessageError(f"{where + '.' if where else ''}schema_version: {v} is not supported (expected {expected})")
 
 
 def decode_json(payload: bytes | str, what: str) -> Any:
@@ -146,7 +148,9 @@ class DoeRequest:
         )
 
 
-WELL_FIELDS = ("q_g_slpm", "q_l_lpm", "p_rh_bar", "m_g_kg", "m_l_kg")
+WELL_FIELDS = ("q_g_slpm", "q_l_lpm", "p_rh_bar")
+"""The sensors of one well: all that a twin or a trainer reads of a sample."""
+TRUTH_FIELDS = ("m_g_kg", "m_l_kg", "v_o")
 
 
 @dataclass
@@ -155,37 +159,51 @@ class WellMeas:
     q_g_slpm: float
     q_l_lpm: float
     p_rh_bar: float
-    m_g_kg: float
-    m_l_kg: float
-    v_o: float | None
 
     def to_json(self) -> dict[str, Any]:
-        return {"well": self.well, **{k: getattr(self, k) for k in WELL_FIELDS}, "v_o": self.v_o}
+        return {"well": self.well, **{k: getattr(self, k) for k in WELL_FIELDS}}
 
     @classmethod
     def from_json(cls, d: Any, where: str) -> WellMeas:
-        d = _obj(d, where, {"well", *WELL_FIELDS}, frozenset({"v_o"}))
+        d = _obj(d, where, {"well", *WELL_FIELDS})
         vals = {k: _float(d[k], f"{where}.{k}") for k in WELL_FIELDS}
-        return cls(
-            well=_int(d["well"], f"{where}.well", lo=1),
-            v_o=None if d.get("v_o") is None else _float(d["v_o"], f"{where}.v_o"),
-            **vals,
-        )
+        return cls(well=_int(d["well"], f"{where}.well", lo=1), **vals)
+
+
+@dataclass
+class WellTruth:
+    """A virtual plant's ground truth of one well: for scoring code only."""
+
+    well: int
+    m_g_kg: float
+    m_l_kg: float
+    v_o: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"well": self.well, **{k: getattr(self, k) for k in TRUTH_FIELDS}}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str) -> WellTruth:
+        d = _obj(d, where, {"well", *TRUTH_FIELDS})
+        vals = {k: _float(d[k], f"{where}.{k}") for k in TRUTH_FIELDS}
+        return cls(well=_int(d["well"], f"{where}.well", lo=1), **vals)
 
 
 @dataclass
 class Meas:
-    """``bus::msg::Meas``: one plant sample."""
+    """``bus::msg::Meas``: one plant sample, its sensors and (a virtual plant's, for scoring
+    only) ground truth, which the trainer never reads."""
 
     run_id: str
     seq: int
     t_s: float
     p_pump_bar: float
     wells: list[WellMeas]
-    schema_version: int = SCHEMA_VERSION
+    truth: list[WellTruth] | None = None
+    schema_version: int = MEAS_SCHEMA_VERSION
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "schema_version": self.schema_version,
             "run_id": self.run_id,
             "seq": self.seq,
@@ -193,19 +211,29 @@ class Meas:
             "p_pump_bar": self.p_pump_bar,
             "wells": [w.to_json() for w in self.wells],
         }
+        if self.truth is not None:
+            out["truth"] = {"wells": [w.to_json() for w in self.truth]}
+        return out
 
     @classmethod
     def from_json(cls, d: Any, where: str = "meas") -> Meas:
-        d = _obj(d, where, {"schema_version", "run_id", "seq", "t_s", "p_pump_bar", "wells"})
-        _version(d, where)
+        d = _obj(d, where, {"schema_version", "run_id", "seq", "t_s", "p_pump_bar", "wells"}, frozenset({"truth"}))
+        _version(d, where, MEAS_SCHEMA_VERSION)
         if not isinstance(d["wells"], list):
             raise MessageError(f"{where}.wells: expected a list, got {d['wells']!r}")
+        truth = None
+        if d.get("truth") is not None:
+            t = _obj(d["truth"], f"{where}.truth", {"wells"})
+            if not isinstance(t["wells"], list):
+                raise MessageError(f"{where}.truth.wells: expected a list, got {t['wells']!r}")
+            truth = [WellTruth.from_json(w, f"{where}.truth.wells[{i}]") for i, w in enumerate(t["wells"])]
         return cls(
             run_id=_str(d["run_id"], f"{where}.run_id"),
             seq=_int(d["seq"], f"{where}.seq"),
             t_s=_float(d["t_s"], f"{where}.t_s"),
             p_pump_bar=_float(d["p_pump_bar"], f"{where}.p_pump_bar"),
             wells=[WellMeas.from_json(w, f"{where}.wells[{i}]") for i, w in enumerate(d["wells"])],
+            truth=truth,
         )
 
 

@@ -90,25 +90,41 @@ def well_var(i: int, short: str) -> str:
     return f"well{i}.{short}"
 
 
-def gaslift_regressors(well: int, n_a: int, n_b: int) -> list[Regressor]:
-    """DESIGN.md's MISO structure: Q_g,i and P_pump at lags 1..N_a, m_g,i and m_l,i at 1..N_b."""
+# What each kind of twin predicts, per well (CONTRACTS.md short names, without ``well{i}.``).
+# ``measured`` is the default twin: the rig's own sensors FI10i (Q_l) and PI10i (P_rh).
+# ``holdups`` is the paper's twin (m_g, m_l): the simulator's states, which no sensor
+# measures, kept for fidelity studies on simulated data only.
+TARGET_KINDS: dict[str, tuple[tuple[str, str], ...]] = {
+    "measured": (("q_l", "q_l_lpm"), ("p_rh", "p_rh_bar")),
+    "holdups": (("m_g", "m_g_kg"), ("m_l", "m_l_kg")),
+}
+
+
+def _kind(kind: str) -> tuple[tuple[str, str], ...]:
+    try:
+        return TARGET_KINDS[kind]
+    except KeyError:
+        raise ValueError(f"model.targets must be one of {', '.join(TARGET_KINDS)}, got {kind!r}") from None
+
+
+def gaslift_regressors(well: int, n_a: int, n_b: int, kind: str = "measured") -> list[Regressor]:
+    """DESIGN.md's MISO structure: Q_g,i and P_pump at lags 1..N_a, the well's outputs at 1..N_b.
+
+    The outputs are those of ``kind``: measured Q_l,i and P_rh,i (noisy, as the sensors read
+    them) by default, or the paper's holdups m_g,i and m_l,i.
+    """
     ua = tuple(range(1, n_a + 1))
     yb = tuple(range(1, n_b + 1))
     return [
         Regressor(well_var(well, "q_g_slpm"), ua),
         Regressor("p_pump_bar", ua),
-        Regressor(well_var(well, "m_g_kg"), yb),
-        Regressor(well_var(well, "m_l_kg"), yb),
+        *(Regressor(well_var(well, var), yb) for _, var in _kind(kind)),
     ]
 
 
-def gaslift_targets() -> list[tuple[str, str, int]]:
+def gaslift_targets(kind: str = "measured") -> list[tuple[str, str, int]]:
     """(network name, target variable, well) for the six networks, in file order."""
-    out = []
-    for i in range(1, N_WELLS + 1):
-        out.append((f"well{i}.m_g", well_var(i, "m_g_kg"), i))
-        out.append((f"well{i}.m_l", well_var(i, "m_l_kg"), i))
-    return out
+    return [(f"well{i}.{short}", well_var(i, var), i) for i in range(1, N_WELLS + 1) for short, var in _kind(kind)]
 
 
 def experiment_positions(exp: np.ndarray) -> np.ndarray:

@@ -97,7 +97,7 @@ def stage_rank(cfg: Config, run: Path) -> dict[str, Any]:
     regs, names = _candidates(data, cfg.rank.max_lag)
     out: dict[str, Any] = {"candidates": names, "per_output": {}}
     rng = np.random.default_rng(cfg.seed)
-    for net, target, _ in tqdm(narx.gaslift_targets(), desc="rank"):
+    for net, target, _ in tqdm(narx.gaslift_targets(cfg.model.targets), desc="rank"):
         x, y, _ = narx.build_xy(data, data["experiment"], regs, target)
         if len(y) > cfg.rank.rows:
             sel = rng.choice(len(y), cfg.rank.rows, replace=False)
@@ -108,9 +108,9 @@ def stage_rank(cfg: Config, run: Path) -> dict[str, Any]:
     return out
 
 
-def _well_builder(data: dict[str, np.ndarray], target: str, well: int) -> Callable[[int, int], tuple]:
+def _well_builder(data: dict[str, np.ndarray], target: str, well: int, kind: str) -> Callable[[int, int], tuple]:
     def build(n_a: int, n_b: int) -> tuple[np.ndarray, np.ndarray]:
-        x, y, _ = narx.build_xy(data, data["experiment"], narx.gaslift_regressors(well, n_a, n_b), target)
+        x, y, _ = narx.build_xy(data, data["experiment"], narx.gaslift_regressors(well, n_a, n_b, kind), target)
         return x, y
 
     return build
@@ -120,9 +120,9 @@ def stage_lipschitz(cfg: Config, run: Path) -> dict[str, Any]:
     data = _dataset(run)
     c = cfg.lipschitz
     per: dict[str, Any] = {}
-    for net, target, well in tqdm(narx.gaslift_targets(), desc="lipschitz"):
+    for net, target, well in tqdm(narx.gaslift_targets(cfg.model.targets), desc="lipschitz"):
         res = lipschitz.choose_orders(
-            _well_builder(data, target, well),
+            _well_builder(data, target, well, cfg.model.targets),
             c.n_a_max,
             c.n_b_max,
             tol=c.tol,
@@ -152,7 +152,7 @@ class _Splits:
         exp = data["experiment"]
         tr, va, te = narx.split_experiments(exp, cfg.train.split, cfg.seed)
         self.ids = {"train": tr, "val": va, "test": te}
-        self.regs = narx.gaslift_regressors(well, n_a, n_b)
+        self.regs = narx.gaslift_regressors(well, n_a, n_b, cfg.model.targets)
         self.net, self.target, self.well = net, target, well
         self.xy = {}
         for k, ids in self.ids.items():
@@ -180,7 +180,7 @@ def stage_hyperband(cfg: Config, run: Path) -> dict[str, Any]:
     n_a, n_b = _orders(run)
     winners: dict[str, Any] = {}
     rng = np.random.default_rng(cfg.seed)
-    for net, target, well in tqdm(narx.gaslift_targets(), desc="hyperband"):
+    for net, target, well in tqdm(narx.gaslift_targets(cfg.model.targets), desc="hyperband"):
         if not c.enabled:
             winners[net] = {"hidden": c.hidden, "activation": c.activation, "lr": c.lr, "source": "config"}
             continue
@@ -215,11 +215,15 @@ def stage_hyperband(cfg: Config, run: Path) -> dict[str, Any]:
 def _free_run(
     models: dict[str, Any], data: dict[str, np.ndarray], well: int, test_ids: np.ndarray
 ) -> dict[str, np.ndarray]:
-    """Both networks of one well rolled forward over each test experiment, inputs measured."""
+    """Both networks of one well rolled forward over each test experiment, inputs measured.
+
+    Each network's lagged outputs come from the free run itself (its own and its sibling's
+    predictions), never from the data: a multi-step prediction from the inputs alone.
+    """
     exp = data["experiment"]
-    mg, ml = f"well{well}.m_g", f"well{well}.m_l"
-    specs = {n: models[n]["spec"] for n in (mg, ml)}
-    thetas = {n: torch.as_tensor(models[n]["theta"], dtype=torch.float32) for n in (mg, ml)}
+    names = [n for n in models if n.startswith(f"well{well}.")]
+    specs = {n: models[n]["spec"] for n in names}
+    thetas = {n: torch.as_tensor(models[n]["theta"], dtype=torch.float32) for n in names}
     rows = [np.flatnonzero(exp == e) for e in test_ids]
     t = min(len(r) for r in rows)
     idx = np.stack([r[:t] for r in rows])  # [E, T]
@@ -251,7 +255,7 @@ def stage_train(cfg: Config, run: Path) -> dict[str, Any]:
     metrics: dict[str, Any] = {}
     curves: dict[str, Any] = {}
     parity: dict[str, Any] = {}
-    for net, target, well in tqdm(narx.gaslift_targets(), desc="train"):
+    for net, target, well in tqdm(narx.gaslift_targets(cfg.model.targets), desc="train"):
         w = hb["winners"][net]
         sp = _Splits(cfg, data, net, target, well, n_a, n_b)
         x_tr, y_tr = sp.scaled("train")
@@ -306,7 +310,7 @@ def stage_train(cfg: Config, run: Path) -> dict[str, Any]:
     for well in range(1, narx.N_WELLS + 1):
         fr = _free_run(models, data, well, te)
         s0 = fr["start"]
-        for net in (f"well{well}.m_g", f"well{well}.m_l"):
+        for net in (n for n in models if n.startswith(f"well{well}.")):
             tgt = models[net]["spec"].target
             e = fr["pred"][tgt][:, s0:] - fr["meas"][tgt][:, s0:]
             ys = models[net]["spec"].y_std
@@ -481,6 +485,16 @@ def stage_band(cfg: Config, run: Path) -> dict[str, Any]:
         cfg.band.kind,
     )
     bs = bandmod.BandSpec(cfg.band.kind, cfg.band.lower_q, cfg.band.upper_q, k)
+    # noise_k at other coverage levels too: the false-alarm analysis (`sensitivity batch`)
+    # compares band levels by these, read from the posterior's provenance.
+    levels = {}
+    for level in cfg.band.levels:
+        try:
+            levels[f"{level:g}"] = bandmod.calibrate_noise_k(
+                [preds["val"][n][0] for n in nets], [preds["val"][n][1] for n in nets], noise, level, cfg.band.kind
+            )
+        except RuntimeError:
+            levels[f"{level:g}"] = None
     per = {}
     for n, s in zip(nets, noise, strict=True):
         row = {}
@@ -488,11 +502,18 @@ def stage_band(cfg: Config, run: Path) -> dict[str, Any]:
             p, y = preds[split][n]
             mean, lo, hi = bandmod.band(p, s, bs)
             _, lo0, hi0 = bandmod.band(p, s, bandmod.BandSpec(cfg.band.kind, cfg.band.lower_q, cfg.band.upper_q, 0.0))
+            width = float(np.mean(hi - lo))
             row[split] = {
                 "coverage": bandmod.coverage(y, lo, hi),
                 "coverage_epistemic_only": bandmod.coverage(y, lo0, hi0),
-                "mean_width": float(np.mean(hi - lo)),
+                "mean_width": width,
+                # Where the width comes from: the ensemble's spread (epistemic) and the
+                # noise term 2 noise_k noise_std (aleatoric, the same at every sample).
+                "mean_width_epistemic": float(np.mean(hi0 - lo0)),
+                "width_noise_term": 2.0 * k * s,
+                "epistemic_share": float(np.mean(hi0 - lo0)) / width if width > 0 else 0.0,
                 "mae_mean": float(np.mean(np.abs(mean - y))),
+                "rmse_mean": float(np.sqrt(np.mean((mean - y) ** 2))),
             }
         per[n] = row
     figures.band_figure(preds["test"], noise, bs, nets, run / "band.png")
@@ -500,6 +521,7 @@ def stage_band(cfg: Config, run: Path) -> dict[str, Any]:
         "noise_k": k,
         "target_coverage": cfg.band.target_coverage,
         "kind": cfg.band.kind,
+        "levels": levels,
         "per_network": per,
         "k_members": int(next(iter(ens.values())).shape[0]),
     }
@@ -568,10 +590,13 @@ def stage_export(cfg: Config, run: Path) -> dict[str, Any]:
             }
             for n in nets
         },
+        "targets": cfg.model.targets,
         "band": {
             "noise_k": b["noise_k"],
             "target_coverage": b["target_coverage"],
+            "levels": b.get("levels", {}),
             "test_coverage": {n: b["per_network"][n]["test"]["coverage"] for n in nets},
+            "test_epistemic_share": {n: b["per_network"][n]["test"].get("epistemic_share") for n in nets},
         },
         "reduction": {"k_min": red["k_min"], "k": k, "safety": red["safety"], "from": k_full},
     }

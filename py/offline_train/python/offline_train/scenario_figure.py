@@ -4,16 +4,19 @@ scenario-figure --run DIR``).
 Reads what the Rust ``scenario`` runner writes (docs/SCENARIOS.md):
 
 - ``trace.csv``: one row per sample; ``seq,t_s,posterior_version,p_pump_bar``, then
-  ``well{i}_q_g_slpm,well{i}_v_o`` for i = 1..3, then for every target ``T`` of the posterior
+  ``well{i}_q_g_slpm,truth_well{i}_v_o`` for i = 1..3 (the valve opening is the virtual
+  plant's ground truth, empty from a real rig), then for every target ``T`` of the posterior
   (prefix ``P`` = ``T`` with ``.`` -> ``_``) ``P_measured,P_mean,P_lower,P_upper,P_frozen,
   P_z,P_threshold``; an empty cell is "not available";
 - ``events.json``: ``{"schema_version": 1, "events": [{"seq", "t_s", "kind", "text", ...}]}``;
 - ``scorecard.json``: ``scenario``, ``well`` (the degraded well, or null: plot well 1) and
   ``fault_t_s`` (or null).
 
-and draws, on one time axis: the disturbance (v_o of the well), m_g and m_l of that well
-(band, twin mean, measurement, frozen model) and the tracker counts Z against their
-thresholds, with the drift / retrain / swap events on every row and the fault shaded.
+and draws, on one time axis: the disturbance (the true v_o of the well, labelled as ground
+truth: the twin never sees it), every target of that well (the measured Q_l and P_rh of the
+sensor-only twin: band, twin mean, measurement, frozen model) and the tracker counts Z
+against their thresholds, with the drift / retrain / swap events on every row and the fault
+shaded.
 """
 
 from __future__ import annotations
@@ -39,6 +42,31 @@ EVENT_STYLE = {
     "swapped": ("posterior swapped", "tab:green", "-"),
     "rejected": ("push rejected", "0.3", "-."),
     "failed": ("retrain failed", "0.3", "-."),
+}
+
+
+def trace_header(path: Path) -> list[str]:
+    """The column names of ``trace.csv``."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (the scenario runner writes it)")
+    with path.open(newline="") as f:
+        header = next(csv.reader(f), None)
+    if not header:
+        raise ValueError(f"{path}: empty, expected a header row")
+    return [h.strip() for h in header]
+
+
+def well_targets(header: list[str], well: int) -> list[str]:
+    """Column prefixes of the targets of ``well`` (``well1_q_l_lpm``), in trace order."""
+    return [h[: -len("_measured")] for h in header if h.startswith(f"well{well}_") and h.endswith("_measured")]
+
+
+# Axis labels of the targets the twins predict: (name, unit).
+TARGET_LABELS = {
+    "q_l_lpm": ("Q_l", "L/min"),
+    "p_rh_bar": ("P_rh", "bar a"),
+    "m_g_kg": ("m_g", "kg"),
+    "m_l_kg": ("m_l", "kg"),
 }
 
 
@@ -137,9 +165,13 @@ def scenario_figure(run: str | Path, out: str | Path | None = None) -> Path:
     name, well, fault_t = read_scorecard(run / "scorecard.json")
     events = read_events(run / "events.json")
     w = well or 1
-    pre = {t: f"well{w}_{t}_kg" for t in ("m_g", "m_l")}
-    cols = ["seq", "t_s", "posterior_version", f"well{w}_v_o"]
-    cols += [f"{p}_{c}" for p in pre.values() for c in TARGET_COLUMNS]
+    header = trace_header(run / "trace.csv")
+    pre = well_targets(header, w)
+    if not pre:
+        raise ValueError(f"{run / 'trace.csv'}: no target columns of well {w} (well{w}_*_measured)")
+    truth = f"truth_well{w}_v_o"
+    cols = ["seq", "t_s", "posterior_version"] + ([truth] if truth in header else [])
+    cols += [f"{p}_{c}" for p in pre for c in TARGET_COLUMNS]
     tr = read_trace(run / "trace.csv", cols)
 
     t = tr["t_s"]
@@ -147,23 +179,33 @@ def scenario_figure(run: str | Path, out: str | Path | None = None) -> Path:
     scale, unit = (3600.0, "h") if span > 2 * 3600 else (1.0, "s")
     x = t / scale
 
-    fig, axes = plt.subplots(4, 1, figsize=(10, 10), sharex=True, gridspec_kw={"height_ratios": [1, 2, 2, 1.3]})
-    ax_v, ax_g, ax_l, ax_z = axes
-    ax_v.plot(x, tr[f"well{w}_v_o"], color="k", lw=1.2, label=f"v_o,{w} (plant)")
+    ratios = [1.0] + [2.0] * len(pre) + [1.3]
+    fig, axes = plt.subplots(
+        len(ratios), 1, figsize=(10, 2.6 * len(ratios)), sharex=True, gridspec_kw={"height_ratios": ratios}
+    )
+    ax_v, ax_z, target_axes = axes[0], axes[-1], axes[1:-1]
+    v = tr.get(truth)
+    if v is not None and np.isfinite(v).any():
+        ax_v.plot(x, v, color="k", lw=1.2, label=f"v_o,{w} (ground truth, scoring only)")
+    else:
+        ax_v.text(0.5, 0.5, "no ground truth (sensors only)", ha="center", va="center", transform=ax_v.transAxes)
     ax_v.set_ylabel(f"v_o,{w} [1]")
-    ax_v.set_title("disturbance: reservoir valve opening", fontsize=10, loc="right")
+    ax_v.set_title("disturbance: reservoir valve opening (ground truth, unseen by the twin)", fontsize=10, loc="right")
 
-    for ax, short, p in ((ax_g, "m_g", pre["m_g"]), (ax_l, "m_l", pre["m_l"])):
+    for ax, p in zip(target_axes, pre, strict=True):
+        short, unit_y = TARGET_LABELS.get(p.split("_", 1)[1], (p, ""))
         lo, hi = tr[f"{p}_lower"], tr[f"{p}_upper"]
         ax.fill_between(x, lo, hi, color="tab:blue", alpha=0.25, lw=0, label="twin band")
-        ax.plot(x, tr[f"{p}_measured"], color="k", lw=0.7, label="measured")
+        ax.plot(x, tr[f"{p}_measured"], color="k", lw=0.6, label="measured")
         ax.plot(x, tr[f"{p}_frozen"], color="tab:purple", lw=1.0, ls="--", label="frozen model")
         ax.plot(x, tr[f"{p}_mean"], color="tab:blue", lw=1.2, label="twin mean", zorder=3)
-        ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 4))
-        ax.set_ylabel(f"{short},{w} [kg]")
+        ax.ticklabel_format(axis="y", style="plain", useOffset=False)
+        ax.set_ylabel(f"{short},{w} [{unit_y}]")
         ax.set_title(f"well {w} {short}", fontsize=10, loc="right")
 
-    for short, p, colour in (("m_g", pre["m_g"], "tab:blue"), ("m_l", pre["m_l"], "tab:brown")):
+    colours = ["tab:blue", "tab:brown", "tab:green", "tab:red"]
+    for p, colour in zip(pre, colours, strict=False):
+        short = TARGET_LABELS.get(p.split("_", 1)[1], (p, ""))[0]
         ax_z.step(x, tr[f"{p}_z"], where="post", color=colour, lw=1.0, label=f"Z {short}")
         ax_z.step(x, tr[f"{p}_threshold"], where="post", color=colour, lw=0.8, ls="--", label=f"threshold {short}")
     ax_z.set_ylabel("Z [1]")
@@ -184,7 +226,7 @@ def scenario_figure(run: str | Path, out: str | Path | None = None) -> Path:
         ax.grid(alpha=0.3)
 
     # One legend per data row (its own lines) and one for the markers, from the first row.
-    for ax in (ax_g, ax_z):
+    for ax in (target_axes[0], ax_z):
         h, lab = ax.get_legend_handles_labels()
         keep = {lb: hh for hh, lb in zip(h, lab, strict=True) if lb not in drawn and lb != "after the fault"}
         ax.legend(keep.values(), keep.keys(), fontsize=8, loc="upper left", ncol=4)

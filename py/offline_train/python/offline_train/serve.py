@@ -47,6 +47,7 @@ from . import band as bandmod
 from . import bus, doe, export, mcmc, narx
 from .config import BandConfig, _fill
 from .msgs import (
+    WELL_FIELDS,
     DoeRequest,
     Meas,
     MessageError,
@@ -244,9 +245,11 @@ def process_data(p: ProcessData, block_samples: int) -> TrainingData:
             f"{2 * block_samples} (two blocks of process.block_samples)"
         )
     wells = sorted(w.well for w in samples[0][1].wells)
+    # The sensors only: a virtual plant's ground-truth part, if a sender left it in, is
+    # never read (scripts/check_ground_truth.py).
     cols: dict[str, list[float]] = {"t_s": [], "p_pump_bar": []}
     for w in wells:
-        for v in ("q_g_slpm", "q_l_lpm", "p_rh_bar", "m_g_kg", "m_l_kg", "v_o"):
+        for v in WELL_FIELDS:
             cols[f"well{w}.{v}"] = []
     seg = np.zeros(len(samples), dtype=np.int64)
     prev: Meas | None = None
@@ -261,9 +264,8 @@ def process_data(p: ProcessData, block_samples: int) -> TrainingData:
         cols["p_pump_bar"].append(m.p_pump_bar)
         for w in wells:
             wm = by_well[w]
-            for v in ("q_g_slpm", "q_l_lpm", "p_rh_bar", "m_g_kg", "m_l_kg"):
+            for v in WELL_FIELDS:
                 cols[f"well{w}.{v}"].append(getattr(wm, v))
-            cols[f"well{w}.v_o"].append(math.nan if wm.v_o is None else wm.v_o)
     data = {k: np.asarray(v, dtype=np.float64) for k, v in cols.items()}
     # Block index inside each segment, then one id per (segment, block).
     pos = narx.experiment_positions(seg)
