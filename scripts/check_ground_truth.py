@@ -42,7 +42,7 @@ FORBIDDEN = re.compile(r"\b(truth|GroundTruth|WellTruth|ground_truth)\b")
 
 def rust_code(text: str) -> str:
     """The Rust source without comments (line and block) and string literals."""
-    text = re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
+    text = re.sub(r"/\*.*?\*/", " ", text, flags=re.DOTALL)
     text = re.sub(r'"(?:\\.|[^"\\])*"', '""', text)
     return re.sub(r"//[^\n]*", "", text)
 
@@ -57,7 +57,9 @@ def python_code(text: str) -> str:
     lines: dict[int, list[str]] = {}
     for line, s in out:
         lines.setdefault(line, []).append(s)
-    return "\n".join(" ".join(lines.get(i, [])).strip() for i in range(1, max(lines, default=0) + 1))
+    return "\n".join(
+        " ".join(lines.get(i, [])).strip() for i in range(1, max(lines, default=0) + 1)
+    )
 
 
 def files(entries: list[str], suffix: str) -> list[Path]:
@@ -69,7 +71,9 @@ def files(entries: list[str], suffix: str) -> list[Path]:
         elif p.is_file():
             found.append(p)
         else:
-            raise SystemExit(f"check_ground_truth: {e} does not exist (update the list in this script)")
+            raise SystemExit(
+                f"check_ground_truth: {e} does not exist (update the list in this script)"
+            )
     return found
 
 
@@ -82,7 +86,9 @@ def violations() -> list[str]:
         for i, line in enumerate(code.splitlines(), 1):
             m = FORBIDDEN.search(line)
             if m:
-                bad.append(f"{path.relative_to(ROOT)}: reads ground truth ({m.group(1)}): {line.strip()}")
+                bad.append(
+                    f"{path.relative_to(ROOT)}: reads ground truth ({m.group(1)}): {line.strip()}"
+                )
     return bad
 
 

@@ -13,6 +13,8 @@ step "clippy"
 cargo clippy --workspace --all-targets --locked -- -D warnings
 step "domain crates stay pure"
 .venv/bin/python scripts/check_crate_deps.py
+step "the sensor-only paths read no ground truth"
+.venv/bin/python scripts/check_ground_truth.py
 step "dashboard assets match the pinned chart library"
 (cd web && npm run --silent check)
 step "cargo test"

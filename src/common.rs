@@ -78,3 +78,52 @@ pub fn report_error(e: &anyhow::Error) -> std::process::ExitCode {
     }
     std::process::ExitCode::FAILURE
 }
+
+/// The Python interpreter with the offline_train package: `explicit` if given, else
+/// `$GASLIFT_PYTHON`, else `.venv/bin/python` (scripts/setup.sh), else `python3`.
+pub fn python_interpreter(explicit: Option<&std::path::Path>) -> std::path::PathBuf {
+    if let Some(p) = explicit {
+        return p.to_path_buf();
+    }
+    if let Some(p) = std::env::var_os("GASLIFT_PYTHON") {
+        return p.into();
+    }
+    let venv = std::path::Path::new(".venv/bin/python");
+    if venv.exists() {
+        venv.to_path_buf()
+    } else {
+        std::path::PathBuf::from("python3")
+    }
+}
+
+/// Run `python -m offline_train <args>` to draw a figure; a failure is reported, not fatal
+/// (the data files are written already). The figure's path when it was drawn.
+pub fn draw_with_python(
+    python: &std::path::Path,
+    args: &[&std::ffi::OsStr],
+    figure: std::path::PathBuf,
+) -> Option<std::path::PathBuf> {
+    let out = std::process::Command::new(python)
+        .args(["-m", "offline_train"])
+        .args(args)
+        .output();
+    match out {
+        Ok(o) if o.status.success() => Some(figure),
+        Ok(o) => {
+            tracing::warn!(
+                "{} not drawn: {}",
+                figure.display(),
+                String::from_utf8_lossy(&o.stderr).trim()
+            );
+            None
+        }
+        Err(e) => {
+            tracing::warn!(
+                "{} not drawn: running {}: {e}",
+                figure.display(),
+                python.display()
+            );
+            None
+        }
+    }
+}

@@ -350,12 +350,14 @@ pub fn levels_of(spec: &twin_core::Spec) -> Vec<Level> {
         }
     }
     out.sort_by(|a, b| a.noise_k.total_cmp(&b.noise_k));
-    out.dedup_by(|a, b| (a.noise_k - b.noise_k).abs() < 1e-12 && {
-        // Keep the coverage name rather than "file" for the same noise_k.
-        if b.name == "file" {
-            b.name = a.name.clone();
+    out.dedup_by(|a, b| {
+        (a.noise_k - b.noise_k).abs() < 1e-12 && {
+            // Keep the coverage name rather than "file" for the same noise_k.
+            if b.name == "file" {
+                b.name = a.name.clone();
+            }
+            true
         }
-        true
     });
     out
 }
@@ -567,6 +569,13 @@ pub struct BatchArgs {
     /// Evaluate in f32 (the twin's default is f64).
     #[arg(long)]
     pub f32: bool,
+    /// Do not draw false_alarm.png.
+    #[arg(long)]
+    pub no_figure: bool,
+    /// Python interpreter with the offline_train package (for the figure) [default:
+    /// $GASLIFT_PYTHON, .venv/bin/python, python3].
+    #[arg(long, value_name = "FILE")]
+    pub python: Option<PathBuf>,
 }
 
 /// `false_alarm.json`.
@@ -779,6 +788,17 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     write_outputs(&report, &args.out)?;
+    if !args.no_figure {
+        crate::common::draw_with_python(
+            &crate::common::python_interpreter(args.python.as_deref()),
+            &[
+                "false-alarm-figure".as_ref(),
+                "--run".as_ref(),
+                args.out.as_os_str(),
+            ],
+            args.out.join("false_alarm.png"),
+        );
+    }
     let table = format_report(&report);
     Ok((report, table))
 }
@@ -821,9 +841,10 @@ fn write_outputs(r: &BatchReport, dir: &Path) -> anyhow::Result<()> {
         );
         for f in &faults {
             let d = &s.delays_s[*f];
-            let mean = d.iter().all(Option::is_some).then(|| {
-                d.iter().flatten().sum::<f64>() / d.len().max(1) as f64
-            });
+            let mean = d
+                .iter()
+                .all(Option::is_some)
+                .then(|| d.iter().flatten().sum::<f64>() / d.len().max(1) as f64);
             let _ = write!(csv, ",{}", opt(mean));
         }
         csv.push('\n');
@@ -844,7 +865,16 @@ pub fn format_report(r: &BatchReport) -> String {
     let _ = writeln!(
         out,
         "{:>8} {:>8} {:>5} {:>5} {:>9} {:>8} {:>10} {:>10} {:>10} {:>11}",
-        "level", "noise_k", "MH", "sens", "coverage", "alarms", "FA/24h", "ARL_d", "ARL_lo95", "mean_delay"
+        "level",
+        "noise_k",
+        "MH",
+        "sens",
+        "coverage",
+        "alarms",
+        "FA/24h",
+        "ARL_d",
+        "ARL_lo95",
+        "mean_delay"
     );
     let row = |out: &mut String, s: &SettingReport, mark: &str| {
         let _ = writeln!(
@@ -857,9 +887,11 @@ pub fn format_report(r: &BatchReport) -> String {
             100.0 * s.coverage_nofault,
             s.false_alarms,
             s.false_alarms_per_24h,
-            s.arl_days.map_or(format!(">{:.0}", s.nofault_days), |a| format!("{a:.2}")),
+            s.arl_days
+                .map_or(format!(">{:.0}", s.nofault_days), |a| format!("{a:.2}")),
             s.arl_days_lower95,
-            s.mean_delay_s.map_or("missed".into(), |d| format!("{d:.0} s")),
+            s.mean_delay_s
+                .map_or("missed".into(), |d| format!("{d:.0} s")),
         );
     };
     for s in &r.settings {
@@ -873,7 +905,10 @@ pub fn format_report(r: &BatchReport) -> String {
         row(&mut out, s, mark);
     }
     if let Some(p) = &r.paper {
-        let _ = writeln!(out, "the paper's (MH 100, sensitivity 1) at the file's level:");
+        let _ = writeln!(
+            out,
+            "the paper's (MH 100, sensitivity 1) at the file's level:"
+        );
         row(&mut out, p, "");
     }
     let _ = writeln!(out, "rule: {}", r.rule);
@@ -936,7 +971,12 @@ mod tests {
     fn run(k_need: Vec<Vec<f32>>, fault: Option<f64>) -> RunResult {
         let n = k_need[0].len();
         RunResult {
-            label: if fault.is_some() { "f/seed1" } else { "nofault/seed1" }.into(),
+            label: if fault.is_some() {
+                "f/seed1"
+            } else {
+                "nofault/seed1"
+            }
+            .into(),
             fault: fault.map(|t_s| Fault { t_s, well: 1 }),
             targets: (0..k_need.len()).map(|i| format!("t{i}")).collect(),
             t_s: (0..n).map(|i| i as f64).collect(),
@@ -960,8 +1000,14 @@ mod tests {
         b[500..].iter_mut().for_each(|v| *v = 10.0);
         let fault = run(vec![vec![0.0; 1000], b], Some(500.0));
         let levels = [
-            Level { name: "low".into(), noise_k: 2.0 },
-            Level { name: "high".into(), noise_k: 4.0 },
+            Level {
+                name: "low".into(),
+                noise_k: 2.0,
+            },
+            Level {
+                name: "high".into(),
+                noise_k: 4.0,
+            },
         ];
         let s = sweep(&[nofault, fault], &levels, &[50], &[0, 2]).unwrap();
         let get = |k: f64, sens: usize| {
@@ -999,7 +1045,10 @@ mod tests {
         }
         assert!(ev.iter().any(|e| e.kind == EventKind::Ramp));
         assert!(ev.iter().any(|e| e.kind == EventKind::Step));
-        assert!(ev.windows(2).any(|w| w[0].t_s == w[1].t_s), "no joint moves");
+        assert!(
+            ev.windows(2).any(|w| w[0].t_s == w[1].t_s),
+            "no joint moves"
+        );
         let mut s = Scenario::from_file("scenarios/baseline.toml").unwrap();
         s.duration_s = 10.0 * DAY_S;
         s.events = ev;

@@ -144,18 +144,7 @@ impl ScenarioArgs {
     }
 
     fn python(&self) -> PathBuf {
-        if let Some(p) = &self.python {
-            return p.clone();
-        }
-        if let Some(p) = std::env::var_os("GASLIFT_PYTHON") {
-            return p.into();
-        }
-        let venv = Path::new(".venv/bin/python");
-        if venv.exists() {
-            venv.to_path_buf()
-        } else {
-            PathBuf::from("python3")
-        }
+        crate::common::python_interpreter(self.python.as_deref())
     }
 }
 
@@ -615,25 +604,15 @@ fn start_trainer(
 /// Draw scenario.png with the Python package; a failure is reported, not fatal (the data
 /// files are written already).
 fn draw_figure(args: &ScenarioArgs) -> Option<PathBuf> {
-    let python = args.python();
-    let out = std::process::Command::new(&python)
-        .args(["-m", "offline_train", "scenario-figure", "--run"])
-        .arg(&args.out)
-        .output();
-    match out {
-        Ok(o) if o.status.success() => Some(args.out.join("scenario.png")),
-        Ok(o) => {
-            tracing::warn!(
-                "scenario.png not drawn: {}",
-                String::from_utf8_lossy(&o.stderr).trim()
-            );
-            None
-        }
-        Err(e) => {
-            tracing::warn!("scenario.png not drawn: running {}: {e}", python.display());
-            None
-        }
-    }
+    crate::common::draw_with_python(
+        &args.python(),
+        &[
+            "scenario-figure".as_ref(),
+            "--run".as_ref(),
+            args.out.as_os_str(),
+        ],
+        args.out.join("scenario.png"),
+    )
 }
 
 /// The summary as a table, for the terminal.

@@ -444,6 +444,25 @@ fn run_typed<T: Real>(
         "twin running"
     );
 
+    // Free-run forecasts on a thread of their own: one costs as much as a hundred steps, and
+    // the step loop (the lockstep clock's go-ahead) must not wait for it. A job that finds
+    // the worker busy is skipped: a forecast is a view of now, not a record to complete.
+    let (fc_tx, fc_rx) = std::sync::mpsc::sync_channel::<ForecastJob<T>>(1);
+    let forecaster = std::thread::Builder::new()
+        .name("twin-forecast".into())
+        .spawn(move || {
+            while let Ok(job) = fc_rx.recv() {
+                match job.run() {
+                    Ok(f) => {
+                        if let Err(e) = forecast_pub.put(&f) {
+                            tracing::warn!("publishing twin/forecast: {e}");
+                        }
+                    }
+                    Err(e) => tracing::warn!("forecast at seq {}: {e}", job.seq),
+                }
+            }
+        })
+        .context("starting the forecast thread")?;
     let mut lp = StepLoop::<T>::new(config, &swap, frozen);
     let twin_run_id = format!(
         "twin-{}-{}",
@@ -573,14 +592,27 @@ fn run_typed<T: Real>(
                 cognitive_pub.put(&g).context("publishing twin/cognitive")?;
             }
         }
-        if let Some(f) = out.forecast {
-            forecast_pub.put(&f).context("publishing twin/forecast")?;
+        if let Some(job) = out.forecast {
+            match fc_tx.try_send(job) {
+                Ok(()) => {}
+                Err(std::sync::mpsc::TrySendError::Full(_)) => lp.forecasts_skipped += 1,
+                Err(std::sync::mpsc::TrySendError::Disconnected(_)) => {
+                    anyhow::bail!("the forecast thread stopped")
+                }
+            }
         }
         if let Some(w) = out.window {
             window.store(Arc::new(w));
         }
     }
-    tracing::info!(preds = lp.preds_out, gaps = lp.gaps, "twin stopped");
+    drop(fc_tx);
+    let _ = forecaster.join();
+    tracing::info!(
+        preds = lp.preds_out,
+        gaps = lp.gaps,
+        forecasts_skipped = lp.forecasts_skipped,
+        "twin stopped"
+    );
     Ok(())
 }
 
@@ -617,10 +649,50 @@ fn handle_push<T: Real>(
 }
 
 /// What one measurement produced.
-struct StepOutput {
+struct StepOutput<T: Real> {
     pred: Option<Pred>,
-    forecast: Option<Forecast>,
+    forecast: Option<ForecastJob<T>>,
     window: Option<SmokeWindow>,
+}
+
+/// A free-run forecast to compute off the step loop: the posterior that served the sample,
+/// the history after it and the member subset.
+struct ForecastJob<T: Real> {
+    posterior: Arc<Posterior<T>>,
+    hist: History,
+    members: Vec<usize>,
+    horizon: usize,
+    run_id: String,
+    seq: u64,
+    t_s: f64,
+}
+
+impl<T: Real> ForecastJob<T> {
+    fn run(&self) -> twin_core::Result<Forecast> {
+        let p = &self.posterior;
+        let fr = free_run(p, &self.hist, self.horizon, Some(&self.members))?;
+        let targets = p
+            .spec
+            .networks
+            .iter()
+            .zip(&fr.bands)
+            .map(|(ns, bands)| TargetForecast {
+                name: ns.target.clone(),
+                mean: bands.iter().map(|b| b.mean).collect(),
+                lower: bands.iter().map(|b| b.lower).collect(),
+                upper: bands.iter().map(|b| b.upper).collect(),
+            })
+            .collect();
+        Ok(Forecast {
+            schema_version: Forecast::SCHEMA_VERSION,
+            run_id: self.run_id.clone(),
+            seq: self.seq,
+            t_s: self.t_s,
+            dt_s: p.spec.dt_s,
+            posterior_version: p.spec.version,
+            targets,
+        })
+    }
 }
 
 /// The per-sample state of the twin: history, evaluators, counters. No IO, so tests can
@@ -646,6 +718,8 @@ struct StepLoop<T: Real> {
     smoke_window: usize,
     /// Version the forecast member subset was drawn for.
     members_for: (u64, Vec<usize>),
+    /// Forecasts not made because the forecast thread was still busy.
+    forecasts_skipped: u64,
     warned_bad_sample: Instant,
 }
 
@@ -673,11 +747,12 @@ impl<T: Real> StepLoop<T> {
             forecast_members: config.settings.forecast_members,
             smoke_window: config.settings.smoke_window,
             members_for: (0, Vec::new()),
+            forecasts_skipped: 0,
             warned_bad_sample: Instant::now() - Duration::from_secs(10),
         }
     }
 
-    fn on_meas(&mut self, meas: &Meas, swap: &HotSwap<T>) -> StepOutput {
+    fn on_meas(&mut self, meas: &Meas, swap: &HotSwap<T>) -> StepOutput<T> {
         let mut out = StepOutput {
             pred: None,
             forecast: None,
@@ -727,7 +802,12 @@ impl<T: Real> StepLoop<T> {
         if self.hist.ready() {
             let p = swap.load();
             for (net, recent) in self.recent.iter_mut().enumerate() {
-                let mut r = Vec::new();
+                // The oldest row's buffer is reused once the window is full.
+                let mut r = if recent.len() >= self.smoke_window {
+                    recent.pop_front().unwrap_or_default()
+                } else {
+                    Vec::new()
+                };
                 if self.hist.regressors_into(net, &mut r) {
                     recent.push_back(r);
                     while recent.len() > self.smoke_window {
@@ -745,7 +825,7 @@ impl<T: Real> StepLoop<T> {
                 });
             }
             if self.forecast_every > 0 && meas.seq.is_multiple_of(self.forecast_every) {
-                match self.forecast(&p, meas) {
+                match self.forecast_job(p, meas) {
                     Ok(f) => out.forecast = Some(f),
                     Err(e) => self.warn_bad_sample(&format!("forecast at seq {}: {e}", meas.seq)),
                 }
@@ -795,32 +875,23 @@ impl<T: Real> StepLoop<T> {
         })
     }
 
-    fn forecast(&mut self, p: &Posterior<T>, meas: &Meas) -> twin_core::Result<Forecast> {
+    fn forecast_job(
+        &mut self,
+        p: Arc<Posterior<T>>,
+        meas: &Meas,
+    ) -> twin_core::Result<ForecastJob<T>> {
         if self.members_for.0 != p.spec.version {
             let kp = self.forecast_members.min(p.k);
             self.members_for = (p.spec.version, random_subset(p.k, kp, p.spec.version)?);
         }
-        let fr = free_run(p, &self.hist, self.horizon, Some(&self.members_for.1))?;
-        let targets = p
-            .spec
-            .networks
-            .iter()
-            .zip(&fr.bands)
-            .map(|(ns, bands)| TargetForecast {
-                name: ns.target.clone(),
-                mean: bands.iter().map(|b| b.mean).collect(),
-                lower: bands.iter().map(|b| b.lower).collect(),
-                upper: bands.iter().map(|b| b.upper).collect(),
-            })
-            .collect();
-        Ok(Forecast {
-            schema_version: Forecast::SCHEMA_VERSION,
+        Ok(ForecastJob {
+            members: self.members_for.1.clone(),
+            hist: self.hist.clone(),
+            horizon: self.horizon,
             run_id: meas.run_id.clone(),
             seq: meas.seq,
             t_s: meas.t_s,
-            dt_s: p.spec.dt_s,
-            posterior_version: p.spec.version,
-            targets,
+            posterior: p,
         })
     }
 

@@ -72,7 +72,10 @@ fn twin_output(run: &std::path::Path) -> (Vec<String>, Vec<serde_json::Value>) {
     let keep: Vec<usize> = (0..header.len())
         .filter(|&i| !header[i].starts_with("truth_"))
         .collect();
-    assert!(keep.len() < header.len(), "trace.csv has no ground-truth column");
+    assert!(
+        keep.len() < header.len(),
+        "trace.csv has no ground-truth column"
+    );
     let rows = lines
         .map(|l| {
             let cells: Vec<&str> = l.split(',').collect();
@@ -155,7 +158,11 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
     // lags, is clearly worse there.
     let m = &c.mae_after_fault["well1.q_l_lpm"];
     let frozen = m.frozen.unwrap();
-    assert!(frozen > 1.5 * m.twin, "Q_l: frozen {frozen} vs twin {}", m.twin);
+    assert!(
+        frozen > 1.5 * m.twin,
+        "Q_l: frozen {frozen} vs twin {}",
+        m.twin
+    );
     assert_eq!(out.summary.missed_predictions, 0);
     for f in ["scorecard.json", "trace.csv", "events.json", "run.mcap"] {
         assert!(dir.path().join("run").join(f).exists(), "{f} missing");
@@ -172,12 +179,22 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
     let (rows_b, events_b) = twin_output(&dir.path().join("truth"));
     assert_eq!(rows_a.len(), rows_b.len());
     for (k, (a, b)) in rows_a.iter().zip(&rows_b).enumerate() {
-        assert_eq!(a, b, "trace row {k} differs between sensors-only and ground truth");
+        assert_eq!(
+            a, b,
+            "trace row {k} differs between sensors-only and ground truth"
+        );
     }
     assert_eq!(events_a, events_b);
     // The ground-truth run did carry the truth (the check above is not vacuous).
     let csv = std::fs::read_to_string(dir.path().join("truth/trace.csv")).unwrap();
-    assert!(csv.lines().nth(10).unwrap().split(',').nth(5).is_some_and(|c| !c.is_empty()));
+    assert!(
+        csv.lines()
+            .nth(10)
+            .unwrap()
+            .split(',')
+            .nth(5)
+            .is_some_and(|c| !c.is_empty())
+    );
 }
 
 #[test]

@@ -84,6 +84,10 @@ def test_python_subscriber_decodes_plant_meas():
         # simulator's ground truth in its own part (holdups positive, openings in (0, 1]).
         assert m["p_pump_bar"] > 1.0
         for w in m["wells"]:
-            assert w["p_rh_bar"] > 0.9 and w["q_l_lpm"] > 0 and set(w) == {"well", "q_g_slpm", "q_l_lpm", "p_rh_bar"}
+            assert (
+                w["p_rh_bar"] > 0.9
+                and w["q_l_lpm"] > 0
+                and set(w) == {"well", "q_g_slpm", "q_l_lpm", "p_rh_bar"}
+            )
         for w in m["truth"]["wells"]:
             assert w["m_l_kg"] > 0 and w["m_g_kg"] > 0 and 0 < w["v_o"] <= 1

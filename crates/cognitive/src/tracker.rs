@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, TrackerError};
 
-/// Tracker settings (the paper: MH = 100, sensitivity 1).
+/// Tracker settings (the paper: MH = 100, sensitivity 1; the default: docs/DETECTION.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackerConfig {
@@ -24,11 +24,10 @@ pub struct TrackerConfig {
 }
 
 impl Default for TrackerConfig {
+    /// The shipped default, one fact kept in one place: plant_sim's scenario default (chosen
+    /// by the false-alarm analysis, docs/DETECTION.md).
     fn default() -> Self {
-        Self {
-            horizon_samples: 100,
-            sensitivity: 1,
-        }
+        plant_sim::TrackerConfig::default().into()
     }
 }
 
@@ -43,6 +42,12 @@ impl From<plant_sim::TrackerConfig> for TrackerConfig {
 }
 
 impl TrackerConfig {
+    /// The paper's tracker: MH = 100, sensitivity 1.
+    pub const PAPER: TrackerConfig = TrackerConfig {
+        horizon_samples: 100,
+        sensitivity: 1,
+    };
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.horizon_samples == 0 {
             return Err(ConfigError::new(
@@ -336,8 +341,8 @@ mod tests {
     }
 
     #[test]
-    fn fires_only_above_the_sensitivity_with_the_paper_defaults() {
-        let mut t = Tracker::new(TrackerConfig::default()).unwrap();
+    fn fires_only_above_the_sensitivity_with_the_papers_settings() {
+        let mut t = Tracker::new(TrackerConfig::PAPER).unwrap();
         let s = t.update(&sample(2.0)).unwrap();
         assert_eq!((s.z, s.fired), (1, false));
         for _ in 0..98 {
@@ -353,7 +358,7 @@ mod tests {
 
     #[test]
     fn reset_restarts_the_window() {
-        let mut t = Tracker::new(TrackerConfig::default()).unwrap();
+        let mut t = Tracker::new(TrackerConfig::PAPER).unwrap();
         for _ in 0..5 {
             t.update(&sample(3.0)).unwrap();
         }

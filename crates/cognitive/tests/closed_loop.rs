@@ -15,6 +15,15 @@ use cognitive::tracker::TargetSample;
 use common::Trajectory;
 use plant_sim::Inputs;
 
+/// The node with the paper's tracker (MH 100, sensitivity 1): these traces test the node's
+/// logic, independent of the shipped tracker default.
+fn paper_node() -> NodeConfig {
+    NodeConfig {
+        tracker: cognitive::tracker::TrackerConfig::PAPER,
+        ..NodeConfig::default()
+    }
+}
+
 /// Band half-widths of the physics twin: m_g [kg], m_l [kg].
 const HALF_WIDTH: [f64; 2] = [1e-5, 5e-3];
 /// Samples the "trainer" takes from request to swap (the plant keeps running).
@@ -185,7 +194,7 @@ fn doe_state(plan: &RetrainPlan) -> &cognitive::node::DoeState {
 #[test]
 fn scenario1_step_of_well_1_is_identified_retrained_and_covered_again() {
     let t = common::simulate(1000, 21, |k| with_v_o(0, if k >= 300 { 0.6 } else { 0.8 }));
-    let out = run_loop(&t, NodeConfig::default());
+    let out = run_loop(&t, paper_node());
     eprintln!("scenario 1: {out:?}");
     assert_eq!(out.triggers.len(), 1, "{out:?}");
     assert!(out.triggers[0] <= 305, "detected at {}", out.triggers[0]);
@@ -201,7 +210,7 @@ fn scenario1_step_of_well_1_is_identified_retrained_and_covered_again() {
 #[test]
 fn scenario2_identified_recovers_within_600_s() {
     let t = common::simulate(1000, 22, |k| with_v_o(1, if k >= 300 { 0.1 } else { 0.4 }));
-    let out = run_loop(&t, NodeConfig::default());
+    let out = run_loop(&t, paper_node());
     eprintln!("scenario 2 identified: {out:?}");
     let plan = &out.plans[0];
     assert_eq!(plan.wells, vec![2]);
@@ -217,7 +226,7 @@ fn scenario2_unidentified_waits_for_process_data_like_the_paper() {
         &t,
         NodeConfig {
             identification: false,
-            ..NodeConfig::default()
+            ..paper_node()
         },
     );
     eprintln!("scenario 2 unidentified: {out:?}");
@@ -237,7 +246,7 @@ fn scenario3_ramp_of_well_3_is_planned_along_its_slope() {
     let t = common::simulate(1200, 24, |k| {
         with_v_o(2, 0.6 + SLOPE * k.saturating_sub(300) as f64)
     });
-    let out = run_loop(&t, NodeConfig::default());
+    let out = run_loop(&t, paper_node());
     eprintln!("scenario 3: {out:?}");
     let plan = &out.plans[0];
     assert_eq!(plan.wells, vec![3]);

@@ -143,9 +143,18 @@ fn report(seq: u64, verdict: Option<Verdict>) -> IdentificationReport {
 
 use NodeState::*;
 
+/// The node with the paper's tracker (MH 100, sensitivity 1): these traces test the node's
+/// logic, independent of the shipped tracker default.
+fn paper_node() -> NodeConfig {
+    NodeConfig {
+        tracker: cognitive::tracker::TrackerConfig::PAPER,
+        ..NodeConfig::default()
+    }
+}
+
 #[test]
 fn identified_step_is_retrained_from_a_doe_and_settles() {
-    let mut d = Driver::new(NodeConfig::default());
+    let mut d = Driver::new(paper_node());
     d.samples(150, &[], None);
     // Well 1 leaves the band; the estimator names it three samples later.
     d.samples(3, &["well1.m_g_kg", "well1.m_l_kg"], None);
@@ -205,7 +214,7 @@ fn unidentified_drift_waits_for_5000_samples_of_process_data() {
     // The paper's scenario 2: identification off.
     let mut d = Driver::new(NodeConfig {
         identification: false,
-        ..NodeConfig::default()
+        ..paper_node()
     });
     d.samples(2700, &[], None);
     d.samples(4999, &["well2.m_l_kg"], None);
@@ -258,7 +267,7 @@ fn unidentified_drift_waits_for_5000_samples_of_process_data() {
 
 #[test]
 fn failed_and_timed_out_trainings_return_to_tracking() {
-    let mut d = Driver::new(NodeConfig::default());
+    let mut d = Driver::new(paper_node());
     let ramp = Verdict {
         well: 3,
         estimate: 0.55,
@@ -317,7 +326,7 @@ fn gap_restarts_collection_and_an_outside_swap_ends_it() {
     let mut d = Driver::new(NodeConfig {
         data_wait_samples: 1000,
         refractory_samples: 50,
-        ..NodeConfig::default()
+        ..paper_node()
     });
     d.samples(100, &[], None);
     // No well named within 60 samples: unidentified, collecting.
@@ -343,7 +352,7 @@ fn gap_restarts_collection_and_an_outside_swap_ends_it() {
 
 #[test]
 fn late_identification_ends_the_wait_for_process_data() {
-    let mut d = Driver::new(NodeConfig::default());
+    let mut d = Driver::new(paper_node());
     d.samples(100, &[], None);
     // A slow drift: the trackers fire long before the estimator is sure.
     d.samples(150, &["well3.m_l_kg"], None);
@@ -377,7 +386,7 @@ fn late_identification_ends_the_wait_for_process_data() {
     // With identification off the same verdict is ignored.
     let mut off = Driver::new(NodeConfig {
         identification: false,
-        ..NodeConfig::default()
+        ..paper_node()
     });
     off.samples(100, &[], None);
     off.samples(150, &["well3.m_l_kg"], Some(slow));
@@ -387,7 +396,7 @@ fn late_identification_ends_the_wait_for_process_data() {
 
 #[test]
 fn bad_inputs_are_errors_that_leave_the_node_unchanged() {
-    let mut d = Driver::new(NodeConfig::default());
+    let mut d = Driver::new(paper_node());
     d.samples(3, &["well1.m_g_kg"], None);
     let before = serde_json::to_value(&d.node).unwrap();
     let repeat = Input::Sample(Sample {

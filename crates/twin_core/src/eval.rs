@@ -152,6 +152,22 @@ pub(crate) fn forward<T: Real>(
                 cur[s..s + n_out].copy_from_slice(&l.b[(m0 + i) * n_out..(m0 + i + 1) * n_out]);
             }
         }
+        if tb == 1 {
+            // One time step (the twin's step): each member's product is a matrix-vector
+            // product of a few thousand multiply-adds, for which a matrix product's set-up per
+            // call costs as much as the work; plain axpy loops over contiguous columns.
+            for i in 0..kb {
+                let w = &l.w[(m0 + i) * n_out * n_in..(m0 + i + 1) * n_out * n_in];
+                let (pi, ci) = (&prev[i * n_in..(i + 1) * n_in], i * n_out);
+                let c = &mut cur[ci..ci + n_out];
+                for (col, &pc) in pi.iter().enumerate() {
+                    for (cv, &wv) in c.iter_mut().zip(&w[col * n_out..(col + 1) * n_out]) {
+                        *cv += wv * pc;
+                    }
+                }
+            }
+            continue;
+        }
         for i in 0..kb {
             let m = m0 + i;
             let lhs = MatRef::from_column_major_slice(

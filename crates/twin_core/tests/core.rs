@@ -172,7 +172,13 @@ fn history_builds_lagged_columns_and_rejects_bad_samples() {
         ]
     );
     let e = h
-        .push(|v| if v == "well2.p_rh_bar" { None } else { Some(1.0) })
+        .push(|v| {
+            if v == "well2.p_rh_bar" {
+                None
+            } else {
+                Some(1.0)
+            }
+        })
         .unwrap_err();
     assert!(e.to_string().contains("well2.p_rh_bar"), "{e}");
     let e = h

@@ -72,7 +72,7 @@ def test_ranking_puts_each_wells_own_inputs_first(quick_run: Path) -> None:
     # of its value, at the sensor noise's level, so its second place is not asserted.)
     rank = json.loads((quick_run / "rank.json").read_text())["per_output"]
     for i in (1, 2, 3):
-        assert list(rank[f"well{i}.q_l"]["by_variable"])[0] == "p_pump_bar", rank[f"well{i}.q_l"]
+        assert next(iter(rank[f"well{i}.q_l"]["by_variable"])) == "p_pump_bar", rank[f"well{i}.q_l"]
         top2 = set(list(rank[f"well{i}.p_rh"]["by_variable"])[:2])
         assert top2 == {f"well{i}.q_g_slpm", "p_pump_bar"}, rank[f"well{i}.p_rh"]["by_variable"]
 

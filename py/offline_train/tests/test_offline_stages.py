@@ -49,7 +49,7 @@ def test_target_kinds() -> None:
     assert [t for _, t, w in narx.gaslift_targets() if w == 2] == ["well2.q_l_lpm", "well2.p_rh_bar"]
     assert [n for n, _, _ in narx.gaslift_targets("holdups")][:2] == ["well1.m_g", "well1.m_l"]
     assert [r.var for r in narx.gaslift_regressors(3, 2, 1, "holdups")][2:] == ["well3.m_g_kg", "well3.m_l_kg"]
-    with pytest.raises(ValueError, match="model.targets must be one of measured, holdups"):
+    with pytest.raises(ValueError, match=r"model\.targets must be one of measured, holdups"):
         narx.gaslift_targets("flows")
 
 

@@ -449,3 +449,15 @@ def test_turnaround_under_60_s(mode: str, tmp_path: Path) -> None:
     stages = json.loads((tmp_path / "posterior_v2.json").read_text())["wall_s"]
     print(f"\n{mode}: request to pushed status {wall:.1f} s (service: {pushed.wall_s:.1f} s); stages {stages}")
     assert wall < 60.0
+
+
+def test_noise_std_is_recalibrated_at_a_level_the_validation_rows_can_estimate() -> None:
+    levels = {"0.99": 1.9, "0.995": 2.1, "0.999": 2.6}
+    # Enough rows: the target itself.
+    assert serve.calibration_level(0.999, 2.6, levels, 60_000) == (0.999, 2.6)
+    # 1000 rows leave one exceedance at 99.9 %: the highest level with 20 of them.
+    assert serve.calibration_level(0.999, 2.6, levels, 1000) == (0.99, 1.9)
+    assert serve.calibration_level(0.999, 2.6, levels, 4000) == (0.995, 2.1)
+    # No recorded levels, or none usable: the target (the old behaviour).
+    assert serve.calibration_level(0.999, 2.6, {}, 1000) == (0.999, 2.6)
+    assert serve.calibration_level(0.999, 2.6, levels, 100) == (0.999, 2.6)

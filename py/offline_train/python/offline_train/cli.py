@@ -1,5 +1,5 @@
 """``python -m offline_train`` / ``offline-train``: one subcommand per stage, ``pipeline``, ``push``,
-``serve`` (the online-learning service) and ``scenario-figure``."""
+``serve`` (the online-learning service), ``scenario-figure`` and ``false-alarm-figure``."""
 
 from __future__ import annotations
 
@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     q = sub.add_parser("scenario-figure", help="the paper's scenario figure from a scenario run folder")
     q.add_argument("--run", type=Path, required=True, help="folder with trace.csv, events.json, scorecard.json")
     q.add_argument("--out", type=Path, default=None, help="output PNG (default RUN/scenario.png)")
+    q = sub.add_parser("false-alarm-figure", help="the trade-off figure of `sensitivity batch` from its folder")
+    q.add_argument("--run", type=Path, required=True, help="folder with false_alarm.json")
+    q.add_argument("--out", type=Path, default=None, help="output PNG (default RUN/false_alarm.png)")
     args = ap.parse_args(argv)
     try:
         if args.cmd == "serve":
@@ -46,6 +49,11 @@ def main(argv: list[str] | None = None) -> int:
             from .scenario_figure import scenario_figure
 
             print(f"wrote {scenario_figure(args.run, args.out)}")
+            return 0
+        if args.cmd == "false-alarm-figure":
+            from .false_alarm_figure import false_alarm_figure
+
+            print(f"wrote {false_alarm_figure(args.run, args.out)}")
             return 0
         if args.cmd == "push":
             from .bus import push_posterior

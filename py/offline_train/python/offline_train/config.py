@@ -47,6 +47,9 @@ class LipschitzConfig:
     n_a: int = 0
     """Override of the chosen N_a for the later stages (0: use the Lipschitz choice)."""
     n_b: int = 0
+    per_network: bool = False
+    """Each network takes the orders the index chose for its own target (false: the largest
+    over all networks, for every network, as the paper's one structure)."""
 
 
 @dataclass
@@ -59,6 +62,8 @@ class HyperbandConfig:
     max_layers: int = 4
     max_units: int = 100
     """Caps on the paper's space (1-4 layers, 20-100 units); the quick config lowers them."""
+    activations: list[str] = field(default_factory=lambda: ["relu", "tanh"])
+    """The activations searched (the paper's two by default)."""
     hidden: list[int] = field(default_factory=lambda: [60])
     """Used when Hyperband is disabled."""
     activation: str = "relu"

@@ -18,18 +18,23 @@ Suggest = Callable[[optuna.Trial], dict[str, Any]]
 Curve = Callable[[dict[str, Any]], Iterator[float]]
 
 
-def paper_space(trial: optuna.Trial, max_layers: int = 4, max_units: int = 100) -> dict[str, Any]:
+def paper_space(
+    trial: optuna.Trial, max_layers: int = 4, max_units: int = 100, activations: tuple[str, ...] = ("relu", "tanh")
+) -> dict[str, Any]:
     """The paper's space: initial learning rate, 1-4 dense layers, relu/tanh, 20-100 units.
 
-    ``max_layers`` / ``max_units`` cut it down (the quick config), never widen it.
+    ``max_layers`` / ``max_units`` / ``activations`` cut it down (the quick and default
+    configs), never widen it.
     """
     if not (1 <= max_layers <= 4 and 20 <= max_units <= 100):
         raise ValueError(f"hyperband space caps out of the paper's range: {max_layers} layers, {max_units} units")
+    if not activations or not set(activations) <= {"relu", "tanh"}:
+        raise ValueError(f"hyperband.activations must be a non-empty subset of relu, tanh, got {list(activations)}")
     n_layers = trial.suggest_int("n_layers", 1, max_layers)
     units = trial.suggest_int("units", 20, max_units, step=10)
     return {
         "lr": trial.suggest_categorical("lr", [1e-3, 1e-2, 1e-1]),
-        "activation": trial.suggest_categorical("activation", ["relu", "tanh"]),
+        "activation": trial.suggest_categorical("activation", list(activations)),
         "hidden": [units] * n_layers,
     }
 

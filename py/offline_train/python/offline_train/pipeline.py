@@ -169,18 +169,24 @@ class _Splits:
         return (x - self.x_mean) / self.x_std, (y - self.y_mean) / self.y_std
 
 
-def _orders(run: Path) -> tuple[int, int]:
+def _orders(cfg: Config, run: Path, net: str) -> tuple[int, int]:
+    """(N_a, N_b) of network ``net``: the overrides, else its own Lipschitz choice
+    (``per_network``) or the largest over all networks."""
     lip = _read_json(run, "lipschitz")
+    if cfg.lipschitz.per_network:
+        own = lip["per_output"][net]
+        return cfg.lipschitz.n_a or int(own["n_a"]), cfg.lipschitz.n_b or int(own["n_b"])
     return int(lip["n_a"]), int(lip["n_b"])
 
 
 def stage_hyperband(cfg: Config, run: Path) -> dict[str, Any]:
     c = cfg.hyperband
     data = _dataset(run)
-    n_a, n_b = _orders(run)
     winners: dict[str, Any] = {}
+    orders: dict[str, tuple[int, int]] = {}
     rng = np.random.default_rng(cfg.seed)
     for net, target, well in tqdm(narx.gaslift_targets(cfg.model.targets), desc="hyperband"):
+        n_a, n_b = orders[net] = _orders(cfg, run, net)
         if not c.enabled:
             winners[net] = {"hidden": c.hidden, "activation": c.activation, "lr": c.lr, "source": "config"}
             continue
@@ -196,7 +202,7 @@ def stage_hyperband(cfg: Config, run: Path) -> dict[str, Any]:
             )
 
         def space(trial, _c=c):
-            return hyperband.paper_space(trial, _c.max_layers, _c.max_units)
+            return hyperband.paper_space(trial, _c.max_layers, _c.max_units, tuple(_c.activations))
 
         res = hyperband.search(space, curve, c.max_epochs, c.budget_epochs, seed=cfg.seed)
         winners[net] = {
@@ -209,7 +215,9 @@ def stage_hyperband(cfg: Config, run: Path) -> dict[str, Any]:
             "trials": res.trials,
         }
     figures.hyperband_figure(winners, run / "hyperband.png")
-    return {"winners": winners, "n_a": n_a, "n_b": n_b}
+    n_a = max(a for a, _ in orders.values())
+    n_b = max(b for _, b in orders.values())
+    return {"winners": winners, "n_a": n_a, "n_b": n_b, "orders": {k: list(v) for k, v in orders.items()}}
 
 
 def _free_run(
@@ -251,13 +259,14 @@ def stage_train(cfg: Config, run: Path) -> dict[str, Any]:
     data = _dataset(run)
     hb = _read_json(run, "hyperband")
     n_a, n_b = int(hb["n_a"]), int(hb["n_b"])
+    orders = {k: tuple(v) for k, v in hb.get("orders", {}).items()}
     models: dict[str, Any] = {}
     metrics: dict[str, Any] = {}
     curves: dict[str, Any] = {}
     parity: dict[str, Any] = {}
     for net, target, well in tqdm(narx.gaslift_targets(cfg.model.targets), desc="train"):
         w = hb["winners"][net]
-        sp = _Splits(cfg, data, net, target, well, n_a, n_b)
+        sp = _Splits(cfg, data, net, target, well, *orders.get(net, (n_a, n_b)))
         x_tr, y_tr = sp.scaled("train")
         if c.max_train_rows and len(y_tr) > c.max_train_rows:
             sel = np.random.default_rng(cfg.seed).choice(len(y_tr), c.max_train_rows, replace=False)
@@ -456,20 +465,52 @@ def stage_mcmc(cfg: Config, run: Path) -> dict[str, Any]:
     return {"diagnostics": diag, "workers": workers}
 
 
-def _ensemble(run: Path, models: dict[str, Any]) -> dict[str, np.ndarray]:
+# A draw whose validation MSE exceeds this many times the median draw's has left the data:
+# a chain that ran away between two divergence checks (finite, but predictions of 1e30 and
+# more on some rows). It is screened out of the ensemble and counted.
+DRAW_SCREEN_FACTOR = 10.0
+
+
+def _screen(cfg: Config, data: dict[str, np.ndarray], spec: narx.NetSpec, draws: np.ndarray) -> np.ndarray:
+    """Mask of the draws to keep: validation MSE (the 200 check rows of the mcmc stage)
+    within ``DRAW_SCREEN_FACTOR`` of the median draw's."""
+    x, y = _split_xy(cfg, data, spec, "val", 200)
+    with np.errstate(over="ignore", invalid="ignore"):
+        mse = np.mean((bandmod.ensemble_predict(spec, draws, x) - y) ** 2, axis=1)
+    ok = np.isfinite(mse)
+    return ok & (mse <= DRAW_SCREEN_FACTOR * np.median(mse[ok]))
+
+
+def _ensemble(
+    run: Path, models: dict[str, Any], cfg: Config | None = None, data: dict[str, np.ndarray] | None = None
+) -> dict[str, np.ndarray]:
+    """The pooled draws per network; with ``cfg`` and ``data``, runaway draws screened out
+    (every network then keeps the same number, the smallest: member j of every network is one
+    ensemble member)."""
     out = {}
     for net in models:
         p = run / f"mcmc_{net}.npz"
         if not p.exists():
             raise FileNotFoundError(f"{p} missing: run the 'mcmc' stage first")
         out[net] = np.load(p)["draws"].reshape(-1, models[net]["theta"].shape[1])
-    return out
+    if cfg is None or data is None:
+        return out
+    kept = {net: out[net][_screen(cfg, data, models[net]["spec"], out[net])] for net in out}
+    k = min(len(v) for v in kept.values())
+    return {net: v[:k] for net, v in kept.items()}
+
+
+def screened_counts(run: Path, models: dict[str, Any], cfg: Config, data: dict[str, np.ndarray]) -> dict[str, int]:
+    """Draws screened out per network (for the band stage's summary)."""
+    raw = _ensemble(run, models)
+    return {net: int((~_screen(cfg, data, models[net]["spec"], raw[net])).sum()) for net in raw}
 
 
 def stage_band(cfg: Config, run: Path) -> dict[str, Any]:
     data = _dataset(run)
     models = _load_models(run)
-    ens = _ensemble(run, models)
+    ens = _ensemble(run, models, cfg, data)
+    screened = screened_counts(run, models, cfg, data)
     preds = {s: {} for s in ("val", "test")}
     for net, m in models.items():
         for s in preds:
@@ -524,13 +565,14 @@ def stage_band(cfg: Config, run: Path) -> dict[str, Any]:
         "levels": levels,
         "per_network": per,
         "k_members": int(next(iter(ens.values())).shape[0]),
+        "draws_screened_out": screened,
     }
 
 
 def stage_reduce(cfg: Config, run: Path) -> dict[str, Any]:
     data = _dataset(run)
     models = _load_models(run)
-    ens = _ensemble(run, models)
+    ens = _ensemble(run, models, cfg, data)
     b = _read_json(run, "band")
     bs = bandmod.BandSpec(cfg.band.kind, cfg.band.lower_q, cfg.band.upper_q, float(b["noise_k"]))
     nets = list(models)
@@ -565,7 +607,7 @@ def stage_reduce(cfg: Config, run: Path) -> dict[str, Any]:
 def stage_export(cfg: Config, run: Path) -> dict[str, Any]:
     data = _dataset(run)
     models = _load_models(run)
-    ens = _ensemble(run, models)
+    ens = _ensemble(run, models, cfg, data)
     b = _read_json(run, "band")
     red = _read_json(run, "reduce")
     k = int(red["k_chosen"])
@@ -599,6 +641,7 @@ def stage_export(cfg: Config, run: Path) -> dict[str, Any]:
             "test_epistemic_share": {n: b["per_network"][n]["test"].get("epistemic_share") for n in nets},
         },
         "reduction": {"k_min": red["k_min"], "k": k, "safety": red["safety"], "from": k_full},
+        "draws_screened_out": b.get("draws_screened_out", {}),
     }
     blob = export.to_bytes(
         [models[n]["spec"] for n in nets],

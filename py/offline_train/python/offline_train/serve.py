@@ -326,6 +326,37 @@ class NetResult:
     times: dict[str, float]
 
 
+# A draw whose validation MSE exceeds this many times the median draw's is screened out (as
+# the pipeline's DRAW_SCREEN_FACTOR).
+SCREEN_FACTOR = 10.0
+
+# Validation rows outside the band that a coverage level must leave for its noise_k to be
+# estimated rather than set by the one or two largest residuals.
+MIN_EXCEEDANCES = 20
+
+
+def calibration_level(target: float, noise_k: float, levels: dict[str, float], n_val: int) -> tuple[float, float]:
+    """The coverage level at which noise_std is recalibrated, and the band's noise_k there.
+
+    The target level itself when the validation rows can estimate it (at least
+    ``MIN_EXCEEDANCES`` outside); else the highest level the parent recorded (provenance
+    ``band.levels``, calibrated on the offline validation data) that they can: noise_std is set
+    so that that level's noise_k covers its share, and the file's noise_k (the target's)
+    then widens it as it did for the parent. A process-data request of 5000 samples has 1000
+    validation rows, too few for a 99.9 % level.
+    """
+    if n_val * (1 - target) >= MIN_EXCEEDANCES or not levels:
+        return target, noise_k
+    usable = sorted(
+        (float(lv), float(k))
+        for lv, k in levels.items()
+        if k is not None and n_val * (1 - float(lv)) >= MIN_EXCEEDANCES
+    )
+    if not usable:
+        return target, noise_k
+    return usable[-1]
+
+
 def retrain_net(
     spec: narx.NetSpec,
     theta_parent: np.ndarray,
@@ -336,6 +367,7 @@ def retrain_net(
     target_coverage: float,
     cfg: OnlineConfig,
     seed: int,
+    levels: dict[str, float] | None = None,
 ) -> NetResult:
     """Fine-tune from the posterior mean, sample K draws around it, recalibrate noise_std."""
     k = theta_parent.shape[0]
@@ -411,6 +443,18 @@ def retrain_net(
             retries += 1
             mc = dataclasses.replace(mc, step_size=mc.step_size / 10)
     pooled = mres.pooled.astype(np.float64)
+    # Runaway draws (a chain that left the data between two divergence checks) are screened
+    # out as in the pipeline; K members are then taken evenly from the rest (a kept draw may
+    # serve twice when many were screened, which the count in the provenance shows).
+    check = np.arange(min(len(y_va), 200))
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = np.mean((bandmod.ensemble_predict(spec, pooled, x_va_raw[check]) - y_va_raw[check]) ** 2, axis=1)
+    finite = np.isfinite(err)
+    good = finite & (err <= SCREEN_FACTOR * np.median(err[finite])) if finite.any() else finite
+    if not good.any():
+        raise RuntimeError(f"{spec.name}: every MCMC draw left the data (validation MSE not finite)")
+    screened = int((~good).sum())
+    pooled = pooled[good]
     draws = pooled[np.round(np.linspace(0, len(pooled) - 1, k)).astype(int)]
     times["mcmc"] = time.perf_counter() - t0
 
@@ -419,12 +463,13 @@ def retrain_net(
     t0 = time.perf_counter()
     preds = bandmod.ensemble_predict(spec, draws, x_va_raw)
     sigma_phys = sigma_s * spec.y_std
-    if band_spec.noise_k > 0:
+    level, level_k = calibration_level(target_coverage, band_spec.noise_k, levels or {}, len(y_va_raw))
+    if level_k > 0:
         try:
-            k_rel = bandmod.calibrate_noise_k([preds], [y_va_raw], [sigma_phys], target_coverage, band_spec.kind)
+            k_rel = bandmod.calibrate_noise_k([preds], [y_va_raw], [sigma_phys], level, band_spec.kind)
         except RuntimeError as e:
             raise RuntimeError(f"{spec.name}: noise_std calibration: {e}") from e
-        noise_std = max(k_rel * sigma_phys / band_spec.noise_k, 1e-3 * sigma_phys)
+        noise_std = max(k_rel * sigma_phys / level_k, 1e-3 * sigma_phys)
     else:
         noise_std = sigma_phys
     _, lo, hi = bandmod.band(preds, noise_std, band_spec)
@@ -441,6 +486,7 @@ def retrain_net(
         "val_mse_after": mse_after * ys2,
         "val_mse_ensemble_mean": float(np.mean((mean_pred - y_va_raw) ** 2)),
         "val_coverage": bandmod.coverage(y_va_raw, lo, hi),
+        "calibration_level": level,
         "noise_std_parent": spec.noise_std,
         "noise_std": noise_std,
         "mcmc": {
@@ -449,6 +495,7 @@ def retrain_net(
                 for kk in ("rhat_max", "ess_bulk_min", "ess_bulk_median", "step_size", "wall_s")
             },
             "diverged_retries": retries,
+            "draws_screened_out": screened,
         },
     }
     return NetResult(draws, noise_std, info, times)
@@ -514,6 +561,9 @@ def handle_request(
     target = cfg.band.target_coverage or float(
         (prov_parent.get("band") or {}).get("target_coverage", BandConfig().target_coverage)
     )
+    # The parent's band levels carry over only while its noise_k is the one they were
+    # calibrated with (a target set in this service's config starts from the file's).
+    levels = (prov_parent.get("band") or {}).get("levels") or {} if not cfg.band.target_coverage else {}
     wall["load"] = time.perf_counter() - t0
     log(f"{tag} load: posterior v{parent_version}, K = {k}, retraining {', '.join(todo)} ({wall['load']:.1f} s)")
 
@@ -543,6 +593,7 @@ def handle_request(
             target,
             cfg,
             cfg.seed + 1000 * j + 1,
+            levels,
         )
         results[name] = r
         for st, s in r.times.items():
@@ -589,7 +640,7 @@ def handle_request(
         "config": cfg.name,
         "retrained": {n: r.info for n, r in results.items()},
         "unchanged": [n.name for n in parent.nets if n.name not in results],
-        "band": {"noise_k": band_spec.noise_k, "target_coverage": target},
+        "band": {"noise_k": band_spec.noise_k, "target_coverage": target, "levels": levels},
         "wall_s": wall,
         "parent": {kk: prov_parent.get(kk) for kk in ("created_utc", "data", "retrain_request_id")},
     }
