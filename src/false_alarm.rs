@@ -362,8 +362,15 @@ pub fn levels_of(spec: &twin_core::Spec) -> Vec<Level> {
     out
 }
 
-/// Alarm times of one run at one setting: rising edges of "some target's Z_k > sensitivity".
-fn alarms(run: &RunResult, noise_k: f64, cfg: TrackerConfig) -> anyhow::Result<Vec<f64>> {
+/// Alarms of one run at one setting: the rising edges of "some target's Z_k > sensitivity"
+/// (each one a trigger of the node), and the first sample at or after `from_t` at which it
+/// fires (the detection of a fault there, even if a false alarm was still on).
+fn alarms(
+    run: &RunResult,
+    noise_k: f64,
+    cfg: TrackerConfig,
+    from_t: Option<f64>,
+) -> anyhow::Result<(Vec<f64>, Option<f64>)> {
     let mut trackers: Vec<Tracker> = run
         .targets
         .iter()
@@ -372,18 +379,22 @@ fn alarms(run: &RunResult, noise_k: f64, cfg: TrackerConfig) -> anyhow::Result<V
         .map_err(|e| anyhow::anyhow!("MH {}: {e}", cfg.horizon_samples))?;
     let k = noise_k as f32;
     let mut was = false;
-    let mut out = Vec::new();
+    let mut edges = Vec::new();
+    let mut first = None;
     for (i, &t) in run.t_s.iter().enumerate() {
         let mut fired = false;
         for (tr, kn) in trackers.iter_mut().zip(&run.k_need) {
             fired |= tr.push(kn[i] > k).1;
         }
         if fired && !was {
-            out.push(t);
+            edges.push(t);
+        }
+        if fired && first.is_none() && from_t.is_some_and(|f| t >= f) {
+            first = Some(t);
         }
         was = fired;
     }
-    Ok(out)
+    Ok((edges, first))
 }
 
 /// One setting's figures over all runs.
@@ -463,14 +474,16 @@ pub fn sweep(
                 let mut false_alarms = 0;
                 let mut delays: BTreeMap<String, Vec<Option<f64>>> = BTreeMap::new();
                 for r in runs {
-                    let a = alarms(r, level.noise_k, cfg)?;
+                    let (edges, first) = alarms(r, level.noise_k, cfg, r.fault.map(|f| f.t_s))?;
                     match r.fault {
-                        None => false_alarms += a.len(),
+                        None => false_alarms += edges.len(),
                         Some(f) => {
-                            false_alarms += a.iter().filter(|&&t| t < f.t_s).count();
+                            false_alarms += edges.iter().filter(|&&t| t < f.t_s).count();
                             let name = r.label.split('/').next().unwrap_or("").to_string();
-                            let d = a.iter().find(|&&t| t >= f.t_s).map(|t| t - f.t_s);
-                            delays.entry(name).or_default().push(d);
+                            delays
+                                .entry(name)
+                                .or_default()
+                                .push(first.map(|t| t - f.t_s));
                         }
                     }
                 }
@@ -501,13 +514,14 @@ pub fn sweep(
     Ok(out)
 }
 
-/// The shipped-default rule: ARL to a false alarm (point estimate; no alarm at all counts as
-/// the whole no-fault time) of at least `min_arl_days`, every fault of every seed detected;
-/// then the shortest mean detection delay; ties: the narrower band, then the shorter MH.
+/// The shipped-default rule: the ARL to a false alarm is at least `min_arl_days` with 95 %
+/// confidence (its one-sided lower bound from the Poisson count: with 90 no-fault days, no
+/// alarm at all), and every fault of every seed is detected; then the shortest mean
+/// detection delay; ties: the narrower band, then the shorter MH.
 pub fn choose(settings: &[SettingReport], min_arl_days: f64) -> Option<&SettingReport> {
     settings
         .iter()
-        .filter(|s| s.all_detected && s.arl_days.unwrap_or(s.nofault_days) >= min_arl_days)
+        .filter(|s| s.all_detected && s.arl_days_lower95 >= min_arl_days)
         .min_by(|a, b| {
             a.mean_delay_s
                 .unwrap_or(f64::INFINITY)
@@ -560,6 +574,10 @@ pub struct BatchArgs {
     /// Sensitivity thresholds, comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = [1usize, 2, 3, 4, 5, 6, 8, 10])]
     pub sensitivity: Vec<usize>,
+    /// More band levels to try, as noise_k values, comma-separated (beyond the file's and the
+    /// validation-calibrated ones in its provenance).
+    #[arg(long, value_delimiter = ',', value_name = "K")]
+    pub noise_k: Vec<f64>,
     /// Smallest acceptable ARL to a false alarm [days] for the recommended setting.
     #[arg(long, default_value_t = 30.0, value_name = "DAYS")]
     pub min_arl_days: f64,
@@ -732,7 +750,15 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
         let p = Posterior::<f64>::from_bytes(&bytes)?;
         (run_all(&p, &runs)?, p.spec)
     };
-    let levels = levels_of(&spec);
+    let mut levels = levels_of(&spec);
+    for &k in &args.noise_k {
+        anyhow::ensure!(k.is_finite() && k >= 0.0, "--noise-k {k}: must be >= 0");
+        levels.push(Level {
+            name: format!("k={k}"),
+            noise_k: k,
+        });
+    }
+    levels.sort_by(|a, b| a.noise_k.total_cmp(&b.noise_k));
     let eval_wall: f64 = results.iter().map(|r| r.wall_s).sum();
     let sim_days: f64 = results.iter().map(|r| r.simulated_s).sum::<f64>() / DAY_S;
     let mut settings = sweep(&results, &levels, &args.mh, &args.sensitivity)?;
@@ -774,9 +800,9 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
             .collect(),
         levels,
         rule: format!(
-            "ARL to a false alarm >= {} days (no alarm in the no-fault time counts as the whole \
-             time) and every fault of every seed detected; then the shortest mean detection \
-             delay; ties: the narrower band, then the shorter MH",
+            "ARL to a false alarm >= {} days with 95 % confidence (the Poisson lower bound of \
+             the no-fault count) and every fault of every seed detected; then the shortest \
+             mean detection delay; ties: the narrower band, then the shorter MH",
             args.min_arl_days
         ),
         chosen,
@@ -1027,6 +1053,14 @@ mod tests {
         let c = choose(&s, 0.0).unwrap();
         assert_eq!((c.noise_k, c.sensitivity), (4.0, 0));
         assert_eq!(choose(&s, 1e9).map(|c| c.sensitivity), None);
+        // A false alarm still on at the fault: the detection is the first firing sample at
+        // or after it, not the next rising edge.
+        let mut c = vec![0.0f32; 100];
+        c[40..].iter_mut().for_each(|v| *v = 10.0);
+        let on = run(vec![c], Some(50.0));
+        let s = sweep(&[on], &levels[..1], &[10], &[0]).unwrap();
+        assert_eq!(s[0].delays_s["f"], vec![Some(0.0)]);
+        assert_eq!(s[0].false_alarms, 1);
     }
 
     #[test]

@@ -144,6 +144,8 @@ pub struct PlantRunSummary {
     pub commands: (u64, u64),
     /// DoE queries served and rejected.
     pub doe: (u64, u64),
+    /// Wall time of the sample loop, from the first sample to the last [s].
+    pub loop_wall_s: f64,
 }
 
 /// Everything `run_plant` needs, resolved from the flags and the file.
@@ -441,6 +443,7 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
         samples: 0,
         commands: (0, 0),
         doe: (0, 0),
+        loop_wall_s: 0.0,
     };
     let start = Instant::now();
     let heartbeat = Duration::from_secs_f64(cfg.heartbeat_s);
@@ -557,6 +560,7 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
             samples_published: summary.samples,
         },
     );
+    summary.loop_wall_s = start.elapsed().as_secs_f64();
     tracing::info!(samples = summary.samples, "plant stopped");
     drop(queryable);
     // The queryable's sender is gone, so the worker ends after its current request.

@@ -206,6 +206,9 @@ pub struct RunSummary {
     pub missed_predictions: u64,
     pub posterior_versions: Vec<u64>,
     pub wall_s: f64,
+    /// Samples per wall second of the plant's sample loop (set-up and the trainer's start
+    /// excluded; in lockstep, training holds are included).
+    pub loop_samples_per_s: f64,
     pub simulated_s: f64,
     pub recording: String,
     pub recorded_messages: u64,
@@ -504,6 +507,7 @@ pub fn run_scenario(
         missed_predictions: expected.saturating_sub(seen.preds),
         posterior_versions: seen.versions.clone(),
         wall_s: t0.elapsed().as_secs_f64(),
+        loop_samples_per_s: plant_summary.samples as f64 / plant_summary.loop_wall_s.max(1e-9),
         simulated_s: plant_summary.samples as f64,
         recording: mcap_path.display().to_string(),
         recorded_messages: rec.total,
@@ -621,11 +625,11 @@ pub fn format_summary(s: &RunSummary) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{}: {} samples in {:.1} s wall ({:.0} samples/s), {} predictions, {} missed, posterior versions {:?}",
+        "{}: {} samples in {:.1} s wall (sample loop {:.0} samples/s), {} predictions, {} missed, posterior versions {:?}",
         s.scenario,
         s.samples_published,
         s.wall_s,
-        s.samples_published as f64 / s.wall_s.max(1e-9),
+        s.loop_samples_per_s,
         s.predictions,
         s.missed_predictions,
         s.posterior_versions

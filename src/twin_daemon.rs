@@ -124,7 +124,7 @@ impl Default for TwinFileConfig {
             state_dir: PathBuf::from("state/twin"),
             precision: Precision::F64,
             forecast_horizon: twin_core::DEFAULT_HORIZON,
-            forecast_every: 10,
+            forecast_every: 30,
             forecast_members: 100,
             status_period_s: 1.0,
             smoke_window: 16,

@@ -145,6 +145,9 @@ pub struct McapRecorder {
     writer: mcap::Writer<BufWriter<File>>,
     keys: Keys,
     channels: HashMap<ChannelKey, (u16, u32)>,
+    /// The JSON Schema of each topic seen, generated once: generating it per message was a
+    /// tenth of the recorder's time.
+    schemas: HashMap<String, Option<schema::SchemaEntry>>,
     decoder: Arc<Decoder>,
     summary: RecordSummary,
     dirty: bool,
@@ -182,6 +185,7 @@ impl McapRecorder {
             writer,
             keys: keys.clone(),
             channels: HashMap::new(),
+            schemas: HashMap::new(),
             decoder: Arc::new(Decoder::new()),
             summary: RecordSummary::default(),
             dirty: false,
@@ -204,24 +208,28 @@ impl McapRecorder {
         log_time_ns: u64,
     ) -> Result<(), BusError> {
         let topic = self.keys.topic_of(key).unwrap_or(key).to_string();
-        let typed = schema::for_put_topic(&topic);
-        let (message_encoding, schema_entry) = if topic == "twin/posterior" {
-            (SAFETENSORS_ENCODING, None)
-        } else if let Some(entry) = typed {
+        let typed = self
+            .schemas
+            .entry(topic.clone())
+            .or_insert_with(|| schema::for_put_topic(&topic))
+            .is_some();
+        let (message_encoding, with_schema) = if topic == "twin/posterior" {
+            (SAFETENSORS_ENCODING, false)
+        } else if typed {
             let check = schema::check_put_payload(&topic, payload);
             let err = check.and_then(Result::err);
             self.decoder.count(key, err.as_ref());
             if err.is_none() {
-                ("json", Some(entry))
+                ("json", true)
             } else {
-                (RAW_ENCODING, None)
+                (RAW_ENCODING, false)
             }
         } else if zenoh_encoding.starts_with("application/json")
             && serde_json::from_slice::<serde_json::Value>(payload).is_ok()
         {
-            ("json", None)
+            ("json", false)
         } else {
-            (RAW_ENCODING, None)
+            (RAW_ENCODING, false)
         };
         let ck = ChannelKey {
             key: key.to_string(),
@@ -231,11 +239,15 @@ impl McapRecorder {
         let (channel_id, seq) = match self.channels.get(&ck) {
             Some(&c) => c,
             None => {
-                let schema_id = match &schema_entry {
+                let entry = self.schemas.get(&topic).and_then(Option::as_ref);
+                let schema_id = match entry.filter(|_| with_schema) {
                     Some(e) => self
                         .writer
                         .add_schema(e.name, "jsonschema", e.text.as_bytes())
-                        .map_err(|e| self.mcap_err(e))?,
+                        .map_err(|e| BusError::Mcap {
+                            path: self.path.clone(),
+                            source: e,
+                        })?,
                     None => 0,
                 };
                 let meta =

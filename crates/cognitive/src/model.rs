@@ -206,7 +206,10 @@ const MAX_HALVINGS: u32 = 8;
 /// source relies on IDAS and has none. Smooth rather than a clamp so that Newton converges
 /// near a closing valve (a kink at 0 makes it cycle); the same guard as plant_sim's.
 fn sqrt_guarded(x: f64, eps: f64) -> f64 {
-    (0.5 * (x + x.hypot(eps))).sqrt()
+    // sqrt(x^2 + eps^2) rather than libm's hypot (overflow-safe, exactly rounded, and a tenth
+    // of the twin's time per sample through the estimator): x is a pressure term far below
+    // 1e150, so its square cannot overflow.
+    (0.5 * (x + (x * x + eps * eps).sqrt())).sqrt()
 }
 
 impl WellModel {

@@ -59,7 +59,10 @@ impl Default for NoiseConfig {
     }
 }
 
-/// Cognitive tracker settings the twin reads from the scenario (the paper's values).
+/// Cognitive tracker settings the twin reads from the scenario. The default is the shipped
+/// one, chosen by the false-alarm analysis (`sensitivity batch`, docs/DETECTION.md): MH 200,
+/// sensitivity 10 with the default posterior's 99.9 % band gave no false alarm in 90 days of
+/// noisy no-fault plant time with an operator's moves. The paper's are MH 100, sensitivity 1.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackerConfig {
@@ -73,8 +76,8 @@ pub struct TrackerConfig {
 impl Default for TrackerConfig {
     fn default() -> Self {
         TrackerConfig {
-            mh: 100,
-            sensitivity: 1,
+            mh: 200,
+            sensitivity: 10,
         }
     }
 }

@@ -38,9 +38,10 @@ fn every_scenario_file_parses_and_runs() {
     }
     for f in files {
         let s = Scenario::from_file(&f).unwrap_or_else(|e| panic!("{e}"));
+        // Every shipped scenario runs the shipped tracker default (docs/DETECTION.md).
         assert_eq!(
-            (s.tracker.mh, s.tracker.sensitivity),
-            (100, 1),
+            s.tracker,
+            plant_sim::TrackerConfig::default(),
             "{}",
             f.display()
         );
@@ -159,28 +160,28 @@ fn broken_files_fail_with_clear_messages() {
     let m = broken(("schema_version = 1", "schema_version = 9"));
     assert!(m.contains("schema_version"), "{m}");
 
-    let m = broken(("mh = 100", "mh = 100\nwindow = 3"));
+    let m = broken(("[noise]", "[tracker]\nmh = 100\nwindow = 3\n[noise]"));
     assert!(m.contains("window"), "{m}");
 
-    let m = broken(("[tracker]", "[twin_extra]\nx = 1\n[tracker]"));
+    let m = broken(("[noise]", "[tracker]\nmh = 10\nsensitivity = 10\n[noise]"));
+    assert!(m.contains("tracker.sensitivity"), "{m}");
+
+    let m = broken(("[noise]", "[twin_extra]\nx = 1\n[noise]"));
     assert!(m.contains("twin_extra"), "{m}");
 
-    let m = broken(("[tracker]", "[integrator]\nswitch_levels = 40\n[tracker]"));
+    let m = broken(("[noise]", "[integrator]\nswitch_levels = 40\n[noise]"));
     assert!(
         m.contains("integrator.switch_levels") && m.contains("<= 30"),
         "{m}"
     );
 
-    let m = broken(("[tracker]", "[integrator]\nlayer_ratio = 1.0\n[tracker]"));
+    let m = broken(("[noise]", "[integrator]\nlayer_ratio = 1.0\n[noise]"));
     assert!(
         m.contains("integrator.layer_ratio") && m.contains("[1.01, 4]"),
         "{m}"
     );
 
-    let m = broken((
-        "[tracker]",
-        "[integrator]\nformulation = \"ode\"\n[tracker]",
-    ));
+    let m = broken(("[noise]", "[integrator]\nformulation = \"ode\"\n[noise]"));
     assert!(
         m.contains("formulation") && m.contains("`state_space` or `dae`"),
         "{m}"

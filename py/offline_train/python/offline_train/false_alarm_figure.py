@@ -84,7 +84,7 @@ def false_alarm_figure(run: str | Path, out: str | Path | None = None) -> Path:
     ax.set_xlabel("mean detection delay over the fault scenarios [s]")
     ax.set_ylabel("false alarms per 24 h (no fault, noise, operator moves)")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="lower left")
     ax.set_title("false alarms vs detection delay, every setting", fontsize=10)
 
     chosen_mh = (doc.get("chosen") or {}).get("mh", mhs[len(mhs) // 2])

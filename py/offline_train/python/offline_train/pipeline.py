@@ -512,10 +512,12 @@ def stage_band(cfg: Config, run: Path) -> dict[str, Any]:
     ens = _ensemble(run, models, cfg, data)
     screened = screened_counts(run, models, cfg, data)
     preds = {s: {} for s in ("val", "test")}
-    for net, m in models.items():
-        for s in preds:
-            x, y = _split_xy(cfg, data, m["spec"], s, cfg.band.max_rows)
-            preds[s][net] = (bandmod.ensemble_predict(m["spec"], ens[net], x), y)
+    with tqdm(total=2 * len(models), desc="band: ensemble predictions", unit="net") as bar:
+        for net, m in models.items():
+            for s in preds:
+                x, y = _split_xy(cfg, data, m["spec"], s, cfg.band.max_rows)
+                preds[s][net] = (bandmod.ensemble_predict(m["spec"], ens[net], x), y)
+                bar.update()
     nets = list(models)
     noise = [models[n]["spec"].noise_std for n in nets]
     k = bandmod.calibrate_noise_k(
@@ -577,7 +579,7 @@ def stage_reduce(cfg: Config, run: Path) -> dict[str, Any]:
     bs = bandmod.BandSpec(cfg.band.kind, cfg.band.lower_q, cfg.band.upper_q, float(b["noise_k"]))
     nets = list(models)
     preds, ys = [], []
-    for n in nets:
+    for n in tqdm(nets, desc="reduce: ensemble predictions", unit="net"):
         x, y = _split_xy(cfg, data, models[n]["spec"], "val", cfg.band.max_rows)
         preds.append(bandmod.ensemble_predict(models[n]["spec"], ens[n], x))
         ys.append(y)
