@@ -42,6 +42,9 @@ pub const REPORT_SCHEMA_VERSION: u32 = 1;
 /// One day of plant time [s].
 const DAY_S: f64 = 86_400.0;
 
+/// Label prefix of the stressed no-fault runs.
+const STRESS: &str = "stress/";
+
 /// An operator's normal moves: a seeded random schedule of steps and ramps of the gas-lift
 /// setpoints and the pump pressure, one input at a time or several together, inside a box.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -414,6 +417,12 @@ pub struct SettingReport {
     pub arl_days: Option<f64>,
     /// One-sided 95 % lower bound on the ARL from the Poisson count.
     pub arl_days_lower95: f64,
+    /// False alarms in the stressed no-fault runs (sensor noise above the rig's, the same
+    /// operator moves), and their days.
+    pub stress_false_alarms: usize,
+    pub stress_days: f64,
+    /// Stressed days per false alarm (`null`: none).
+    pub stress_arl_days: Option<f64>,
     /// Per fault scenario: detection delays [s] per seed (`null`: not detected).
     pub delays_s: BTreeMap<String, Vec<Option<f64>>>,
     /// Mean detection delay over every fault run [s] (`null` if one was missed).
@@ -450,16 +459,19 @@ pub fn sweep(
     mhs: &[usize],
     sens: &[usize],
 ) -> anyhow::Result<Vec<SettingReport>> {
-    let nofault_s: f64 = runs
-        .iter()
-        .filter(|r| r.fault.is_none())
-        .map(|r| r.simulated_s)
-        .sum();
+    let nominal = |r: &&RunResult| r.fault.is_none() && !r.label.starts_with(STRESS);
+    let nofault_s: f64 = runs.iter().filter(nominal).map(|r| r.simulated_s).sum();
     let nofault_days = nofault_s / DAY_S;
+    let stress_days: f64 = runs
+        .iter()
+        .filter(|r| r.label.starts_with(STRESS))
+        .map(|r| r.simulated_s)
+        .sum::<f64>()
+        / DAY_S;
     let mut out = Vec::new();
     for level in levels {
         let (mut inside, mut total) = (0u64, 0u64);
-        for r in runs.iter().filter(|r| r.fault.is_none()) {
+        for r in runs.iter().filter(nominal) {
             for kn in &r.k_need {
                 inside += kn.iter().filter(|&&v| v <= level.noise_k as f32).count() as u64;
                 total += kn.len() as u64;
@@ -472,10 +484,12 @@ pub fn sweep(
                     sensitivity: s,
                 };
                 let mut false_alarms = 0;
+                let mut stress_false_alarms = 0;
                 let mut delays: BTreeMap<String, Vec<Option<f64>>> = BTreeMap::new();
                 for r in runs {
                     let (edges, first) = alarms(r, level.noise_k, cfg, r.fault.map(|f| f.t_s))?;
                     match r.fault {
+                        None if r.label.starts_with(STRESS) => stress_false_alarms += edges.len(),
                         None => false_alarms += edges.len(),
                         Some(f) => {
                             false_alarms += edges.iter().filter(|&&t| t < f.t_s).count();
@@ -501,6 +515,10 @@ pub fn sweep(
                     false_alarms_per_24h: false_alarms as f64 / nofault_days.max(1e-12),
                     arl_days: (false_alarms > 0).then(|| nofault_days / false_alarms as f64),
                     arl_days_lower95: nofault_days / poisson_upper95(false_alarms),
+                    stress_false_alarms,
+                    stress_days,
+                    stress_arl_days: (stress_false_alarms > 0)
+                        .then(|| stress_days / stress_false_alarms as f64),
                     mean_delay_s: (all_detected && !got.is_empty())
                         .then(|| got.iter().sum::<f64>() / got.len() as f64),
                     max_delay_s: (all_detected && !got.is_empty())
@@ -516,12 +534,16 @@ pub fn sweep(
 
 /// The shipped-default rule: the ARL to a false alarm is at least `min_arl_days` with 95 %
 /// confidence (its one-sided lower bound from the Poisson count: with 90 no-fault days, no
-/// alarm at all), and every fault of every seed is detected; then the shortest mean
-/// detection delay; ties: the narrower band, then the shorter MH.
+/// alarm at all), no false alarm in the stressed run (sensor noise above the rig's: the
+/// margin for a plant noisier than the one trained on), and every fault of every seed is
+/// detected; then the shortest mean detection delay; ties: the narrower band, then the
+/// shorter MH.
 pub fn choose(settings: &[SettingReport], min_arl_days: f64) -> Option<&SettingReport> {
     settings
         .iter()
-        .filter(|s| s.all_detected && s.arl_days_lower95 >= min_arl_days)
+        .filter(|s| {
+            s.all_detected && s.arl_days_lower95 >= min_arl_days && s.stress_false_alarms == 0
+        })
         .min_by(|a, b| {
             a.mean_delay_s
                 .unwrap_or(f64::INFINITY)
@@ -557,6 +579,13 @@ pub struct BatchArgs {
     /// No operator moves in the no-fault runs (noise only).
     #[arg(long)]
     pub no_moves: bool,
+    /// Sensor noise of the stressed no-fault run, as a multiple of the scenario's levels (1:
+    /// no stressed run). The rule asks the setting to hold there too.
+    #[arg(long, default_value_t = 1.2, value_name = "FACTOR")]
+    pub stress_noise: f64,
+    /// Plant time of the stressed no-fault run [days] (one seed).
+    #[arg(long, default_value_t = 30.0, value_name = "DAYS")]
+    pub stress_days: f64,
     /// Fault scenarios whose detection delay is reported, comma-separated.
     #[arg(
         long,
@@ -569,10 +598,14 @@ pub struct BatchArgs {
     )]
     pub faults: Vec<String>,
     /// Moving horizons MH [samples], comma-separated.
-    #[arg(long, value_delimiter = ',', default_values_t = [25usize, 50, 100, 200])]
+    #[arg(long, value_delimiter = ',', default_values_t = [25usize, 50, 100, 200, 400])]
     pub mh: Vec<usize>,
     /// Sensitivity thresholds, comma-separated.
-    #[arg(long, value_delimiter = ',', default_values_t = [1usize, 2, 3, 4, 5, 6, 8, 10])]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_values_t = [1usize, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20]
+    )]
     pub sensitivity: Vec<usize>,
     /// More band levels to try, as noise_k values, comma-separated (beyond the file's and the
     /// validation-calibrated ones in its provenance).
@@ -648,8 +681,34 @@ pub fn plan(args: &BatchArgs) -> anyhow::Result<(Vec<RunSpec>, Option<MoveConfig
         m.validate()?;
         Some(m)
     };
+    anyhow::ensure!(
+        args.stress_noise.is_finite() && args.stress_noise >= 1.0,
+        "--stress-noise must be >= 1 (1: no stressed run), is {}",
+        args.stress_noise
+    );
     let base = Scenario::from_file(&args.baseline)?;
     let mut runs = Vec::new();
+    if args.stress_noise > 1.0 && args.stress_days > 0.0 {
+        let mut s = base.clone();
+        s.name = "stress".into();
+        s.duration_s = args.stress_days * DAY_S;
+        s.noise.seed = base.noise.seed.wrapping_add(999_983);
+        let l = &mut s.noise.levels;
+        let f = args.stress_noise;
+        l.q_l_lpm.iter_mut().for_each(|v| *v *= f);
+        l.p_rh_mbar.iter_mut().for_each(|v| *v *= f);
+        l.q_g_slpm.iter_mut().for_each(|v| *v *= f);
+        l.p_pump_mbar *= f;
+        s.events = moves
+            .as_ref()
+            .map(|m| m.schedule(s.duration_s, 999))
+            .unwrap_or_default();
+        runs.push(RunSpec {
+            label: format!("{STRESS}noise_x{f}"),
+            scenario: s,
+            fault: None,
+        });
+    }
     for seed in 1..=args.seeds {
         let mut s = base.clone();
         s.name = format!("nofault-seed{seed}");
@@ -800,10 +859,12 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
             .collect(),
         levels,
         rule: format!(
-            "ARL to a false alarm >= {} days with 95 % confidence (the Poisson lower bound of \
-             the no-fault count) and every fault of every seed detected; then the shortest \
-             mean detection delay; ties: the narrower band, then the shorter MH",
-            args.min_arl_days
+            "ARL to a false alarm >= {d} days with 95 % confidence (the Poisson lower bound of \
+             the no-fault count), no false alarm in the stressed run (sensor noise x{f}), and \
+             every fault of every seed detected; then the shortest mean detection delay; ties: the \
+             narrower band, then the shorter MH",
+            d = args.min_arl_days,
+            f = args.stress_noise
         ),
         chosen,
         paper,
@@ -835,7 +896,8 @@ fn write_outputs(r: &BatchReport, dir: &Path) -> anyhow::Result<()> {
         .with_context(|| format!("writing {}", path.display()))?;
     let mut csv = String::from(
         "level,noise_k,mh,sensitivity,coverage_nofault,false_alarms,nofault_days,\
-         false_alarms_per_24h,arl_days,arl_days_lower95,mean_delay_s,max_delay_s,all_detected",
+         false_alarms_per_24h,arl_days,arl_days_lower95,stress_false_alarms,stress_days,mean_delay_s,\
+         max_delay_s,all_detected",
     );
     let faults: Vec<&String> = r
         .settings
@@ -850,7 +912,7 @@ fn write_outputs(r: &BatchReport, dir: &Path) -> anyhow::Result<()> {
     for s in &r.settings {
         let _ = write!(
             csv,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             s.level,
             s.noise_k,
             s.mh,
@@ -861,6 +923,8 @@ fn write_outputs(r: &BatchReport, dir: &Path) -> anyhow::Result<()> {
             s.false_alarms_per_24h,
             opt(s.arl_days),
             s.arl_days_lower95,
+            s.stress_false_alarms,
+            s.stress_days,
             opt(s.mean_delay_s),
             opt(s.max_delay_s),
             s.all_detected
@@ -905,7 +969,7 @@ pub fn format_report(r: &BatchReport) -> String {
     let row = |out: &mut String, s: &SettingReport, mark: &str| {
         let _ = writeln!(
             out,
-            "{:>8} {:>8.3} {:>5} {:>5} {:>8.4}% {:>8} {:>10.4} {:>10} {:>10.1} {:>11} {mark}",
+            "{:>8} {:>8.3} {:>5} {:>5} {:>8.4}% {:>8} {:>10.4} {:>10} {:>10.1} {:>8} {:>11} {mark}",
             s.level,
             s.noise_k,
             s.mh,
@@ -916,6 +980,7 @@ pub fn format_report(r: &BatchReport) -> String {
             s.arl_days
                 .map_or(format!(">{:.0}", s.nofault_days), |a| format!("{a:.2}")),
             s.arl_days_lower95,
+            s.stress_false_alarms,
             s.mean_delay_s
                 .map_or("missed".into(), |d| format!("{d:.0} s")),
         );
@@ -1050,7 +1115,9 @@ mod tests {
         assert_eq!(get(4.0, 0).coverage_nofault, 1.0);
         // The rule: no false alarm and detected, then the shortest delay, then the narrower
         // band: level 4 with sensitivity 0 detects at once and never false-alarms.
-        let c = choose(&s, 0.0).unwrap();
+        // 1000 s of no-fault time: no alarm gives an ARL lower bound of 0.0039 days, three
+        // alarms 0.0015.
+        let c = choose(&s, 0.002).unwrap();
         assert_eq!((c.noise_k, c.sensitivity), (4.0, 0));
         assert_eq!(choose(&s, 1e9).map(|c| c.sensitivity), None);
         // A false alarm still on at the fault: the detection is the first firing sample at
@@ -1067,8 +1134,10 @@ mod tests {
     fn operator_moves_stay_in_the_box_and_are_valid_events() {
         let m = MoveConfig::default();
         let ev = m.schedule(10.0 * DAY_S, 3);
-        // About one move every 30 min (plus ramp time).
-        assert!((300..600).contains(&ev.len()), "{}", ev.len());
+        // About one move every 30 min (plus ramp time), some of several inputs at once.
+        let moves = ev.windows(2).filter(|w| w[0].t_s != w[1].t_s).count() + 1;
+        assert!((300..600).contains(&moves), "{moves} moves");
+        assert!(ev.len() > moves, "no joint moves");
         for e in &ev {
             let v = e.value.unwrap();
             match e.target {

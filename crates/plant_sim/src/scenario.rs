@@ -61,8 +61,9 @@ impl Default for NoiseConfig {
 
 /// Cognitive tracker settings the twin reads from the scenario. The default is the shipped
 /// one, chosen by the false-alarm analysis (`sensitivity batch`, docs/DETECTION.md): MH 200,
-/// sensitivity 10 with the default posterior's 99.9 % band gave no false alarm in 90 days of
-/// noisy no-fault plant time with an operator's moves. The paper's are MH 100, sensitivity 1.
+/// sensitivity 20 with the default posterior's 99.5 % band gave no false alarm in 90 days of
+/// noisy no-fault plant time with an operator's moves, nor in 30 days at 1.2 x the sensor
+/// noise. The paper's are MH 100, sensitivity 1.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackerConfig {
@@ -77,7 +78,7 @@ impl Default for TrackerConfig {
     fn default() -> Self {
         TrackerConfig {
             mh: 200,
-            sensitivity: 10,
+            sensitivity: 20,
         }
     }
 }
