@@ -14,6 +14,12 @@ the networks; torch.set_num_threads(1) and inference mode.
 Run from the repository root (builds the Rust example in release mode first):
 
     .venv/bin/python scripts/bench_twin_vs_torch.py
+    .venv/bin/python scripts/bench_twin_vs_torch.py --model models/default.safetensors
+
+With ``--model`` both sides evaluate the networks of a posterior file (the shipped default:
+per-network inputs, two hidden layers) at its own K and with its members repeated to K = 100
+and 1,000; torch runs ``offline_train.narx.mlp_forward`` (batched over the members, as the
+pipeline and the online trainer do) once per network.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,8 +39,10 @@ N_NETS, H, N_IN = 6, 60, 14
 KS = (100, 1_000, 10_000)
 
 
-def rust_timings() -> list[dict]:
+def rust_timings(model: Path | None = None) -> list[dict]:
     env = dict(os.environ)
+    if model is not None:
+        env["STEP_MODEL"] = str(model.resolve())
     env.setdefault("CARGO_TARGET_DIR", str(ROOT / "target" / "twin"))
     cmd = [
         "cargo",
@@ -111,8 +120,65 @@ def time_fn(fn, w: dict[str, torch.Tensor], k: int) -> tuple[float, float]:
     return min(times), statistics.median(times)
 
 
+def model_bench(model: Path) -> None:
+    """Both sides on the networks of ``model``."""
+    from offline_train import export, narx
+
+    post = export.read(model)
+    rust = rust_timings(model)
+    print(
+        f"{model}: {len(post.nets)} networks, K = {post.k}, "
+        + ", ".join(f"{n.name} {n.layer_sizes}" for n in post.nets)
+    )
+    print(
+        f"{'dtype':5} {'K':>6} {'rust best':>10} {'rust med':>10} {'torch best':>10} {'torch med':>10} {'torch/rust':>10}"
+    )
+    with torch.inference_mode():
+        for r in rust:
+            dtype = torch.float32 if r["dtype"] == "f32" else torch.float64
+            k = r["k"]
+            reps = np.arange(k) % post.k
+            nets = [
+                (
+                    torch.as_tensor(th[reps], dtype=dtype),
+                    torch.as_tensor(
+                        ((n.x_mean - n.x_mean) / n.x_std)[None, :], dtype=dtype
+                    ),
+                    n,
+                )
+                for n, th in zip(post.nets, post.thetas, strict=True)
+            ]
+
+            def step(_w: object, _k: int, nets=nets) -> list[torch.Tensor]:
+                return [
+                    n.y_mean
+                    + n.y_std * narx.mlp_forward(th, x, n.layer_sizes, n.activation)
+                    for th, x, n in nets
+                ]
+
+            t_best, t_med = time_fn(step, {}, max(k, 100))
+            print(
+                f"{r['dtype']:5} {k:>6} {r['best_s'] * 1e6:>8.1f}us {r['median_s'] * 1e6:>8.1f}us "
+                f"{t_best * 1e6:>8.1f}us {t_med * 1e6:>8.1f}us {t_best / r['best_s']:>9.2f}x"
+            )
+
+
 def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="time the networks of this posterior file",
+    )
+    args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.model is not None:
+        print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+        model_bench(args.model)
+        return
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
     rust = {(r["dtype"], r["k"]): r for r in rust_timings()}
     bw = next(iter(rust.values()))["stream_bw_bytes_per_s"]

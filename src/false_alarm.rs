@@ -305,7 +305,7 @@ pub fn noise_k_needed(
                 members,
                 &twin_core::spec::BandSpec {
                     noise_k: 0.0,
-                    ..band.clone()
+                    ..*band
                 },
                 0.0,
                 scratch,
@@ -1043,7 +1043,7 @@ mod tests {
             &m,
             &twin_core::spec::BandSpec {
                 noise_k: 2.0,
-                ..spec.clone()
+                ..spec
             },
             0.5,
             &mut s,

@@ -49,6 +49,48 @@ fn baseline_with_the_default_posterior_covers_every_sample() {
     assert_eq!(summary["missed_predictions"], 0);
 }
 
+/// An operator's normal moves (steps and ramps of every Q_g and of P_pump inside the training
+/// box, one at a time and together) are not drift: the default twin and tracker never
+/// trigger on them (issue #12; before it a single gas-lift step tripped the tracker).
+#[test]
+fn operator_moves_inside_the_box_never_trigger() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ScenarioArgs {
+        site: "movestest".into(),
+        drain_timeout: 20.0,
+        no_trainer: true,
+        no_figure: true,
+        ..ScenarioArgs::new("scenarios/operator_moves.toml", dir.path().join("run"))
+    };
+    let out = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let c = &out.scorecard;
+    assert_eq!(c.false_triggers, 0, "{c:#?}");
+    assert_eq!(c.retrain_requests, 0, "{c:#?}");
+    assert_eq!(out.summary.samples_published, 7200);
+    assert_eq!(out.summary.missed_predictions, 0);
+    // The moves are real: the inputs span most of the box.
+    let csv = std::fs::read_to_string(dir.path().join("run/trace.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (qg1, pp) = (col("well1_q_g_slpm"), col("p_pump_bar"));
+    let (mut lo, mut hi, mut plo, mut phi) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for l in lines {
+        let cells: Vec<&str> = l.split(',').collect();
+        if let (Ok(q), Ok(p)) = (cells[qg1].parse::<f64>(), cells[pp].parse::<f64>()) {
+            (lo, hi, plo, phi) = (lo.min(q), hi.max(q), plo.min(p), phi.max(p));
+        }
+    }
+    assert!(lo < 2.2 && hi > 4.8, "Q_g,1 moved within [{lo}, {hi}] only");
+    assert!(
+        plo < 1.4 && phi > 1.95,
+        "P_pump moved within [{plo}, {phi}] only"
+    );
+    for (name, t) in &out.summary.targets {
+        assert!(t.coverage >= 0.98, "{name}: coverage {}", t.coverage);
+    }
+}
+
 #[test]
 fn a_missing_model_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();

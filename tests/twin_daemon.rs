@@ -381,7 +381,7 @@ fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
         safetensors::serialize(views, meta.metadata().clone()).unwrap()
     };
     let wrong_shape = rebuild(&|n, s, d| {
-        if n == "well2.m_g.w1" {
+        if n == "well2.q_l.w1" {
             (vec![s[0], s[1], 13], d[..s[0] * s[1] * 13 * 8].to_vec())
         } else {
             (s.to_vec(), d.to_vec())
@@ -389,7 +389,7 @@ fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
     });
     let nan = rebuild(&|n, s, d| {
         let mut d = d.to_vec();
-        if n == "well3.m_l.b1" {
+        if n == "well3.p_rh.b1" {
             d[16..24].copy_from_slice(&f64::NAN.to_le_bytes());
         }
         (s.to_vec(), d)
@@ -403,9 +403,9 @@ fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
     .unwrap();
     let older = posterior_bytes(4);
     let cases: Vec<(&str, Vec<u8>, &str)> = vec![
-        ("wrong shape", wrong_shape, "well2.m_g.w1"),
-        ("NaN weights", nan, "well3.m_l.b1"),
-        ("different spec", different, "well3.m_g.regressors"),
+        ("wrong shape", wrong_shape, "well2.q_l.w1"),
+        ("NaN weights", nan, "well3.p_rh.b1"),
+        ("different spec", different, "well3.q_l.regressors"),
         (
             "garbage",
             b"\x07\x00\x00\x00\x00\x00\x00\x00garbage!".to_vec(),

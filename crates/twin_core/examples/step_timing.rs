@@ -3,12 +3,17 @@
 //! one thread, the weight bytes read per step, and a streaming-read bandwidth measured in the
 //! same process. Prints one JSON object per line.
 //!
+//! With `STEP_MODEL=FILE` the networks are those of a posterior file (the shipped default:
+//! per-network inputs, two hidden layers), at its own K and with its members repeated to
+//! K = 100 and 1,000.
+//!
 //!     cargo run --release -p twin_core --example step_timing
 
 use std::time::Instant;
 
 use twin_core::testing::{persistence_posterior, rig_spec};
-use twin_core::{Evaluator, History, Real};
+use twin_core::posterior::{Layer, NetWeights};
+use twin_core::{Evaluator, History, Posterior, Real};
 
 /// Sum of `buf`, 64 independent lanes so that the adds' latency does not bound the read
 /// (the read, not the arithmetic, is what is measured).
@@ -46,11 +51,69 @@ fn stream_read_bandwidth() -> f64 {
     read_bandwidth(512 << 20, 5)
 }
 
+/// `p` with its members repeated (member j of the result is member j mod K of `p`), in the
+/// layouts of `twin_core::posterior::Layer`.
+fn tiled<T: Real>(p: &Posterior<T>, k: usize) -> Posterior<T> {
+    let nets = p
+        .nets
+        .iter()
+        .map(|n| {
+            let last = n.layers.len() - 1;
+            let layers = n
+                .layers
+                .iter()
+                .enumerate()
+                .map(|(li, l)| {
+                    let (no, ni) = (l.n_out, l.n_in);
+                    let mut w = Vec::with_capacity(k * no * ni);
+                    if li == 0 && last > 0 {
+                        // Column-major [K*n_out, n_in]: column c holds every member's rows.
+                        for c in 0..ni {
+                            for m in 0..k {
+                                let src = c * p.k * no + (m % p.k) * no;
+                                w.extend_from_slice(&l.w[src..src + no]);
+                            }
+                        }
+                    } else {
+                        // Member-major blocks (deeper layers and the output layer).
+                        for m in 0..k {
+                            let src = (m % p.k) * no * ni;
+                            w.extend_from_slice(&l.w[src..src + no * ni]);
+                        }
+                    }
+                    let b = (0..k)
+                        .flat_map(|m| l.b[(m % p.k) * no..(m % p.k + 1) * no].iter().copied())
+                        .collect();
+                    Layer {
+                        n_out: no,
+                        n_in: ni,
+                        w,
+                        b,
+                    }
+                })
+                .collect();
+            NetWeights { layers }
+        })
+        .collect();
+    Posterior {
+        spec: p.spec.clone(),
+        k,
+        nets,
+        file_dtype: p.file_dtype.clone(),
+    }
+}
+
 fn time_step<T: Real>(k: usize, bw: f64) {
     let spec = rig_spec(1, 60);
     let p = persistence_posterior::<T>(&spec, k, 0, 0.05);
-    let mut h = History::new(&spec);
-    for t in 0..5 {
+    time_posterior(&p, bw, "rig-14-60-1");
+}
+
+fn time_posterior<T: Real>(p: &Posterior<T>, bw: f64, what: &str) {
+    let spec = &p.spec;
+    let k = p.k;
+    let mut h = History::new(spec);
+    for t in 0..8 {
         h.push(|v| {
             Some(if v.ends_with("q_l_lpm") {
                 7.5
@@ -62,19 +125,19 @@ fn time_step<T: Real>(k: usize, bw: f64) {
         })
         .expect("all variables given");
     }
-    let regs: Vec<Vec<f64>> = (0..6)
+    let regs: Vec<Vec<f64>> = (0..spec.networks.len())
         .map(|n| {
             let mut r = Vec::new();
             h.regressors_into(n, &mut r);
             r
         })
         .collect();
-    let mut ev = Evaluator::new(&p);
+    let mut ev = Evaluator::new(p);
     let reps = (2_000_000 / k).clamp(20, 20_000);
     let mut times = Vec::with_capacity(reps);
     for _ in 0..reps {
         let t = Instant::now();
-        let out = ev.step(&p, &regs).expect("valid regressors");
+        let out = ev.step(p, &regs).expect("valid regressors");
         std::hint::black_box(out[0][0]);
         times.push(t.elapsed().as_secs_f64());
     }
@@ -83,7 +146,7 @@ fn time_step<T: Real>(k: usize, bw: f64) {
     // The same bytes, hot: read as often as the step ran (at least 20 times).
     let hot_bw = read_bandwidth(bytes, reps.max(20));
     println!(
-        "{{\"impl\":\"rust-faer\",\"dtype\":\"{}\",\"k\":{k},\"best_s\":{:e},\"median_s\":{:e},\"weight_bytes\":{bytes},\"stream_bw_bytes_per_s\":{bw:e},\"bandwidth_limit_s\":{:e},\"hot_bw_bytes_per_s\":{hot_bw:e},\"hot_limit_s\":{:e}}}",
+        "{{\"impl\":\"rust-faer\",\"spec\":\"{what}\",\"dtype\":\"{}\",\"k\":{k},\"best_s\":{:e},\"median_s\":{:e},\"weight_bytes\":{bytes},\"stream_bw_bytes_per_s\":{bw:e},\"bandwidth_limit_s\":{:e},\"hot_bw_bytes_per_s\":{hot_bw:e},\"hot_limit_s\":{:e}}}",
         T::NAME.to_lowercase(),
         times[0],
         times[reps / 2],
@@ -92,8 +155,22 @@ fn time_step<T: Real>(k: usize, bw: f64) {
     );
 }
 
+fn time_model<T: Real>(bytes: &[u8], bw: f64) {
+    let p = Posterior::<T>::from_bytes(bytes).expect("a valid posterior file");
+    time_posterior(&p, bw, "model");
+    for k in [100, 1_000] {
+        time_posterior(&tiled(&p, k), bw, "model");
+    }
+}
+
 fn main() {
     let bw = stream_read_bandwidth();
+    if let Some(path) = std::env::var_os("STEP_MODEL") {
+        let bytes = std::fs::read(&path).expect("STEP_MODEL: a readable file");
+        time_model::<f32>(&bytes, bw);
+        time_model::<f64>(&bytes, bw);
+        return;
+    }
     for k in [100, 1_000, 10_000] {
         time_step::<f32>(k, bw);
         time_step::<f64>(k, bw);
