@@ -11,8 +11,8 @@
 
 use std::time::Instant;
 
-use twin_core::testing::{persistence_posterior, rig_spec};
 use twin_core::posterior::{Layer, NetWeights};
+use twin_core::testing::{persistence_posterior, rig_spec};
 use twin_core::{Evaluator, History, Posterior, Real};
 
 /// Sum of `buf`, 64 independent lanes so that the adds' latency does not bound the read
