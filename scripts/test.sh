@@ -5,7 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 
-step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
+# Each step prints the wall time since the start, so a slow CI run says where its time went.
+step() { printf '\n\033[1m== %s\033[0m (at %d s)\n' "$*" "$SECONDS"; }
 
 step "rustfmt"
 cargo fmt --all -- --check
@@ -24,5 +25,6 @@ step "ruff"
 .venv/bin/ruff check scripts py tests
 if compgen -G "tests/python/test_*.py" >/dev/null || [ -d py/offline_train/tests ]; then
   step "pytest"
-  .venv/bin/python -m pytest -q tests/python $( [ -d py/offline_train/tests ] && echo py/offline_train/tests )
+  .venv/bin/python -m pytest -q --durations=15 tests/python $( [ -d py/offline_train/tests ] && echo py/offline_train/tests )
 fi
+step "done"

@@ -455,9 +455,11 @@ def test_noise_std_is_recalibrated_at_a_level_the_validation_rows_can_estimate()
     levels = {"0.99": 1.9, "0.995": 2.1, "0.999": 2.6}
     # Enough rows: the target itself.
     assert serve.calibration_level(0.999, 2.6, levels, 60_000) == (0.999, 2.6)
-    # 1000 rows leave one exceedance at 99.9 %: the highest level with 20 of them.
-    assert serve.calibration_level(0.999, 2.6, levels, 1000) == (0.99, 1.9)
+    # 2000 rows leave two exceedances at 99.9 %: the highest level with MIN_EXCEEDANCES (20).
+    assert serve.MIN_EXCEEDANCES == 20
+    assert serve.calibration_level(0.999, 2.6, levels, 2000) == (0.99, 1.9)
     assert serve.calibration_level(0.999, 2.6, levels, 4000) == (0.995, 2.1)
+    assert serve.calibration_level(0.999, 2.6, levels, 3999) == (0.99, 1.9)
     # No recorded levels, or none usable: the target (the old behaviour).
     assert serve.calibration_level(0.999, 2.6, {}, 1000) == (0.999, 2.6)
     assert serve.calibration_level(0.999, 2.6, levels, 100) == (0.999, 2.6)
