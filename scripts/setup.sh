@@ -30,7 +30,12 @@ fi
 export PATH="$PWD/.venv/bin:$PATH"
 if [ -f py/offline_train/pyproject.toml ]; then
   log "installing py/offline_train (builds the Rust extension)"
-  .venv/bin/pip install -q --no-build-isolation ./py/offline_train
+  # Built with cargo's dev profile (its numerics crates are optimised there, see Cargo.toml):
+  # the extension then shares target/debug with `cargo test`, which a release build does not,
+  # and a clean machine compiles zenoh and the rest once instead of twice (about 10 minutes
+  # of CI). `pip install ./py/offline_train` on its own still builds the release profile.
+  MATURIN_PEP517_ARGS="${MATURIN_PEP517_ARGS:---profile dev}" \
+    .venv/bin/pip install -q --no-build-isolation ./py/offline_train
 fi
 
 # Node.js packages, pinned by their lock files: the official MCAP reader (@mcap/core) for the

@@ -3,6 +3,7 @@
 
 pub mod common;
 pub mod dash;
+pub mod data_source;
 pub mod false_alarm;
 pub mod plant_daemon;
 pub mod record;
@@ -11,5 +12,6 @@ pub mod scenario_report;
 pub mod scenario_run;
 pub mod sensitivity;
 pub mod simulate;
+pub mod table;
 pub mod twin_cognition;
 pub mod twin_daemon;

@@ -218,11 +218,11 @@ fn check_config(c: &PlantConfig) -> anyhow::Result<Speed> {
 }
 
 /// Lockstep: block until the twin has answered sample `seq` of this run.
-fn wait_for_twin(
+pub(crate) fn wait_for_twin(
     acks: &bus::Subscription<Cognitive>,
     run_id: &str,
     seq: u64,
-    cfg: &PlantConfig,
+    timeout_s: f64,
     shutdown: &AtomicBool,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
@@ -240,9 +240,8 @@ fn wait_for_twin(
         }
         let waited = start.elapsed().as_secs_f64();
         anyhow::ensure!(
-            waited < cfg.lockstep_timeout_s,
-            "lockstep: the twin has not answered sample {seq} within {} s",
-            cfg.lockstep_timeout_s
+            waited < timeout_s,
+            "lockstep: the twin has not answered sample {seq} within {timeout_s} s"
         );
         if warned.elapsed() >= Duration::from_secs(10) {
             warned = Instant::now();
@@ -256,7 +255,7 @@ fn wait_for_twin(
 }
 
 /// A fresh id per plant start (time and process id: unique on one host, readable in logs).
-fn new_run_id() -> String {
+pub(crate) fn new_run_id() -> String {
     format!("{:x}-{:x}", bus::mcap_io::now_ns(), std::process::id())
 }
 
@@ -294,6 +293,7 @@ pub fn sample_to_meas(run_id: &str, s: &Sample, truth: bool) -> Meas {
                 })
                 .collect(),
         }),
+        quality: None,
     }
 }
 
@@ -503,7 +503,8 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
             break Err(anyhow::Error::new(e).context(format!("publishing sample {}", sample.seq)));
         }
         if let Some(acks) = &acks
-            && let Err(e) = wait_for_twin(acks, &run_id, sample.seq, cfg, &shutdown)
+            && let Err(e) =
+                wait_for_twin(acks, &run_id, sample.seq, cfg.lockstep_timeout_s, &shutdown)
         {
             break Err(e);
         }

@@ -852,7 +852,13 @@ impl<T: Real> StepLoop<T> {
                     ns.noise_std,
                     &mut self.band_scratch,
                 );
-                let measured = meas.value(&ns.target);
+                // A reading the data source flagged (missing, out of range: a held value)
+                // is predicted but not scored: the tracker skips it.
+                let measured = if meas.is_flagged(&ns.target) {
+                    None
+                } else {
+                    meas.value(&ns.target)
+                };
                 TargetPred {
                     name: ns.target.clone(),
                     mean: b.mean,

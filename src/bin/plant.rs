@@ -1,6 +1,8 @@
 //! `plant`: the virtual gas-lift rig.
 //!
 //! `plant simulate --scenario FILE --out FILE.csv [--no-noise]` runs a scenario offline.
+//! `plant source TABLE [--tags FILE] [--speed N|max] [--lockstep]` publishes a recorded run
+//! (CSV or Parquet and its tag map, docs/DATA_SOURCE.md) in the plant's place.
 //! With no subcommand the plant runs as the bus daemon (`gaslift_twin::plant_daemon`):
 //! `plant [--scenario FILE] [--speed N|max] [--duration S] [--wait-subscriber S]
 //! [--plant-config FILE] [--config FILE] [--connect EP] [--listen EP] [--site NAME]`.
@@ -9,6 +11,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use gaslift_twin::common::shutdown_on_ctrl_c;
+use gaslift_twin::data_source::{SourceArgs, run_source};
 use gaslift_twin::plant_daemon::{PlantDaemonArgs, run_plant};
 use gaslift_twin::simulate::{SimulateArgs, run_simulate};
 
@@ -27,6 +30,9 @@ struct Cli {
 enum Command {
     /// Run a scenario without the bus and write one CSV row per sample.
     Simulate(SimulateArgs),
+    /// Publish a recorded run (a table and its tag map) on plant/meas, sensors only, as a
+    /// rig's data acquisition would.
+    Source(SourceArgs),
 }
 
 fn main() -> ExitCode {
@@ -40,6 +46,15 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Some(Command::Simulate(args)) => run_simulate(args),
+        Some(Command::Source(args)) => (|| {
+            let shutdown = shutdown_on_ctrl_c()?;
+            let s = run_source(args, shutdown)?;
+            eprintln!(
+                "published {} samples ({} flagged); {} commands refused",
+                s.samples, s.flagged, s.commands_rejected
+            );
+            Ok(())
+        })(),
         None => (|| {
             let run = cli.daemon.resolve()?;
             let shutdown = shutdown_on_ctrl_c()?;

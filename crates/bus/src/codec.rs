@@ -200,6 +200,7 @@ mod tests {
                 p_rh_bar: 1.02,
             }],
             truth: None,
+            quality: None,
         }
     }
 

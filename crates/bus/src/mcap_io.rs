@@ -565,6 +565,7 @@ mod tests {
                 p_rh_bar: 1.02,
             }],
             truth: None,
+            quality: None,
         }
     }
 

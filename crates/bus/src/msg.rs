@@ -108,6 +108,46 @@ pub struct Meas {
     /// from `plant --sensors-only`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub truth: Option<GroundTruth>,
+    /// Data-quality flags of a recorded or live data source (absent when every reading is
+    /// good, and always from the simulated plant). A flagged reading is not a measurement:
+    /// the twin does not score it against its band (see [`Meas::is_flagged`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quality: Option<Quality>,
+}
+
+/// Data-quality flags of one sample (`Meas::quality`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Quality {
+    /// One entry per flagged reading.
+    pub flags: Vec<QualityFlag>,
+}
+
+/// One flagged reading.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct QualityFlag {
+    /// The reading, by its CONTRACTS.md name (`p_pump_bar`, `well2.q_l_lpm`), or `t_s` for a
+    /// gap in the record's time.
+    pub signal: String,
+    /// What is wrong with it.
+    pub kind: QualityKind,
+}
+
+/// What is wrong with a flagged reading.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum QualityKind {
+    /// No value in the record (empty cell, NaN): the last good value is held in its place.
+    Missing,
+    /// Outside the tag's plausible range: the last good value is held in its place.
+    OutOfRange,
+    /// The same value for more samples than the tag map allows: a stuck sensor or a frozen
+    /// historian value (the value is published as read).
+    Frozen,
+    /// The time since the previous sample exceeds 1.5 sampling intervals (`signal` = `t_s`):
+    /// the lagged inputs of this sample are older than the model assumes.
+    Gap,
 }
 
 /// The sensor readings of one well in a [`Meas`].
@@ -196,6 +236,16 @@ impl Meas {
     pub fn is_sensor_var(name: &str) -> bool {
         matches!(name, "t_s" | "p_pump_bar")
             || well_name(name).is_some_and(|(_, v)| Self::WELL_VARS.contains(&v))
+    }
+
+    /// Whether the reading `name` is flagged missing or out of range on this sample (the
+    /// value in `wells` is then the last good one, held): not a measurement to score.
+    pub fn is_flagged(&self, name: &str) -> bool {
+        self.quality.as_ref().is_some_and(|q| {
+            q.flags.iter().any(|f| {
+                f.signal == name && matches!(f.kind, QualityKind::Missing | QualityKind::OutOfRange)
+            })
+        })
     }
 
     /// The sample as a real data source would publish it: the ground truth dropped.
@@ -1012,7 +1062,35 @@ mod tests {
                     })
                     .collect(),
             }),
+            quality: None,
         }
+    }
+
+    #[test]
+    fn flagged_readings_are_named_and_only_missing_or_out_of_range_count() {
+        let mut m = meas(1);
+        assert!(!m.is_flagged("well1.q_l_lpm"));
+        m.quality = Some(Quality {
+            flags: vec![
+                QualityFlag {
+                    signal: "well1.q_l_lpm".into(),
+                    kind: QualityKind::Missing,
+                },
+                QualityFlag {
+                    signal: "well2.p_rh_bar".into(),
+                    kind: QualityKind::Frozen,
+                },
+            ],
+        });
+        assert!(m.is_flagged("well1.q_l_lpm"));
+        assert!(
+            !m.is_flagged("well2.p_rh_bar"),
+            "a frozen reading is still published as read"
+        );
+        assert!(!m.is_flagged("well3.q_l_lpm"));
+        let text = serde_json::to_string(&m).unwrap();
+        assert!(text.contains(r#""kind":"missing""#), "{text}");
+        assert_eq!(serde_json::from_str::<Meas>(&text).unwrap(), m);
     }
 
     #[test]

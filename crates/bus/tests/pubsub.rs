@@ -59,6 +59,7 @@ fn meas(seq: u64) -> Meas {
             })
             .collect(),
         truth: None,
+        quality: None,
     }
 }
 

@@ -1,5 +1,6 @@
 """``python -m offline_train`` / ``offline-train``: one subcommand per stage, ``pipeline``, ``push``,
-``serve`` (the online-learning service), ``scenario-figure`` and ``false-alarm-figure``."""
+``serve`` (the online-learning service), ``scenario-figure``, ``false-alarm-figure`` and
+``import-rig`` (a real rig record as a table for the data source)."""
 
 from __future__ import annotations
 
@@ -39,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     q = sub.add_parser("false-alarm-figure", help="the trade-off figure of `sensitivity batch` from its folder")
     q.add_argument("--run", type=Path, required=True, help="folder with false_alarm.json")
     q.add_argument("--out", type=Path, default=None, help="output PNG (default RUN/false_alarm.png)")
+    q = sub.add_parser("import-rig", help="convert a rig record (.mat) to a table and its tag map")
+    q.add_argument("file", type=Path, help="one of the rig's .mat records")
+    q.add_argument("--out", type=Path, required=True, help="FILE.parquet or FILE.csv (tag map FILE.tags.toml beside)")
     args = ap.parse_args(argv)
     try:
         if args.cmd == "serve":
@@ -54,6 +58,12 @@ def main(argv: list[str] | None = None) -> int:
             from .false_alarm_figure import false_alarm_figure
 
             print(f"wrote {false_alarm_figure(args.run, args.out)}")
+            return 0
+        if args.cmd == "import-rig":
+            from .rig import import_rig
+
+            table, tags = import_rig(args.file, args.out)
+            print(f"wrote {table} and {tags}")
             return 0
         if args.cmd == "push":
             from .bus import push_posterior

@@ -151,6 +151,10 @@ class DoeRequest:
 WELL_FIELDS = ("q_g_slpm", "q_l_lpm", "p_rh_bar")
 """The sensors of one well: all that a twin or a trainer reads of a sample."""
 TRUTH_FIELDS = ("m_g_kg", "m_l_kg", "v_o")
+QUALITY_KINDS = ("missing", "out_of_range", "frozen", "gap")
+"""``bus::msg::QualityKind``: what a data source found wrong with a reading."""
+QUALITY_HELD = ("missing", "out_of_range")
+"""The kinds whose published value is the last good one, held: not a measurement."""
 
 
 @dataclass
@@ -200,7 +204,14 @@ class Meas:
     p_pump_bar: float
     wells: list[WellMeas]
     truth: list[WellTruth] | None = None
+    quality: list[dict[str, str]] | None = None
+    """A data source's flags (``{"signal": "well1.q_l_lpm", "kind": "missing"}``), if any."""
     schema_version: int = MEAS_SCHEMA_VERSION
+
+    def flagged(self, name: str) -> bool:
+        """Whether the reading ``name`` is a held value (missing or out of range): not a
+        measurement to train or score on."""
+        return any(f["signal"] == name and f["kind"] in QUALITY_HELD for f in self.quality or [])
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -213,11 +224,15 @@ class Meas:
         }
         if self.truth is not None:
             out["truth"] = {"wells": [w.to_json() for w in self.truth]}
+        if self.quality:
+            out["quality"] = {"flags": list(self.quality)}
         return out
 
     @classmethod
     def from_json(cls, d: Any, where: str = "meas") -> Meas:
-        d = _obj(d, where, {"schema_version", "run_id", "seq", "t_s", "p_pump_bar", "wells"}, frozenset({"truth"}))
+        d = _obj(
+            d, where, {"schema_version", "run_id", "seq", "t_s", "p_pump_bar", "wells"}, frozenset({"truth", "quality"})
+        )
         _version(d, where, MEAS_SCHEMA_VERSION)
         if not isinstance(d["wells"], list):
             raise MessageError(f"{where}.wells: expected a list, got {d['wells']!r}")
@@ -227,6 +242,17 @@ class Meas:
             if not isinstance(t["wells"], list):
                 raise MessageError(f"{where}.truth.wells: expected a list, got {t['wells']!r}")
             truth = [WellTruth.from_json(w, f"{where}.truth.wells[{i}]") for i, w in enumerate(t["wells"])]
+        quality = None
+        if d.get("quality") is not None:
+            q = _obj(d["quality"], f"{where}.quality", {"flags"})
+            if not isinstance(q["flags"], list):
+                raise MessageError(f"{where}.quality.flags: expected a list, got {q['flags']!r}")
+            quality = []
+            for i, f in enumerate(q["flags"]):
+                f = _obj(f, f"{where}.quality.flags[{i}]", {"signal", "kind"})
+                if f["kind"] not in QUALITY_KINDS:
+                    raise MessageError(f"{where}.quality.flags[{i}].kind: {f['kind']!r} is not one of {QUALITY_KINDS}")
+                quality.append({"signal": _str(f["signal"], f"{where}.quality.flags[{i}].signal"), "kind": f["kind"]})
         return cls(
             run_id=_str(d["run_id"], f"{where}.run_id"),
             seq=_int(d["seq"], f"{where}.seq"),
@@ -234,6 +260,7 @@ class Meas:
             p_pump_bar=_float(d["p_pump_bar"], f"{where}.p_pump_bar"),
             wells=[WellMeas.from_json(w, f"{where}.wells[{i}]") for i, w in enumerate(d["wells"])],
             truth=truth,
+            quality=quality,
         )
 
 
