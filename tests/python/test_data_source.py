@@ -215,3 +215,53 @@ def test_the_data_source_needs_a_tag_map(tmp_path: Path) -> None:
     (tmp_path / "t.tags.toml").unlink()
     err = _refused(table)
     assert "t.tags.toml" in err, err
+
+
+def test_a_record_refuses_commands_and_says_why(tmp_path: Path) -> None:
+    table = tmp_path / "c.parquet"
+    _import(table)
+    port = free_port()
+    site = f"cmd{os.getpid()}"
+    proc = subprocess.Popen(
+        [
+            str(bin_path("plant")),
+            "source",
+            str(table),
+            "--speed",
+            "100",
+            "--wait-subscriber",
+            "30",
+        ]
+        + ["--listen", f"tcp/127.0.0.1:{port}", "--site", site],
+        cwd=ROOT,
+        stderr=subprocess.DEVNULL,
+    )
+    status: queue.Queue[dict] = queue.Queue()
+    meas: queue.Queue[bytes] = queue.Queue()
+    try:
+        with zenoh.open(client_config(port)) as session:
+            session.declare_subscriber(
+                f"gaslift/{site}/plant/status",
+                lambda s: status.put(json.loads(s.payload.to_bytes())),
+            )
+            session.declare_subscriber(
+                f"gaslift/{site}/plant/meas", lambda s: meas.put(s.payload.to_bytes())
+            )
+            meas.get(timeout=TIMEOUT_S)
+            cmd = {
+                "schema_version": 1,
+                "id": "c1",
+                "action": {"kind": "gas_lift", "well": 1, "q_g_slpm": 3.0},
+            }
+            session.put(f"gaslift/{site}/plant/cmd", json.dumps(cmd))
+            deadline = TIMEOUT_S
+            while True:
+                ev = status.get(timeout=deadline)["event"]
+                if "c1" in json.dumps(ev):
+                    break
+            assert (
+                ev["kind"] == "cmd_rejected" and "takes no commands" in ev["reason"]
+            ), ev
+    finally:
+        proc.kill()
+        proc.wait()
