@@ -15,12 +15,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use bus::mcap_io::Speed;
-use bus::msg::{BusMessage, Cognitive, Meas, PlantCmd, PlantEvent, PlantStatus, TwinStatus};
+use bus::msg::{Cognitive, Meas, PlantCmd, PlantEvent, PlantStatus, TwinStatus};
 use bus::{Bus, Role};
 use zenoh::Wait;
 
 use crate::common::CommonArgs;
-use crate::plant_daemon::{new_run_id, wait_for_twin};
+use crate::plant_daemon::{new_run_id, put_status, wait_for_twin};
 use crate::table::Record;
 
 /// Flags of `plant source`.
@@ -94,16 +94,8 @@ pub fn run_source(args: &SourceArgs, shutdown: Arc<AtomicBool>) -> anyhow::Resul
     } else {
         None
     };
-    let status = |seq: u64, t_s: f64, event: PlantEvent| -> anyhow::Result<()> {
-        status_pub.put(&PlantStatus {
-            schema_version: PlantStatus::SCHEMA_VERSION,
-            run_id: run_id.clone(),
-            seq,
-            t_s,
-            event,
-            counters: bus.decoder().snapshot(),
-        })?;
-        Ok(())
+    let status = |seq: u64, t_s: f64, event: PlantEvent| {
+        put_status(&status_pub, &bus, &run_id, seq, t_s, event)
     };
     if args.lockstep {
         // A sample the twin never saw is a sample it never answers: in lockstep, start only

@@ -254,6 +254,27 @@ pub(crate) fn wait_for_twin(
     }
 }
 
+/// Publish one `plant/status` message with the bus decoder's counters (the plant and the
+/// data source report alike).
+pub(crate) fn put_status(
+    status_pub: &bus::Publisher<PlantStatus>,
+    bus: &Bus,
+    run_id: &str,
+    seq: u64,
+    t_s: f64,
+    event: PlantEvent,
+) -> anyhow::Result<()> {
+    status_pub.put(&PlantStatus {
+        schema_version: PlantStatus::SCHEMA_VERSION,
+        run_id: run_id.to_string(),
+        seq,
+        t_s,
+        event,
+        counters: bus.decoder().snapshot(),
+    })?;
+    Ok(())
+}
+
 /// A fresh id per plant start (time and process id: unique on one host, readable in logs).
 pub(crate) fn new_run_id() -> String {
     format!("{:x}-{:x}", bus::mcap_io::now_ns(), std::process::id())
@@ -389,16 +410,8 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
     };
     let queryable = declare_doe_queryable(&bus, q_tx)?;
 
-    let status = |seq: u64, t_s: f64, event: PlantEvent| -> anyhow::Result<()> {
-        status_pub.put(&PlantStatus {
-            schema_version: PlantStatus::SCHEMA_VERSION,
-            run_id: run_id.clone(),
-            seq,
-            t_s,
-            event,
-            counters: bus.decoder().snapshot(),
-        })?;
-        Ok(())
+    let status = |seq: u64, t_s: f64, event: PlantEvent| {
+        put_status(&status_pub, &bus, &run_id, seq, t_s, event)
     };
 
     if cfg.wait_subscriber_s > 0.0 {
