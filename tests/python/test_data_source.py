@@ -17,13 +17,12 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pyarrow.parquet as pq
-import pytest
 import zenoh
 from busutil import ROOT, TIMEOUT_S, bin_path, client_config, free_port
 
-RIG = ROOT.parent / "shared" / "data" / "rig"
-RECORD = RIG / "HRTO_results_trial_1.mat"
-pytestmark = pytest.mark.skipif(not RECORD.exists(), reason=f"{RECORD} not here")
+# A real record (CC BY 4.0, attribution in tests/data/rig/README.md), copied into the
+# repository so that a clean clone tests on it.
+RECORD = ROOT / "tests" / "data" / "rig" / "HRTO_results_trial_1.mat"
 
 
 def _import(out: Path) -> None:
