@@ -110,6 +110,8 @@ fn broken(replace: (&str, &str)) -> String {
     let path = dir.join("broken.toml");
     std::fs::write(&path, text).unwrap();
     let e = Scenario::from_file(&path).unwrap_err();
+    // The test's own scratch folder goes before any assertion can fail.
+    let _ = std::fs::remove_dir_all(&dir);
     let msg = e.to_string();
     assert!(msg.contains("broken.toml"), "no file name in: {msg}");
     match e {
