@@ -65,10 +65,11 @@ RIG_SIGNALS = {
 def load_rig_mat(path: Path) -> dict[str, np.ndarray]:
     """The 1 s table of one record as named columns (``dist_well<i>`` where present)."""
     import scipy.io as sio
+    from scipy.io.matlab import MatReadError
 
     try:
         d = sio.loadmat(str(path))
-    except (OSError, ValueError, NotImplementedError, sio.matlab.MatReadError) as e:
+    except (OSError, ValueError, MatReadError) as e:
         raise ValueError(f"{path}: not a readable MATLAB file ({e})") from e
     if "DATA" not in d:
         raise ValueError(f"{path}: no DATA variable (expected the rig's DATA{{1}}.B table)")
