@@ -10,7 +10,7 @@ use bus::msg::{
     Tracker, TrainerState, TrainerStatus,
 };
 use cognitive::identify::{Identifier, IdentifierConfig, RigSample, WellReading};
-use cognitive::model::RigParams;
+use cognitive::model::PlantParams;
 use cognitive::node::{
     Action, CognitiveNode, Event, EventDetail, Input, NodeConfig, NodeState, RetrainMode, Sample,
 };
@@ -149,7 +149,7 @@ impl Cognition {
             .with_posterior_version(version);
         let ident = if settings.node.identification {
             Some(
-                Identifier::new(settings.identifier.clone(), &RigParams::default())
+                Identifier::new(settings.identifier.clone(), &PlantParams::default())
                     .map_err(|e| anyhow::anyhow!("drift-source estimator: {e}"))?,
             )
         } else {

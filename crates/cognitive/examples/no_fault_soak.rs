@@ -7,7 +7,6 @@
 use std::time::Instant;
 
 use cognitive::identify::{Identifier, IdentifierConfig, RigSample, WellReading};
-use cognitive::model::RigParams;
 use plant_sim::{Inputs, IntegratorOptions, Plant, PlantParams};
 
 /// SplitMix64 + Box-Muller, as in the tests.
@@ -51,7 +50,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         u
     };
     let mut plant = Plant::at_steady_state(params, inputs(0), 1.0, IntegratorOptions::default())?;
-    let mut id = Identifier::new(IdentifierConfig::default(), &RigParams::default())?;
+    let mut id = Identifier::new(IdentifierConfig::default(), &PlantParams::default())?;
     let mut noise = Gauss(seed);
     let (mut false_ids, mut max_z, mut continuing) = (0usize, 0.0f64, 0usize);
     let mut max_flagged_slope = 0.0f64;

@@ -51,6 +51,8 @@ pub enum ModelError {
     NoSuchWell { index: usize, wells: usize },
     #[error("implicit stage Newton did not converge (last scaled step {step_norm:e})")]
     NewtonFailed { step_norm: f64 },
+    #[error("no steady state: {problem}")]
+    SteadyState { problem: String },
 }
 
 /// Bad input to, or a numerical failure of, the drift-source estimator.

@@ -25,7 +25,7 @@ use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, IdentifyError, ModelError};
-use crate::model::{NOMINAL_V_O, RigParams, WellInputs, WellModel};
+use crate::model::{NOMINAL_V_O, PlantParams, WellInputs, WellModel};
 
 /// The parameter that moved. Only the reservoir valve openings are modelled as unknown.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -384,7 +384,7 @@ impl WellFilter {
             self.p = (self.p + self.p.transpose()) * 0.5;
         }
         // Keep the estimate on the physical manifold.
-        let full = self.model.volume_m3() * self.model.rig().rho_l_kg_m3;
+        let full = self.model.volume_m3() * self.model.params().rho_l_kg_m3;
         self.x[0] = self.x[0].max(1e-7);
         self.x[1] = self.x[1].clamp(1e-4, 0.999 * full);
         self.x[2] = self.x[2].clamp(0.0, 1.5);
@@ -464,11 +464,11 @@ pub struct Identifier {
 }
 
 impl Identifier {
-    pub fn new(config: IdentifierConfig, rig: &RigParams) -> Result<Self, IdentifyError> {
+    pub fn new(config: IdentifierConfig, params: &PlantParams) -> Result<Self, IdentifyError> {
         config.validate()?;
         let wells = (0..3)
             .map(|i| {
-                let model = WellModel::new(rig, i).map_err(|source| IdentifyError::Model {
+                let model = WellModel::new(params, i).map_err(|source| IdentifyError::Model {
                     well: i + 1,
                     t_s: 0.0,
                     source,
@@ -660,7 +660,7 @@ mod tests {
 
     /// A noise-free steady sample of the rig at its operating point.
     fn steady(seq: u64) -> RigSample {
-        let rig = RigParams::default();
+        let rig = PlantParams::default();
         let wells = (0..3)
             .map(|i| {
                 let m = WellModel::new(&rig, i).unwrap();
@@ -686,7 +686,7 @@ mod tests {
     }
 
     fn identifier() -> Identifier {
-        Identifier::new(IdentifierConfig::default(), &RigParams::default()).unwrap()
+        Identifier::new(IdentifierConfig::default(), &PlantParams::default()).unwrap()
     }
 
     #[test]
@@ -737,7 +737,7 @@ mod tests {
             z_threshold: -1.0,
             ..IdentifierConfig::default()
         };
-        let err = Identifier::new(cfg, &RigParams::default()).unwrap_err();
+        let err = Identifier::new(cfg, &PlantParams::default()).unwrap_err();
         assert!(err.to_string().contains("`z_threshold`"), "{err}");
         let mut cfg = IdentifierConfig::default();
         cfg.reference_v_o[2] = 1.5;

@@ -20,12 +20,12 @@
 //!
 //! ```
 //! use cognitive::identify::{Identifier, IdentifierConfig, RigSample, WellReading};
-//! use cognitive::model::RigParams;
+//! use cognitive::model::PlantParams;
 //! use cognitive::node::{Action, CognitiveNode, Input, NodeConfig, Sample};
 //! use cognitive::tracker::TargetSample;
 //!
 //! let mut node = CognitiveNode::new(NodeConfig::default())?.with_posterior_version(1);
-//! let mut estimator = Identifier::new(IdentifierConfig::default(), &RigParams::default())?;
+//! let mut estimator = Identifier::new(IdentifierConfig::default(), &PlantParams::default())?;
 //!
 //! // From `plant/meas` (the readings) and `twin/pred` (the bands) of sample 0:
 //! let meas = RigSample {

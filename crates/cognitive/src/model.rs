@@ -1,161 +1,30 @@
-//! The per-well rig model the drift-source estimator runs on.
+//! The per-well view of the rig model that the drift-source estimator runs on.
 //!
-//! The equations are those of `PLANT_MODEL.md` (the NTNU three-well rig, source conventions:
-//! friction on `w_l`, the literal 3.14, gas injection converted at `rho_g(P_bi)`). They are
-//! written out here rather than borrowed from `plant_sim` so that this crate owns exactly the
-//! small, explicit per-well functions an estimator needs (state derivatives, the measurement
-//! map and a one-sample propagation), and so that the estimator keeps working while the plant
-//! crate evolves. Given `P_pump` the wells are independent, so everything is per well.
+//! The physics is `plant_sim::model`, the one copy of the rig's equations (`PLANT_MODEL.md`)
+//! that the plant, the estimator, calibration and the retraining DoE all use: parameters are
+//! [`PlantParams`] (the simulated plant's, or a fitted file from `calibrate`), the algebraic
+//! chain, the Jacobian and the steady-state solve are plant_sim's. What this module adds is
+//! what only an estimator needs: the valve opening as an argument instead of an input held by
+//! the plant, the sensor map in engineering units, the valve inversion, holdups kept on the
+//! physical manifold while a filter explores, and a cheap one-sample propagation (an SDIRK
+//! of order 3 with 2 x 2 Newton systems). Given `P_pump` the wells are independent.
 //!
 //! SI inside: pressures in Pa absolute, masses in kg, flows in kg/s. The engineering units of
 //! the sensors (L/min, bar a, sL/min) appear only in [`Measurement`] and [`WellInputs`].
 
 use serde::{Deserialize, Serialize};
 
+pub use plant_sim::model::{Algebraic, PA_PER_BAR};
+pub use plant_sim::{GasConversion, PlantParams, WellParams};
+
 use crate::error::ModelError;
 
-/// Pa per bar.
-pub const PA_PER_BAR: f64 = 1.0e5;
 /// Seconds per minute times litres per cubic metre: (m3/s) -> (L/min).
-const LPM_PER_M3S: f64 = 60_000.0;
+const LPM_PER_M3S: f64 = plant_sim::model::PER_MIN_L_TO_M3_S;
 
-/// How injected gas in sL/min is converted to kg/s.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum GasConversion {
-    /// The rig source's convention: `w_gin = Q_g * rho_g(P_bi) / 60000`.
-    #[default]
-    AtBottomholeDensity,
-    /// Physically "standard" litres: `w_gin = Q_g * 1.2041 / 60000` (lowers Q_l by about 2%).
-    StandardDensity,
-}
-
-/// Per-well valve constants.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct WellParams {
-    /// Reservoir valve constant theta_res [m2].
-    pub theta_res_m2: f64,
-    /// Top valve constant theta_top [m2].
-    pub theta_top_m2: f64,
-}
-
-impl WellParams {
-    /// From the rig source's stored constants `res_theta = 1/(theta_res^2*1e9)` and
-    /// `top_theta = 1/(theta_top^2*1e8)`.
-    pub fn from_source(res_theta: f64, top_theta: f64) -> Self {
-        Self {
-            theta_res_m2: (1.0 / (res_theta * 1e9)).sqrt(),
-            theta_top_m2: (1.0 / (top_theta * 1e8)).sqrt(),
-        }
-    }
-}
-
-/// Rig parameters (defaults: the rig's values from `PLANT_MODEL.md`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RigParams {
-    /// Gas constant [J/(mol K)].
-    pub r_j_per_mol_k: f64,
-    /// Molar mass of the lift gas (air) [kg/mol].
-    pub m_gas_kg_per_mol: f64,
-    /// Liquid density (water) [kg/m3].
-    pub rho_l_kg_m3: f64,
-    /// Mixture viscosity (water's) [Pa s].
-    pub mu_pa_s: f64,
-    /// Temperature [K].
-    pub t_k: f64,
-    /// Atmospheric pressure inside the model [Pa].
-    pub p_atm_pa: f64,
-    /// Gravity [m/s2].
-    pub g_m_s2: f64,
-    /// Horizontal hose length [m].
-    pub l_w_m: f64,
-    /// Riser length [m].
-    pub l_r_m: f64,
-    /// Riser height [m].
-    pub h_r_m: f64,
-    /// Pipe diameter [m].
-    pub d_m: f64,
-    /// The literal the rig source uses for pi in the friction term (3.14).
-    pub pi_friction: f64,
-    /// Standard gas density [kg/m3], used only with [`GasConversion::StandardDensity`].
-    pub rho_g_std_kg_m3: f64,
-    /// Gas injection conversion convention.
-    pub gas_conversion: GasConversion,
-    /// Width of the smooth square-root guard, in the unit of its argument (kg/m3 * Pa);
-    /// the relative change at the rig's valve pressure drops is below 1e-12.
-    pub sqrt_guard_eps: f64,
-    /// Valve constants of wells 1, 2, 3.
-    pub wells: [WellParams; 3],
-}
-
-impl Default for RigParams {
-    // 3.14 is the source's literal in the friction term, not an approximation of PI here.
-    #[allow(clippy::approx_constant)]
-    fn default() -> Self {
-        Self {
-            r_j_per_mol_k: 8.314,
-            m_gas_kg_per_mol: 0.029,
-            rho_l_kg_m3: 996.57,
-            mu_pa_s: 8.53e-4,
-            t_k: 296.0,
-            p_atm_pa: 1.01e5,
-            g_m_s2: 9.81,
-            l_w_m: 1.8,
-            l_r_m: 2.2,
-            h_r_m: 2.2,
-            d_m: 0.02,
-            pi_friction: 3.14,
-            rho_g_std_kg_m3: 1.2041,
-            gas_conversion: GasConversion::AtBottomholeDensity,
-            sqrt_guard_eps: 1.0,
-            // From the source's stored constants res_theta = 1/(theta_res^2 * 1e9) and
-            // top_theta = 1/(theta_top^2 * 1e8), so that the model matches it to all digits
-            // (the rounded m2 values shift well 3's Q_l in the third figure).
-            wells: [
-                WellParams::from_source(0.415347, 0.630337),
-                WellParams::from_source(0.162722, 0.671189),
-                WellParams::from_source(0.264356, 0.721516),
-            ],
-        }
-    }
-}
-
-impl From<&plant_sim::PlantParams> for RigParams {
-    /// The same rig as a plant_sim configuration (a scenario's `[plant]` table), so that the
-    /// estimator runs on the plant's parameters. The square-root guard stays this crate's
-    /// own: guards differ only near a closed valve, far below the sensor noise elsewhere.
-    fn from(p: &plant_sim::PlantParams) -> Self {
-        Self {
-            r_j_per_mol_k: p.r_j_per_mol_k,
-            m_gas_kg_per_mol: p.m_gas_kg_per_mol,
-            rho_l_kg_m3: p.rho_l_kg_m3,
-            mu_pa_s: p.mu_pa_s,
-            t_k: p.temperature_k,
-            p_atm_pa: p.p_atm_pa,
-            g_m_s2: p.g_m_s2,
-            l_w_m: p.l_w_m,
-            l_r_m: p.l_r_m,
-            h_r_m: p.h_r_m,
-            d_m: p.d_m,
-            pi_friction: p.pi_friction,
-            rho_g_std_kg_m3: p.rho_g_std_kg_m3,
-            gas_conversion: match p.gas_conversion {
-                plant_sim::GasConversion::AtPbi => GasConversion::AtBottomholeDensity,
-                plant_sim::GasConversion::Standard => GasConversion::StandardDensity,
-            },
-            sqrt_guard_eps: RigParams::default().sqrt_guard_eps,
-            wells: p.wells.map(|w| WellParams {
-                theta_res_m2: w.theta_res_m2,
-                theta_top_m2: w.theta_top_m2,
-            }),
-        }
-    }
-}
-
-/// The rig's nominal valve openings (wells 1, 2, 3).
-pub const NOMINAL_V_O: [f64; 3] = [0.8, 0.4, 0.6];
+/// The rig's nominal valve openings (wells 1, 2, 3): where the shipped posterior was trained
+/// and the reference of a parameter file that was not fitted.
+pub const NOMINAL_V_O: [f64; 3] = plant_sim::model::RIG_V_O;
 
 /// Known inputs of one well over one sample interval.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -175,121 +44,85 @@ pub struct Measurement {
     pub p_rh_bar: f64,
 }
 
-/// The algebraic variables of one well, solved in sequence from the states.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Algebraic {
-    pub rho_g: f64,
-    pub p_bi: f64,
-    pub rho_mix: f64,
-    pub w_l: f64,
-    pub p_rh: f64,
-    pub w_tot: f64,
-    pub w_gout: f64,
-    pub w_lout: f64,
-    pub w_gin: f64,
-}
-
 /// One well of the rig: parameters and the functions an estimator needs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WellModel {
-    rig: RigParams,
-    well: WellParams,
-    /// Total pipe volume A*(L_w+L_r) [m3].
-    volume: f64,
+    params: PlantParams,
+    index: usize,
 }
 
 /// How often a failing integrator step may be halved before the failure is reported.
 const MAX_HALVINGS: u32 = 8;
 
-/// Smooth square-root guard `sqrt((x + sqrt(x^2 + eps^2))/2)`: during transients (and for
-/// estimator states briefly off the physical manifold) the arguments can dip below zero; the
-/// source relies on IDAS and has none. Smooth rather than a clamp so that Newton converges
-/// near a closing valve (a kink at 0 makes it cycle); the same guard as plant_sim's.
-fn sqrt_guarded(x: f64, eps: f64) -> f64 {
-    // sqrt(x^2 + eps^2) rather than libm's hypot (overflow-safe, exactly rounded, and a tenth
-    // of the twin's time per sample through the estimator): x is a pressure term far below
-    // 1e150, so its square cannot overflow.
-    (0.5 * (x + (x * x + eps * eps).sqrt())).sqrt()
-}
-
 impl WellModel {
-    /// The model of well `index` (0-based) of `rig`.
-    pub fn new(rig: &RigParams, index: usize) -> Result<Self, ModelError> {
-        let well = *rig.wells.get(index).ok_or(ModelError::NoSuchWell {
-            index,
-            wells: rig.wells.len(),
-        })?;
-        let area = std::f64::consts::PI * rig.d_m * rig.d_m / 4.0;
+    /// The model of well `index` (0-based) of `params`.
+    pub fn new(params: &PlantParams, index: usize) -> Result<Self, ModelError> {
+        if index >= params.wells.len() {
+            return Err(ModelError::NoSuchWell {
+                index,
+                wells: params.wells.len(),
+            });
+        }
         Ok(Self {
-            rig: rig.clone(),
-            well,
-            volume: area * (rig.l_w_m + rig.l_r_m),
+            params: params.clone(),
+            index,
         })
     }
 
     /// Total pipe volume [m3].
     pub fn volume_m3(&self) -> f64 {
-        self.volume
+        self.params.volume_m3()
     }
 
-    pub fn rig(&self) -> &RigParams {
-        &self.rig
+    /// The parameters the model runs on.
+    pub fn params(&self) -> &PlantParams {
+        &self.params
+    }
+
+    /// plant_sim's model of this well with `v_o` and the inputs held.
+    fn physics(&self, v_o: f64, u: &WellInputs) -> plant_sim::model::WellModel<'_> {
+        plant_sim::model::WellModel {
+            p: &self.params,
+            w: &self.params.wells[self.index],
+            u: plant_sim::WellInputs {
+                q_g_slpm: u.q_g_slpm,
+                p_pump_pa: u.p_pump_bar * PA_PER_BAR,
+                v_o,
+            },
+        }
+    }
+
+    /// Holdups a filter may propose (a Newton iterate, a finite-difference probe) moved onto
+    /// the physical manifold: no negative mass, and a pipe never quite full of liquid, where
+    /// the volume closure would give an infinite gas density.
+    fn on_manifold(&self, m_g: f64, m_l: f64) -> (f64, f64) {
+        let full = self.volume_m3() * self.params.rho_l_kg_m3;
+        (m_g.max(1e-12), m_l.clamp(1e-9, full * (1.0 - 1e-6)))
     }
 
     /// Solves the algebraic part from the states (m_g, m_l) [kg], the valve opening and inputs.
     pub fn algebraic(&self, m_g: f64, m_l: f64, v_o: f64, u: &WellInputs) -> Algebraic {
-        let p = &self.rig;
-        // Volume closure; the floor keeps rho_g finite if an estimate overfills the pipe.
-        let gas_volume = (self.volume - m_l / p.rho_l_kg_m3).max(1e-9);
-        let rho_g = m_g.max(0.0) / gas_volume;
-        let p_bi = rho_g * p.r_j_per_mol_k * p.t_k / p.m_gas_kg_per_mol;
-        let rho_mix = ((m_g + m_l) / self.volume).max(1e-6);
-        let p_pump = u.p_pump_bar * PA_PER_BAR;
-        let w_l = v_o
-            * self.well.theta_res_m2
-            * sqrt_guarded(p.rho_l_kg_m3 * (p_pump - p_bi), p.sqrt_guard_eps);
-        let d4 = p.d_m.powi(4);
-        let friction =
-            128.0 * p.mu_pa_s * (p.l_w_m + p.l_r_m) * w_l / (p.pi_friction * d4 * rho_mix);
-        let p_rh = p_bi - rho_mix * p.g_m_s2 * p.h_r_m - friction;
-        let w_tot =
-            self.well.theta_top_m2 * sqrt_guarded(rho_mix * (p_rh - p.p_atm_pa), p.sqrt_guard_eps);
-        let liquid_fraction = if m_g + m_l > 0.0 {
-            m_l / (m_g + m_l)
-        } else {
-            0.0
-        };
-        let w_lout = liquid_fraction * w_tot;
-        let w_gout = w_tot - w_lout;
-        let rho_in = match p.gas_conversion {
-            GasConversion::AtBottomholeDensity => rho_g,
-            GasConversion::StandardDensity => p.rho_g_std_kg_m3,
-        };
-        let w_gin = u.q_g_slpm * rho_in / LPM_PER_M3S;
-        Algebraic {
-            rho_g,
-            p_bi,
-            rho_mix,
-            w_l,
-            p_rh,
-            w_tot,
-            w_gout,
-            w_lout,
-            w_gin,
-        }
+        let (m_g, m_l) = self.on_manifold(m_g, m_l);
+        self.physics(v_o, u).algebraic(m_g, m_l)
     }
 
     /// State derivatives (dm_g/dt, dm_l/dt) [kg/s].
     pub fn derivatives(&self, m_g: f64, m_l: f64, v_o: f64, u: &WellInputs) -> [f64; 2] {
-        let a = self.algebraic(m_g, m_l, v_o, u);
-        [a.w_gin - a.w_gout, a.w_l - a.w_lout]
+        let (m_g, m_l) = self.on_manifold(m_g, m_l);
+        self.physics(v_o, u).derivatives(m_g, m_l)
+    }
+
+    /// The Jacobian of [`Self::derivatives`] in the holdups, `[row][column]`.
+    fn jacobian(&self, m_g: f64, m_l: f64, v_o: f64, u: &WellInputs) -> [[f64; 2]; 2] {
+        let (m_g, m_l) = self.on_manifold(m_g, m_l);
+        self.physics(v_o, u).jacobian(m_g, m_l)
     }
 
     /// The sensor map: Q_l [L/min] from w_l, P_rh [bar a].
     pub fn measure(&self, m_g: f64, m_l: f64, v_o: f64, u: &WellInputs) -> Measurement {
         let a = self.algebraic(m_g, m_l, v_o, u);
         Measurement {
-            q_l_lpm: a.w_l / self.rig.rho_l_kg_m3 * LPM_PER_M3S,
+            q_l_lpm: a.w_l / self.params.rho_l_kg_m3 * LPM_PER_M3S,
             p_rh_bar: a.p_rh / PA_PER_BAR,
         }
     }
@@ -298,7 +131,7 @@ impl WellModel {
     /// reservoir-valve equation solved for v_o. `None` when the valve has no pressure drop.
     pub fn v_o_from_flow(&self, m_g: f64, m_l: f64, q_l_lpm: f64, u: &WellInputs) -> Option<f64> {
         let a = self.algebraic(m_g, m_l, 1.0, u);
-        (a.w_l > 1e-12).then(|| q_l_lpm * self.rig.rho_l_kg_m3 / LPM_PER_M3S / a.w_l)
+        (a.w_l > 1e-12).then(|| q_l_lpm * self.params.rho_l_kg_m3 / LPM_PER_M3S / a.w_l)
     }
 
     /// Propagates (m_g, m_l) over `dt_s` with v_o and the inputs held, in `substeps` steps of
@@ -373,14 +206,11 @@ impl WellModel {
         for _ in 0..30 {
             let f = self.derivatives(y[0], y[1], v_o, u);
             let g = [y[0] - base[0] - hg * f[0], y[1] - base[1] - hg * f[1]];
+            let df = self.jacobian(y[0], y[1], v_o, u);
             let mut jac = [[0.0; 2]; 2];
-            for c in 0..2 {
-                let dx = 1e-7 * (y[c].abs() + SCALE[c]);
-                let mut yp = y;
-                yp[c] += dx;
-                let fp = self.derivatives(yp[0], yp[1], v_o, u);
-                for r in 0..2 {
-                    jac[r][c] = f64::from(u8::from(r == c)) - hg * (fp[r] - f[r]) / dx;
+            for r in 0..2 {
+                for c in 0..2 {
+                    jac[r][c] = f64::from(u8::from(r == c)) - hg * df[r][c];
                 }
             }
             let det = jac[0][0] * jac[1][1] - jac[0][1] * jac[1][0];
@@ -408,58 +238,16 @@ impl WellModel {
         })
     }
 
-    /// The steady state (m_g, m_l) at v_o and the inputs: march in time with 1 s steps (the
-    /// slow mode's time constant is 1.4-60 s over the envelope) until the holdups settle,
-    /// then polish with Newton on f(x) = 0. Larger implicit steps from a far start can land
-    /// Newton in the overfilled-pipe region where the guards make the residual non-smooth.
+    /// The steady state (m_g, m_l) at v_o and the inputs: plant_sim's solve (bisection on the
+    /// riser balance, robust over the whole input box).
     pub fn steady_state(&self, v_o: f64, u: &WellInputs) -> Result<[f64; 2], ModelError> {
-        const SCALE: [f64; 2] = [1e-5, 1e-2];
-        // Start from a riser about 75% full of liquid at rig-like gas density.
-        let mut x = [4.5e-4, 0.75 * self.volume * self.rig.rho_l_kg_m3];
-        for _ in 0..1000 {
-            let next = self.propagate(x, v_o, u, 5.0, 5)?;
-            let change = ((next[0] - x[0]) / SCALE[0])
-                .abs()
-                .max(((next[1] - x[1]) / SCALE[1]).abs());
-            x = next;
-            if change < 1e-3 {
-                break;
-            }
-        }
-        let norm = |x: [f64; 2]| {
-            let f = self.derivatives(x[0], x[1], v_o, u);
-            (f[0] / SCALE[0]).abs().max((f[1] / SCALE[1]).abs())
-        };
-        for _ in 0..20 {
-            let f = self.derivatives(x[0], x[1], v_o, u);
-            let mut jac = [[0.0; 2]; 2];
-            for c in 0..2 {
-                let dx = 1e-7 * (x[c].abs() + SCALE[c]);
-                let mut xp = x;
-                xp[c] += dx;
-                let fp = self.derivatives(xp[0], xp[1], v_o, u);
-                for r in 0..2 {
-                    jac[r][c] = (fp[r] - f[r]) / dx;
-                }
-            }
-            let det = jac[0][0] * jac[1][1] - jac[0][1] * jac[1][0];
-            if !det.is_finite() || det == 0.0 {
-                break;
-            }
-            let d0 = (-f[0] * jac[1][1] + f[1] * jac[0][1]) / det;
-            let d1 = (-f[1] * jac[0][0] + f[0] * jac[1][0]) / det;
-            let next = [x[0] + d0, x[1] + d1];
-            // Keep only improving Newton steps; the marched state is already close.
-            let (better, now) = (norm(next), norm(x));
-            if better.is_nan() || better >= now {
-                break;
-            }
-            x = next;
-            if (d0 / SCALE[0]).abs().max((d1 / SCALE[1]).abs()) < 1e-12 {
-                break;
-            }
-        }
-        Ok(x)
+        let y = self
+            .physics(v_o, u)
+            .steady_state(self.index + 1)
+            .map_err(|e| ModelError::SteadyState {
+                problem: e.to_string(),
+            })?;
+        Ok([y[0], y[1]])
     }
 }
 
@@ -488,7 +276,7 @@ mod tests {
             (4.826e-4, 0.9059, 1.1779, 1.0210, 6.53, 721.0),
             (4.440e-4, 0.9360, 1.1869, 1.0246, 7.40, 745.0),
         ];
-        let rig = RigParams::default();
+        let rig = PlantParams::default();
         for (i, row) in table.iter().enumerate() {
             let m = WellModel::new(&rig, i).unwrap();
             let u = rig_point();
@@ -512,7 +300,7 @@ mod tests {
 
     #[test]
     fn grid_values_of_well_1_match() {
-        let m = WellModel::new(&RigParams::default(), 0).unwrap();
+        let m = WellModel::new(&PlantParams::default(), 0).unwrap();
         for (q_g, p_pump, v_o, q_l) in [
             (1.0, 1.3, 1.0, 8.46),
             (3.0, 1.3, 1.0, 9.51),
@@ -536,7 +324,7 @@ mod tests {
 
     #[test]
     fn valve_inversion_recovers_the_opening() {
-        let m = WellModel::new(&RigParams::default(), 1).unwrap();
+        let m = WellModel::new(&PlantParams::default(), 1).unwrap();
         let u = rig_point();
         let x = m.steady_state(0.4, &u).unwrap();
         let y = m.measure(x[0], x[1], 0.4, &u);
@@ -547,7 +335,7 @@ mod tests {
     #[test]
     fn four_substeps_per_sample_are_accurate() {
         // After a Q_g step, the estimator's 4 substeps per second against 1024.
-        let m = WellModel::new(&RigParams::default(), 0).unwrap();
+        let m = WellModel::new(&PlantParams::default(), 0).unwrap();
         let x0 = m.steady_state(0.8, &rig_point()).unwrap();
         let u = WellInputs {
             q_g_slpm: 5.0,
@@ -568,24 +356,35 @@ mod tests {
     }
 
     #[test]
-    fn plant_sim_defaults_are_the_same_rig() {
-        let from_plant = RigParams::from(&plant_sim::PlantParams::default());
-        let ours = RigParams::default();
-        assert_eq!(from_plant.gas_conversion, ours.gas_conversion);
-        for (a, b) in [
-            (from_plant.rho_l_kg_m3, ours.rho_l_kg_m3),
-            (from_plant.t_k, ours.t_k),
-            (from_plant.pi_friction, ours.pi_friction),
-            (from_plant.wells[2].theta_res_m2, ours.wells[2].theta_res_m2),
-            (from_plant.wells[0].theta_top_m2, ours.wells[0].theta_top_m2),
-        ] {
-            assert!((a - b).abs() <= 1e-12 * b.abs(), "{a} vs {b}");
+    fn estimator_readings_are_the_plants() {
+        // One copy of the physics: the estimator's sensor map at the plant's steady state
+        // gives the plant's own readings.
+        let p = PlantParams::default();
+        let plant = plant_sim::Plant::at_steady_state(
+            p.clone(),
+            plant_sim::Inputs::rig(),
+            1.0,
+            plant_sim::IntegratorOptions::default(),
+        )
+        .unwrap();
+        for i in 0..3 {
+            let m = WellModel::new(&p, i).unwrap();
+            let x = m.steady_state(NOMINAL_V_O[i], &rig_point()).unwrap();
+            let y = m.measure(x[0], x[1], NOMINAL_V_O[i], &rig_point());
+            let w = plant.well(i);
+            assert!(
+                (x[1] - w.m_l).abs() < 1e-9,
+                "well {i}: {} vs {}",
+                x[1],
+                w.m_l
+            );
+            assert!((y.p_rh_bar * PA_PER_BAR - w.alg.p_rh).abs() < 1e-3);
         }
     }
 
     #[test]
     fn steady_states_exist_across_the_rig_envelope() {
-        let rig = RigParams::default();
+        let rig = PlantParams::default();
         for i in 0..3 {
             let m = WellModel::new(&rig, i).unwrap();
             for q_g in [1.0, 1.5, 3.0, 5.5] {
@@ -611,7 +410,7 @@ mod tests {
 
     #[test]
     fn unknown_well_is_an_error() {
-        let err = WellModel::new(&RigParams::default(), 3).unwrap_err();
+        let err = WellModel::new(&PlantParams::default(), 3).unwrap_err();
         assert!(err.to_string().contains("well index 3"), "{err}");
     }
 }

@@ -7,7 +7,7 @@
 mod common;
 
 use cognitive::identify::{Identifier, IdentifierConfig, RigSample};
-use cognitive::model::{NOMINAL_V_O, RigParams, WellInputs, WellModel};
+use cognitive::model::{NOMINAL_V_O, PlantParams, WellInputs, WellModel};
 use cognitive::node::{
     Action, CognitiveNode, Input, NodeConfig, NodeState, RetrainMode, RetrainPlan, Sample,
 };
@@ -36,7 +36,7 @@ struct PhysicsTwin {
 
 impl PhysicsTwin {
     fn new() -> Self {
-        let rig = RigParams::default();
+        let rig = PlantParams::default();
         Self {
             models: (0..3).map(|i| WellModel::new(&rig, i).unwrap()).collect(),
             v_o: NOMINAL_V_O,
@@ -99,7 +99,7 @@ fn run_loop(t: &Trajectory, config: NodeConfig) -> Outcome {
     let mut node = CognitiveNode::new(config)
         .unwrap()
         .with_posterior_version(1);
-    let mut id = Identifier::new(IdentifierConfig::default(), &RigParams::default()).unwrap();
+    let mut id = Identifier::new(IdentifierConfig::default(), &PlantParams::default()).unwrap();
     let mut twin = PhysicsTwin::new();
     let mut out = Outcome::default();
     let mut pending: Option<(u64, RetrainPlan)> = None;

@@ -4,11 +4,11 @@
 mod common;
 
 use cognitive::identify::{IdentificationReport, Identifier, IdentifierConfig};
-use cognitive::model::RigParams;
+use cognitive::model::PlantParams;
 use plant_sim::Inputs;
 
 fn run(samples: &[cognitive::identify::RigSample]) -> Vec<IdentificationReport> {
-    let mut id = Identifier::new(IdentifierConfig::default(), &RigParams::default()).unwrap();
+    let mut id = Identifier::new(IdentifierConfig::default(), &PlantParams::default()).unwrap();
     samples.iter().map(|s| id.update(s).unwrap()).collect()
 }
 

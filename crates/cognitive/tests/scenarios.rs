@@ -4,7 +4,6 @@
 use std::path::PathBuf;
 
 use cognitive::identify::{IdentificationReport, Identifier, IdentifierConfig, RigSample};
-use cognitive::model::RigParams;
 use plant_sim::{RunOptions, Scenario, ScenarioRun};
 
 struct Run {
@@ -24,7 +23,7 @@ fn run(name: &str, duration_s: f64) -> Run {
         reference_v_o: scenario.operating_point.v_o,
         ..IdentifierConfig::default()
     };
-    let mut id = Identifier::new(config, &RigParams::from(&scenario.plant)).unwrap();
+    let mut id = Identifier::new(config, &scenario.plant.clone()).unwrap();
     let mut sim = ScenarioRun::new(
         &scenario,
         RunOptions {

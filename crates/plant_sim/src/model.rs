@@ -21,6 +21,9 @@ pub const PA_PER_BAR: f64 = 1e5;
 /// [unit]/min divided by 60000 is in m^3/s (1 L = 1e-3 m^3, 1 min = 60 s).
 pub const PER_MIN_L_TO_M3_S: f64 = 60_000.0;
 
+/// The rig's nominal reservoir-valve openings v_o,i (wells 1, 2, 3).
+pub const RIG_V_O: [f64; N_WELLS] = [0.8, 0.4, 0.6];
+
 /// Inputs of the three-well plant, held constant over one sample interval.
 ///
 /// Units: the gas-lift flows are in the instrument unit sL/min (as the flow controllers
@@ -43,7 +46,7 @@ impl Inputs {
         Inputs {
             q_g_slpm: [2.5; 3],
             p_pump_pa: 1.298e5,
-            v_o: [0.8, 0.4, 0.6],
+            v_o: RIG_V_O,
         }
     }
 
@@ -269,6 +272,27 @@ impl WellModel<'_> {
     pub fn derivatives(&self, m_g: f64, m_l: f64) -> [f64; 2] {
         let a = self.algebraic(m_g, m_l);
         [a.w_gin - a.w_gout, a.w_l - a.w_lout]
+    }
+
+    /// The Jacobian of [`Self::derivatives`] in the holdups, `[row][column]`, by forward
+    /// differences scaled to each holdup's magnitude (m_g ~ 4e-4 kg, m_l ~ 0.9 kg): the
+    /// estimator's implicit stages and its filter need it, and the chain's guards make an
+    /// analytic one piecewise.
+    pub fn jacobian(&self, m_g: f64, m_l: f64) -> [[f64; 2]; 2] {
+        const SCALE: [f64; 2] = [1e-5, 1e-2];
+        let x = [m_g, m_l];
+        let f = self.derivatives(m_g, m_l);
+        let mut jac = [[0.0; 2]; 2];
+        for c in 0..2 {
+            let dx = 1e-7 * (x[c].abs() + SCALE[c]);
+            let mut xp = x;
+            xp[c] += dx;
+            let fp = self.derivatives(xp[0], xp[1]);
+            for (r, row) in jac.iter_mut().enumerate() {
+                row[c] = (fp[r] - f[r]) / dx;
+            }
+        }
+        jac
     }
 
     /// The full, consistent DAE vector `(m_g, m_l, P_bi, q_l, P_rh, q_t)` for given holdups.
