@@ -367,10 +367,10 @@ mod tests {
             plant_sim::IntegratorOptions::default(),
         )
         .unwrap();
-        for i in 0..3 {
+        for (i, v_o) in NOMINAL_V_O.into_iter().enumerate() {
             let m = WellModel::new(&p, i).unwrap();
-            let x = m.steady_state(NOMINAL_V_O[i], &rig_point()).unwrap();
-            let y = m.measure(x[0], x[1], NOMINAL_V_O[i], &rig_point());
+            let x = m.steady_state(v_o, &rig_point()).unwrap();
+            let y = m.measure(x[0], x[1], v_o, &rig_point());
             let w = plant.well(i);
             assert!(
                 (x[1] - w.m_l).abs() < 1e-9,
