@@ -863,6 +863,7 @@ mod tests {
             seed: 7,
             noise: false,
             chunk_samples: Some(12),
+            physics: None,
         };
         let u = Inputs::rig();
         let chunks = serve_doe(&req, &sc, u, &DoeConfig::default()).unwrap();

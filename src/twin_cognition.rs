@@ -10,11 +10,11 @@ use bus::msg::{
     Tracker, TrainerState, TrainerStatus,
 };
 use cognitive::identify::{Identifier, IdentifierConfig, RigSample, WellReading};
-use cognitive::model::PlantParams;
 use cognitive::node::{
     Action, CognitiveNode, Event, EventDetail, Input, NodeConfig, NodeState, RetrainMode, Sample,
 };
 use cognitive::tracker::{TargetSample, TargetStatus};
+use plant_sim::PhysicsFile;
 use serde::Deserialize;
 
 /// The DoE the twin asks the trainer for when the drift source is identified.
@@ -59,8 +59,12 @@ pub struct CognitionSettings {
     /// The node: tracker (MH, sensitivity), identification switch, waits, refractory period,
     /// training timeout.
     pub node: NodeConfig,
-    /// The drift-source estimator's tuning.
+    /// The drift-source estimator's tuning (its reference openings and sensor noise come
+    /// from the physics file).
     pub identifier: IdentifierConfig,
+    /// The physics file the estimator and the retraining DoE run on (`docs/CALIBRATION.md`);
+    /// relative to the working directory. Default: the embedded `models/physics/nominal.toml`.
+    pub physics: Option<std::path::PathBuf>,
     /// The DoE of an identified-source request.
     pub doe: RetrainDoe,
     /// Lockstep clock: while training, hold this sample's `twin/cognitive` message (the
@@ -74,13 +78,27 @@ impl Default for CognitionSettings {
             enabled: true,
             node: NodeConfig::default(),
             identifier: IdentifierConfig::default(),
+            physics: None,
             doe: RetrainDoe::default(),
             lockstep_hold: false,
         }
     }
 }
 
+/// The physics file the twin ships with: the rig's published parameters, not fitted.
+pub const NOMINAL_PHYSICS_TOML: &str = include_str!("../models/physics/nominal.toml");
+
 impl CognitionSettings {
+    /// The physics file named by `physics`, or the embedded nominal one.
+    pub fn physics_file(&self) -> anyhow::Result<PhysicsFile> {
+        Ok(match &self.physics {
+            Some(path) => PhysicsFile::from_file(path)
+                .map_err(|e| anyhow::anyhow!("cognitive.physics: {e}"))?,
+            None => PhysicsFile::from_toml_str(NOMINAL_PHYSICS_TOML)
+                .expect("the embedded nominal physics file is valid (plant_sim tests it)"),
+        })
+    }
+
     pub fn validate(&self) -> anyhow::Result<()> {
         self.node
             .validate()
@@ -135,6 +153,8 @@ pub struct Cognition {
     version: u64,
     trackers: Vec<Tracker>,
     warned: std::time::Instant,
+    /// The physics file, as sent with each DoE request.
+    physics_toml: String,
 }
 
 impl Cognition {
@@ -147,9 +167,10 @@ impl Cognition {
         let node = CognitiveNode::new(settings.node.clone())
             .map_err(|e| anyhow::anyhow!("cognitive node: {e}"))?
             .with_posterior_version(version);
+        let physics = settings.physics_file()?;
         let ident = if settings.node.identification {
             Some(
-                Identifier::new(settings.identifier.clone(), &PlantParams::default())
+                Identifier::with_physics(settings.identifier.clone(), &physics)
                     .map_err(|e| anyhow::anyhow!("drift-source estimator: {e}"))?,
             )
         } else {
@@ -166,6 +187,7 @@ impl Cognition {
             version,
             trackers: Vec::new(),
             warned: std::time::Instant::now() - std::time::Duration::from_secs(10),
+            physics_toml: physics.to_toml_string(),
             settings,
         })
     }
@@ -372,6 +394,7 @@ impl Cognition {
                                     seed: d.seed.wrapping_add(plan.id),
                                     noise: d.noise,
                                     chunk_samples: None,
+                                    physics: Some(self.physics_toml.clone()),
                                 },
                             }
                         }

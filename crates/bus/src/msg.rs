@@ -525,6 +525,12 @@ pub struct DoeRequest {
     /// `None` (`bus::Bus::doe_query` does) or zenoh keeps only the last one.
     #[serde(default)]
     pub chunk_samples: Option<u32>,
+    /// The physics file (`plant_sim::PhysicsFile` TOML text, docs/CALIBRATION.md) the design
+    /// runs on: the parameters and sensor noise the requester believes. `null`: the
+    /// answering side's nominal rig. The plant's own DoE service ignores it: it experiments on
+    /// itself.
+    #[serde(default)]
+    pub physics: Option<String>,
 }
 
 fn default_true() -> bool {

@@ -498,6 +498,19 @@ impl Identifier {
         })
     }
 
+    /// The estimator on a physics file (`plant_sim::PhysicsFile`): its parameters, its
+    /// reference openings and its measurement error (the fit's residual where it has one,
+    /// else the sensor noise) replace those of `config`, so that the
+    /// estimator believes what the file says about the plant, not what a simulator runs on.
+    pub fn with_physics(
+        mut config: IdentifierConfig,
+        physics: &plant_sim::PhysicsFile,
+    ) -> Result<Self, IdentifyError> {
+        config.reference_v_o = physics.reference_v_o;
+        (config.q_l_noise_lpm, config.p_rh_noise_mbar) = physics.measurement_sigma();
+        Self::new(config, &physics.plant)
+    }
+
     pub fn config(&self) -> &IdentifierConfig {
         &self.config
     }

@@ -5,6 +5,8 @@
 //! - [`PlantParams`]: the model's parameters (rig values by default; every field
 //!   overridable from TOML, [`PlantParams::from_file`]), [`GasConversion`] picks the source's
 //!   injection conversion (default) or the standard-density one.
+//! - [`PhysicsFile`]: the parameters the twin's side believes (nominal or fitted by
+//!   `calibrate`), with their reference openings and sensor noise.
 //! - [`Inputs`]: Q_g,i in **sL/min** (the flow controllers' unit), P_pump in **Pa** absolute,
 //!   v_o,i in 0..1; constant over one sample interval.
 //! - [`Plant`]: per well the semi-explicit index-1 DAE in `(m_g, m_l | P_bi, q_l, P_rh, q_t)`
@@ -38,6 +40,7 @@ pub mod batch;
 pub mod error;
 pub mod model;
 pub mod params;
+pub mod physics;
 pub mod plant;
 pub mod radau;
 pub mod scenario;
@@ -50,6 +53,7 @@ pub use batch::{
 pub use error::{InputError, ScenarioError, SimError};
 pub use model::{Algebraic, HoldupOde, Inputs, Limits, N_WELLS, WellInputs};
 pub use params::{GasConversion, PlantParams, WellParams};
+pub use physics::{ModelResidual, PhysicsFile};
 pub use plant::{Formulation, IntegratorOptions, Plant, WellState};
 pub use radau::{NewtonOptions, SolverStats};
 pub use scenario::{

@@ -4,6 +4,10 @@
 //!
 //! - [`simulate_batch`]: plant_sim's batch simulation of many piecewise-constant experiments
 //!   in parallel, into one float64 numpy column per variable.
+//! - [`simulate_inputs`]: one noise-free run of the plant model on recorded inputs (the
+//!   calibration's forward model), on a physics file's parameters.
+//! - [`normalize_physics`]: a physics file parsed and validated by plant_sim, every default
+//!   filled in.
 //! - [`PyPosterior`] (`Posterior` in Python): twin_core's posterior loader and batched
 //!   ensemble evaluator, for parity tests against torch and offline analysis.
 //! - [`push_posterior`]: the bus crate's client for the twin's `twin/posterior` queryable.
@@ -19,7 +23,7 @@ use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
 use plant_sim::batch::{BatchOptions, doe_experiments};
 use plant_sim::model::PA_PER_BAR;
-use plant_sim::{Inputs, IntegratorOptions, N_WELLS};
+use plant_sim::{Inputs, IntegratorOptions, N_WELLS, PhysicsFile};
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
@@ -43,6 +47,15 @@ fn err(e: impl std::fmt::Display) -> PyErr {
     NativeError::new_err(e.to_string())
 }
 
+/// The parameters and noise levels of a physics file's TOML text (plant_sim's parser: errors
+/// name the field); `None`: the rig's nominal ones.
+fn physics_of(text: Option<&str>) -> PyResult<PhysicsFile> {
+    match text {
+        Some(t) => PhysicsFile::from_toml_str(t).map_err(|e| err(format!("physics: {e}"))),
+        None => Ok(PhysicsFile::nominal()),
+    }
+}
+
 fn inputs_of(q: &[f64], p_bar: f64, v: &[f64]) -> Inputs {
     Inputs {
         q_g_slpm: [q[0], q[1], q[2]],
@@ -52,6 +65,9 @@ fn inputs_of(q: &[f64], p_bar: f64, v: &[f64]) -> Inputs {
 }
 
 /// Simulate N experiments of piecewise-constant inputs with plant_sim's batch API.
+///
+/// `physics_toml`: a physics file's text (docs/CALIBRATION.md) whose parameters and sensor
+/// noise the simulation uses; `None`, the rig's nominal ones.
 ///
 /// `q_g_slpm [N, 3]` (sL/min), `p_pump_bar [N]` (bar a), `v_o [N, 3]` (0..1): the inputs of
 /// each experiment, held for `n_samples` samples of `dt_s`.  Experiment j starts at the steady
@@ -64,7 +80,7 @@ fn inputs_of(q: &[f64], p_bar: f64, v: &[f64]) -> Inputs {
 #[pyo3(signature = (
     q_g_slpm, p_pump_bar, v_o, n_samples, dt_s=1.0, noise=false, seed=0,
     start_q_g_slpm=None, start_p_pump_bar=None, substeps=1, newton_max_iter=10, max_halvings=6,
-    threads=None
+    threads=None, physics_toml=None
 ))]
 #[allow(clippy::too_many_arguments)]
 fn simulate_batch<'py>(
@@ -82,7 +98,9 @@ fn simulate_batch<'py>(
     newton_max_iter: usize,
     max_halvings: u32,
     threads: Option<usize>,
+    physics_toml: Option<&str>,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let physics = physics_of(physics_toml)?;
     let q = q_g_slpm.as_array();
     let p = p_pump_bar.as_array();
     let v = v_o.as_array();
@@ -121,6 +139,8 @@ fn simulate_batch<'py>(
     integrator.newton.max_iter = newton_max_iter;
     let opts = BatchOptions {
         dt_s,
+        params: physics.plant,
+        noise_levels: physics.sensor_noise,
         integrator,
         noise,
         seed,
@@ -137,6 +157,87 @@ fn simulate_batch<'py>(
         d.set_item(name, col.into_pyarray(py))?;
     }
     Ok(d)
+}
+
+/// One noise-free run of the plant model on recorded inputs, the calibration's forward model.
+///
+/// Row k of `q_g_slpm [N, 3]` (sL/min), `p_pump_bar [N]` (bar a) and `v_o [N, 3]` holds the
+/// inputs applied over [t_k, t_k+1), as in a record; the run starts at the steady state of
+/// row 0. Returns `well{i}.q_l_lpm` and `well{i}.p_rh_bar` (bar a), row k the reading at t_k
+/// (row 0: the steady state), on the parameters of `physics_toml` (nominal when `None`).
+#[pyfunction]
+#[pyo3(signature = (q_g_slpm, p_pump_bar, v_o, dt_s=1.0, physics_toml=None))]
+fn simulate_inputs<'py>(
+    py: Python<'py>,
+    q_g_slpm: PyReadonlyArray2<'py, f64>,
+    p_pump_bar: PyReadonlyArray1<'py, f64>,
+    v_o: PyReadonlyArray2<'py, f64>,
+    dt_s: f64,
+    physics_toml: Option<&str>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let physics = physics_of(physics_toml)?;
+    let q = q_g_slpm.as_array();
+    let p = p_pump_bar.as_array();
+    let v = v_o.as_array();
+    let n = p.len();
+    if n == 0 || q.shape() != [n, N_WELLS] || v.shape() != [n, N_WELLS] {
+        return Err(err(format!(
+            "expected q_g_slpm and v_o of shape [{n}, 3] and n >= 1, found {:?} and {:?}",
+            q.shape(),
+            v.shape()
+        )));
+    }
+    if !(dt_s.is_finite() && dt_s > 0.0) {
+        return Err(err(format!("dt_s must be > 0, got {dt_s}")));
+    }
+    let rows: Vec<Inputs> = (0..n)
+        .map(|k| inputs_of(&q.row(k).to_vec(), p[k], &v.row(k).to_vec()))
+        .collect();
+    let rho_l = physics.plant.rho_l_kg_m3;
+    let out = py
+        .detach(|| -> Result<Vec<[f64; 2 * N_WELLS]>, plant_sim::SimError> {
+            let mut plant = plant_sim::Plant::at_steady_state(
+                physics.plant,
+                rows[0],
+                dt_s,
+                IntegratorOptions::default(),
+            )?;
+            let read = |plant: &plant_sim::Plant| -> [f64; 2 * N_WELLS] {
+                std::array::from_fn(|c| {
+                    let a = plant.well(c % N_WELLS).alg;
+                    if c < N_WELLS {
+                        a.w_l / rho_l * 60_000.0
+                    } else {
+                        a.p_rh / PA_PER_BAR
+                    }
+                })
+            };
+            let mut out = Vec::with_capacity(n);
+            out.push(read(&plant));
+            for u in &rows[..n - 1] {
+                plant.step(u)?;
+                out.push(read(&plant));
+            }
+            Ok(out)
+        })
+        .map_err(err)?;
+    let d = PyDict::new(py);
+    for i in 0..N_WELLS {
+        let col = |c: usize| out.iter().map(|r| r[c]).collect::<Vec<f64>>();
+        d.set_item(format!("well{}.q_l_lpm", i + 1), col(i).into_pyarray(py))?;
+        d.set_item(
+            format!("well{}.p_rh_bar", i + 1),
+            col(N_WELLS + i).into_pyarray(py),
+        )?;
+    }
+    Ok(d)
+}
+
+/// A physics file's text parsed and validated by plant_sim and written back with every field
+/// (defaults filled in); raises NativeError naming the field at fault.
+#[pyfunction]
+fn normalize_physics(text: &str) -> PyResult<String> {
+    Ok(physics_of(Some(text))?.to_toml_string())
 }
 
 /// A validated posterior (twin_core's loader), evaluated in float64.
@@ -277,6 +378,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PushRejected", m.py().get_type::<PushRejected>())?;
     m.add_function(wrap_pyfunction!(push_posterior, m)?)?;
     m.add_function(wrap_pyfunction!(simulate_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(simulate_inputs, m)?)?;
+    m.add_function(wrap_pyfunction!(normalize_physics, m)?)?;
     m.add_class::<PyPosterior>()?;
     Ok(())
 }

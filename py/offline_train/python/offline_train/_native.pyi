@@ -37,8 +37,22 @@ def simulate_batch(
     newton_max_iter: int = 10,
     max_halvings: int = 6,
     threads: int | None = None,
+    physics_toml: str | None = None,
 ) -> dict[str, npt.NDArray[np.float64]]:
     """N experiments x n_samples rows; columns ``experiment`` and the CONTRACTS.md names."""
+
+def simulate_inputs(
+    q_g_slpm: npt.NDArray[np.float64],
+    p_pump_bar: npt.NDArray[np.float64],
+    v_o: npt.NDArray[np.float64],
+    dt_s: float = 1.0,
+    physics_toml: str | None = None,
+) -> dict[str, npt.NDArray[np.float64]]:
+    """One noise-free run on recorded inputs from the steady state of row 0:
+    ``well{i}.q_l_lpm`` and ``well{i}.p_rh_bar`` (bar a) per row."""
+
+def normalize_physics(text: str) -> str:
+    """A physics file parsed and validated by plant_sim, every field written out."""
 
 class Posterior:
     @staticmethod

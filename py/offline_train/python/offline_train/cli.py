@@ -1,6 +1,7 @@
 """``python -m offline_train`` / ``offline-train``: one subcommand per stage, ``pipeline``, ``push``,
 ``serve`` (the online-learning service), ``scenario-figure``, ``false-alarm-figure`` and
-``import-rig`` (a real rig record as a table for the data source)."""
+``import-rig`` (a real rig record as a table for the data source), ``calibrate`` (the physics model
+fitted to records: a physics file)."""
 
 from __future__ import annotations
 
@@ -43,8 +44,20 @@ def main(argv: list[str] | None = None) -> int:
     q = sub.add_parser("import-rig", help="convert a rig record (.mat) to a table and its tag map")
     q.add_argument("file", type=Path, help="one of the rig's .mat records")
     q.add_argument("--out", type=Path, required=True, help="FILE.parquet or FILE.csv (tag map FILE.tags.toml beside)")
+    q = sub.add_parser("calibrate", help="fit the physics model to measured records; write a physics file")
+    q.add_argument("tables", type=Path, nargs="+", help="records to fit on (tables, tag map FILE.tags.toml beside)")
+    q.add_argument("--hold-out", type=Path, action="append", default=[], help="a record scored, never fitted (repeat)")
+    q.add_argument("--out", type=Path, required=True, help="the physics file to write (TOML)")
+    q.add_argument("--window-s", default="0:240", help="calibration window START:END [s] from each record's start")
+    q.add_argument("--report", type=Path, default=None, help="folder for calibration.json and calibration.png")
     args = ap.parse_args(argv)
     try:
+        if args.cmd == "calibrate":
+            from .calibrate import print_report, run, window_arg
+
+            report = run(args.tables, args.hold_out, args.out, window_arg(args.window_s), args.report)
+            print_report(report)
+            return 0
         if args.cmd == "serve":
             from .serve import serve
 

@@ -52,8 +52,12 @@ def simulate(
     chunk: int = 250,
     progress: Callable[[int], None] | None = None,
     newton_max_iter: int = 10,
+    physics_toml: str | None = None,
 ) -> dict[str, np.ndarray]:
     """Simulate the design through the extension (plant_sim's batch API, sensor noise there).
+
+    ``physics_toml``: the physics file (docs/CALIBRATION.md) whose parameters and sensor noise
+    the model runs on; ``None``, the rig's nominal ones.
 
     Returns flat columns with CONTRACTS.md names plus ``experiment`` (int) and ``t_s`` as the
     time of the whole chained run.  Chunks exist only for the progress bar; each chunk's first
@@ -87,6 +91,7 @@ def simulate(
                 # Noise streams are per (seed, experiment index in the call): offset by chunk.
                 seed=seed * 1_000_003 + s,
                 newton_max_iter=newton_max_iter,
+                physics_toml=physics_toml,
                 **start,
             )
         except _native.NativeError as err:

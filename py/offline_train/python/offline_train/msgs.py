@@ -100,6 +100,8 @@ class DoeRequest:
     v_o_end: list[float] | None = None
     noise: bool = True
     chunk_samples: int | None = None
+    physics: str | None = None
+    """The physics file (TOML text) the design runs on; ``None``: the nominal rig."""
     schema_version: int = SCHEMA_VERSION
 
     def to_json(self) -> dict[str, Any]:
@@ -115,6 +117,7 @@ class DoeRequest:
             "seed": self.seed,
             "noise": self.noise,
             "chunk_samples": self.chunk_samples,
+            "physics": self.physics,
         }
 
     @classmethod
@@ -123,7 +126,7 @@ class DoeRequest:
             d,
             where,
             {"schema_version", "request_id", "n_experiments", "experiment_s", "q_g_slpm", "p_pump_bar", "seed"},
-            frozenset({"v_o", "v_o_end", "noise", "chunk_samples"}),
+            frozenset({"v_o", "v_o_end", "noise", "chunk_samples", "physics"}),
         )
         _version(d, where)
         q = _floats(d["q_g_slpm"], f"{where}.q_g_slpm", 2)
@@ -134,6 +137,9 @@ class DoeRequest:
         if not isinstance(noise, bool):
             raise MessageError(f"{where}.noise: expected true/false, got {noise!r}")
         chunk = d.get("chunk_samples")
+        physics = d.get("physics")
+        if physics is not None and not isinstance(physics, str):
+            raise MessageError(f"{where}.physics: expected the physics file's TOML text or null, got {physics!r}")
         return cls(
             request_id=_str(d["request_id"], f"{where}.request_id"),
             n_experiments=_int(d["n_experiments"], f"{where}.n_experiments"),
@@ -145,6 +151,7 @@ class DoeRequest:
             seed=_int(d["seed"], f"{where}.seed"),
             noise=noise,
             chunk_samples=None if chunk is None else _int(chunk, f"{where}.chunk_samples"),
+            physics=physics,
         )
 
 

@@ -202,7 +202,9 @@ def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
         design = design[:, :4]
     # Noise streams are per seed (a u64 on the bus) and experiment: fold into what simulate
     # multiplies up without overflowing the extension's u64.
-    data = doe.simulate(design, v, d.experiment_s, dt_s, d.noise, d.seed % 2**32)
+    # The requester's physics file (its fitted parameters and sensor noise), not the trainer's
+    # own idea of the plant.
+    data = doe.simulate(design, v, d.experiment_s, dt_s, d.noise, d.seed % 2**32, physics_toml=d.physics)
     bad = doe.unphysical_experiments(data)
     if len(bad):
         data = doe.drop_experiments(data, bad)
@@ -212,7 +214,8 @@ def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
     desc = (
         f"plant_sim LHS {d.n_experiments} x {d.experiment_s} s at v_o {v0.tolist()}{along}, "
         f"Q_g {list(d.q_g_slpm)} sL/min, P_pump {list(d.p_pump_bar)} bar, seed {d.seed}, "
-        f"noise {'on' if d.noise else 'off'}; {len(bad)} experiment(s) dropped"
+        f"noise {'on' if d.noise else 'off'}, physics {'of the request' if d.physics else 'nominal'}; "
+        f"{len(bad)} experiment(s) dropped"
     )
     detail = {
         "mode": "offline_doe",
@@ -224,6 +227,7 @@ def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
         "seed": d.seed,
         "noise": d.noise,
         "dropped_experiments": bad.tolist(),
+        "physics": "request" if d.physics else "nominal",
         "rows": len(data["experiment"]),
     }
     return TrainingData(data, desc, detail)
