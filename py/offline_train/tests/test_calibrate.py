@@ -12,7 +12,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-
 from offline_train import _native, calibrate
 
 TAGS = """schema_version = 1

@@ -187,7 +187,7 @@ def physics_text(
             f"p_rh_mbar = {_toml_list(residual[1])}",
         ]
     if fit:
-        lines += ["", "[fit]"] + _toml_table(fit)
+        lines += ["", "[fit]", *_toml_table(fit)]
     text = "\n".join(lines) + "\n"
     _native.normalize_physics(text)  # plant_sim's validation: raises naming the field
     return text
@@ -433,7 +433,8 @@ def run(
         list(f.theta_top),
         list(f.noise_q_l),
         list(f.noise_p_rh_mbar),
-        f"fitted to {len(tables)} record(s) ({', '.join(t.name for t in tables)}), window {window_s[0]:g}..{window_s[1]:g} s",
+        f"fitted to {len(tables)} record(s) ({', '.join(t.name for t in tables)}), "
+        f"window {window_s[0]:g}..{window_s[1]:g} s",
         fit_table,
         residual=(
             [_rms([scores[r.name]["q_l_rmse_lpm_calibrated"][i] for r in fit_recs]) for i in range(N_WELLS)],
