@@ -79,6 +79,12 @@ pub struct IdentifierConfig {
     pub slope_z: f64,
     /// The line fits when chi2 < dof + slope_fit_z * sqrt(2 dof).
     pub slope_fit_z: f64,
+    /// Samples of normalised innovations in the model-fit test.
+    pub fit_window_samples: usize,
+    /// The model explains a well's data while the median of its normalised innovation
+    /// squared (2 dof: 1.39 when the model and noise are right) over the fit window stays at
+    /// or below this; above it the well is "unexplained" and never named.
+    pub fit_median_nis_max: f64,
 }
 
 impl Default for IdentifierConfig {
@@ -103,6 +109,12 @@ impl Default for IdentifierConfig {
             slope_min_segment_samples: 120,
             slope_z: 6.0,
             slope_fit_z: 4.0,
+            // The median of 120 chi2(2) draws has a standard deviation of about 0.18: 3.0 is
+            // nine of them above 1.39, out of reach of noise and of the few large innovations
+            // of a step (the median ignores them), within reach of a model that misses one
+            // sensor by about 1.3 sigma all the time.
+            fit_window_samples: 120,
+            fit_median_nis_max: 3.0,
         }
     }
 }
@@ -146,6 +158,7 @@ impl IdentifierConfig {
             ("inflated_v_o_std", self.inflated_v_o_std),
             ("slope_z", self.slope_z),
             ("slope_fit_z", self.slope_fit_z),
+            ("fit_median_nis_max", self.fit_median_nis_max),
         ] {
             positive(field, v)?;
         }
@@ -153,6 +166,15 @@ impl IdentifierConfig {
             return Err(ConfigError::new(
                 "persistence_samples",
                 "must be at least 1 (got 0)",
+            ));
+        }
+        if self.fit_window_samples < 30 {
+            return Err(ConfigError::new(
+                "fit_window_samples",
+                format!(
+                    "must be at least 30 for a stable median (got {})",
+                    self.fit_window_samples
+                ),
             ));
         }
         if self.slope_min_segment_samples < 10 {
@@ -240,7 +262,16 @@ pub struct WellEstimate {
     pub slope_std_per_s: f64,
     /// The slope is significant and a line fits the window: a continuing degradation.
     pub continuing: bool,
-    /// The decision rule holds: this well's valve moved.
+    /// Median normalised innovation squared over the fit window (2 dof; 1.39 when the model
+    /// explains the data); NaN until the window has its first 30 samples.
+    pub fit_median_nis: f64,
+    /// The fitted model explains this well's data (`fit_median_nis <= fit_median_nis_max`,
+    /// or too few samples to tell).
+    pub explained: bool,
+    /// How sure the estimator is that this well's opening left the reference: the two-sided
+    /// significance of `z`, erf(|z|/sqrt 2), and 0 when the model does not explain the data.
+    pub confidence: f64,
+    /// The decision rule holds and the model explains the data: this well's valve moved.
     pub identified: bool,
 }
 
@@ -258,6 +289,26 @@ impl IdentificationReport {
     pub fn identified(&self) -> impl Iterator<Item = &WellEstimate> {
         self.wells.iter().filter(|w| w.identified)
     }
+
+    /// The wells (1-based) whose data the fitted model cannot explain: where the answer is
+    /// "unidentified", whatever the valve estimates say.
+    pub fn unexplained(&self) -> Vec<usize> {
+        self.wells
+            .iter()
+            .filter(|w| !w.explained)
+            .map(|w| w.well)
+            .collect()
+    }
+}
+
+/// erf by Abramowitz & Stegun 7.1.26 (absolute error below 1.5e-7): enough for a confidence.
+fn erf(x: f64) -> f64 {
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    (1.0 - poly * (-x * x).exp()).copysign(x)
 }
 
 /// EKF and decision state of one well.
@@ -276,6 +327,11 @@ struct WellFilter {
     /// (t_s, v_o implied by the flow, its variance).
     window: VecDeque<(f64, f64, f64)>,
     q_l_noise_lpm: f64,
+    /// Normalised innovations squared of the fit window.
+    nis: VecDeque<f64>,
+    /// The settled estimate at the end of the warmup (or at a new reference): a model that
+    /// is right about the plant finds the reference there.
+    anchor: Option<f64>,
 }
 
 /// Measurement vector in the filter's units: Q_l [L/min], P_rh [bar].
@@ -300,6 +356,8 @@ impl WellFilter {
         self.samples = 0;
         self.over = 0;
         self.window.clear();
+        self.nis.clear();
+        self.anchor = None;
         Ok(())
     }
 
@@ -363,6 +421,10 @@ impl WellFilter {
             .try_inverse()
             .map(|si| (innovation.transpose() * si * innovation)[(0, 0)])
             .unwrap_or(f64::INFINITY);
+        self.nis.push_back(nis);
+        if self.nis.len() > cfg.fit_window_samples {
+            self.nis.pop_front();
+        }
         if nis > cfg.innovation_gate {
             // A step: forget what the random walk believed about v_o.
             let inflated = cfg.inflated_v_o_std.powi(2);
@@ -488,6 +550,8 @@ impl Identifier {
                     over: 0,
                     window: VecDeque::with_capacity(config.slope_window_samples + 1),
                     q_l_noise_lpm: config.q_l_noise_lpm[i],
+                    nis: VecDeque::with_capacity(config.fit_window_samples + 1),
+                    anchor: None,
                 })
             })
             .collect::<Result<Vec<_>, IdentifyError>>()?;
@@ -534,6 +598,8 @@ impl Identifier {
         }
         f.reference = v_o;
         f.over = 0;
+        // The posterior now stands for the estimated state: that is where the model is right.
+        f.anchor = (f.samples > self.config.warmup_samples).then_some(v_o);
         Ok(())
     }
 
@@ -610,17 +676,44 @@ impl Identifier {
                 && change.abs() > cfg.z_threshold * std;
             f.over = if moved { f.over + 1 } else { 0 };
             let (slope, slope_std, fits) = f.slope(cfg);
+            let fit_median_nis = if f.nis.len() >= 30 {
+                let mut v: Vec<f64> = f.nis.iter().copied().collect();
+                let mid = v.len() / 2;
+                *v.select_nth_unstable_by(mid, f64::total_cmp).1
+            } else {
+                f64::NAN
+            };
+            if f.samples == cfg.warmup_samples + 1 && f.anchor.is_none() {
+                f.anchor = Some(estimate);
+            }
+            // A settled estimate away from the reference from the start is no move: the model
+            // is wrong about this plant (a denser liquid, a different valve, a stale
+            // calibration looks like another opening), and only a fitted model can tell.
+            let anchored = f
+                .anchor
+                .is_none_or(|a| (a - f.reference).abs() <= cfg.min_change);
+            // NaN (too few samples): explained until the window can tell.
+            let explained =
+                anchored && (fit_median_nis.is_nan() || fit_median_nis <= cfg.fit_median_nis_max);
+            let z = change / std;
             out.push(WellEstimate {
                 well,
                 parameter: Parameter::ValveOpening,
                 reference: f.reference,
                 estimate,
                 std,
-                z: change / std,
+                z,
                 slope_per_s: slope,
                 slope_std_per_s: slope_std,
                 continuing: fits && slope.abs() > cfg.slope_z * slope_std,
-                identified: f.over >= cfg.persistence_samples,
+                fit_median_nis,
+                explained,
+                confidence: if explained {
+                    erf(z.abs() / std::f64::consts::SQRT_2)
+                } else {
+                    0.0
+                },
+                identified: explained && f.over >= cfg.persistence_samples,
             });
         }
         self.last_seq = Some(sample.seq);

@@ -692,6 +692,28 @@ impl CognitiveNode {
         if !named.is_empty() {
             return self.identified(clock_s, s, named, step);
         }
+        // The estimator's residual test: where the fitted model cannot explain a well's data,
+        // no opening it estimates is an answer, and waiting for one would only delay the
+        // process-data retraining.
+        if let Some(bad) = s
+            .identification
+            .as_ref()
+            .map(IdentificationReport::unexplained)
+            .filter(|b| !b.is_empty())
+        {
+            self.go(
+                clock_s,
+                NodeState::SourceUnidentified,
+                format!(
+                    "unidentified: the fitted model cannot explain the data of well(s) {bad:?} \
+                     (median normalised innovation above the estimator's fit_median_nis_max); \
+                     retraining on process data"
+                ),
+                None,
+                step,
+            );
+            return self.start_collecting(clock_s, s, step);
+        }
         let waited = s.seq - self.drift_seq;
         if waited as usize >= self.config.identification_wait_samples {
             self.go(

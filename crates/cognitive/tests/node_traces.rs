@@ -130,6 +130,9 @@ fn report(seq: u64, verdict: Option<Verdict>) -> IdentificationReport {
                 slope_per_s: v.and_then(|v| v.slope).unwrap_or(0.0),
                 slope_std_per_s: 1e-5,
                 continuing: v.is_some_and(|v| v.slope.is_some()),
+                fit_median_nis: 1.4,
+                explained: true,
+                confidence: if v.is_some() { 1.0 } else { 0.0 },
                 identified: v.is_some(),
             }
         })

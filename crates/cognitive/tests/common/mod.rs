@@ -59,7 +59,17 @@ pub struct Trajectory {
 /// Runs plant_sim for `n` samples with `inputs(k)` applied over [t_k, t_k+1) and returns the
 /// noisy readings of every sample and the true states.
 pub fn simulate(n: usize, seed: u64, inputs: impl Fn(usize) -> Inputs) -> Trajectory {
-    let params = PlantParams::default();
+    simulate_with(PlantParams::default(), n, seed, inputs)
+}
+
+/// [`simulate`] of a plant with `params`, which need not be what the estimator believes.
+#[allow(dead_code)] // used by some of the test binaries that include this module
+pub fn simulate_with(
+    params: PlantParams,
+    n: usize,
+    seed: u64,
+    inputs: impl Fn(usize) -> Inputs,
+) -> Trajectory {
     let rho_l = params.rho_l_kg_m3;
     let mut plant = Plant::at_steady_state(params, inputs(0), 1.0, IntegratorOptions::default())
         .expect("steady state at the rig point");
