@@ -69,6 +69,11 @@ pub struct TwinArgs {
     /// Run without the cognitive tracker and node (prediction only).
     #[arg(long)]
     pub no_cognition: bool,
+    /// The physics file the drift-source estimator and the retraining DoE run on (overrides
+    /// `cognitive.physics`; docs/CALIBRATION.md), e.g. models/physics/rig_calibrated.toml
+    /// for the real rig. Default: the embedded nominal rig.
+    #[arg(long, value_name = "FILE")]
+    pub physics: Option<PathBuf>,
 }
 
 /// `on`/`off` (also true/false) for switches that override a config file.
@@ -188,6 +193,11 @@ impl TwinConfig {
         if args.no_cognition {
             settings.cognitive.enabled = false;
         }
+        if let Some(p) = &args.physics {
+            settings.cognitive.physics = Some(p.clone());
+        }
+        // A bad physics file fails at start, naming the file and field, not at the first drift.
+        settings.cognitive.physics_file()?;
         let state_dir = args
             .state_dir
             .clone()
