@@ -83,6 +83,11 @@ pub struct NodeConfig {
     /// For a continuing degradation, the DoE spans the opening from now to this far ahead
     /// along the estimated slope [s].
     pub doe_horizon_s: f64,
+    /// Samples after the refractory period that follows a swap of a DoE retraining in which
+    /// a new drift means the retraining at the named source did not bring the coverage back
+    /// (a wrong source, or a model that cannot reproduce the plant): the node then retrains on
+    /// process data instead of asking the estimator again.
+    pub doe_verify_samples: usize,
 }
 
 impl Default for NodeConfig {
@@ -96,6 +101,7 @@ impl Default for NodeConfig {
             training_timeout_s: 120.0,
             failure_holdoff_samples: 300,
             doe_horizon_s: 1800.0,
+            doe_verify_samples: 900,
         }
     }
 }
@@ -320,6 +326,11 @@ pub struct CognitiveNode {
     in_flight: Option<RetrainPlan>,
     requested_clock_s: f64,
     quiet_left: usize,
+    /// The last swap, when it came from a DoE retraining: (its sample, the wells it named).
+    doe_swap: Option<(u64, Vec<usize>)>,
+    /// Collecting process data because a DoE retraining failed to restore the coverage: the
+    /// estimator's answer is not taken again until a swap.
+    doe_failed: bool,
 }
 
 /// Parses the well number of a target named `well{i}.<var>`.
@@ -346,6 +357,8 @@ impl CognitiveNode {
             in_flight: None,
             requested_clock_s: 0.0,
             quiet_left: 0,
+            doe_swap: None,
+            doe_failed: false,
         })
     }
 
@@ -549,6 +562,15 @@ impl CognitiveNode {
             }
             format!("posterior version {version} swapped in from outside the node")
         };
+        self.doe_failed = false;
+        self.doe_swap = match &plan {
+            Some(RetrainPlan {
+                mode: RetrainMode::OfflineDoe { .. },
+                wells,
+                ..
+            }) if answered => Some((self.latest.0, wells.clone())),
+            _ => None,
+        };
         if answered
             && let Some(RetrainPlan {
                 mode: RetrainMode::OfflineDoe { states, .. },
@@ -645,6 +667,25 @@ impl CognitiveNode {
                     Some(EventDetail::Drift { fired }),
                     step,
                 );
+                let verify = self.config.refractory_samples + self.config.doe_verify_samples;
+                if let Some((at, wells)) = self.doe_swap.take()
+                    && s.seq.saturating_sub(at) <= verify as u64
+                {
+                    self.go(
+                        clock_s,
+                        NodeState::SourceUnidentified,
+                        format!(
+                            "the DoE retraining at well(s) {wells:?} (swapped at seq {at}) did not \
+                             bring the coverage back: drift again {} samples later; falling back \
+                             to retraining on process data",
+                            s.seq - at
+                        ),
+                        None,
+                        step,
+                    );
+                    self.doe_failed = true;
+                    return self.start_collecting(clock_s, s, step);
+                }
                 self.suspect(clock_s, s, step);
             }
             NodeState::DriftSuspected => self.suspect(clock_s, s, step),
@@ -652,7 +693,7 @@ impl CognitiveNode {
                 // A slow degradation may cross the estimator's threshold only after the
                 // trackers fired: a DoE at the identified state beats waiting for data.
                 let named = self.named_wells(s);
-                if named.is_empty() {
+                if named.is_empty() || self.doe_failed {
                     self.collect(clock_s, s, step);
                 } else {
                     self.collect_from = None;

@@ -213,6 +213,51 @@ fn identified_step_is_retrained_from_a_doe_and_settles() {
 }
 
 #[test]
+fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() {
+    let mut d = Driver::new(paper_node());
+    d.samples(150, &[], None);
+    let named = Verdict {
+        well: 1,
+        estimate: 0.61,
+        slope: None,
+    };
+    d.samples(5, &["well1.m_l_kg"], Some(named));
+    let id = d.last_request_id();
+    d.feed(Input::RetrainAccepted { id });
+    d.feed(Input::PosteriorSwapped {
+        version: 2,
+        id: Some(id),
+    });
+    // Past the refractory period the band is left again: the DoE posterior did not fix it.
+    d.samples(400, &[], None);
+    d.samples(3, &["well1.m_l_kg"], Some(named));
+    assert_eq!(d.node.state(), CollectingData);
+    let why = d.events[d.events.len() - 2].clone();
+    // The estimator still names well 1: not taken again while the fallback collects.
+    d.samples(20, &["well1.m_l_kg"], Some(named));
+    assert_eq!(d.node.state(), CollectingData);
+    assert_eq!(why.to, SourceUnidentified);
+    assert!(
+        why.reason.contains("did not bring the coverage back"),
+        "{}",
+        why.reason
+    );
+    // Long after a good DoE swap, a new drift is a new question for the estimator.
+    let mut d = Driver::new(paper_node());
+    d.samples(150, &[], None);
+    d.samples(5, &["well1.m_l_kg"], Some(named));
+    let id = d.last_request_id();
+    d.feed(Input::RetrainAccepted { id });
+    d.feed(Input::PosteriorSwapped {
+        version: 2,
+        id: Some(id),
+    });
+    d.samples(300 + 900 + 10, &[], None);
+    d.samples(3, &["well1.m_l_kg"], Some(named));
+    assert_eq!(d.node.state(), Training);
+}
+
+#[test]
 fn unidentified_drift_waits_for_5000_samples_of_process_data() {
     // The paper's scenario 2: identification off.
     let mut d = Driver::new(NodeConfig {
