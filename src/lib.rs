@@ -7,6 +7,7 @@ pub mod data_source;
 pub mod false_alarm;
 pub mod plant_daemon;
 pub mod record;
+pub mod record_report;
 pub mod replay;
 pub mod scenario_report;
 pub mod scenario_run;

@@ -35,8 +35,10 @@ use plant_sim::Scenario;
 use serde::Serialize;
 
 use crate::common::CommonArgs;
+use crate::data_source::{SourceArgs, run_source};
 use crate::plant_daemon::{PlantConfig, PlantRun, run_plant};
 use crate::record::{RecordArgs, run_record};
+use crate::record_report::{RecordScorecard, record_scorecard};
 use crate::scenario_report::{Fault, Scorecard, Trace, scorecard};
 use crate::twin_daemon::{TwinConfig, TwinFileConfig, parse_on_off, run_twin};
 
@@ -120,6 +122,18 @@ pub struct ScenarioArgs {
     /// come from the scenario file either way).
     #[arg(long)]
     pub sensors_only: bool,
+    /// Run a recorded table (CSV or Parquet, docs/DATA_SOURCE.md) through the data source in
+    /// the plant's place instead of a scenario file (the positional scenario is then unused);
+    /// scored per record against its ground-truth columns (docs/CALIBRATION.md).
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<PathBuf>,
+    /// The record's tag map [default: NAME.tags.toml beside it].
+    #[arg(long, value_name = "FILE")]
+    pub tags: Option<PathBuf>,
+    /// The physics file of the twin's estimator and retraining DoE [default: with --record
+    /// models/physics/rig_calibrated.toml, else the embedded nominal rig].
+    #[arg(long, value_name = "FILE")]
+    pub physics: Option<PathBuf>,
 }
 
 impl ScenarioArgs {
@@ -140,11 +154,23 @@ impl ScenarioArgs {
             trainer_config: None,
             no_figure: false,
             sensors_only: false,
+            record: None,
+            tags: None,
+            physics: None,
         }
     }
 
     fn python(&self) -> PathBuf {
         crate::common::python_interpreter(self.python.as_deref())
+    }
+
+    /// The physics file the twin runs on, if any (`None`: the embedded nominal rig).
+    fn physics_file(&self) -> Option<PathBuf> {
+        self.physics.clone().or_else(|| {
+            self.record
+                .as_ref()
+                .map(|_| PathBuf::from("models/physics/rig_calibrated.toml"))
+        })
     }
 }
 
@@ -174,6 +200,8 @@ impl Drop for Trainer {
 pub struct ScenarioOutcome {
     pub summary: RunSummary,
     pub scorecard: Scorecard,
+    /// The per-record scorecard of a `--record` run (what scorecard.json holds then).
+    pub record: Option<RecordScorecard>,
     /// scenario.png, when it was drawn.
     pub figure: Option<PathBuf>,
 }
@@ -318,7 +346,7 @@ pub fn run_scenario(
     shutdown: Arc<AtomicBool>,
 ) -> anyhow::Result<ScenarioOutcome> {
     anyhow::ensure!(
-        args.scenario.exists(),
+        args.record.is_some() || args.scenario.exists(),
         "scenario file {} does not exist",
         args.scenario.display()
     );
@@ -327,8 +355,42 @@ pub fn run_scenario(
         "posterior {} does not exist (models/README.md says how the default is made)",
         args.model.display()
     );
-    let scenario = Scenario::from_file(&args.scenario)?;
-    let fault = Fault::of(&scenario);
+    // A record is read once here for its checks (a bad file fails before anything starts);
+    // its ground truth is read only after the run, by the scorer.
+    let record = match &args.record {
+        Some(table) => {
+            let tags = args
+                .tags
+                .clone()
+                .unwrap_or_else(|| crate::table::Record::tags_beside(table));
+            Some((
+                table.clone(),
+                tags.clone(),
+                crate::table::Record::load(table, &tags)?,
+            ))
+        }
+        None => None,
+    };
+    let physics = args.physics_file();
+    let physics_file = match &physics {
+        Some(p) => Some(plant_sim::PhysicsFile::from_file(p)?),
+        None => None,
+    };
+    // What the scorer needs of the run: its name, the fault of a scenario file (a record's
+    // moves are scored from its ground truth instead), and the tracker horizon.
+    let (run_name, fault, tracker) = match &record {
+        Some((table, _, _)) => (
+            table
+                .file_stem()
+                .map_or_else(|| "record".into(), |n| n.to_string_lossy().into_owned()),
+            None,
+            None,
+        ),
+        None => {
+            let sc = Scenario::from_file(&args.scenario)?;
+            (sc.name.clone(), Fault::of(&sc), Some(sc.tracker))
+        }
+    };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating output folder {}", args.out.display()))?;
     let t0 = Instant::now();
@@ -369,9 +431,17 @@ pub fn run_scenario(
     let twin = {
         let mut settings = TwinFileConfig::default();
         let node = &mut settings.cognitive.node;
-        node.tracker.horizon_samples = scenario.tracker.mh;
-        node.tracker.sensitivity = scenario.tracker.sensitivity;
+        match &tracker {
+            Some(t) => {
+                node.tracker.horizon_samples = t.mh;
+                node.tracker.sensitivity = t.sensitivity;
+            }
+            // A record: the shipped tracker; process data in record-sized pieces (a
+            // 20-minute record never reaches the paper's 5000 samples).
+            None => node.data_wait_samples = RECORD_DATA_WAIT_SAMPLES,
+        }
         node.identification = args.identification;
+        settings.cognitive.physics.clone_from(&physics);
         settings.cognitive.lockstep_hold = args.clock == Clock::Lockstep;
         let cfg = TwinConfig {
             session: client.session(),
@@ -396,7 +466,26 @@ pub fn run_scenario(
     // Declarations travel client -> hub; give them a moment before the first sample.
     std::thread::sleep(Duration::from_millis(300));
 
-    let plant = {
+    let plant = if let Some((table, tags, _)) = &record {
+        let src = SourceArgs {
+            table: table.clone(),
+            tags: Some(tags.clone()),
+            speed: args.speed.clone(),
+            lockstep: args.clock == Clock::Lockstep,
+            lockstep_timeout: 600.0,
+            wait_subscriber: 0.0,
+            from: 0.0,
+            common: client.clone(),
+        };
+        let stop = Arc::clone(&shutdown);
+        std::thread::Builder::new().name("source".into()).spawn(
+            move || -> anyhow::Result<(u64, f64)> {
+                let t = Instant::now();
+                let s = run_source(&src, stop)?;
+                Ok((s.samples, t.elapsed().as_secs_f64()))
+            },
+        )?
+    } else {
         let run = PlantRun {
             config: PlantConfig {
                 scenario: args.scenario.clone(),
@@ -409,9 +498,12 @@ pub fn run_scenario(
             common: client.clone(),
         };
         let stop = Arc::clone(&shutdown);
-        std::thread::Builder::new()
-            .name("plant".into())
-            .spawn(move || run_plant(&run, stop))?
+        std::thread::Builder::new().name("plant".into()).spawn(
+            move || -> anyhow::Result<(u64, f64)> {
+                let s = run_plant(&run, stop)?;
+                Ok((s.samples, s.loop_wall_s))
+            },
+        )?
     };
 
     let mut seen = Collected::default();
@@ -463,21 +555,21 @@ pub fn run_scenario(
         ));
         bar.tick();
     }
-    let plant_summary = join(plant, "the plant")?;
+    let (published, loop_wall_s) = join(plant, "the plant")?;
     // The twin answers each sample shortly after it; wait for the last one.
     // The twin may lag the plant at --speed max (the bus blocks rather than drops); wait for
     // its last prediction for as long as it keeps making progress.
     let patience = Duration::from_secs_f64(args.drain_timeout.max(0.0));
-    let last_seq = plant_summary.samples.saturating_sub(1);
+    let last_seq = published.saturating_sub(1);
     let mut progress = (seen.meas, seen.preds, Instant::now());
-    while seen.meas < plant_summary.samples || seen.last_pred_seq < Some(last_seq) {
+    while seen.meas < published || seen.last_pred_seq < Some(last_seq) {
         drain(&mut seen, &mut trace, &mut state);
         if (seen.meas, seen.preds) != (progress.0, progress.1) {
             progress = (seen.meas, seen.preds, Instant::now());
         }
         bar.set_message(format!(
             "plant done; twin at {} of {} predictions",
-            seen.preds, plant_summary.samples
+            seen.preds, published
         ));
         bar.tick();
         if shutdown.load(Ordering::SeqCst) || progress.2.elapsed() > patience {
@@ -494,21 +586,24 @@ pub fn run_scenario(
     let rec = join(recorder, "the recorder")?;
 
     let expected = match seen.first_pred_seq {
-        Some(first) => plant_summary.samples.saturating_sub(first),
+        Some(first) => published.saturating_sub(first),
         None => 0,
     };
     let summary = RunSummary {
         schema_version: SUMMARY_SCHEMA_VERSION,
-        scenario: args.scenario.display().to_string(),
+        scenario: args.record.as_ref().map_or_else(
+            || args.scenario.display().to_string(),
+            |r| r.display().to_string(),
+        ),
         model: args.model.display().to_string(),
-        samples_published: plant_summary.samples,
+        samples_published: published,
         measurements_seen: seen.meas,
         predictions: seen.preds,
         missed_predictions: expected.saturating_sub(seen.preds),
         posterior_versions: seen.versions.clone(),
         wall_s: t0.elapsed().as_secs_f64(),
-        loop_samples_per_s: plant_summary.samples as f64 / plant_summary.loop_wall_s.max(1e-9),
-        simulated_s: plant_summary.samples as f64,
+        loop_samples_per_s: published as f64 / loop_wall_s.max(1e-9),
+        simulated_s: published as f64,
         recording: mcap_path.display().to_string(),
         recorded_messages: rec.total,
         targets: seen.targets(),
@@ -518,16 +613,57 @@ pub fn run_scenario(
         .with_context(|| format!("writing {}", path.display()))?;
     let card = scorecard(
         &trace,
-        &scenario.name,
+        &run_name,
         fault,
-        scenario.tracker.mh,
+        tracker.map_or(
+            cognitive::node::NodeConfig::default()
+                .tracker
+                .horizon_samples,
+            |t| t.mh,
+        ),
         args.clock.as_str(),
         args.identification,
         t0.elapsed().as_secs_f64(),
     );
+    let record_card = record.as_ref().map(|(table, _, rec)| {
+        // Scoring only, after the run: the record's applied openings.
+        let truth: Vec<[f64; 3]> = rec
+            .samples
+            .iter()
+            .map(|s| {
+                std::array::from_fn(|i| {
+                    s.truth
+                        .get(&format!("well{}.v_o", i + 1))
+                        .copied()
+                        .flatten()
+                        .unwrap_or(f64::NAN)
+                })
+            })
+            .collect();
+        attach_truth(&mut trace, &truth);
+        let name = table
+            .file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+        let held_out = physics_file.as_ref().is_some_and(|p| held_out_of(p, &name));
+        record_scorecard(
+            &trace,
+            &truth,
+            &name,
+            held_out,
+            &args.model.display().to_string(),
+            &physics
+                .as_ref()
+                .map_or("nominal (embedded)".to_string(), |p| {
+                    p.display().to_string()
+                }),
+        )
+    });
     let path = args.out.join("scorecard.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&card)? + "\n")
-        .with_context(|| format!("writing {}", path.display()))?;
+    let text = match &record_card {
+        Some(rc) => serde_json::to_string_pretty(rc)?,
+        None => serde_json::to_string_pretty(&card)?,
+    };
+    std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
     trace.write_csv(&args.out.join("trace.csv"))?;
     trace.write_events(&args.out.join("events.json"))?;
     let figure = if args.no_figure {
@@ -538,8 +674,53 @@ pub fn run_scenario(
     Ok(ScenarioOutcome {
         summary,
         scorecard: card,
+        record: record_card,
         figure,
     })
+}
+
+/// Process data a record run's node collects when the source is unidentified.
+pub const RECORD_DATA_WAIT_SAMPLES: usize = 240;
+
+/// Whether the physics file says it was fitted with `record` held out.
+fn held_out_of(p: &plant_sim::PhysicsFile, record: &str) -> bool {
+    let stem = Path::new(record)
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned());
+    p.fit
+        .as_ref()
+        .and_then(|f| f.get("held_out"))
+        .and_then(|v| v.as_array())
+        .is_some_and(|a| {
+            a.iter().filter_map(|v| v.as_str()).any(|h| {
+                Path::new(h)
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    == stem
+            })
+        })
+}
+
+/// The record's applied openings on the trace's samples (scoring and figure only: the twin
+/// has finished), so that trace.csv carries them as ground truth.
+fn attach_truth(trace: &mut Trace, truth: &[[f64; 3]]) {
+    for (seq, row) in &mut trace.rows {
+        let (Some(v), Some(m)) = (truth.get(*seq as usize), row.meas.as_mut()) else {
+            continue;
+        };
+        if v.iter().all(|x| x.is_finite()) {
+            m.truth = Some(bus::msg::GroundTruth {
+                wells: (0..3)
+                    .map(|i| bus::msg::WellTruth {
+                        well: i as u32 + 1,
+                        m_g_kg: f64::NAN,
+                        m_l_kg: f64::NAN,
+                        v_o: v[i],
+                    })
+                    .collect(),
+            });
+        }
+    }
 }
 
 /// Start `python -m offline_train serve` on the run's bus and wait until it says it is ready.

@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use gaslift_twin::common::{init_tracing, report_error, shutdown_on_ctrl_c};
+use gaslift_twin::record_report::format_record_scorecard;
 use gaslift_twin::scenario_report::format_scorecard;
 use gaslift_twin::scenario_run::{ScenarioArgs, format_summary, run_scenario};
 
@@ -14,7 +15,10 @@ fn main() -> ExitCode {
         let shutdown = shutdown_on_ctrl_c()?;
         let outcome = run_scenario(&args, shutdown)?;
         print!("{}", format_summary(&outcome.summary));
-        print!("{}", format_scorecard(&outcome.scorecard));
+        match &outcome.record {
+            Some(r) => print!("{}", format_record_scorecard(r)),
+            None => print!("{}", format_scorecard(&outcome.scorecard)),
+        }
         println!(
             "outputs: {} (summary.json, scorecard.json, trace.csv, events.json{})",
             args.out.display(),

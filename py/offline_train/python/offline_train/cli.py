@@ -50,8 +50,22 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--out", type=Path, required=True, help="the physics file to write (TOML)")
     q.add_argument("--window-s", default="0:240", help="calibration window START:END [s] from each record's start")
     q.add_argument("--report", type=Path, default=None, help="folder for calibration.json and calibration.png")
+    q = sub.add_parser("adapt", help="transfer learning: retrain a posterior on records' first minutes")
+    q.add_argument("tables", type=Path, nargs="+", help="records whose windows to train on (tag maps beside)")
+    q.add_argument("--model", type=Path, default=Path("models/default.safetensors"), help="the posterior to adapt")
+    q.add_argument("--out", type=Path, required=True, help="the adapted posterior (.safetensors)")
+    q.add_argument("--window-s", default="0:240", help="window START:END [s] of each record")
+    q.add_argument("--config", default="online", help="the online service's config (file or packaged name)")
     args = ap.parse_args(argv)
     try:
+        if args.cmd == "adapt":
+            import json
+
+            from .adapt import adapt
+            from .calibrate import window_arg
+
+            print(json.dumps(adapt(args.model, args.tables, args.out, window_arg(args.window_s), args.config), indent=1))
+            return 0
         if args.cmd == "calibrate":
             from .calibrate import print_report, run, window_arg
 
