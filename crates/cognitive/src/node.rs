@@ -305,6 +305,10 @@ pub struct NodeStatus {
     pub quiet_samples_left: usize,
 }
 
+/// The least opening a DoE is planned at: a degradation extrapolated over the DoE horizon can
+/// run past a closed valve, and a closed well has no steady state to design around.
+pub const MIN_DOE_V_O: f64 = 0.05;
+
 /// The cognitive node.
 #[derive(Debug, Clone, Serialize)]
 pub struct CognitiveNode {
@@ -668,8 +672,14 @@ impl CognitiveNode {
                     step,
                 );
                 let verify = self.config.refractory_samples + self.config.doe_verify_samples;
+                // Only a drift of the retrained wells' own targets says that retraining did
+                // not work; another well's drift is a new question for the estimator.
                 if let Some((at, wells)) = self.doe_swap.take()
                     && s.seq.saturating_sub(at) <= verify as u64
+                    && self
+                        .drift
+                        .iter()
+                        .any(|t| well_of(&t.target).is_some_and(|w| wells.contains(&w)))
                 {
                     self.go(
                         clock_s,
@@ -806,10 +816,10 @@ impl CognitiveNode {
                 DoeState {
                     well: w.well,
                     parameter: w.parameter,
-                    v_o: w.estimate,
+                    v_o: w.estimate.clamp(MIN_DOE_V_O, 1.0),
                     v_o_std: w.std,
                     slope_per_s: slope,
-                    v_o_end: end.clamp(0.0, 1.0),
+                    v_o_end: end.clamp(MIN_DOE_V_O, 1.0),
                 }
             })
             .collect();

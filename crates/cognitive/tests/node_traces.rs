@@ -242,6 +242,24 @@ fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() 
         "{}",
         why.reason
     );
+    // Another well's drift soon after the swap is a new question for the estimator.
+    let mut d = Driver::new(paper_node());
+    d.samples(150, &[], None);
+    d.samples(5, &["well1.m_l_kg"], Some(named));
+    let id = d.last_request_id();
+    d.feed(Input::RetrainAccepted { id });
+    d.feed(Input::PosteriorSwapped {
+        version: 2,
+        id: Some(id),
+    });
+    d.samples(400, &[], None);
+    let third = Verdict {
+        well: 3,
+        estimate: 0.4,
+        slope: None,
+    };
+    d.samples(3, &["well3.m_l_kg"], Some(third));
+    assert_eq!(d.node.state(), Training);
     // Long after a good DoE swap, a new drift is a new question for the estimator.
     let mut d = Driver::new(paper_node());
     d.samples(150, &[], None);
