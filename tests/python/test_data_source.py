@@ -264,3 +264,71 @@ def test_a_record_refuses_commands_and_says_why(tmp_path: Path) -> None:
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_scenario_on_a_real_record_scores_it_from_its_ground_truth(
+    tmp_path: Path,
+) -> None:
+    """`scenario --record`: the data source in the plant's place, the twin (the shipped
+    posterior adapted to the rig) and its cognition on the calibrated physics, and a per-record scorecard from the record's valve openings
+    (ground truth the twin never saw). No trainer: the first move is detected and the
+    estimator's answer scored; retraining is the online service's (tested in test_serve)."""
+    table = tmp_path / "hrto1.parquet"
+    _import(table)
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [
+            str(bin_path("scenario")),
+            "--record",
+            str(table),
+            "--out",
+            str(out),
+            "--model",
+            str(ROOT / "models" / "rig_adapted.safetensors"),
+            "--no-trainer",
+            "--clock",
+            "realtime",
+            "--speed",
+            "max",
+            "--python",
+            sys.executable,
+        ],
+        cwd=ROOT,
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    card = json.loads((out / "scorecard.json").read_text())
+    assert card["record"] == "hrto1.parquet" and card["physics"].endswith(
+        "rig_calibrated.toml"
+    )
+    # HRTO_results_trial_1 was fitted on: not held out (the physics file says which was).
+    assert card["held_out"] is False
+    moves = card["moves"]
+    assert [
+        (m["well"], round(m["from_v_o"], 2), round(m["to_v_o"], 2)) for m in moves
+    ] == [
+        (1, 0.8, 0.3),
+        (3, 0.6, 0.25),
+    ]
+    # No false alarm on the real plant before the first move; the first move is detected
+    # and the estimator names the moved well, never one that had not moved.
+    assert card["triggers_before_first_move"] == 0
+    assert moves[0]["detected_t_s"] is not None and moves[0]["named_moved_well"], moves[
+        0
+    ]
+    assert card["wrong_names"] == []
+    assert {t["target"] for t in card["targets"]} == {
+        f"well{i}.{v}" for i in (1, 2, 3) for v in ("q_l_lpm", "p_rh_bar")
+    }
+    # The truth reaches the trace (for the figure) only after the run, labelled as truth.
+    header = (out / "trace.csv").read_text().splitlines()[0].split(",")
+    assert "truth_well1_v_o" in header
+    summary = json.loads((out / "summary.json").read_text())
+    assert (
+        summary["samples_published"] == len(pq.read_table(table))
+        and summary["missed_predictions"] == 0
+    )
+    assert (out / "run.mcap").stat().st_size > 100_000

@@ -64,7 +64,9 @@ def main(argv: list[str] | None = None) -> int:
             from .adapt import adapt
             from .calibrate import window_arg
 
-            print(json.dumps(adapt(args.model, args.tables, args.out, window_arg(args.window_s), args.config), indent=1))
+            print(
+                json.dumps(adapt(args.model, args.tables, args.out, window_arg(args.window_s), args.config), indent=1)
+            )
             return 0
         if args.cmd == "calibrate":
             from .calibrate import print_report, run, window_arg
