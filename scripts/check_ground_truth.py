@@ -36,6 +36,7 @@ PYTHON = [
     "py/offline_train/python/offline_train/mcmc.py",
     "py/offline_train/python/offline_train/band.py",
     "py/offline_train/python/offline_train/bus.py",
+    "py/offline_train/python/offline_train/adapt.py",
 ]
 FORBIDDEN = re.compile(r"\b(truth|GroundTruth|WellTruth|ground_truth)\b")
 
