@@ -212,15 +212,10 @@ fn identified_step_is_retrained_from_a_doe_and_settles() {
     d.snapshot("identified_step");
 }
 
-#[test]
-fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() {
+/// A node that named well 1, had it retrained from a DoE and swapped the answer in.
+fn swapped_after_a_doe(named: Verdict) -> Driver {
     let mut d = Driver::new(paper_node());
     d.samples(150, &[], None);
-    let named = Verdict {
-        well: 1,
-        estimate: 0.61,
-        slope: None,
-    };
     d.samples(5, &["well1.m_l_kg"], Some(named));
     let id = d.last_request_id();
     d.feed(Input::RetrainAccepted { id });
@@ -228,6 +223,17 @@ fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() 
         version: 2,
         id: Some(id),
     });
+    d
+}
+
+#[test]
+fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() {
+    let named = Verdict {
+        well: 1,
+        estimate: 0.61,
+        slope: None,
+    };
+    let mut d = swapped_after_a_doe(named);
     // Past the refractory period the band is left again: the DoE posterior did not fix it.
     d.samples(400, &[], None);
     d.samples(3, &["well1.m_l_kg"], Some(named));
@@ -243,15 +249,7 @@ fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() 
         why.reason
     );
     // Another well's drift soon after the swap is a new question for the estimator.
-    let mut d = Driver::new(paper_node());
-    d.samples(150, &[], None);
-    d.samples(5, &["well1.m_l_kg"], Some(named));
-    let id = d.last_request_id();
-    d.feed(Input::RetrainAccepted { id });
-    d.feed(Input::PosteriorSwapped {
-        version: 2,
-        id: Some(id),
-    });
+    let mut d = swapped_after_a_doe(named);
     d.samples(400, &[], None);
     let third = Verdict {
         well: 3,
@@ -261,15 +259,7 @@ fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() 
     d.samples(3, &["well3.m_l_kg"], Some(third));
     assert_eq!(d.node.state(), Training);
     // Long after a good DoE swap, a new drift is a new question for the estimator.
-    let mut d = Driver::new(paper_node());
-    d.samples(150, &[], None);
-    d.samples(5, &["well1.m_l_kg"], Some(named));
-    let id = d.last_request_id();
-    d.feed(Input::RetrainAccepted { id });
-    d.feed(Input::PosteriorSwapped {
-        version: 2,
-        id: Some(id),
-    });
+    let mut d = swapped_after_a_doe(named);
     d.samples(300 + 900 + 10, &[], None);
     d.samples(3, &["well1.m_l_kg"], Some(named));
     assert_eq!(d.node.state(), Training);

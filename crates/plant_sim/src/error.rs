@@ -120,3 +120,32 @@ impl ScenarioError {
         }
     }
 }
+
+/// Parse TOML text into `T` and validate it; errors name the field (not yet the file).
+pub(crate) fn parse_validated<T: serde::de::DeserializeOwned>(
+    text: &str,
+    validate: impl FnOnce(&T) -> Result<(), (String, String)>,
+) -> Result<T, ScenarioError> {
+    let v: T = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+        file: None,
+        message: e.to_string(),
+    })?;
+    validate(&v).map_err(|(field, problem)| ScenarioError::Invalid {
+        file: None,
+        field,
+        problem,
+    })?;
+    Ok(v)
+}
+
+/// Read a TOML file and parse it with `parse`; errors name the file.
+pub(crate) fn read_toml_file<T>(
+    path: &Path,
+    parse: impl FnOnce(&str) -> Result<T, ScenarioError>,
+) -> Result<T, ScenarioError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+        file: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    parse(&text).map_err(|e| e.with_file(path))
+}

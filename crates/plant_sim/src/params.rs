@@ -136,27 +136,12 @@ impl PlantParams {
 
     /// Parse parameters from TOML text; fields left out keep the rig's values.
     pub fn from_toml_str(text: &str) -> Result<Self, ScenarioError> {
-        let p: PlantParams = toml::from_str(text).map_err(|e| ScenarioError::Parse {
-            file: None,
-            message: e.to_string(),
-        })?;
-        p.validate()
-            .map_err(|(field, problem)| ScenarioError::Invalid {
-                file: None,
-                field,
-                problem,
-            })?;
-        Ok(p)
+        crate::error::parse_validated(text, PlantParams::validate)
     }
 
     /// Read parameters from a TOML file; errors name the file.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ScenarioError> {
-        let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
-            file: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        Self::from_toml_str(&text).map_err(|e| e.with_file(path))
+        crate::error::read_toml_file(path.as_ref(), Self::from_toml_str)
     }
 
     /// Check that every parameter is finite and physically meaningful. Returns the field

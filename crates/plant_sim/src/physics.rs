@@ -93,27 +93,12 @@ impl PhysicsFile {
 
     /// Parse and validate TOML text; errors name the field.
     pub fn from_toml_str(text: &str) -> Result<Self, ScenarioError> {
-        let f: PhysicsFile = toml::from_str(text).map_err(|e| ScenarioError::Parse {
-            file: None,
-            message: e.to_string(),
-        })?;
-        f.validate()
-            .map_err(|(field, problem)| ScenarioError::Invalid {
-                file: None,
-                field,
-                problem,
-            })?;
-        Ok(f)
+        crate::error::parse_validated(text, PhysicsFile::validate)
     }
 
     /// Read a physics file; errors name the file and the field.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ScenarioError> {
-        let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
-            file: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        Self::from_toml_str(&text).map_err(|e| e.with_file(path))
+        crate::error::read_toml_file(path.as_ref(), Self::from_toml_str)
     }
 
     /// The field at fault and the problem.

@@ -192,27 +192,12 @@ fn invalid(field: impl Into<String>, problem: impl Into<String>) -> Invalid {
 impl Scenario {
     /// Parse and validate scenario text.
     pub fn from_toml_str(text: &str) -> Result<Self, ScenarioError> {
-        let s: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
-            file: None,
-            message: e.to_string(),
-        })?;
-        s.validate()
-            .map_err(|(field, problem)| ScenarioError::Invalid {
-                file: None,
-                field,
-                problem,
-            })?;
-        Ok(s)
+        crate::error::parse_validated(text, Scenario::validate)
     }
 
     /// Read, parse and validate a scenario file; errors name the file.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ScenarioError> {
-        let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
-            file: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        Self::from_toml_str(&text).map_err(|e| e.with_file(path))
+        crate::error::read_toml_file(path.as_ref(), Self::from_toml_str)
     }
 
     /// Number of samples of the run: `duration_s / dt_s`.
