@@ -69,13 +69,16 @@ pub struct RecordScorecard {
     pub posterior: String,
     pub physics: String,
     pub samples: usize,
+    /// The record has ground-truth openings; without them (the rig's no_RTO record) moves,
+    /// false alarms and wrong names cannot be judged and are null.
+    pub ground_truth: bool,
     /// Drift triggers before the first move: false alarms on a real plant.
-    pub triggers_before_first_move: usize,
+    pub triggers_before_first_move: Option<usize>,
     pub triggers_t_s: Vec<f64>,
     pub moves: Vec<ValveMove>,
     pub moves_detected: usize,
     /// Names of wells whose valve had not moved at the time (confident wrong answers).
-    pub wrong_names: Vec<(f64, u32)>,
+    pub wrong_names: Option<Vec<(f64, u32)>>,
     pub swaps_t_s: Vec<f64>,
     pub targets: Vec<TargetCoverage>,
     /// The lowest quiet coverage over the targets.
@@ -128,6 +131,7 @@ pub fn record_scorecard(
     posterior: &str,
     physics: &str,
 ) -> RecordScorecard {
+    let ground_truth = truth.iter().any(|v| v.iter().any(|x| x.is_finite()));
     let t_of = |k: usize| trace.rows.get(&(k as u64)).map_or(k as f64, |r| r.t_s);
     let mut moves: Vec<ValveMove> = (0..3)
         .flat_map(|i| {
@@ -218,6 +222,9 @@ pub fn record_scorecard(
                     c[i].1 += 1;
                 };
                 add(3);
+                if !ground_truth {
+                    continue;
+                }
                 if r.t_s < first_start {
                     add(0);
                 }
@@ -254,11 +261,13 @@ pub fn record_scorecard(
         posterior: posterior.to_string(),
         physics: physics.to_string(),
         samples: trace.rows.len(),
-        triggers_before_first_move: triggers.iter().filter(|t| **t < first_start).count(),
+        ground_truth,
+        triggers_before_first_move: ground_truth
+            .then(|| triggers.iter().filter(|t| **t < first_start).count()),
         triggers_t_s: triggers,
         moves_detected: moves.iter().filter(|m| m.detected_t_s.is_some()).count(),
         moves,
-        wrong_names,
+        wrong_names: ground_truth.then_some(wrong_names),
         swaps_t_s: trace
             .events
             .iter()
@@ -286,7 +295,10 @@ pub fn format_record_scorecard(s: &RecordScorecard) -> String {
     let _ = writeln!(
         out,
         "  triggers {:?} (before the first move: {}), swaps {:?}",
-        s.triggers_t_s, s.triggers_before_first_move, s.swaps_t_s
+        s.triggers_t_s,
+        s.triggers_before_first_move
+            .map_or("unknown, no ground truth".to_string(), |n| n.to_string()),
+        s.swaps_t_s
     );
     for m in &s.moves {
         let _ = writeln!(
@@ -307,8 +319,17 @@ pub fn format_record_scorecard(s: &RecordScorecard) -> String {
             }
         );
     }
-    if !s.wrong_names.is_empty() {
-        let _ = writeln!(out, "  named wells that had not moved: {:?}", s.wrong_names);
+    match &s.wrong_names {
+        Some(w) if !w.is_empty() => {
+            let _ = writeln!(out, "  named wells that had not moved: {w:?}");
+        }
+        None => {
+            let _ = writeln!(
+                out,
+                "  no ground truth: moves, false alarms and names cannot be judged"
+            );
+        }
+        _ => {}
     }
     let _ = writeln!(
         out,
