@@ -1,6 +1,7 @@
 //! Soak run of the drift-source estimator and the tracker bookkeeping: hours of noisy,
 //! fault-free plant_sim data with input moves; prints the false identifications (should be
-//! 0), the largest |z| seen, and the estimator's cost per sample.
+//! 0), the largest |z| seen, the well-samples the residual test calls unexplained (should be
+//! 0 on a right model), and the estimator's cost per sample.
 //!
 //! `cargo run --release -p cognitive --example no_fault_soak -- [hours] [seed]`
 
@@ -54,6 +55,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut noise = Gauss(seed);
     let (mut false_ids, mut max_z, mut continuing) = (0usize, 0.0f64, 0usize);
     let mut max_flagged_slope = 0.0f64;
+    // The residual test on a right model: well-samples called unexplained, and the largest
+    // windowed median NIS seen (1.39 expected, the limit 3.0).
+    let (mut unexplained, mut max_median_nis) = (0usize, 0.0f64);
     let mut spent = 0.0;
     for k in 0..n {
         let u = inputs(k);
@@ -80,6 +84,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             for w in &report.wells {
                 max_z = max_z.max(w.z.abs());
                 false_ids += usize::from(w.identified);
+                unexplained += usize::from(!w.explained);
+                if w.fit_median_nis.is_finite() {
+                    max_median_nis = max_median_nis.max(w.fit_median_nis);
+                }
                 continuing += usize::from(w.continuing);
                 if w.continuing {
                     max_flagged_slope = max_flagged_slope.max(w.slope_per_s.abs());
@@ -91,7 +99,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "{hours} h ({n} samples, seed {seed}): well-samples identified {false_ids}, \
          flagged continuing {continuing} (largest such |slope| {max_flagged_slope:.2e} /s), \
-         max |z| {max_z:.2}, estimator {:.1} us/sample (3 wells)",
+         max |z| {max_z:.2}, unexplained {unexplained} (largest median NIS \
+         {max_median_nis:.2}), estimator {:.1} us/sample (3 wells)",
         spent / n as f64 * 1e6
     );
     Ok(())

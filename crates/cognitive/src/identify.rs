@@ -329,6 +329,8 @@ struct WellFilter {
     q_l_noise_lpm: f64,
     /// Normalised innovations squared of the fit window.
     nis: VecDeque<f64>,
+    /// Scratch for the window's median.
+    scratch: Vec<f64>,
     /// The settled estimate at the end of the warmup (or at a new reference): a model that
     /// is right about the plant finds the reference there.
     anchor: Option<f64>,
@@ -551,6 +553,7 @@ impl Identifier {
                     window: VecDeque::with_capacity(config.slope_window_samples + 1),
                     q_l_noise_lpm: config.q_l_noise_lpm[i],
                     nis: VecDeque::with_capacity(config.fit_window_samples + 1),
+                    scratch: Vec::with_capacity(config.fit_window_samples + 1),
                     anchor: None,
                 })
             })
@@ -677,9 +680,11 @@ impl Identifier {
             f.over = if moved { f.over + 1 } else { 0 };
             let (slope, slope_std, fits) = f.slope(cfg);
             let fit_median_nis = if f.nis.len() >= 30 {
-                let mut v: Vec<f64> = f.nis.iter().copied().collect();
-                let mid = v.len() / 2;
-                *v.select_nth_unstable_by(mid, f64::total_cmp).1
+                // A reused buffer: no allocation per sample.
+                f.scratch.clear();
+                f.scratch.extend(f.nis.iter().copied());
+                let mid = f.scratch.len() / 2;
+                *f.scratch.select_nth_unstable_by(mid, f64::total_cmp).1
             } else {
                 f64::NAN
             };

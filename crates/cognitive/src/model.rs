@@ -49,6 +49,8 @@ pub struct Measurement {
 pub struct WellModel {
     params: PlantParams,
     index: usize,
+    /// The liquid a full pipe holds [kg] (rho_l V), for the manifold guard.
+    full_kg: f64,
 }
 
 /// How often a failing integrator step may be halved before the failure is reported.
@@ -66,6 +68,7 @@ impl WellModel {
         Ok(Self {
             params: params.clone(),
             index,
+            full_kg: params.volume_m3() * params.rho_l_kg_m3,
         })
     }
 
@@ -96,8 +99,7 @@ impl WellModel {
     /// the physical manifold: no negative mass, and a pipe never quite full of liquid, where
     /// the volume closure would give an infinite gas density.
     fn on_manifold(&self, m_g: f64, m_l: f64) -> (f64, f64) {
-        let full = self.volume_m3() * self.params.rho_l_kg_m3;
-        (m_g.max(1e-12), m_l.clamp(1e-9, full * (1.0 - 1e-6)))
+        (m_g.max(1e-12), m_l.clamp(1e-9, self.full_kg * (1.0 - 1e-6)))
     }
 
     /// Solves the algebraic part from the states (m_g, m_l) [kg], the valve opening and inputs.
@@ -112,10 +114,18 @@ impl WellModel {
         self.physics(v_o, u).derivatives(m_g, m_l)
     }
 
-    /// The Jacobian of [`Self::derivatives`] in the holdups, `[row][column]`.
-    fn jacobian(&self, m_g: f64, m_l: f64, v_o: f64, u: &WellInputs) -> [[f64; 2]; 2] {
+    /// The Jacobian of [`Self::derivatives`] in the holdups, `[row][column]`, given the
+    /// derivatives `f` at the point.
+    fn jacobian_at(
+        &self,
+        m_g: f64,
+        m_l: f64,
+        v_o: f64,
+        u: &WellInputs,
+        f: [f64; 2],
+    ) -> [[f64; 2]; 2] {
         let (m_g, m_l) = self.on_manifold(m_g, m_l);
-        self.physics(v_o, u).jacobian(m_g, m_l)
+        self.physics(v_o, u).jacobian_at(m_g, m_l, f)
     }
 
     /// The sensor map: Q_l [L/min] from w_l, P_rh [bar a].
@@ -206,7 +216,7 @@ impl WellModel {
         for _ in 0..30 {
             let f = self.derivatives(y[0], y[1], v_o, u);
             let g = [y[0] - base[0] - hg * f[0], y[1] - base[1] - hg * f[1]];
-            let df = self.jacobian(y[0], y[1], v_o, u);
+            let df = self.jacobian_at(y[0], y[1], v_o, u, f);
             let mut jac = [[0.0; 2]; 2];
             for r in 0..2 {
                 for c in 0..2 {

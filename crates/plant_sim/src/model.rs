@@ -202,10 +202,12 @@ pub struct WellModel<'a> {
 }
 
 impl WellModel<'_> {
+    #[inline]
     fn gas_density(&self, p_bi: f64) -> f64 {
         p_bi * self.p.m_gas_kg_per_mol / (self.p.r_j_per_mol_k * self.p.temperature_k)
     }
 
+    #[inline]
     fn w_gin(&self, rho_g: f64) -> f64 {
         let rho = match self.p.gas_conversion {
             GasConversion::AtPbi => rho_g,
@@ -214,6 +216,7 @@ impl WellModel<'_> {
         self.u.q_g_slpm * rho / PER_MIN_L_TO_M3_S
     }
 
+    #[inline]
     fn w_l(&self, p_bi: f64) -> f64 {
         let p = self.p;
         self.u.v_o
@@ -226,11 +229,13 @@ impl WellModel<'_> {
     }
 
     /// Reservoir valve flow [kg/s] from its root variable q_l.
+    #[inline]
     fn w_l_of_q(&self, q_l: f64) -> f64 {
         self.u.v_o * self.w.theta_res_m2 * smooth_max0(q_l, self.p.valve_closing)
     }
 
     /// Hydrostatic plus laminar friction pressure drop from P_bi to P_rh [Pa].
+    #[inline]
     fn riser_drop(&self, rho_mix: f64, w_l: f64) -> f64 {
         let p = self.p;
         let l = p.l_w_m + p.l_r_m;
@@ -238,6 +243,7 @@ impl WellModel<'_> {
             + 128.0 * p.mu_pa_s * l * w_l / (p.pi_friction * p.d_m.powi(4) * rho_mix)
     }
 
+    #[inline]
     fn w_tot(&self, rho_mix: f64, p_rh: f64) -> f64 {
         let p = self.p;
         self.w.theta_top_m2
@@ -245,6 +251,7 @@ impl WellModel<'_> {
     }
 
     /// The algebraic chain solved explicitly from the holdups (the ODE form of the model).
+    #[inline]
     pub fn algebraic(&self, m_g: f64, m_l: f64) -> Algebraic {
         let p = self.p;
         let v = p.volume_m3();
@@ -269,6 +276,7 @@ impl WellModel<'_> {
     }
 
     /// Time derivatives (dm_g/dt, dm_l/dt) [kg/s] of the ODE form.
+    #[inline]
     pub fn derivatives(&self, m_g: f64, m_l: f64) -> [f64; 2] {
         let a = self.algebraic(m_g, m_l);
         [a.w_gin - a.w_gout, a.w_l - a.w_lout]
@@ -278,10 +286,17 @@ impl WellModel<'_> {
     /// differences scaled to each holdup's magnitude (m_g ~ 4e-4 kg, m_l ~ 0.9 kg): the
     /// estimator's implicit stages and its filter need it, and the chain's guards make an
     /// analytic one piecewise.
+    #[inline]
     pub fn jacobian(&self, m_g: f64, m_l: f64) -> [[f64; 2]; 2] {
+        self.jacobian_at(m_g, m_l, self.derivatives(m_g, m_l))
+    }
+
+    /// [`Self::jacobian`] with the derivatives at the point already known (`f`), as a Newton
+    /// iteration has them: two evaluations of the chain instead of three.
+    #[inline]
+    pub fn jacobian_at(&self, m_g: f64, m_l: f64, f: [f64; 2]) -> [[f64; 2]; 2] {
         const SCALE: [f64; 2] = [1e-5, 1e-2];
         let x = [m_g, m_l];
-        let f = self.derivatives(m_g, m_l);
         let mut jac = [[0.0; 2]; 2];
         for c in 0..2 {
             let dx = 1e-7 * (x[c].abs() + SCALE[c]);
