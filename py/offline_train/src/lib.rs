@@ -56,6 +56,30 @@ fn physics_of(text: Option<&str>) -> PyResult<PhysicsFile> {
     }
 }
 
+/// One `Inputs` per row of `q_g_slpm [N, 3]` (sL/min), `p_pump_bar [N]` (bar a) and
+/// `v_o [N, 3]`; the error names the array whose shape is wrong.
+fn input_rows(
+    q_g_slpm: &PyReadonlyArray2<'_, f64>,
+    p_pump_bar: &PyReadonlyArray1<'_, f64>,
+    v_o: &PyReadonlyArray2<'_, f64>,
+) -> PyResult<Vec<Inputs>> {
+    let (q, p, v) = (q_g_slpm.as_array(), p_pump_bar.as_array(), v_o.as_array());
+    let n = p.len();
+    for (name, shape) in [("q_g_slpm", q.shape()), ("v_o", v.shape())] {
+        if shape != [n, N_WELLS] {
+            return Err(err(format!(
+                "{name}: expected shape [{n}, 3], found {shape:?}"
+            )));
+        }
+    }
+    if n == 0 {
+        return Err(err("need at least one row of inputs"));
+    }
+    Ok((0..n)
+        .map(|k| inputs_of(&q.row(k).to_vec(), p[k], &v.row(k).to_vec()))
+        .collect())
+}
+
 fn inputs_of(q: &[f64], p_bar: f64, v: &[f64]) -> Inputs {
     Inputs {
         q_g_slpm: [q[0], q[1], q[2]],
@@ -101,28 +125,10 @@ fn simulate_batch<'py>(
     physics_toml: Option<&str>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let physics = physics_of(physics_toml)?;
-    let q = q_g_slpm.as_array();
-    let p = p_pump_bar.as_array();
-    let v = v_o.as_array();
-    let n = p.len();
-    if q.shape() != [n, N_WELLS] {
-        return Err(err(format!(
-            "q_g_slpm: expected shape [{n}, 3], found {:?}",
-            q.shape()
-        )));
+    let design = input_rows(&q_g_slpm, &p_pump_bar, &v_o)?;
+    if n_samples == 0 {
+        return Err(err("need n_samples >= 1"));
     }
-    if v.shape() != [n, N_WELLS] {
-        return Err(err(format!(
-            "v_o: expected shape [{n}, 3], found {:?}",
-            v.shape()
-        )));
-    }
-    if n == 0 || n_samples == 0 {
-        return Err(err("need at least one experiment and n_samples >= 1"));
-    }
-    let design: Vec<Inputs> = (0..n)
-        .map(|j| inputs_of(&q.row(j).to_vec(), p[j], &v.row(j).to_vec()))
-        .collect();
     let mut start = Inputs::rig();
     start.v_o = design[0].v_o;
     if let Some(qs) = start_q_g_slpm {
@@ -176,23 +182,11 @@ fn simulate_inputs<'py>(
     physics_toml: Option<&str>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let physics = physics_of(physics_toml)?;
-    let q = q_g_slpm.as_array();
-    let p = p_pump_bar.as_array();
-    let v = v_o.as_array();
-    let n = p.len();
-    if n == 0 || q.shape() != [n, N_WELLS] || v.shape() != [n, N_WELLS] {
-        return Err(err(format!(
-            "expected q_g_slpm and v_o of shape [{n}, 3] and n >= 1, found {:?} and {:?}",
-            q.shape(),
-            v.shape()
-        )));
-    }
+    let rows = input_rows(&q_g_slpm, &p_pump_bar, &v_o)?;
+    let n = rows.len();
     if !(dt_s.is_finite() && dt_s > 0.0) {
         return Err(err(format!("dt_s must be > 0, got {dt_s}")));
     }
-    let rows: Vec<Inputs> = (0..n)
-        .map(|k| inputs_of(&q.row(k).to_vec(), p[k], &v.row(k).to_vec()))
-        .collect();
     let rho_l = physics.plant.rho_l_kg_m3;
     let out = py
         .detach(|| -> Result<Vec<[f64; 2 * N_WELLS]>, plant_sim::SimError> {

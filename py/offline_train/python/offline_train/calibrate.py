@@ -20,6 +20,7 @@ and the report says so.
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -144,11 +145,12 @@ def physics_text(
     description: str,
     fit: dict[str, Any] | None = None,
     residual: tuple[list[float], list[float]] | None = None,
+    validate: bool = True,
 ) -> str:
     """A physics file (TOML), normalised and validated by plant_sim."""
     from . import _native
 
-    nominal = tomllib.loads(_native.normalize_physics(_nominal_text()))
+    nominal = _nominal()
     wells = nominal["plant"]["wells"]
     if theta_top_m2 is not None:
         wells = [
@@ -189,8 +191,17 @@ def physics_text(
     if fit:
         lines += ["", "[fit]", *_toml_table(fit)]
     text = "\n".join(lines) + "\n"
-    _native.normalize_physics(text)  # plant_sim's validation: raises naming the field
+    if validate:
+        _native.normalize_physics(text)  # plant_sim's validation: raises naming the field
     return text
+
+
+@functools.cache
+def _nominal() -> dict[str, Any]:
+    """The nominal physics file with every default filled in (plant_sim's), parsed once."""
+    from . import _native
+
+    return tomllib.loads(_native.normalize_physics(_nominal_text()))
 
 
 def _nominal_text() -> str:
@@ -292,14 +303,12 @@ class Fit:
 
 
 def _physics_for(theta_top: np.ndarray, v_ref: np.ndarray, noise_q: np.ndarray, noise_p: np.ndarray) -> str:
-    return physics_text(list(v_ref), list(theta_top), list(noise_q), list(noise_p), "calibration trial")
+    # One per model run: simulate_inputs parses and validates it in plant_sim anyway.
+    return physics_text(list(v_ref), list(theta_top), list(noise_q), list(noise_p), "calibration trial", validate=False)
 
 
 def nominal_theta_top() -> np.ndarray:
-    from . import _native
-
-    nominal = tomllib.loads(_native.normalize_physics(_nominal_text()))
-    return np.array([w["theta_top_m2"] for w in nominal["plant"]["wells"]])
+    return np.array([w["theta_top_m2"] for w in _nominal()["plant"]["wells"]])
 
 
 def fit(segments: list[Segment], progress: Any = None) -> Fit:
