@@ -22,11 +22,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 # The paths that run the loop from sensors: the twin daemon and its cognition wiring, the pure
-# twin and cognitive crates, and the trainer package's online and offline code that sees bus
+# twin and cognitive crates, the optimiser (allocation and its daemon), and the trainer package's online and offline code that sees bus
 # data. (Scoring, figures and the plant itself are outside.)
 RUST = [
     "src/twin_daemon.rs",
     "src/twin_cognition.rs",
+    "src/allocation.rs",
+    "src/optimize_daemon.rs",
     "crates/twin_core/src",
     "crates/cognitive/src",
 ]

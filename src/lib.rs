@@ -1,10 +1,14 @@
 //! gaslift-twin: the binaries' library. Each binary in `src/bin` is a thin `main` over a
 //! `run_*` function here, so tests drive the same code the users run.
 
+pub mod allocation;
 pub mod common;
 pub mod dash;
 pub mod data_source;
 pub mod false_alarm;
+pub mod optimize_daemon;
+pub mod optimizer_score;
+pub mod optimum;
 pub mod plant_daemon;
 pub mod record;
 pub mod record_report;

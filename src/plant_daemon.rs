@@ -18,8 +18,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use bus::mcap_io::Speed;
 use bus::msg::{
-    BusMessage, CmdAction, Cognitive, Column, DoeChunk, DoeRequest, GroundTruth, Meas, PlantCmd,
-    PlantEvent, PlantStatus, WellMeas, WellTruth,
+    BusMessage, CmdAction, Cognitive, Column, Decision, DoeChunk, DoeRequest, GroundTruth, Meas,
+    PlantCmd, PlantEvent, PlantStatus, WellMeas, WellTruth,
 };
 use bus::{Bus, Role};
 use plant_sim::{
@@ -53,6 +53,10 @@ pub struct PlantConfig {
     /// In lockstep, give up when the twin has not answered for this long [wall s] (a
     /// training holds the answer, so this must exceed the twin's training timeout).
     pub lockstep_timeout_s: f64,
+    /// In lockstep, also wait at every multiple of this plant time [s] for the optimiser's
+    /// decision on `twin/decision` (0: no optimiser to wait for), so that its setpoints act
+    /// from the next sample whatever the machine's speed.
+    pub lockstep_decision_period_s: f64,
     /// Publish the sensors only, as a real rig's data acquisition does: no ground-truth part
     /// (holdups, valve openings) on `plant/meas`.
     pub sensors_only: bool,
@@ -88,6 +92,7 @@ impl Default for PlantConfig {
             doe: DoeConfig::default(),
             lockstep: false,
             lockstep_timeout_s: 600.0,
+            lockstep_decision_period_s: 0.0,
             sensors_only: false,
         }
     }
@@ -254,6 +259,33 @@ pub(crate) fn wait_for_twin(
     }
 }
 
+/// Lockstep with the optimiser: block until it has decided at sample `seq` of this run (its
+/// setpoints, sent before the decision on the same session, are then queued already).
+fn wait_for_decision(
+    decisions: &bus::Subscription<Decision>,
+    run_id: &str,
+    seq: u64,
+    timeout_s: f64,
+    shutdown: &AtomicBool,
+) -> anyhow::Result<()> {
+    let start = Instant::now();
+    loop {
+        if shutdown.load(Ordering::SeqCst) {
+            return Ok(());
+        }
+        if let Some(d) = decisions.recv_timeout(Duration::from_millis(50))
+            && d.run_id == run_id
+            && d.seq >= seq
+        {
+            return Ok(());
+        }
+        anyhow::ensure!(
+            start.elapsed().as_secs_f64() < timeout_s,
+            "lockstep: the optimiser has not decided at sample {seq} within {timeout_s} s"
+        );
+    }
+}
+
 /// Publish one `plant/status` message with the bus decoder's counters (the plant and the
 /// data source report alike).
 pub(crate) fn put_status(
@@ -391,6 +423,14 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
     } else {
         None
     };
+    let decisions = if cfg.lockstep && cfg.lockstep_decision_period_s > 0.0 {
+        Some((
+            bus.subscribe::<Decision>(1024)?,
+            crate::optimize_daemon::period_samples(cfg.lockstep_decision_period_s, scenario.dt_s),
+        ))
+    } else {
+        None
+    };
 
     let doe_ctx = Arc::new(Mutex::new(DoeContext {
         scenario: scenario.clone(),
@@ -518,6 +558,14 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
         if let Some(acks) = &acks
             && let Err(e) =
                 wait_for_twin(acks, &run_id, sample.seq, cfg.lockstep_timeout_s, &shutdown)
+        {
+            break Err(e);
+        }
+        if let Some((sub, every)) = &decisions
+            && sample.seq > 0
+            && sample.seq % every == 0
+            && let Err(e) =
+                wait_for_decision(sub, &run_id, sample.seq, cfg.lockstep_timeout_s, &shutdown)
         {
             break Err(e);
         }

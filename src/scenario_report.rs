@@ -328,6 +328,10 @@ pub struct Scorecard {
     pub mae_after_fault: BTreeMap<String, MaePair>,
     pub samples: usize,
     pub wall_s: f64,
+    /// The gas-allocation optimiser's score, when it ran (scoring only:
+    /// [`crate::optimizer_score`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub optimizer: Option<crate::optimizer_score::OptimizerScore>,
 }
 
 fn coverage_of<'a>(rows: impl Iterator<Item = &'a Row>, name: &str) -> Option<f64> {
@@ -468,6 +472,7 @@ pub fn scorecard(
         mae_after_fault,
         samples: rows.len(),
         wall_s,
+        optimizer: None,
     }
 }
 
@@ -571,6 +576,37 @@ pub fn format_scorecard(s: &Scorecard) -> String {
             mae.and_then(|m| m.frozen)
                 .map_or("-".to_string(), |v| format!("{v:.3e}")),
         );
+    }
+    if let Some(o) = &s.optimizer {
+        let _ = writeln!(
+            out,
+            "  optimizer: {} decisions, {} moves; solve {:.2} ms median, {:.2} ms p99; optimum mean {:.2}",
+            o.decisions, o.moves, o.solve_ms_median, o.solve_ms_p99, o.optimum_mean_objective
+        );
+        let _ = writeln!(
+            out,
+            "  {:<12} {:>10} {:>10} {:>8} {:>11} {:>8} {:>10}",
+            "driver", "mean J", "/optimum", "gain", "after fault", "to 99%", "violations"
+        );
+        for (name, r) in [
+            ("twin", &o.twin),
+            ("frozen", &o.frozen),
+            ("equal split", &o.equal_split),
+        ] {
+            let _ = writeln!(
+                out,
+                "  {:<12} {:>10.2} {:>9.3}% {:>8} {:>11} {:>8} {:>10}",
+                name,
+                r.mean_objective,
+                100.0 * r.ratio_to_optimum,
+                r.gain_captured
+                    .map_or("-".to_string(), |g| format!("{:.1}%", 100.0 * g)),
+                r.ratio_after_fault
+                    .map_or("-".to_string(), |g| format!("{:.3}%", 100.0 * g)),
+                f(r.back_to_99_s, "s"),
+                r.violations
+            );
+        }
     }
     out
 }

@@ -29,13 +29,18 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use bus::msg::{Cognitive, Meas, Pred, RetrainRequest, TrainerState, TrainerStatus};
+use bus::msg::{
+    Cognitive, Decision, DecisionAction, Meas, Pred, RetrainRequest, TrainerState, TrainerStatus,
+};
 use bus::{Bus, Role, SessionConfig};
 use plant_sim::Scenario;
 use serde::Serialize;
 
+use crate::allocation::OptimizerConfig;
 use crate::common::CommonArgs;
 use crate::data_source::{SourceArgs, run_source};
+use crate::optimize_daemon::{OptimizeConfig, parse_optimizer_config, run_optimize};
+use crate::optimizer_score::{DecisionRec, ScoreSample, optimizer_score};
 use crate::plant_daemon::{PlantConfig, PlantRun, run_plant};
 use crate::record::{RecordArgs, run_record};
 use crate::record_report::{RecordScorecard, record_scorecard};
@@ -134,6 +139,12 @@ pub struct ScenarioArgs {
     /// models/physics/rig_calibrated.toml, else the embedded nominal rig].
     #[arg(long, value_name = "FILE")]
     pub physics: Option<PathBuf>,
+    /// The gas-allocation optimiser on or off [default: on when the scenario has an
+    /// `[optimizer]` table]; on, it drives the plant's gas setpoints and the scorecard scores
+    /// it (docs/OPTIMIZER.md).
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off,
+          action = clap::ArgAction::Set)]
+    pub optimizer: Option<bool>,
 }
 
 impl ScenarioArgs {
@@ -157,6 +168,7 @@ impl ScenarioArgs {
             record: None,
             tags: None,
             physics: None,
+            optimizer: None,
         }
     }
 
@@ -378,6 +390,7 @@ pub fn run_scenario(
     };
     // What the scorer needs of the run: its name, the fault of a scenario file (a record's
     // moves are scored from its ground truth instead), and the tracker horizon.
+    let optimizer = optimizer_settings(args)?;
     let (run_name, fault, tracker) = match &record {
         Some((table, _, _)) => (
             table
@@ -408,6 +421,7 @@ pub fn run_scenario(
     let cogs = hub.subscribe::<Cognitive>(1 << 16)?;
     let trainer_status = hub.subscribe::<TrainerStatus>(1024)?;
     let retrains = hub.subscribe::<RetrainRequest>(64)?;
+    let decisions_sub = hub.subscribe::<Decision>(1 << 14)?;
 
     let stop_daemons = Arc::new(AtomicBool::new(false));
     let mcap_path = args.out.join("run.mcap");
@@ -458,6 +472,27 @@ pub fn run_scenario(
     wait_flag(&twin_ready, "the twin", Duration::from_secs(20), &|| {
         twin.is_finished()
     })?;
+    let optimizer_thread = match &optimizer {
+        Some(settings) => {
+            let cfg = OptimizeConfig {
+                session: client.session(),
+                site: args.site.clone(),
+                model: args.model.clone(),
+                settings: settings.clone(),
+                frozen: false,
+            };
+            let ready = Arc::new(AtomicBool::new(false));
+            let (stop, r) = (Arc::clone(&stop_daemons), Arc::clone(&ready));
+            let h = std::thread::Builder::new()
+                .name("optimize".into())
+                .spawn(move || run_optimize(&cfg, &stop, Some(&r)))?;
+            wait_flag(&ready, "the optimiser", Duration::from_secs(20), &|| {
+                h.is_finished()
+            })?;
+            Some(h)
+        }
+        None => None,
+    };
     let trainer = if args.no_trainer {
         None
     } else {
@@ -493,6 +528,7 @@ pub fn run_scenario(
                 duration_s: args.duration,
                 lockstep: args.clock == Clock::Lockstep,
                 sensors_only: args.sensors_only,
+                lockstep_decision_period_s: optimizer.as_ref().map_or(0.0, |o| o.period_s),
                 ..PlantConfig::default()
             },
             common: client.clone(),
@@ -508,13 +544,14 @@ pub fn run_scenario(
 
     let mut seen = Collected::default();
     let mut trace = Trace::default();
+    let mut seen_decisions: Vec<DecisionRec> = Vec::new();
     let bar = indicatif::ProgressBar::new_spinner();
     bar.set_style(
         indicatif::ProgressStyle::with_template("{spinner} {elapsed} {msg}")
             .expect("static template"),
     );
     let mut state = String::from("-");
-    let drain = |seen: &mut Collected, trace: &mut Trace, state: &mut String| {
+    let mut drain = |seen: &mut Collected, trace: &mut Trace, state: &mut String| {
         while let Some(m) = meas.try_recv() {
             seen.meas += 1;
             trace.add_meas(&m);
@@ -538,6 +575,16 @@ pub fn run_scenario(
                 ),
                 _ => {}
             }
+        }
+        while let Some(d) = decisions_sub.try_recv() {
+            seen_decisions.push(DecisionRec {
+                seq: d.seq,
+                moved: d.action == DecisionAction::Moved,
+                reason: d.reason.clone(),
+                setpoints: std::array::from_fn(|i| d.q_g_slpm.get(i).copied().unwrap_or(f64::NAN)),
+                solve_ms: d.solve_ms,
+                curves_ms: d.curves_ms,
+            });
         }
         while let Some(r) = retrains.try_recv() {
             tracing::info!(request = %r.request_id, wells = ?r.wells, seq = r.seq, "retrain requested");
@@ -583,6 +630,14 @@ pub fn run_scenario(
     drop(trainer);
     stop_daemons.store(true, Ordering::SeqCst);
     join(twin, "the twin")?;
+    if let Some(h) = optimizer_thread {
+        let o = join(h, "the optimiser")?;
+        tracing::info!(
+            decisions = o.decisions,
+            moves = o.moves,
+            "optimiser stopped"
+        );
+    }
     let rec = join(recorder, "the recorder")?;
 
     let expected = match seen.first_pred_seq {
@@ -625,6 +680,56 @@ pub fn run_scenario(
         args.identification,
         t0.elapsed().as_secs_f64(),
     );
+    let mut card = card;
+    if let Some(settings) = &optimizer {
+        // Scoring only, after the run: the setpoints in force per sample from the decisions,
+        // the measured production, the true optimum and the two baselines.
+        let mut moves = seen_decisions.iter().filter(|d| d.moved).peekable();
+        let mut setpoints = Scenario::from_file(&args.scenario)?
+            .operating_point
+            .q_g_slpm;
+        let samples: Vec<ScoreSample> = trace
+            .rows
+            .values()
+            .filter_map(|r| {
+                let m = r.meas.as_ref()?;
+                while let Some(d) = moves.peek() {
+                    if d.seq < r.seq {
+                        setpoints = d.setpoints;
+                        moves.next();
+                    } else {
+                        break;
+                    }
+                }
+                (m.wells.len() == 3).then(|| ScoreSample {
+                    t_s: r.t_s,
+                    q_l_lpm: std::array::from_fn(|i| m.wells[i].q_l_lpm),
+                    setpoints,
+                })
+            })
+            .collect();
+        card.optimizer = Some(optimizer_score(
+            &args.scenario,
+            args.duration,
+            settings,
+            &args.model,
+            &samples,
+            &seen_decisions,
+            fault.map(|f| f.t_s),
+        )?);
+        let path = args.out.join("decisions.json");
+        let rows: Vec<serde_json::Value> = seen_decisions
+            .iter()
+            .map(|d| {
+                serde_json::json!({
+                    "seq": d.seq, "moved": d.moved, "reason": d.reason,
+                    "q_g_slpm": d.setpoints, "solve_ms": d.solve_ms, "curves_ms": d.curves_ms,
+                })
+            })
+            .collect();
+        std::fs::write(&path, serde_json::to_string_pretty(&rows)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     let record_card = record.as_ref().map(|(table, _, rec)| {
         // Scoring only, after the run: the record's applied openings.
         let truth: Vec<[f64; 3]> = rec
@@ -677,6 +782,37 @@ pub fn run_scenario(
         record: record_card,
         figure,
     })
+}
+
+/// The optimiser's settings for this run, or `None` when it is off: on when the scenario
+/// has an `[optimizer]` table (unless its `enabled` is false), `--optimizer` overriding.
+fn optimizer_settings(args: &ScenarioArgs) -> anyhow::Result<Option<OptimizerConfig>> {
+    if args.record.is_some() {
+        anyhow::ensure!(
+            args.optimizer != Some(true),
+            "--optimizer on needs a simulated plant: a record's inputs are what was applied"
+        );
+        return Ok(None);
+    }
+    let sc = Scenario::from_file(&args.scenario)?;
+    let mut cfg = match &sc.optimizer {
+        Some(table) => {
+            let text = toml::to_string(table)?;
+            parse_optimizer_config(&text).with_context(|| {
+                format!("in the [optimizer] table of {}", args.scenario.display())
+            })?
+        }
+        None => OptimizerConfig {
+            enabled: false,
+            ..OptimizerConfig::default()
+        },
+    };
+    if let Some(on) = args.optimizer {
+        cfg.enabled = on;
+    }
+    // In a scenario run the optimiser drives the plant: that is what is scored.
+    cfg.send = true;
+    Ok(cfg.enabled.then_some(cfg))
 }
 
 /// Process data a record run's node collects when the source is unidentified.

@@ -2,9 +2,11 @@
 //! free ports, and Debian's headless chromium driven by playwright-core
 //! (tests/browser/dash_page.mjs, one step per line). Checks that the page connects and its
 //! charts receive data, that a posterior pushed to the twin appears as a swap marker (and
-//! cognitive events as drift / source / retrain markers), that the indicator shows data
+//! cognitive events as drift / source / retrain markers), that optimiser decisions published
+//! on `twin/decision` fill the Decisions panel and its charts, that the indicator shows data
 //! stopping when the plant is killed, and that the stream survives a plant restart and a page
-//! reload without losing the window. The screenshot lands in target/artifacts/dash.png.
+//! reload without losing the window (decisions included). The screenshot lands in
+//! target/artifacts/dash.png.
 //!
 //! Needs `/usr/bin/chromium` (Debian package `chromium`; or `$CHROMIUM`) and `npm ci` in web/
 //! (playwright-core). Without them the test fails and says so: it never passes untested.
@@ -14,7 +16,10 @@ use std::path::Path;
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use bus::msg::{BusMessage, Cognitive, CognitiveEvent, Meas, PushOutcome, Tracker};
+use bus::msg::{
+    BusMessage, Cognitive, CognitiveEvent, Decision, DecisionAction, Meas, ObjectiveBand,
+    PushOutcome, Tracker,
+};
 use bus::{Bus, Role, SessionConfig, session::free_port};
 use gaslift_twin::twin_daemon::push_posterior;
 use twin_core::testing::{persistence_posterior, rig_spec};
@@ -130,6 +135,48 @@ fn posterior_bytes(version: u64, k: usize, seed: u64) -> Vec<u8> {
     to_safetensors(&post, &spec).expect("serialising a test posterior")
 }
 
+/// Decision `k` of `n` (k = 0..n) of run `m.run_id`, spread over the plant time seen so far;
+/// the last one holds, unsent (advisory).
+fn decision(m: &Meas, k: u64, n: u64) -> Decision {
+    let last = k + 1 == n;
+    let band = |mean: f64| ObjectiveBand {
+        mean,
+        std: 3.0,
+        lower: mean - 6.0,
+        upper: mean + 5.0,
+        risk_adjusted: mean - 3.0,
+    };
+    let q = [2.0 + 0.25 * k as f64, 2.5, 3.0 - 0.25 * k as f64];
+    Decision {
+        schema_version: Decision::SCHEMA_VERSION,
+        run_id: m.run_id.clone(),
+        seq: m.seq * (k + 1) / n,
+        t_s: m.t_s * (k + 1) as f64 / n as f64,
+        posterior_version: 1,
+        members: 8,
+        action: if last {
+            DecisionAction::Held
+        } else {
+            DecisionAction::Moved
+        },
+        reason: if last {
+            format!("gain below the move threshold (test decision {k})")
+        } else {
+            format!("risk-adjusted gain (test decision {k})")
+        },
+        node_state: "monitoring".into(),
+        q_g_slpm: q.to_vec(),
+        optimum_q_g_slpm: Some(q.to_vec()),
+        expected: Some(band(300.0 + k as f64)),
+        optimum_expected: Some(band(300.0 + k as f64)),
+        measured_objective: Some(299.0 + k as f64),
+        active_constraints: vec!["gas_limit".into()],
+        sent: !last,
+        solve_ms: 1.25,
+        curves_ms: if k == 0 { 40.0 } else { 0.0 },
+    }
+}
+
 fn latest_meas(sub: &bus::Subscription<Meas>) -> Meas {
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut last = None;
@@ -198,6 +245,7 @@ fn dashboard_in_a_real_browser() {
     let bus = Bus::open(&SessionConfig::spoke_to_port(zport), Role::Spoke, "lab").unwrap();
     let meas = bus.subscribe::<Meas>(4096).unwrap();
     let cog = bus.publisher::<Cognitive>().unwrap();
+    let dec = bus.publisher::<Decision>().unwrap();
     let m = latest_meas(&meas);
     let trackers = (1..=3)
         .flat_map(|i| ["q_l_lpm", "p_rh_bar"].map(|t| format!("well{i}.{t}")))
@@ -237,6 +285,17 @@ fn dashboard_in_a_real_browser() {
     page.step("marker source well1.v_o");
     page.step("marker retrain rq-dash-1");
 
+    // Optimiser decisions (the `optimize` daemon's; published directly here): the panel shows
+    // the latest as text and both decision charts get a point per decision.
+    let m = latest_meas(&meas);
+    for k in 0..4 {
+        dec.put(&decision(&m, k, 4)).unwrap();
+    }
+    let shown = page.step("decisions 4 (test decision 3)");
+    assert_eq!(shown["panel"]["action"], "held", "{shown}");
+    assert_eq!(shown["panel"]["constraints"], "gas_limit", "{shown}");
+    assert_eq!(shown["panel"]["sent"], "advisory (not sent)", "{shown}");
+
     let outcome = push_posterior(&bus, posterior_bytes(2, 12, 2), Duration::from_secs(20)).unwrap();
     assert_eq!(outcome, PushOutcome::Accepted { version: 2 });
     let swap = page.step("marker swap v2");
@@ -260,6 +319,7 @@ fn dashboard_in_a_real_browser() {
     page.step("reload");
     page.step("marker swap v2");
     page.step("marker retrain rq-dash-1");
+    page.step("decisions 4 (test decision 3)");
 
     let shot = Path::new(ROOT).join("target/artifacts/dash.png");
     page.step(&format!("screenshot {}", shot.display()));

@@ -254,3 +254,82 @@ fn identification_is_switched_with_on_or_off() {
             .unwrap();
     assert_eq!(t.identification, Some(false));
 }
+
+#[test]
+fn the_optimiser_allocates_the_gas_better_than_the_equal_split_and_within_the_limits() {
+    // The rig scenario's first 600 s (before its valve ramps): the optimiser on the bus, its
+    // setpoints through the plant's command path, scored against the true optimum.
+    let dir = tempfile::tempdir().unwrap();
+    let args = ScenarioArgs {
+        duration: Some(600.0),
+        site: "optimizertest".into(),
+        drain_timeout: 20.0,
+        no_trainer: true,
+        no_figure: true,
+        ..ScenarioArgs::new("scenarios/rig_ramps.toml", dir.path().join("run"))
+    };
+    let outcome = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let o = outcome
+        .scorecard
+        .optimizer
+        .as_ref()
+        .expect("the scenario's [optimizer] table switches it on");
+    // One decision per 10 s of plant time after the first sample.
+    assert_eq!(o.decisions, 59, "{o:?}");
+    assert!(o.moves >= 2, "{o:?}");
+    assert_eq!(o.twin.violations, 0);
+    assert!(
+        o.twin.mean_objective > o.equal_split.mean_objective,
+        "{o:?}"
+    );
+    assert!(
+        o.twin.ratio_to_optimum > 0.99 && o.twin.ratio_to_optimum <= 1.001,
+        "{o:?}"
+    );
+    let gain = o.twin.gain_captured.unwrap();
+    assert!(gain > 0.5, "gain captured {gain}");
+    // The decisions are on the bus (and so in the recording), setpoints within the limits.
+    let run = dir.path().join("run");
+    let text = std::fs::read_to_string(run.join("decisions.json")).unwrap();
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
+    assert_eq!(rows.len(), 59);
+    for r in &rows {
+        let q: Vec<f64> = serde_json::from_value(r["q_g_slpm"].clone()).unwrap();
+        assert!(q.iter().sum::<f64>() <= 7.5 + 1e-9, "{r}");
+        assert!(q.iter().all(|x| (1.0..=5.5).contains(x)), "{r}");
+    }
+    // --optimizer off runs without it, and the scorecard says nothing of it.
+    let off = ScenarioArgs {
+        optimizer: Some(false),
+        duration: Some(30.0),
+        ..args.clone()
+    };
+    let dir2 = tempfile::tempdir().unwrap();
+    let off = ScenarioArgs {
+        out: dir2.path().join("run"),
+        ..off
+    };
+    let outcome = run_scenario(&off, Arc::new(AtomicBool::new(false))).unwrap();
+    assert!(outcome.scorecard.optimizer.is_none());
+}
+
+#[test]
+fn a_bad_optimizer_table_names_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string("scenarios/rig_ramps.toml")
+        .unwrap()
+        .replace("lambda = 1.0", "lambda = -2.0");
+    let path = dir.path().join("bad.toml");
+    std::fs::write(&path, text).unwrap();
+    let args = ScenarioArgs {
+        no_trainer: true,
+        no_figure: true,
+        ..ScenarioArgs::new(&path, dir.path().join("run"))
+    };
+    let e = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("lambda") && msg.contains("[optimizer]"),
+        "{msg}"
+    );
+}

@@ -6,7 +6,9 @@
 //! - `/`: the page (web/src, with uPlot vendored in web/dist; all embedded in the binary, no
 //!   CDN at run time),
 //! - `/events`: a server-sent-event stream: first a `snapshot` of the whole window, then every
-//!   update as it arrives, and a `status` (counters, ages of the newest messages) each second,
+//!   update as it arrives (measurements, predictions, cognitive events, the optimiser's
+//!   `twin/decision`s, markers), and a `status` (counters, ages of the newest messages) each
+//!   second,
 //! - `/api/snapshot`, `/api/config`: the same as JSON for tools,
 //! - `POST /api/cmd`: a [`bus::msg::PlantCmd`] relayed to `plant/cmd`, refused with 403 unless
 //!   `[controls] enabled = true` in the config (read-only by default). The plant validates it
@@ -29,7 +31,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
-use bus::msg::{Cognitive, Meas, PlantCmd, PlantStatus, Pred, RetrainRequest, TwinStatus};
+use bus::msg::{
+    Cognitive, Decision, Meas, PlantCmd, PlantStatus, Pred, RetrainRequest, TwinStatus,
+};
 use bus::{Bus, DecodeError, Role, SessionConfig};
 use serde::Deserialize;
 use zenoh::Wait;
@@ -163,13 +167,17 @@ enum Source {
     Cognitive,
     PlantStatus,
     TwinStatus,
+    Decision,
 }
+
+/// Sources in [`Source`].
+const SOURCES: usize = 6;
 
 /// The window and when each source was last heard, under one lock.
 #[derive(Debug)]
 struct Inner {
     window: Window,
-    seen: [Option<Instant>; 5],
+    seen: [Option<Instant>; SOURCES],
 }
 
 /// State shared by the bus callback and the HTTP handlers.
@@ -217,6 +225,10 @@ impl Shared {
             },
             "twin/cognitive" => match d.decode::<Cognitive>(key, payload) {
                 Some(c) => (Some(Source::Cognitive), inner.window.on_cognitive(&c)),
+                None => (None, Vec::new()),
+            },
+            "twin/decision" => match d.decode::<Decision>(key, payload) {
+                Some(dec) => (Some(Source::Decision), inner.window.on_decision(&dec)),
                 None => (None, Vec::new()),
             },
             "twin/retrain" => match d.decode::<RetrainRequest>(key, payload) {
@@ -277,6 +289,7 @@ impl Shared {
             cognitive: age(Source::Cognitive as usize),
             plant_status: age(Source::PlantStatus as usize),
             twin_status: age(Source::TwinStatus as usize),
+            decision: age(Source::Decision as usize),
         };
         g.window.status.counters = counters;
         g.window.status.messages = messages;
@@ -330,7 +343,7 @@ pub fn run_dash(
     let shared = Arc::new(Shared {
         inner: Mutex::new(Inner {
             window: Window::new(config.settings.window_s),
-            seen: [None; 5],
+            seen: [None; SOURCES],
         }),
         tx,
         messages: AtomicU64::new(0),

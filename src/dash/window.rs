@@ -6,14 +6,16 @@
 //! and marks the restart, so that a restart never folds the charts back onto themselves.
 //!
 //! The window holds updates already serialised as JSON (what the page is sent), trimmed to
-//! `window_s` behind the newest `x`. Pure logic: no IO, tested below.
+//! `window_s` behind the newest `x`. Optimiser decisions (`twin/decision`) are updates on the
+//! same axis, so a page that joins late gets the window's decisions in its snapshot. Pure
+//! logic: no IO, tested below.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
 
 use bus::msg::{
-    Cognitive, CognitiveEvent, KeyCounters, Meas, PlantEvent, PlantStatus, Pred, RetrainRequest,
-    TargetPred, Tracker, TwinStatus, WellMeas,
+    Cognitive, CognitiveEvent, Decision, DecisionAction, KeyCounters, Meas, ObjectiveBand,
+    PlantEvent, PlantStatus, Pred, RetrainRequest, TargetPred, Tracker, TwinStatus, WellMeas,
 };
 use serde::Serialize;
 
@@ -180,6 +182,26 @@ pub enum Update<'a> {
         trackers: &'a [Tracker],
         events: &'a [CognitiveEvent],
     },
+    /// A gas-allocation decision of the optimiser (`twin/decision`).
+    Decision {
+        x: f64,
+        seq: u64,
+        t_s: f64,
+        posterior_version: u64,
+        members: u32,
+        action: DecisionAction,
+        reason: &'a str,
+        node_state: &'a str,
+        q_g_slpm: &'a [f64],
+        optimum_q_g_slpm: Option<&'a [f64]>,
+        expected: Option<ObjectiveBand>,
+        optimum_expected: Option<ObjectiveBand>,
+        measured_objective: Option<f64>,
+        active_constraints: &'a [String],
+        sent: bool,
+        solve_ms: f64,
+        curves_ms: f64,
+    },
     /// A marker on the time axis.
     Marker(&'a Marker),
     /// The posterior in force changed.
@@ -213,6 +235,7 @@ pub struct Ages {
     pub cognitive: Option<u64>,
     pub plant_status: Option<u64>,
     pub twin_status: Option<u64>,
+    pub decision: Option<u64>,
 }
 
 /// The scrolling window.
@@ -406,6 +429,33 @@ impl Window {
             posterior_version: c.posterior_version,
             trackers: &c.trackers,
             events: &c.events,
+        });
+        self.push(x, json, &mut out);
+        out
+    }
+
+    /// Add an optimiser decision (a point of the decision charts, and the latest decision).
+    pub fn on_decision(&mut self, d: &Decision) -> Vec<Arc<str>> {
+        let mut out = Vec::new();
+        let x = self.x_of(&d.run_id, d.t_s, &mut out);
+        let json = to_json(&Update::Decision {
+            x,
+            seq: d.seq,
+            t_s: d.t_s,
+            posterior_version: d.posterior_version,
+            members: d.members,
+            action: d.action,
+            reason: &d.reason,
+            node_state: &d.node_state,
+            q_g_slpm: &d.q_g_slpm,
+            optimum_q_g_slpm: d.optimum_q_g_slpm.as_deref(),
+            expected: d.expected,
+            optimum_expected: d.optimum_expected,
+            measured_objective: d.measured_objective,
+            active_constraints: &d.active_constraints,
+            sent: d.sent,
+            solve_ms: d.solve_ms,
+            curves_ms: d.curves_ms,
         });
         self.push(x, json, &mut out);
         out
@@ -683,6 +733,60 @@ mod tests {
             .filter_map(|i| i["kind"].as_str())
             .collect();
         assert_eq!(kinds, ["swap", "retrain"]);
+    }
+
+    #[test]
+    fn decisions_join_the_run_axis_and_the_snapshot() {
+        let mut w = Window::new(100.0);
+        for k in 0..5 {
+            w.on_meas(&meas("a", k));
+        }
+        let band = ObjectiveBand {
+            mean: 300.0,
+            std: 4.0,
+            lower: 292.0,
+            upper: 307.0,
+            risk_adjusted: 296.0,
+        };
+        let d = Decision {
+            schema_version: Decision::SCHEMA_VERSION,
+            run_id: "a".into(),
+            seq: 3,
+            t_s: 3.0,
+            posterior_version: 1,
+            members: 8,
+            action: DecisionAction::Moved,
+            reason: "improves the risk-adjusted objective".into(),
+            node_state: "monitoring".into(),
+            q_g_slpm: vec![2.0, 2.5, 3.0],
+            optimum_q_g_slpm: Some(vec![2.0, 2.5, 3.0]),
+            expected: Some(band),
+            optimum_expected: None,
+            measured_objective: Some(301.5),
+            active_constraints: vec!["gas_limit".into()],
+            sent: true,
+            solve_ms: 1.5,
+            curves_ms: 0.0,
+        };
+        let out = w.on_decision(&d);
+        assert_eq!(out.len(), 1, "{out:?}");
+        let v: serde_json::Value = serde_json::from_str(&out[0]).unwrap();
+        assert_eq!(v["type"], "decision");
+        assert_eq!(v["x"], 3.0);
+        assert_eq!(v["action"], "moved");
+        assert_eq!(v["q_g_slpm"][2], 3.0);
+        assert_eq!(v["expected"]["lower"], 292.0);
+        assert!(v["optimum_expected"].is_null());
+        assert_eq!(v["active_constraints"][0], "gas_limit");
+        // A late-joining page gets it in the snapshot.
+        let snap: serde_json::Value = serde_json::from_str(&w.snapshot_json()).unwrap();
+        let n = snap["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|i| i["type"] == "decision")
+            .count();
+        assert_eq!(n, 1);
     }
 
     #[test]

@@ -7,6 +7,8 @@
 //   open URL               launch, open the page, wait until it is live and charts have data
 //   marker KIND [TEXT]     wait for a marker of KIND (label containing TEXT) on the time axis
 //                          and in the event list
+//   decisions N TEXT       wait for the Decisions panel to hold at least N decisions, the
+//                          latest reason containing TEXT and both decision charts N points
 //   state STATE            wait for the connection indicator to show STATE (live|stale|down)
 //   remember               note the window now held by the page
 //   window_kept            check that the page's window still starts where it did at
@@ -89,6 +91,19 @@ async function marker(kind, text = "") {
   `));
 }
 
+async function decisions(n, text) {
+  return waitFor(`${n} decisions, the latest "${text}"`, new Function(`
+    const d = window.__dash;
+    const drawn = Object.fromEntries(d.drawn.map((c) => [c.id, c.points]));
+    const shown = (id) => document.getElementById(id).textContent;
+    const panel = { action: shown("dec-action"), reason: shown("dec-reason"),
+      constraints: shown("dec-constraints"), sent: shown("dec-sent"), solve: shown("dec-solve") };
+    const ok = d.decisions >= ${n} && panel.reason.includes(${JSON.stringify(text)})
+      && drawn["decision-qg"] >= ${n} && drawn["decision-objective"] >= ${n};
+    return { ok, decisions: d.decisions, panel, qg: drawn["decision-qg"], objective: drawn["decision-objective"] };
+  `));
+}
+
 async function state(s) {
   return waitFor(`the connection indicator to show ${s}`, new Function(`
     const el = document.getElementById("conn");
@@ -142,6 +157,7 @@ async function step(line) {
   switch (cmd) {
     case "open": return open(rest[0]);
     case "marker": return marker(rest[0], rest.slice(1).join(" "));
+    case "decisions": return decisions(Number(rest[0]), rest.slice(1).join(" "));
     case "state": return state(rest[0]);
     case "remember": return remember();
     case "window_kept": return windowKept();

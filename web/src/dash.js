@@ -1,8 +1,9 @@
 // gaslift-twin dashboard: one EventSource on /events. The server sends a `snapshot` of its
 // whole window first (also after a reconnect or when this page lagged), then updates:
-// `meas`, `pred`, `cognitive`, `marker`, `posterior` and a `status` each second. The page keeps
-// rows keyed by the server's time axis `x` [s of plant time] and redraws at most 4 times a
-// second. Field names are those of src/dash/window.rs and crates/bus/src/msg.rs.
+// `meas`, `pred`, `cognitive`, `decision` (the optimiser's, every decision period), `marker`,
+// `posterior` and a `status` each second. The page keeps rows keyed by the server's time axis
+// `x` [s of plant time] (decisions in their own list on the same axis) and redraws at most 4
+// times a second. Field names are those of src/dash/window.rs and crates/bus/src/msg.rs.
 "use strict";
 
 const WELLS = [1, 2, 3];
@@ -17,12 +18,16 @@ const MARKER_COLORS = {
   rejected: "#c62828", restart: "#455a64", gap: "#9e9e9e",
 };
 const STALE_MS = 3000;
+const WELL_COLORS = ["#1565c0", "#2e7d32", "#ef6c00"];
+// The optimiser's objective (src/allocation.rs, default weights): sum of w_i Q_l,i.
+const OBJECTIVE_LABEL = "objective [20 Q_l1 + 10 Q_l2 + 30 Q_l3, L/min]";
 
 const st = {
   windowS: 900,
   rows: new Map(), // x -> {x, meas, pred: {name: target}, cog}
   xs: [], // sorted keys of rows
   markers: [],
+  decisions: [], // `decision` updates sorted by x
   posterior: null,
   status: null,
   statusAt: 0,
@@ -32,7 +37,7 @@ const st = {
   sseOpen: false,
   snapshots: 0,
   updates: 0,
-  counts: { meas: 0, pred: 0, cognitive: 0 },
+  counts: { meas: 0, pred: 0, cognitive: 0, decision: 0 },
   dirty: true,
 };
 const charts = [];
@@ -45,6 +50,9 @@ window.__dash = {
   get counts() { return { ...st.counts }; },
   get markers() { return st.markers.map((m) => ({ ...m })); },
   get posterior() { return st.posterior; },
+  // Decisions held (on the charts) and the latest one, as received.
+  get decisions() { return st.decisions.length; },
+  get decision() { return st.decisions.length ? { ...st.decisions[st.decisions.length - 1] } : null; },
   get rows() { return st.xs.length; },
   get span() { return st.xs.length ? [st.xs[0], st.xs[st.xs.length - 1]] : null; },
   // Points drawn per chart (non-null values of the first series after x).
@@ -79,6 +87,14 @@ function trim() {
   while (cut < n && st.xs[cut] < from) { st.rows.delete(st.xs[cut]); cut++; }
   if (cut) st.xs.splice(0, cut);
   st.markers = st.markers.filter((m) => m.x >= from);
+  st.decisions = st.decisions.filter((d) => d.x >= from);
+}
+
+function addDecision(u) {
+  const ds = st.decisions;
+  let i = ds.length;
+  while (i > 0 && ds[i - 1].x > u.x) i--; // a late one (rare): keep them in order
+  ds.splice(i, 0, u);
 }
 
 function apply(u) {
@@ -103,12 +119,13 @@ function apply(u) {
         if (e.kind === "source_identified") st.source = { ...e, x: u.x };
       }
       break;
+    case "decision": addDecision(u); st.counts.decision++; break;
     case "marker": st.markers.push(u); break;
     case "posterior": st.posterior = u; break;
     case "status": st.status = u; st.statusAt = Date.now(); break;
     case "snapshot":
-      st.rows.clear(); st.xs = []; st.markers = [];
-      st.counts = { meas: 0, pred: 0, cognitive: 0 };
+      st.rows.clear(); st.xs = []; st.markers = []; st.decisions = [];
+      st.counts = { meas: 0, pred: 0, cognitive: 0, decision: 0 };
       st.windowS = u.window_s;
       st.posterior = u.posterior;
       for (const it of u.items) apply(it);
@@ -155,24 +172,42 @@ function chartWidth(perRow) {
   return Math.max(240, Math.floor((document.body.clientWidth - 24 - 6 * (perRow - 1)) / perRow) - 2);
 }
 
-// `series`: [{label, stroke, get(row) -> value|null, dash?, fill?}], `bands`: [[upperIdx, lowerIdx]].
-function makeChart(parent, id, title, series, bands = [], perRow = 4) {
+// The x range of the decision charts: the whole window (rows and decisions), so that they
+// line up with the other charts although decisions are sparse.
+function windowRange() {
+  let lo = Infinity, hi = -Infinity;
+  if (st.xs.length) { lo = st.xs[0]; hi = st.xs[st.xs.length - 1]; }
+  if (st.decisions.length) {
+    lo = Math.min(lo, st.decisions[0].x);
+    hi = Math.max(hi, st.decisions[st.decisions.length - 1].x);
+  }
+  if (!Number.isFinite(lo)) return [0, 1];
+  return hi > lo ? [lo, hi] : [lo - 1, hi + 1];
+}
+
+// `series`: [{label, stroke, get(row) -> value|null, dash?, stepped?, points?}], `bands`:
+// [[upperIdx, lowerIdx]]. `extra`: {source: "rows" (default) | "decisions", height, ylabel,
+// width() -> px}.
+function makeChart(parent, id, title, series, bands = [], perRow = 4, extra = {}) {
   const el = document.createElement("div");
   el.className = "chart";
   el.id = `chart-${id}`;
   el.innerHTML = `<div class="title">${title}</div>`;
   parent.appendChild(el);
+  const width = extra.width ?? (() => chartWidth(perRow));
+  const height = extra.height ?? 170;
+  const yaxis = { size: 72, values: (u, vals) => vals.map((v) => fmt(v, 3)) };
+  if (extra.ylabel) Object.assign(yaxis, { label: extra.ylabel, labelSize: 16 });
   const opts = {
-    width: chartWidth(perRow),
-    height: 170,
-    scales: { x: { time: false } },
-    axes: [
-      { label: "plant time [s]", size: 30, labelSize: 14 },
-      { size: 72, values: (u, vals) => vals.map((v) => fmt(v, 3)) },
-    ],
+    width: width(),
+    height,
+    scales: { x: extra.source === "decisions" ? { time: false, range: windowRange } : { time: false } },
+    axes: [{ label: "plant time [s]", size: 30, labelSize: 14 }, yaxis],
     series: [{ label: "x" }, ...series.map((s) => ({
       label: s.label, stroke: s.stroke, width: s.width ?? 1.5, dash: s.dash,
-      points: { show: false }, spanGaps: false,
+      points: s.points ? { show: true, size: 5, fill: s.stroke } : { show: false },
+      spanGaps: false,
+      ...(s.stepped ? { paths: uPlot.paths.stepped({ align: 1 }) } : {}),
     }))],
     bands: bands.map(([a, b]) => ({ series: [a, b], fill: "rgba(33,150,243,0.18)" })),
     legend: { show: true, live: false },
@@ -180,7 +215,7 @@ function makeChart(parent, id, title, series, bands = [], perRow = 4) {
     hooks: { draw: [drawMarkers] },
   };
   const u = new uPlot(opts, [[], ...series.map(() => [])], el);
-  const c = { id, u, series, points: 0, perRow };
+  const c = { id, u, series, points: 0, width, height, source: extra.source ?? "rows" };
   charts.push(c);
   return c;
 }
@@ -229,7 +264,7 @@ function buildCharts() {
   sec.className = "well";
   sec.style.gridTemplateColumns = "repeat(3, 1fr)";
   root.appendChild(sec);
-  const colors = ["#1565c0", "#2e7d32", "#ef6c00"];
+  const colors = WELL_COLORS;
   makeChart(sec, "inputs-qg", "Q_g [sL/min]", WELLS.map((i) => ({
     label: `well ${i}`, stroke: colors[i - 1],
     get: (r) => r.meas?.wells.find((x) => x.well === i)?.q_g_slpm ?? null,
@@ -243,16 +278,39 @@ function buildCharts() {
     label: `well ${i}`, stroke: colors[i - 1],
     get: (r) => r.meas?.truth?.wells.find((x) => x.well === i)?.v_o ?? null,
   })), [], 3);
+  buildDecisionCharts();
+}
+
+// The decision charts sit in the Decisions section, right of its text panel (3/4 of the page
+// width, two charts side by side); their points are the decisions, not the rows.
+function buildDecisionCharts() {
+  const sec = $("decision-charts");
+  const width = () => Math.max(240, Math.floor(((document.body.clientWidth - 24) * 3 / 4 - 6 * 2) / 2) - 2);
+  const extra = (ylabel) => ({ source: "decisions", height: 320, ylabel, width });
+  makeChart(sec, "decision-qg", "Setpoints of the decisions (in force from each decision on)", WELLS.map((i) => ({
+    label: `well ${i}`, stroke: WELL_COLORS[i - 1], stepped: true, points: true,
+    get: (d) => d.q_g_slpm?.[i - 1] ?? null,
+  })), [], 2, extra("Q_g [sL/min]"));
+  makeChart(sec, "decision-objective", "Expected objective at the setpoints (members' band) vs measured", [
+    { label: "expected mean", stroke: "#1565c0", points: true, get: (d) => d.expected?.mean ?? null },
+    { label: "upper", stroke: "rgba(33,150,243,0.6)", width: 1, get: (d) => d.expected?.upper ?? null },
+    { label: "lower", stroke: "rgba(33,150,243,0.6)", width: 1, get: (d) => d.expected?.lower ?? null },
+    { label: "risk-adjusted", stroke: "#6a1b9a", dash: [5, 3], get: (d) => d.expected?.risk_adjusted ?? null },
+    { label: "measured", stroke: "#111", points: true, get: (d) => d.measured_objective ?? null },
+  ], [[2, 3]], 2, extra(OBJECTIVE_LABEL));
 }
 
 function redrawCharts() {
   const rows = st.xs.map((x) => st.rows.get(x));
   const xs = st.xs.slice();
+  const decs = st.decisions;
+  const dxs = decs.map((d) => d.x);
   for (const c of charts) {
-    const data = [xs];
+    const byDecision = c.source === "decisions";
+    const data = [byDecision ? dxs : xs];
     let points = 0;
     c.series.forEach((s, k) => {
-      const col = rows.map((r) => s.get(r));
+      const col = (byDecision ? decs : rows).map((r) => s.get(r));
       if (k === 0) points = col.reduce((n, v) => n + (v == null ? 0 : 1), 0);
       data.push(col);
     });
@@ -311,9 +369,36 @@ function redrawPanels() {
   const tb = $("trackers").tBodies[0];
   const th = st.trackers.map((t) => `<tr class="${t.fired ? "fired" : ""}"><td>${t.name}</td><td>${t.outside}</td><td>${t.threshold}</td><td>${t.horizon}</td><td>${t.fired ? "FIRED" : ""}</td></tr>`).join("");
   if (tb.innerHTML !== th) tb.innerHTML = th;
+  redrawDecision();
   const ml = st.markers.slice(-50).reverse().map((m) => `<li data-kind="${m.kind}">x = ${fmt(m.x, 6)} s: ${m.label}</li>`).join("");
   const mk = $("markers");
   if (mk.innerHTML !== ml) mk.innerHTML = ml;
+}
+
+const band = (b) => (b ? `${fmt(b.mean, 4)} ± ${fmt(b.std, 2)} [${fmt(b.lower, 4)}, ${fmt(b.upper, 4)}], risk-adjusted ${fmt(b.risk_adjusted, 4)}` : "–");
+const qgs = (q) => (q ? q.map((v, i) => `${i + 1}: ${fmt(v, 3)}`).join(", ") + " sL/min" : "–");
+
+// The latest decision as text.
+function redrawDecision() {
+  const d = st.decisions.length ? st.decisions[st.decisions.length - 1] : null;
+  text("dec-count", st.decisions.length);
+  const act = $("dec-action");
+  if (act.dataset.action !== (d?.action ?? "")) act.dataset.action = d?.action ?? "";
+  text("dec-action", d ? d.action : "–");
+  text("dec-reason", d ? d.reason : "–");
+  text("dec-constraints", !d ? "–" : d.active_constraints.length ? d.active_constraints.join(", ") : "none");
+  const sent = $("dec-sent");
+  if (sent.dataset.sent !== String(d?.sent ?? "")) sent.dataset.sent = String(d?.sent ?? "");
+  text("dec-sent", !d ? "–" : d.sent ? "sent on plant/cmd" : "advisory (not sent)");
+  text("dec-qg", d ? qgs(d.q_g_slpm) : "–");
+  text("dec-opt", d ? qgs(d.optimum_q_g_slpm) + (d.optimum_expected ? `, expected ${band(d.optimum_expected)}` : "") : "–");
+  text("dec-expected", d ? band(d.expected) : "–");
+  text("dec-measured", d ? fmt(d.measured_objective, 4) : "–");
+  text("dec-solve", d ? `${fmt(d.solve_ms, 3)} ms / ${fmt(d.curves_ms, 3)} ms` : "–");
+  text("dec-post", d ? `v${d.posterior_version} / ${d.members}` : "–");
+  text("dec-node", d ? d.node_state : "–");
+  const age = st.status?.age_ms?.decision;
+  text("dec-at", d ? `x = ${fmt(d.x, 6)} s (t = ${fmt(d.t_s, 6)} s, seq ${d.seq})${age == null ? "" : `, ${(age / 1000).toFixed(1)} s ago`}` : "–");
 }
 
 function tick() {
@@ -361,5 +446,5 @@ connect();
 setupControls().catch((e) => console.error("api/config", e));
 setInterval(tick, 250);
 window.addEventListener("resize", () => {
-  for (const c of charts) c.u.setSize({ width: chartWidth(c.perRow), height: 170 });
+  for (const c of charts) c.u.setSize({ width: c.width(), height: c.height });
 });

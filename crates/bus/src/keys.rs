@@ -86,6 +86,10 @@ impl Keys {
     pub fn trainer_status(&self) -> String {
         self.key("trainer/status")
     }
+    /// Gas-allocation decisions of the optimiser, [`crate::msg::Decision`].
+    pub fn twin_decision(&self) -> String {
+        self.key("twin/decision")
+    }
     /// Twin status, [`crate::msg::TwinStatus`].
     pub fn twin_status(&self) -> String {
         self.key("twin/status")

@@ -990,6 +990,104 @@ pub struct TwinStatus {
     pub counters: Vec<KeyCounters>,
 }
 
+// ---------------------------------------------------------------------------------------------
+// twin/decision
+
+/// One gas-allocation decision of the optimiser (`twin/decision`), every decision period.
+///
+/// The objective is the rig's weighted liquid production, sum of w_i Q_l,i [weight x L/min];
+/// its band is over the posterior's members' steady states at the setpoints in force.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Decision {
+    /// Wire format version, [`Decision::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// The plant run the decision belongs to ([`Meas::run_id`]).
+    pub run_id: String,
+    /// The sample it was taken at; the setpoints apply from the next sample on.
+    pub seq: u64,
+    /// Its time [s].
+    pub t_s: f64,
+    /// Posterior version the decision was computed with.
+    pub posterior_version: u64,
+    /// Members used (converged steady states) of the posterior's K.
+    pub members: u32,
+    /// `moved` (new setpoints) or `held` (the last ones kept).
+    pub action: DecisionAction,
+    /// Why it moved or held, for people.
+    pub reason: String,
+    /// The twin's cognitive node state when the decision was taken.
+    pub node_state: String,
+    /// Gas-lift setpoints in force after this decision [sL/min], wells 1..3.
+    pub q_g_slpm: Vec<f64>,
+    /// The risk-averse optimum found this period [sL/min] (`null` when none was computed).
+    pub optimum_q_g_slpm: Option<Vec<f64>>,
+    /// Expected objective at the setpoints in force (`null` before any response curves).
+    pub expected: Option<ObjectiveBand>,
+    /// Expected objective at the optimum found.
+    pub optimum_expected: Option<ObjectiveBand>,
+    /// Objective from the latest measured Q_l (noisy), for comparison.
+    pub measured_objective: Option<f64>,
+    /// Constraints active at the setpoints in force: `gas_limit`, `q_g_min.well2`,
+    /// `q_g_max.well1`, `move_limit.well3`.
+    pub active_constraints: Vec<String>,
+    /// Whether the setpoints were sent on `plant/cmd`.
+    pub sent: bool,
+    /// Wall time of this decision's solve [ms] (the optimiser only).
+    pub solve_ms: f64,
+    /// Wall time spent on the members' steady-state curves this period [ms] (0 when cached).
+    pub curves_ms: f64,
+}
+
+/// Moved or held.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DecisionAction {
+    /// New setpoints.
+    Moved,
+    /// The last setpoints kept.
+    Held,
+}
+
+/// The objective over the members [weight x L/min].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectiveBand {
+    /// Members' mean.
+    pub mean: f64,
+    /// Members' standard deviation.
+    pub std: f64,
+    /// Lowest member.
+    pub lower: f64,
+    /// Highest member.
+    pub upper: f64,
+    /// The risk-averse value the optimiser maximises (mean - lambda std, or the CVaR).
+    pub risk_adjusted: f64,
+}
+
+bus_message!(Decision, "gaslift.Decision", 1, "twin/decision", |s, c| {
+    c.f(|| "t_s".into(), s.t_s)
+        .v("q_g_slpm", &s.q_g_slpm)
+        .o(|| "measured_objective".into(), s.measured_objective)
+        .f(|| "solve_ms".into(), s.solve_ms)
+        .f(|| "curves_ms".into(), s.curves_ms);
+    if let Some(o) = &s.optimum_q_g_slpm {
+        c.v("optimum_q_g_slpm", o);
+    }
+    for (name, b) in [
+        ("expected", s.expected.as_ref()),
+        ("optimum_expected", s.optimum_expected.as_ref()),
+    ] {
+        if let Some(b) = b {
+            c.f(|| format!("{name}.mean"), b.mean)
+                .f(|| format!("{name}.std"), b.std)
+                .f(|| format!("{name}.lower"), b.lower)
+                .f(|| format!("{name}.upper"), b.upper)
+                .f(|| format!("{name}.risk_adjusted"), b.risk_adjusted);
+        }
+    }
+});
+
 /// Summary of a latency distribution [microseconds].
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]

@@ -2,7 +2,7 @@
 //! checked-in `schemas/*.json` (a test keeps the two identical).
 
 use crate::msg::{
-    BusMessage, Cognitive, DoeChunk, DoeRequest, Forecast, Meas, PlantCmd, PlantStatus,
+    BusMessage, Cognitive, Decision, DoeChunk, DoeRequest, Forecast, Meas, PlantCmd, PlantStatus,
     PosteriorReply, Pred, RetrainRequest, TrainerStatus, TwinStatus,
 };
 
@@ -49,6 +49,7 @@ pub fn all() -> Vec<SchemaEntry> {
         entry::<PosteriorReply>(),
         entry::<TrainerStatus>(),
         entry::<TwinStatus>(),
+        entry::<Decision>(),
     ]
 }
 
@@ -65,6 +66,7 @@ pub fn for_put_topic(topic: &str) -> Option<SchemaEntry> {
         "twin/cognitive" => entry::<Cognitive>(),
         "twin/retrain" => entry::<RetrainRequest>(),
         "twin/status" => entry::<TwinStatus>(),
+        "twin/decision" => entry::<Decision>(),
         "trainer/status" => entry::<TrainerStatus>(),
         _ => return None,
     })
@@ -83,6 +85,7 @@ pub fn check_put_payload(topic: &str, payload: &[u8]) -> Option<Result<(), crate
         "twin/cognitive" => decode::<Cognitive>(payload).map(drop),
         "twin/retrain" => decode::<RetrainRequest>(payload).map(drop),
         "twin/status" => decode::<TwinStatus>(payload).map(drop),
+        "twin/decision" => decode::<Decision>(payload).map(drop),
         "trainer/status" => decode::<TrainerStatus>(payload).map(drop),
         _ => return None,
     })

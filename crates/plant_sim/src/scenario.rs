@@ -177,6 +177,11 @@ pub struct Scenario {
     /// Scheduled input changes and disturbances.
     #[serde(default)]
     pub events: Vec<Event>,
+    /// Settings of the gas-allocation optimiser for the scenario runner (its presence
+    /// switches it on; docs/OPTIMIZER.md). Kept as TOML here: the plant does not optimise,
+    /// and the runner checks the table, naming its fields.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub optimizer: Option<toml::Table>,
 }
 
 fn one() -> f64 {

@@ -78,7 +78,7 @@ fn plain_dot<T: Real>(w: &[T], x: &[T]) -> T {
 }
 
 /// Scratch sizes of [`forward`] for `kb` members and `tb` time steps.
-fn scratch_lens<T>(net: &NetWeights<T>, kb: usize, tb: usize) -> Vec<usize> {
+pub(crate) fn scratch_lens<T>(net: &NetWeights<T>, kb: usize, tb: usize) -> Vec<usize> {
     let nl = net.layers.len();
     net.layers[..nl - 1]
         .iter()

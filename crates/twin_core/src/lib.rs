@@ -10,6 +10,7 @@
 //!   (many steps, for replay and backtests).
 //! - [`band()`]: mean, inf/sup, quantiles and the noise-widened predictive band.
 //! - [`free_run`]: the ensemble rolled forward over a horizon with inputs held.
+//! - [`steady_state`]: each member's fixed point at held inputs (the decision layer).
 //! - [`reduce`], [`reduction_curve`]: model-space reduction.
 //! - [`HotSwap`]: the versioned `ArcSwap` posterior with validate-before-store.
 //!
@@ -39,6 +40,7 @@ pub mod posterior;
 pub mod reduction;
 pub mod scalar;
 pub mod spec;
+pub mod steady;
 pub mod testing;
 
 pub use band::{Band, band};
@@ -51,3 +53,4 @@ pub use posterior::{Posterior, to_safetensors};
 pub use reduction::{ReductionPoint, random_subset, reduce, reduction_curve};
 pub use scalar::Real;
 pub use spec::{Activation, BandKind, BandSpec, NetworkSpec, Regressor, Spec};
+pub use steady::{SteadyOptions, SteadyStates, steady_state};

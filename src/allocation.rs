@@ -1,0 +1,1109 @@
+//! Gas-lift allocation from the twin's posterior, robust to its uncertainty (the decision
+//! layer; the `optimize` daemon wires it to the bus).
+//!
+//! Each posterior member's steady-state liquid flow per well is tabulated as a function of
+//! that well's gas injection (the members' fixed points, [`twin_core::steady_state`], on a grid
+//! of Q_g at the current pump pressure), so that one candidate allocation costs a few
+//! interpolations per member. The objective of member k is the rig's weighted production
+//! J_k(u) = sum_i w_i Q_l,i,k(u_i); the members are combined risk-aversely (mean - lambda std,
+//! or the CVaR of the worst alpha fraction) and maximised by COBYLA subject to the gas limit
+//! and the per-well bounds. Like the rig's RTO, a decision moves each setpoint only part of
+//! the way to the new optimum (a filter, and a move limit), and holds the last setpoints when
+//! the twin is drifting or retraining, when the members disagree too much at the candidate,
+//! or when the solve fails.
+//!
+//! Reads nothing but the posterior and measured signals (the current pump pressure and
+//! outputs as the members' starting point): no ground truth.
+
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use twin_core::{Posterior, Real, SteadyOptions, steady_state};
+
+/// Wells of the rig.
+pub const N_WELLS: usize = 3;
+
+/// Schema version of the `[optimizer]` settings.
+pub const OPTIMIZER_SCHEMA_VERSION: u32 = 1;
+
+/// How the members' objectives are combined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Risk {
+    /// mean - lambda * std over the members.
+    MeanStd,
+    /// Mean of the worst `cvar_alpha` fraction of the members.
+    Cvar,
+}
+
+/// Optimiser settings (`config/optimize.toml`, a scenario's `[optimizer]` table). Defaults
+/// are the rig's (Matias et al. 2022): weights 20/10/30, 7.5 sL/min of gas, 1-5.5 per well.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimizerConfig {
+    /// Must be [`OPTIMIZER_SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// On in a scenario run (a scenario's `[optimizer]` table; `--optimizer` overrides).
+    pub enabled: bool,
+    /// Decision period [s of plant time].
+    pub period_s: f64,
+    /// Send the setpoints on `plant/cmd` (off: advise only, on `twin/decision`).
+    pub send: bool,
+    /// Objective weights per well [1/(L/min)].
+    pub weights: [f64; N_WELLS],
+    /// Total gas available [sL/min].
+    pub gas_limit_slpm: f64,
+    /// Lower bound per well [sL/min].
+    pub q_g_min_slpm: [f64; N_WELLS],
+    /// Upper bound per well [sL/min].
+    pub q_g_max_slpm: [f64; N_WELLS],
+    /// Largest change of one setpoint per decision [sL/min].
+    pub max_move_slpm: f64,
+    /// Fraction of the way to the new optimum moved per decision (0, 1].
+    pub filter: f64,
+    /// Hold when no setpoint would move by more than this [sL/min] (the flat optimum).
+    pub deadband_slpm: f64,
+    /// How members are combined.
+    pub risk: Risk,
+    /// lambda of `mean_std` [1].
+    pub lambda: f64,
+    /// alpha of `cvar` (0, 1].
+    pub cvar_alpha: f64,
+    /// Hold when the members' objective std at the candidate exceeds this [weight L/min].
+    pub max_spread: f64,
+    /// Grid of the response curves [sL/min].
+    pub grid_step_slpm: f64,
+    /// How far ahead the members' response to a candidate is taken [s]: each member is
+    /// rolled from the measured present with the candidate held, until it settles or for
+    /// this long (the offline design's experiments are 100 s: beyond that the networks'
+    /// free run was never checked against data).
+    pub horizon_s: f64,
+    /// Hold when, with the setpoints unchanged for `horizon_s`, the members' mean response at
+    /// the setpoints in force is further than this from a well's measured liquid flow (mean
+    /// of the last samples) [L/min]: a posterior whose free run does not reproduce the plant
+    /// where it stands is not trusted to say where it would go.
+    pub max_level_error_lpm: f64,
+    /// Share of the members whose response must stay physical (finite, within 6 sigma of
+    /// their training targets) at a grid point for the point to be usable (0, 1].
+    pub min_valid_share: f64,
+    /// The injection range the twin's posterior was trained on (the offline design's box,
+    /// and the retraining DoE's) [sL/min]: the optimiser never proposes a setpoint outside it,
+    /// where the networks extrapolate (a retrained member's steady state can run away
+    /// there), even where the rig's bounds allow it.
+    pub model_q_g_slpm: [f64; 2],
+    /// Node states in which the optimiser holds (the twin is not sure of itself).
+    pub hold_states: Vec<String>,
+}
+
+impl Default for OptimizerConfig {
+    fn default() -> Self {
+        Self {
+            schema_version: OPTIMIZER_SCHEMA_VERSION,
+            enabled: true,
+            period_s: 10.0,
+            send: false,
+            weights: [20.0, 10.0, 30.0],
+            gas_limit_slpm: 7.5,
+            q_g_min_slpm: [1.0; N_WELLS],
+            q_g_max_slpm: [5.5; N_WELLS],
+            max_move_slpm: 0.5,
+            filter: 0.5,
+            deadband_slpm: 0.02,
+            risk: Risk::MeanStd,
+            lambda: 1.0,
+            cvar_alpha: 0.2,
+            max_spread: 20.0,
+            grid_step_slpm: 0.1,
+            model_q_g_slpm: [1.0, 5.0],
+            horizon_s: 100.0,
+            max_level_error_lpm: 0.5,
+            min_valid_share: 0.8,
+            hold_states: [
+                "drift_suspected",
+                "source_identified",
+                "source_unidentified",
+                "collecting_data",
+                "data_ready",
+                "training",
+            ]
+            .map(String::from)
+            .to_vec(),
+        }
+    }
+}
+
+impl OptimizerConfig {
+    /// Check every field; the error names the field and the problem.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let bad = |f: &str, p: String| Err((f.to_string(), p));
+        if self.schema_version != OPTIMIZER_SCHEMA_VERSION {
+            return bad(
+                "schema_version",
+                format!(
+                    "is {}, this build reads {OPTIMIZER_SCHEMA_VERSION}",
+                    self.schema_version
+                ),
+            );
+        }
+        let pos = |f: &str, v: f64| -> Result<(), (String, String)> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err((f.to_string(), format!("must be positive, got {v}")))
+            }
+        };
+        pos("period_s", self.period_s)?;
+        pos("gas_limit_slpm", self.gas_limit_slpm)?;
+        pos("max_move_slpm", self.max_move_slpm)?;
+        pos("max_spread", self.max_spread)?;
+        pos("grid_step_slpm", self.grid_step_slpm)?;
+        pos("horizon_s", self.horizon_s)?;
+        pos("max_level_error_lpm", self.max_level_error_lpm)?;
+        if !(self.min_valid_share > 0.0 && self.min_valid_share <= 1.0) {
+            return bad(
+                "min_valid_share",
+                format!("must be in (0, 1], got {}", self.min_valid_share),
+            );
+        }
+        if !(self.filter > 0.0 && self.filter <= 1.0) {
+            return bad("filter", format!("must be in (0, 1], got {}", self.filter));
+        }
+        if !(self.cvar_alpha > 0.0 && self.cvar_alpha <= 1.0) {
+            return bad(
+                "cvar_alpha",
+                format!("must be in (0, 1], got {}", self.cvar_alpha),
+            );
+        }
+        if !(self.lambda.is_finite() && self.lambda >= 0.0) {
+            return bad("lambda", format!("must be >= 0, got {}", self.lambda));
+        }
+        if !(self.deadband_slpm.is_finite() && self.deadband_slpm >= 0.0) {
+            return bad(
+                "deadband_slpm",
+                format!("must be >= 0, got {}", self.deadband_slpm),
+            );
+        }
+        for i in 0..N_WELLS {
+            let (lo, hi) = (self.q_g_min_slpm[i], self.q_g_max_slpm[i]);
+            if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo < hi) {
+                return bad(
+                    &format!("q_g_min_slpm[{i}]"),
+                    format!("bounds {lo}..{hi} must be finite, positive and increasing"),
+                );
+            }
+            if !self.weights[i].is_finite() {
+                return bad(&format!("weights[{i}]"), "must be finite".into());
+            }
+        }
+        let [mlo, mhi] = self.model_q_g_slpm;
+        if !(mlo.is_finite() && mhi.is_finite() && mlo < mhi) {
+            return bad(
+                "model_q_g_slpm",
+                format!("{mlo}..{mhi} must be finite and increasing"),
+            );
+        }
+        for i in 0..N_WELLS {
+            if self.q_g_min_slpm[i].max(mlo) >= self.q_g_max_slpm[i].min(mhi) {
+                return bad(
+                    "model_q_g_slpm",
+                    format!(
+                        "{mlo}..{mhi} leaves well {} no room within its bounds {}..{}",
+                        i + 1,
+                        self.q_g_min_slpm[i],
+                        self.q_g_max_slpm[i]
+                    ),
+                );
+            }
+        }
+        let min_sum: f64 = self.q_g_min_slpm.iter().sum();
+        if min_sum > self.gas_limit_slpm {
+            return bad(
+                "gas_limit_slpm",
+                format!(
+                    "{} is below the sum of the lower bounds {min_sum}",
+                    self.gas_limit_slpm
+                ),
+            );
+        }
+        Ok(())
+    }
+
+    /// The bounds the optimiser decides within: the rig's, narrowed to the model's range.
+    pub fn decision_bounds(&self) -> ([f64; N_WELLS], [f64; N_WELLS]) {
+        let [mlo, mhi] = self.model_q_g_slpm;
+        (
+            std::array::from_fn(|i| self.q_g_min_slpm[i].max(mlo)),
+            std::array::from_fn(|i| self.q_g_max_slpm[i].min(mhi)),
+        )
+    }
+
+    /// These settings with the decision bounds as the bounds (what the solver sees).
+    pub fn narrowed(&self) -> Self {
+        let (lo, hi) = self.decision_bounds();
+        Self {
+            q_g_min_slpm: lo,
+            q_g_max_slpm: hi,
+            ..self.clone()
+        }
+    }
+
+    /// Whether `u` satisfies the bounds and the gas limit (with a small tolerance for
+    /// rounding).
+    pub fn feasible(&self, u: &[f64; N_WELLS]) -> bool {
+        const TOL: f64 = 1e-9;
+        u.iter().all(|x| x.is_finite())
+            && (0..N_WELLS)
+                .all(|i| u[i] >= self.q_g_min_slpm[i] - TOL && u[i] <= self.q_g_max_slpm[i] + TOL)
+            && u.iter().sum::<f64>() <= self.gas_limit_slpm + TOL
+    }
+
+    /// The nearest allocation within the bounds and the gas limit: clamp, then take any
+    /// excess over the limit off each well in proportion to its room above its lower bound.
+    pub fn project(&self, u: &[f64; N_WELLS]) -> [f64; N_WELLS] {
+        let mut v: [f64; N_WELLS] = std::array::from_fn(|i| {
+            let x = if u[i].is_finite() {
+                u[i]
+            } else {
+                self.q_g_min_slpm[i]
+            };
+            x.clamp(self.q_g_min_slpm[i], self.q_g_max_slpm[i])
+        });
+        let excess = v.iter().sum::<f64>() - self.gas_limit_slpm;
+        if excess > 0.0 {
+            let room: f64 = (0..N_WELLS).map(|i| v[i] - self.q_g_min_slpm[i]).sum();
+            let lo = self.q_g_min_slpm;
+            for (x, l) in v.iter_mut().zip(lo) {
+                *x -= excess * (*x - l) / room;
+            }
+            // Rounding can leave the sum a hair above the limit; the last ulps go off the
+            // largest room.
+            let over = v.iter().sum::<f64>() - self.gas_limit_slpm;
+            if over > 0.0 {
+                let j = (0..N_WELLS)
+                    .max_by(|&a, &b| {
+                        (v[a] - self.q_g_min_slpm[a]).total_cmp(&(v[b] - self.q_g_min_slpm[b]))
+                    })
+                    .unwrap_or(0);
+                v[j] -= over;
+            }
+        }
+        v
+    }
+}
+
+/// Each member's steady-state liquid flow per well on a grid of that well's gas injection.
+#[derive(Debug, Clone)]
+pub struct Curves {
+    /// Grid of Q_g [sL/min], shared by the wells (from the lowest lower bound to the
+    /// highest upper bound).
+    pub grid: Vec<f64>,
+    /// `q_l[well][member * grid.len() + g]` [L/min].
+    pub q_l: Vec<Vec<f64>>,
+    /// Per well, the usable range of the grid [sL/min]: the points around the current
+    /// setpoint where enough members' responses stayed physical.
+    pub range: [(f64, f64); N_WELLS],
+    /// Members kept (physical over every well's usable range).
+    pub members: usize,
+    /// Members' responses that had settled within the horizon, over the usable ranges [1].
+    pub settled_share: f64,
+    /// Members of the posterior.
+    pub of: usize,
+    /// Pump pressure the curves hold for [bar a].
+    pub p_pump_bar: f64,
+    /// Wall time of the build [ms].
+    pub build_ms: f64,
+}
+
+/// What can go wrong building the curves.
+#[derive(Debug, thiserror::Error)]
+pub enum CurveError {
+    #[error("the posterior has no network predicting {0}")]
+    NoNetwork(String),
+    #[error(
+        "network {net} reads {var}, another well's variable: wells must be separate given P_pump for the per-well response curves"
+    )]
+    Coupled { net: String, var: String },
+    #[error("network {net} reads {var}, an input the optimiser does not set")]
+    UnknownInput { net: String, var: String },
+    #[error("only {kept} of {of} members respond physically over the usable ranges")]
+    NotConverged { kept: usize, of: usize },
+    #[error("well {well}'s members run away at every injection near {q_g_slpm:.2} sL/min")]
+    NoRange { well: usize, q_g_slpm: f64 },
+    #[error(transparent)]
+    Twin(#[from] twin_core::TwinError),
+}
+
+impl Curves {
+    /// Tabulate the members of `post` at pump pressure `p_pump_bar`, starting each member's
+    /// fixed-point iteration from `start` (the latest measured outputs, by variable name).
+    pub fn build<T: Real>(
+        post: &Posterior<T>,
+        cfg: &OptimizerConfig,
+        p_pump_bar: f64,
+        start: &[(String, f64)],
+        current: &[f64; N_WELLS],
+    ) -> Result<Self, CurveError> {
+        let t0 = Instant::now();
+        let nets = &post.spec.networks;
+        let mut q_l_net = [0usize; N_WELLS];
+        for (i, slot) in q_l_net.iter_mut().enumerate() {
+            let target = format!("well{}.q_l_lpm", i + 1);
+            *slot = nets
+                .iter()
+                .position(|n| n.target == target)
+                .ok_or(CurveError::NoNetwork(target))?;
+        }
+        let targets: Vec<&str> = nets.iter().map(|n| n.target.as_str()).collect();
+        for n in nets {
+            let own = n.target.split('.').next().unwrap_or("");
+            for r in &n.regressors {
+                let var = r.var.as_str();
+                let is_target = targets.contains(&var);
+                let well_var = var.starts_with("well");
+                if well_var && !var.starts_with(&format!("{own}.")) {
+                    return Err(CurveError::Coupled {
+                        net: n.name.clone(),
+                        var: r.var.clone(),
+                    });
+                }
+                let is_q_g = var.ends_with(".q_g_slpm") && well_var;
+                if !is_target && !is_q_g && var != "p_pump_bar" {
+                    return Err(CurveError::UnknownInput {
+                        net: n.name.clone(),
+                        var: r.var.clone(),
+                    });
+                }
+            }
+        }
+        let lo = cfg
+            .q_g_min_slpm
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
+        let hi = cfg
+            .q_g_max_slpm
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        let n_grid = ((hi - lo) / cfg.grid_step_slpm).ceil() as usize + 1;
+        let grid: Vec<f64> = (0..n_grid)
+            .map(|g| (lo + g as f64 * cfg.grid_step_slpm).min(hi))
+            .collect();
+        // Row g sets every well's injection to grid[g]: the wells are separate, so one pass
+        // gives all three wells' curves.
+        let mut exo: Vec<(String, Vec<f64>)> = (1..=N_WELLS)
+            .map(|i| (format!("well{i}.q_g_slpm"), grid.clone()))
+            .collect();
+        exo.push(("p_pump_bar".into(), vec![p_pump_bar; n_grid]));
+        let opts = SteadyOptions {
+            max_iter: ((cfg.horizon_s / post.spec.dt_s).round() as usize).max(1),
+            ..SteadyOptions::default()
+        };
+        let ss = steady_state(post, &exo, start, None, opts)?;
+        // A member's response at a point is physical when finite and within 6 sigma of the
+        // targets its network was trained on; beyond, it is a network running away.
+        let physical = |well: usize, g: usize, m: usize| -> bool {
+            let ns = &nets[q_l_net[well]];
+            let v = ss.value(q_l_net[well], g, m);
+            v.is_finite() && (v - ns.y_mean).abs() <= 6.0 * ns.y_std.abs()
+        };
+        let mut range = [(0usize, 0usize); N_WELLS];
+        for well in 0..N_WELLS {
+            let ok: Vec<bool> = (0..n_grid)
+                .map(|g| {
+                    let n_ok = (0..post.k).filter(|&m| physical(well, g, m)).count();
+                    n_ok as f64 >= cfg.min_valid_share * post.k as f64
+                })
+                .collect();
+            // The run of usable points containing the current setpoint, or the nearest one.
+            let here = grid
+                .iter()
+                .position(|&q| q >= current[well] - 1e-9)
+                .unwrap_or(n_grid - 1);
+            let anchor = (0..n_grid)
+                .filter(|&g| ok[g])
+                .min_by_key(|&g| g.abs_diff(here))
+                .ok_or(CurveError::NoRange {
+                    well: well + 1,
+                    q_g_slpm: current[well],
+                })?;
+            let (mut a, mut b) = (anchor, anchor);
+            while a > 0 && ok[a - 1] {
+                a -= 1;
+            }
+            while b + 1 < n_grid && ok[b + 1] {
+                b += 1;
+            }
+            range[well] = (a, b);
+        }
+        let keep: Vec<usize> = (0..post.k)
+            .filter(|&m| (0..N_WELLS).all(|w| (range[w].0..=range[w].1).all(|g| physical(w, g, m))))
+            .collect();
+        if keep.len() * 2 < post.k || keep.is_empty() {
+            return Err(CurveError::NotConverged {
+                kept: keep.len(),
+                of: post.k,
+            });
+        }
+        let (mut settled, mut total) = (0usize, 0usize);
+        for w in 0..N_WELLS {
+            for g in range[w].0..=range[w].1 {
+                for &m in &keep {
+                    total += 1;
+                    settled += usize::from(ss.is_settled(q_l_net[w], g, m));
+                }
+            }
+        }
+        let q_l = q_l_net
+            .iter()
+            .map(|&net| {
+                let mut v = Vec::with_capacity(keep.len() * n_grid);
+                for &m in &keep {
+                    v.extend((0..n_grid).map(|g| ss.value(net, g, m)));
+                }
+                v
+            })
+            .collect();
+        Ok(Self {
+            range: std::array::from_fn(|w| (grid[range[w].0], grid[range[w].1])),
+            grid,
+            q_l,
+            members: keep.len(),
+            settled_share: settled as f64 / total.max(1) as f64,
+            of: post.k,
+            p_pump_bar,
+            build_ms: t0.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Member `m`'s steady Q_l of `well` (0-based) at injection `q` (linear between grid
+    /// points, held beyond the ends).
+    pub fn q_l(&self, well: usize, m: usize, q: f64) -> f64 {
+        let n = self.grid.len();
+        let row = &self.q_l[well][m * n..(m + 1) * n];
+        if n == 1 || q <= self.grid[0] {
+            return row[0];
+        }
+        if q >= self.grid[n - 1] {
+            return row[n - 1];
+        }
+        let step = self.grid[1] - self.grid[0];
+        let pos = (q - self.grid[0]) / step;
+        let g = (pos.floor() as usize).min(n - 2);
+        let f = (q - self.grid[g]) / (self.grid[g + 1] - self.grid[g]);
+        row[g] + f * (row[g + 1] - row[g])
+    }
+
+    /// Every member's objective at `u`, into `out`.
+    pub fn objectives(&self, weights: &[f64; N_WELLS], u: &[f64; N_WELLS], out: &mut Vec<f64>) {
+        out.clear();
+        out.extend((0..self.members).map(|m| {
+            (0..N_WELLS)
+                .map(|i| weights[i] * self.q_l(i, m, u[i]))
+                .sum::<f64>()
+        }));
+    }
+}
+
+/// Summary of the members' objectives at one allocation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Band {
+    pub mean: f64,
+    pub std: f64,
+    pub lower: f64,
+    pub upper: f64,
+    pub risk_adjusted: f64,
+}
+
+/// The band of member objectives `j` under `cfg`'s risk measure (`scratch` is reused).
+pub fn band_of(cfg: &OptimizerConfig, j: &[f64], scratch: &mut Vec<f64>) -> Band {
+    let n = j.len() as f64;
+    let mean = j.iter().sum::<f64>() / n;
+    let var = j.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    let std = var.sqrt();
+    let lower = j.iter().copied().fold(f64::INFINITY, f64::min);
+    let upper = j.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let risk_adjusted = match cfg.risk {
+        Risk::MeanStd => mean - cfg.lambda * std,
+        Risk::Cvar => {
+            scratch.clear();
+            scratch.extend_from_slice(j);
+            scratch.sort_by(f64::total_cmp);
+            let n_tail = ((cfg.cvar_alpha * n).ceil() as usize).clamp(1, j.len());
+            scratch[..n_tail].iter().sum::<f64>() / n_tail as f64
+        }
+    };
+    Band {
+        mean,
+        std,
+        lower,
+        upper,
+        risk_adjusted,
+    }
+}
+
+/// The risk-averse optimum of `curves` under `cfg`: COBYLA from the current setpoints and
+/// from the equal split, the better kept. `None` when both solves fail.
+pub fn solve(
+    curves: &Curves,
+    cfg: &OptimizerConfig,
+    current: &[f64; N_WELLS],
+) -> Option<([f64; N_WELLS], Band)> {
+    // The usable ranges of the curves narrow the bounds further.
+    let cfg = &OptimizerConfig {
+        q_g_min_slpm: std::array::from_fn(|i| cfg.q_g_min_slpm[i].max(curves.range[i].0)),
+        q_g_max_slpm: std::array::from_fn(|i| cfg.q_g_max_slpm[i].min(curves.range[i].1)),
+        ..cfg.clone()
+    };
+    let bounds: Vec<(f64, f64)> = (0..N_WELLS)
+        .map(|i| (cfg.q_g_min_slpm[i], cfg.q_g_max_slpm[i]))
+        .collect();
+    // COBYLA takes `Fn` callbacks: the buffers reused across evaluations live in RefCells.
+    let bufs = std::cell::RefCell::new((
+        Vec::with_capacity(curves.members),
+        Vec::with_capacity(curves.members),
+    ));
+    let value = |u: &[f64]| -> f64 {
+        let u: [f64; N_WELLS] = std::array::from_fn(|i| u[i]);
+        let mut b = bufs.borrow_mut();
+        let (js, scratch) = &mut *b;
+        curves.objectives(&cfg.weights, &u, js);
+        band_of(cfg, js, scratch).risk_adjusted
+    };
+    let limit = cfg.gas_limit_slpm;
+    let gas = move |u: &[f64], _: &mut ()| limit - u.iter().sum::<f64>();
+    let cons: Vec<&dyn cobyla::Func<()>> = vec![&gas];
+    let equal = cfg.project(&[limit / N_WELLS as f64; N_WELLS]);
+    let mut best: Option<([f64; N_WELLS], f64)> = None;
+    for x0 in [cfg.project(current), equal] {
+        let f = |u: &[f64], _: &mut ()| -value(u);
+        let stop = cobyla::StopTols {
+            xtol_abs: vec![1e-4; N_WELLS],
+            ..Default::default()
+        };
+        let res = cobyla::minimize(
+            f,
+            &x0,
+            &bounds,
+            &cons,
+            (),
+            2000,
+            cobyla::RhoBeg::All(0.25),
+            Some(stop),
+        );
+        let x = match res {
+            Ok((_, x, _)) => x,
+            // Stopped by round-off near the optimum: its point is still usable once
+            // projected (checked below like any other).
+            Err((cobyla::FailStatus::RoundoffLimited, x, _)) => x,
+            Err(_) => continue,
+        };
+        // COBYLA may end a hair outside a constraint: project, then score the point that
+        // would actually be sent.
+        let u = cfg.project(&[x[0], x[1], x[2]]);
+        let v = value(&u);
+        if v.is_finite() && best.is_none_or(|(_, b)| v > b) {
+            best = Some((u, v));
+        }
+    }
+    let (u, _) = best?;
+    let mut js = Vec::new();
+    curves.objectives(&cfg.weights, &u, &mut js);
+    Some((u, band_of(cfg, &js, &mut Vec::new())))
+}
+
+/// Moved or held, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outcome {
+    pub moved: bool,
+    pub reason: String,
+    /// Setpoints in force after the decision.
+    pub setpoints: [f64; N_WELLS],
+    pub optimum: Option<[f64; N_WELLS]>,
+    pub expected: Option<Band>,
+    pub optimum_expected: Option<Band>,
+    pub active: Vec<String>,
+    pub solve_ms: f64,
+    pub curves_ms: f64,
+    pub members: usize,
+}
+
+/// What the decision sees of the plant and the twin (measured signals only).
+#[derive(Debug, Clone)]
+pub struct Situation<'a> {
+    /// The twin's node state (`tracking`, `training`, ...).
+    pub node_state: &'a str,
+    /// Posterior version serving.
+    pub version: u64,
+    /// Pump pressure, measured and smoothed [bar a].
+    pub p_pump_bar: f64,
+    /// Latest measured outputs by variable name (the members' starting point).
+    pub start: &'a [(String, f64)],
+    /// Plant time of the decision [s].
+    pub t_s: f64,
+    /// Measured liquid flows, averaged over the last samples [L/min].
+    pub measured_q_l: Option<[f64; N_WELLS]>,
+}
+
+/// The decision maker: settings, the setpoints in force and the curves of the posterior
+/// version in force (rebuilt when the version or the pump pressure changes).
+#[derive(Debug)]
+pub struct Allocator {
+    pub cfg: OptimizerConfig,
+    setpoints: [f64; N_WELLS],
+    curves: Option<(u64, Curves)>,
+    /// The last failed build: (version, pump pressure, why), not retried until either
+    /// changes (a build that failed costs the most: every member runs to `max_iter`).
+    failed: Option<(u64, f64, String)>,
+    /// Plant time since which the setpoints have not changed [s].
+    steady_since: Option<f64>,
+    /// Plant time the curves in use were built at [s] (from the state then).
+    built_at: f64,
+    /// The posterior version that last reproduced the plant where it stands: until the
+    /// version in force has, the optimiser does not move.
+    verified: Option<u64>,
+}
+
+/// Pump pressure change [bar] that rebuilds the curves.
+const P_PUMP_REBUILD_BAR: f64 = 0.01;
+
+impl Allocator {
+    /// A decision maker starting from `setpoints` (the plant's, as measured), projected into
+    /// the feasible set.
+    pub fn new(cfg: OptimizerConfig, setpoints: [f64; N_WELLS]) -> Self {
+        let setpoints = cfg.narrowed().project(&setpoints);
+        Self {
+            cfg,
+            setpoints,
+            curves: None,
+            failed: None,
+            steady_since: None,
+            built_at: f64::NEG_INFINITY,
+            verified: None,
+        }
+    }
+
+    /// The setpoints in force.
+    pub fn setpoints(&self) -> [f64; N_WELLS] {
+        self.setpoints
+    }
+
+    /// The curves in use, if built.
+    pub fn curves(&self) -> Option<&Curves> {
+        self.curves.as_ref().map(|(_, c)| c)
+    }
+
+    /// One decision with posterior `post`.
+    pub fn decide<T: Real>(&mut self, post: &Posterior<T>, s: &Situation<'_>) -> Outcome {
+        // The solver, the projection and the curves see the rig's bounds narrowed to the
+        // range the posterior was trained on.
+        let cfg = self.cfg.narrowed();
+        let held = |me: &Self, reason: String, curves_ms: f64| -> Outcome {
+            let expected = me.curves().map(|c| {
+                let mut js = Vec::new();
+                c.objectives(&cfg.weights, &me.setpoints, &mut js);
+                band_of(&cfg, &js, &mut Vec::new())
+            });
+            Outcome {
+                moved: false,
+                reason,
+                setpoints: me.setpoints,
+                optimum: None,
+                expected,
+                optimum_expected: None,
+                active: active(&cfg, &me.setpoints, None),
+                solve_ms: 0.0,
+                curves_ms,
+                members: me.curves().map_or(0, |c| c.members),
+            }
+        };
+        let mut curves_ms = 0.0;
+        // Rebuilt for a new posterior or pump pressure, and once they are a horizon old: the
+        // members start from the measured present, so the check against the plant below
+        // compares like with like.
+        let stale = match &self.curves {
+            Some((v, c)) => {
+                *v != s.version
+                    || (c.p_pump_bar - s.p_pump_bar).abs() > P_PUMP_REBUILD_BAR
+                    || s.t_s - self.built_at >= cfg.horizon_s
+            }
+            None => true,
+        };
+        // While the twin is not sure of itself its posterior is not rebuilt into curves
+        // either: the hold keeps the last setpoints, whatever the members now say.
+        if cfg.hold_states.iter().any(|h| h == s.node_state) {
+            return held(
+                self,
+                format!(
+                    "held: the twin is {} (drifting or retraining); keeping the last setpoints",
+                    s.node_state
+                ),
+                0.0,
+            );
+        }
+        if stale {
+            if let Some((v, p, why)) = &self.failed
+                && *v == s.version
+                && (p - s.p_pump_bar).abs() <= P_PUMP_REBUILD_BAR
+            {
+                return held(self, format!("held: no response curves: {why}"), 0.0);
+            }
+            match Curves::build(post, &cfg, s.p_pump_bar, s.start, &self.setpoints) {
+                Ok(c) => {
+                    curves_ms = c.build_ms;
+                    self.curves = Some((s.version, c));
+                    self.built_at = s.t_s;
+                    self.failed = None;
+                }
+                Err(e) => {
+                    self.curves = None;
+                    self.failed = Some((s.version, s.p_pump_bar, e.to_string()));
+                    return held(self, format!("held: no response curves: {e}"), curves_ms);
+                }
+            }
+        }
+        let Some((_, curves)) = &self.curves else {
+            return held(self, "held: no response curves".into(), curves_ms);
+        };
+        let since = *self.steady_since.get_or_insert(s.t_s);
+        if let Some(q) = s.measured_q_l
+            && s.t_s - since >= cfg.horizon_s
+        {
+            for (w, measured) in q.iter().enumerate() {
+                let model = (0..curves.members)
+                    .map(|m| curves.q_l(w, m, self.setpoints[w]))
+                    .sum::<f64>()
+                    / curves.members as f64;
+                if (model - measured).abs() > cfg.max_level_error_lpm {
+                    if self.verified == Some(s.version) {
+                        self.verified = None;
+                    }
+                    return held(
+                        self,
+                        format!(
+                            "held: the posterior does not reproduce well {} where it stands (Q_l {model:.2} L/min in {:.0} s with the setpoints unchanged, measured {measured:.2})",
+                            w + 1,
+                            cfg.horizon_s
+                        ),
+                        curves_ms,
+                    );
+                }
+            }
+            self.verified = Some(s.version);
+        }
+        if self.verified != Some(s.version) {
+            return held(
+                self,
+                format!(
+                    "held: checking posterior version {} against the plant (setpoints unchanged for {:.0} s first)",
+                    s.version, cfg.horizon_s
+                ),
+                curves_ms,
+            );
+        }
+        let t0 = Instant::now();
+        let sol = solve(curves, &cfg, &self.setpoints);
+        let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let Some((opt, opt_band)) = sol else {
+            let mut o = held(self, "held: the solver failed".into(), curves_ms);
+            o.solve_ms = solve_ms;
+            return o;
+        };
+        // Filtered move, limited per decision: the whole step is scaled (not each setpoint
+        // clamped), so the target stays on the segment between two feasible points and so
+        // feasible, and no setpoint moves more than the limit.
+        let cur = self.setpoints;
+        let step: [f64; N_WELLS] = std::array::from_fn(|i| cfg.filter * (opt[i] - cur[i]));
+        let largest = step.iter().fold(0.0f64, |a, s| a.max(s.abs()));
+        let scale = if largest > cfg.max_move_slpm {
+            cfg.max_move_slpm / largest
+        } else {
+            1.0
+        };
+        let limited: [bool; N_WELLS] =
+            std::array::from_fn(|i| scale < 1.0 && step[i].abs() >= largest - 1e-12);
+        let target: [f64; N_WELLS] = std::array::from_fn(|i| cur[i] + scale * step[i]);
+        let next = cfg.project(&target);
+        let mut js = Vec::new();
+        curves.objectives(&cfg.weights, &next, &mut js);
+        let next_band = band_of(&cfg, &js, &mut Vec::new());
+        let members = curves.members;
+        let mut out = Outcome {
+            moved: false,
+            reason: String::new(),
+            setpoints: cur,
+            optimum: Some(opt),
+            expected: None,
+            optimum_expected: Some(opt_band),
+            active: Vec::new(),
+            solve_ms,
+            curves_ms,
+            members,
+        };
+        let biggest = (0..N_WELLS)
+            .map(|i| (next[i] - cur[i]).abs())
+            .fold(0.0, f64::max);
+        if next_band.std > cfg.max_spread {
+            out.reason = format!(
+                "held: the members disagree at the candidate (objective std {:.2} > {:.2})",
+                next_band.std, cfg.max_spread
+            );
+        } else if !cfg.feasible(&next) {
+            out.reason = "held: the candidate is outside the limits".into();
+        } else if biggest <= cfg.deadband_slpm {
+            out.reason = format!(
+                "held: at the optimum (no setpoint would move more than {} sL/min)",
+                cfg.deadband_slpm
+            );
+        } else {
+            out.moved = true;
+            out.setpoints = next;
+            out.reason = format!(
+                "moved {:.0} % of the way to the optimum (expected gain {:+.2})",
+                cfg.filter * 100.0,
+                next_band.risk_adjusted - {
+                    let mut j0 = Vec::new();
+                    curves.objectives(&cfg.weights, &cur, &mut j0);
+                    band_of(&cfg, &j0, &mut Vec::new()).risk_adjusted
+                }
+            );
+            self.setpoints = next;
+            self.steady_since = Some(s.t_s);
+        }
+        let mut j = Vec::new();
+        curves.objectives(&cfg.weights, &out.setpoints, &mut j);
+        out.expected = Some(band_of(&cfg, &j, &mut Vec::new()));
+        out.active = active(&cfg, &out.setpoints, out.moved.then_some(&limited));
+        out
+    }
+}
+
+/// Names of the constraints active at `u`.
+fn active(
+    cfg: &OptimizerConfig,
+    u: &[f64; N_WELLS],
+    limited: Option<&[bool; N_WELLS]>,
+) -> Vec<String> {
+    const TOL: f64 = 1e-3;
+    let mut a = Vec::new();
+    if u.iter().sum::<f64>() >= cfg.gas_limit_slpm - TOL {
+        a.push("gas_limit".to_string());
+    }
+    for i in 0..N_WELLS {
+        if u[i] <= cfg.q_g_min_slpm[i] + TOL {
+            a.push(format!("q_g_min.well{}", i + 1));
+        }
+        if u[i] >= cfg.q_g_max_slpm[i] - TOL {
+            a.push(format!("q_g_max.well{}", i + 1));
+        }
+        if limited.is_some_and(|l| l[i]) {
+            a.push(format!("move_limit.well{}", i + 1));
+        }
+    }
+    a
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn toy_curves(slopes: [f64; N_WELLS], members: usize, spread: f64) -> Curves {
+        // Concave responses q_l = 5 + s (1 - exp(-q/2)) per well, member k shifted.
+        let cfg = OptimizerConfig::default();
+        let grid: Vec<f64> = (0..=45).map(|g| 1.0 + 0.1 * g as f64).collect();
+        let q_l = (0..N_WELLS)
+            .map(|i| {
+                let mut v = Vec::new();
+                for m in 0..members {
+                    let shift = spread * (m as f64 - (members - 1) as f64 / 2.0);
+                    v.extend(
+                        grid.iter()
+                            .map(|q| 5.0 + shift + slopes[i] * (1.0 - (-q / 2.0f64).exp())),
+                    );
+                }
+                v
+            })
+            .collect();
+        let _ = cfg;
+        Curves {
+            range: [(1.0, 5.5); N_WELLS],
+            settled_share: 1.0,
+            grid,
+            q_l,
+            members,
+            of: members,
+            p_pump_bar: 1.3,
+            build_ms: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_optimum_uses_all_the_gas_and_favours_the_best_well() {
+        let cfg = OptimizerConfig::default();
+        let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
+        let (u, b) = solve(&c, &cfg, &[2.5; 3]).unwrap();
+        assert!(cfg.feasible(&u), "{u:?}");
+        assert!((u.iter().sum::<f64>() - 7.5).abs() < 1e-3, "{u:?}");
+        // Weights 20/10/30 on equal curves: well 3 gets most, well 2 least.
+        assert!(u[2] > u[0] && u[0] > u[1], "{u:?}");
+        // Better than the equal split, and the grid search agrees within its resolution.
+        let mut js = Vec::new();
+        c.objectives(&cfg.weights, &[2.5; 3], &mut js);
+        let eq = band_of(&cfg, &js, &mut Vec::new()).risk_adjusted;
+        assert!(b.risk_adjusted > eq);
+        let mut grid_best = f64::NEG_INFINITY;
+        for a in 0..=45 {
+            for bq in 0..=45 {
+                let (q1, q2) = (1.0 + 0.1 * a as f64, 1.0 + 0.1 * bq as f64);
+                let q3 = (7.5 - q1 - q2).min(5.5);
+                if q3 < 1.0 {
+                    continue;
+                }
+                c.objectives(&cfg.weights, &[q1, q2, q3], &mut js);
+                grid_best = grid_best.max(band_of(&cfg, &js, &mut Vec::new()).risk_adjusted);
+            }
+        }
+        assert!(
+            b.risk_adjusted >= grid_best - 1e-3,
+            "{} < {grid_best}",
+            b.risk_adjusted
+        );
+    }
+
+    #[test]
+    fn moves_are_filtered_limited_and_never_leave_the_limits() {
+        let cfg = OptimizerConfig {
+            max_move_slpm: 0.2,
+            ..Default::default()
+        };
+        let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
+        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
+        a.curves = Some((1, c));
+        (a.built_at, a.verified) = (0.0, Some(1));
+        let post = twin_core::testing::persistence_posterior::<f64>(
+            &twin_core::testing::rig_spec(1, 4),
+            2,
+            0,
+            0.0,
+        );
+        let s = Situation {
+            node_state: "tracking",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: None,
+        };
+        let mut last = [2.5; 3];
+        let mut moved = 0;
+        for _ in 0..60 {
+            let o = a.decide(&post, &s);
+            assert!(cfg.feasible(&o.setpoints), "{:?}", o.setpoints);
+            for (now, before) in o.setpoints.iter().zip(&last) {
+                assert!((now - before).abs() <= 0.2 + 1e-12);
+            }
+            moved += usize::from(o.moved);
+            last = o.setpoints;
+        }
+        assert!(moved >= 3);
+        // It settles: the last decision holds at the optimum.
+        let o = a.decide(&post, &s);
+        assert!(
+            !o.moved && o.reason.contains("at the optimum"),
+            "{}",
+            o.reason
+        );
+    }
+
+    #[test]
+    fn it_holds_while_the_twin_is_drifting_or_the_members_disagree() {
+        let cfg = OptimizerConfig {
+            max_spread: 1.0,
+            ..Default::default()
+        };
+        let post = twin_core::testing::persistence_posterior::<f64>(
+            &twin_core::testing::rig_spec(1, 4),
+            2,
+            0,
+            0.0,
+        );
+        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
+        a.curves = Some((1, toy_curves([3.0, 3.0, 3.0], 5, 0.1)));
+        (a.built_at, a.verified) = (0.0, Some(1));
+        let mut s = Situation {
+            node_state: "training",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: None,
+        };
+        let o = a.decide(&post, &s);
+        assert!(!o.moved && o.reason.contains("training"), "{}", o.reason);
+        assert_eq!(o.setpoints, [2.5; 3]);
+        // Members 2 L/min apart per well: an objective std far above 1.
+        a.curves = Some((1, toy_curves([3.0, 3.0, 3.0], 5, 2.0)));
+        s.node_state = "tracking";
+        let o = a.decide(&post, &s);
+        assert!(!o.moved && o.reason.contains("disagree"), "{}", o.reason);
+    }
+
+    #[test]
+    fn a_posterior_that_does_not_reproduce_the_plant_is_not_used() {
+        let cfg = OptimizerConfig::default();
+        let post = twin_core::testing::persistence_posterior::<f64>(
+            &twin_core::testing::rig_spec(1, 4),
+            2,
+            0,
+            0.0,
+        );
+        let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
+        let level: [f64; 3] = std::array::from_fn(|w| {
+            (0..c.members).map(|m| c.q_l(w, m, 2.5)).sum::<f64>() / c.members as f64
+        });
+        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
+        a.curves = Some((1, c));
+        a.built_at = 0.0;
+        let mut s = Situation {
+            node_state: "tracking",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: Some([level[0], level[1] - 1.0, level[2]]),
+        };
+        // Not yet checked: the setpoints must first stand for a horizon.
+        let o = a.decide(&post, &s);
+        assert!(!o.moved && o.reason.contains("checking"), "{}", o.reason);
+        // Well 2 measured 1 L/min below what the members say at its setpoint.
+        a.built_at = 50.0;
+        s.t_s = 100.0;
+        let o = a.decide(&post, &s);
+        assert!(!o.moved && o.reason.contains("well 2"), "{}", o.reason);
+        // Where the plant agrees, it moves.
+        s.measured_q_l = Some(level);
+        let o = a.decide(&post, &s);
+        assert!(o.moved, "{}", o.reason);
+    }
+
+    #[test]
+    fn projection_and_validation() {
+        let cfg = OptimizerConfig::default();
+        let u = cfg.project(&[5.5, 5.5, 5.5]);
+        assert!(cfg.feasible(&u), "{u:?}");
+        assert!((u.iter().sum::<f64>() - 7.5).abs() < 1e-9);
+        let u = cfg.project(&[f64::NAN, 0.0, 9.0]);
+        assert!(cfg.feasible(&u), "{u:?}");
+        let bad = OptimizerConfig {
+            filter: 0.0,
+            ..Default::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().0, "filter");
+        let bad = OptimizerConfig {
+            gas_limit_slpm: 2.0,
+            ..Default::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().0, "gas_limit_slpm");
+        assert!(OptimizerConfig::default().validate().is_ok());
+    }
+}
