@@ -662,6 +662,12 @@ pub struct Allocator {
     /// The posterior version that last reproduced the plant where it stands: until the
     /// version in force has, the optimiser does not move.
     verified: Option<u64>,
+    /// The setpoints at the last check the posterior in force passed: where the twin last
+    /// reproduced the plant.
+    anchor: Option<[f64; N_WELLS]>,
+    /// A posterior version that failed the check after its own moves: not used again for
+    /// decisions (its moves are undone) until another version is in force.
+    distrusted: Option<(u64, String)>,
 }
 
 /// Pump pressure change [bar] that rebuilds the curves.
@@ -680,6 +686,8 @@ impl Allocator {
             steady_since: None,
             built_at: f64::NEG_INFINITY,
             verified: None,
+            anchor: None,
+            distrusted: None,
         }
     }
 
@@ -765,6 +773,25 @@ impl Allocator {
         let Some((_, curves)) = &self.curves else {
             return held(self, "held: no response curves".into(), curves_ms);
         };
+        if let Some((v, why)) = &self.distrusted
+            && *v == s.version
+        {
+            let why = why.clone();
+            return match self.anchor {
+                Some(a) if a != self.setpoints => self.move_toward(
+                    &cfg,
+                    a,
+                    format!("moved back toward the setpoints where the twin last reproduced the plant: posterior version {v} {why}"),
+                    curves_ms,
+                    s.t_s,
+                ),
+                _ => held(
+                    self,
+                    format!("held: posterior version {v} is not used for decisions: it {why}"),
+                    curves_ms,
+                ),
+            };
+        }
         let since = *self.steady_since.get_or_insert(s.t_s);
         if let Some(q) = s.measured_q_l
             && s.t_s - since >= cfg.horizon_s
@@ -778,18 +805,34 @@ impl Allocator {
                     if self.verified == Some(s.version) {
                         self.verified = None;
                     }
-                    return held(
-                        self,
-                        format!(
-                            "held: the posterior does not reproduce well {} where it stands (Q_l {model:.2} L/min in {:.0} s with the setpoints unchanged, measured {measured:.2})",
-                            w + 1,
-                            cfg.horizon_s
-                        ),
-                        curves_ms,
+                    let why = format!(
+                        "does not reproduce well {} where it stands (Q_l {model:.2} L/min in {:.0} s with the setpoints unchanged, measured {measured:.2})",
+                        w + 1,
+                        cfg.horizon_s
                     );
+                    // Moves made on this posterior since the plant last agreed with the twin
+                    // led here: undo them, and do not trust this version again (a trust
+                    // region's rejected step, as an RTO safeguard does).
+                    if let Some(a) = self.anchor
+                        && a != self.setpoints
+                    {
+                        self.distrusted = Some((s.version, why.clone()));
+                        return self.move_toward(
+                            &cfg,
+                            a,
+                            format!(
+                                "moved back toward the setpoints where the twin last reproduced the plant: posterior version {} {why}",
+                                s.version
+                            ),
+                            curves_ms,
+                            s.t_s,
+                        );
+                    }
+                    return held(self, format!("held: the posterior {why}"), curves_ms);
                 }
             }
             self.verified = Some(s.version);
+            self.anchor = Some(self.setpoints);
         }
         if self.verified != Some(s.version) {
             return held(
@@ -875,6 +918,55 @@ impl Allocator {
         out.expected = Some(band_of(&cfg, &j, &mut Vec::new()));
         out.active = active(&cfg, &out.setpoints, out.moved.then_some(&limited));
         out
+    }
+}
+
+impl Allocator {
+    /// One step toward `target` within the move limit (no filter), with the band at the new
+    /// setpoints.
+    fn move_toward(
+        &mut self,
+        cfg: &OptimizerConfig,
+        target: [f64; N_WELLS],
+        reason: String,
+        curves_ms: f64,
+        t_s: f64,
+    ) -> Outcome {
+        let cur = self.setpoints;
+        let step: [f64; N_WELLS] = std::array::from_fn(|i| target[i] - cur[i]);
+        let largest = step.iter().fold(0.0f64, |a, s| a.max(s.abs()));
+        let scale = if largest > cfg.max_move_slpm {
+            cfg.max_move_slpm / largest
+        } else {
+            1.0
+        };
+        let next = cfg.project(&std::array::from_fn(|i| cur[i] + scale * step[i]));
+        let feasible = cfg.feasible(&next);
+        if feasible {
+            self.setpoints = next;
+            self.steady_since = Some(t_s);
+        }
+        let expected = self.curves().map(|c| {
+            let mut js = Vec::new();
+            c.objectives(&cfg.weights, &self.setpoints, &mut js);
+            band_of(cfg, &js, &mut Vec::new())
+        });
+        Outcome {
+            moved: feasible,
+            reason: if feasible {
+                reason
+            } else {
+                "held: the way back is outside the limits".into()
+            },
+            setpoints: self.setpoints,
+            optimum: None,
+            expected,
+            optimum_expected: None,
+            active: active(cfg, &self.setpoints, None),
+            solve_ms: 0.0,
+            curves_ms,
+            members: self.curves().map_or(0, |c| c.members),
+        }
     }
 }
 
@@ -1084,6 +1176,71 @@ mod tests {
         s.measured_q_l = Some(level);
         let o = a.decide(&post, &s);
         assert!(o.moved, "{}", o.reason);
+    }
+
+    #[test]
+    fn moves_that_the_plant_does_not_bear_out_are_undone() {
+        let cfg = OptimizerConfig::default();
+        let post = twin_core::testing::persistence_posterior::<f64>(
+            &twin_core::testing::rig_spec(1, 4),
+            2,
+            0,
+            0.0,
+        );
+        let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
+        let level_at = |c: &Curves, u: [f64; 3]| -> [f64; 3] {
+            std::array::from_fn(|w| {
+                (0..c.members).map(|m| c.q_l(w, m, u[w])).sum::<f64>() / c.members as f64
+            })
+        };
+        let start = level_at(&c, [2.5; 3]);
+        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
+        a.curves = Some((1, c));
+        a.built_at = 0.0;
+        let mut s = Situation {
+            node_state: "tracking",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: Some(start),
+        };
+        a.decide(&post, &s);
+        a.built_at = 99.0;
+        s.t_s = 100.0;
+        // Verified at the equal split, then it moves to its optimum.
+        assert!(a.decide(&post, &s).moved);
+        for k in 0..10 {
+            s.t_s = 110.0 + 10.0 * k as f64;
+            // The toy curves stand for fresh ones (a rebuild needs a real posterior), and
+            // the plant agrees with them.
+            a.built_at = s.t_s;
+            s.measured_q_l = Some(level_at(a.curves().unwrap(), a.setpoints()));
+            a.decide(&post, &s);
+        }
+        let moved_to = a.setpoints();
+        assert_ne!(moved_to, [2.5; 3]);
+        // A horizon later the plant does not bear the model out (well 3 1 L/min below).
+        a.built_at = 1000.0;
+        s.t_s = 1050.0;
+        let mut off = level_at(a.curves().unwrap(), moved_to);
+        off[2] -= 1.0;
+        s.measured_q_l = Some(off);
+        let o = a.decide(&post, &s);
+        assert!(o.moved && o.reason.contains("moved back"), "{}", o.reason);
+        for k in 0..10 {
+            s.t_s = 1060.0 + 10.0 * k as f64;
+            a.built_at = s.t_s;
+            let o = a.decide(&post, &s);
+            assert!(cfg.feasible(&o.setpoints));
+        }
+        assert_eq!(a.setpoints(), [2.5; 3]);
+        let o = a.decide(&post, &s);
+        assert!(
+            !o.moved && o.reason.contains("not used for decisions"),
+            "{}",
+            o.reason
+        );
     }
 
     #[test]

@@ -314,7 +314,7 @@ pub fn run_optimize(
                 },
             );
             o.reason = format!(
-                "held: the twin serves posterior version {v}, this optimiser has {} (joined after its announcement)",
+                "held: the twin serves posterior version {v}, this optimiser holds {} (the announcement of the swap has not reached it)",
                 post.spec.version
             );
             o
