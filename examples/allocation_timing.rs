@@ -29,7 +29,7 @@ fn main() {
     let curves_ms = t.elapsed().as_secs_f64() * 1e3;
     let mut times = Vec::new();
     let mut best = None;
-    for _ in 0..50 {
+    for _ in 0..200 {
         let t = std::time::Instant::now();
         best = solve(&c, &cfg, &[2.5; 3]);
         times.push(t.elapsed().as_secs_f64() * 1e3);
@@ -46,6 +46,7 @@ fn main() {
         "bounds": [cfg.q_g_min_slpm, cfg.q_g_max_slpm],
         "curves_ms": curves_ms,
         "solve_ms_median": times[times.len() / 2],
+        "solve_ms_p99": times[(times.len() - 1) * 99 / 100],
         "u": u,
         "value": b.risk_adjusted,
     });

@@ -91,7 +91,8 @@ def main() -> int:
             times.append(ms)
         sp = sorted(times)[1]
         print(
-            f"{k:>6} {d['solve_ms_median']:>9.3f} {sp:>9.2f} {sp / d['solve_ms_median']:>6.0f}x"
+            f"{k:>6} {d['solve_ms_median']:>9.3f} {d['solve_ms_p99']:>9.3f} {sp:>9.2f}"
+            f" {sp / d['solve_ms_median']:>6.0f}x"
             f" {d['value']:>10.3f} {v:>10.3f}   (curves {d['curves_ms']:.0f} ms; u rust"
             f" {np.round(d['u'], 3).tolist()}, scipy {np.round(u, 3).tolist()})"
         )
