@@ -81,7 +81,8 @@ def scipy_solve(d: dict) -> tuple[np.ndarray, float, float]:
 def main() -> int:
     ks = [int(a) for a in sys.argv[1:]] or [100, 1000]
     print(
-        f"{'K':>6} {'rust ms':>9} {'scipy ms':>9} {'ratio':>7} {'rust J':>10} {'scipy J':>10}"
+        f"{'K':>6} {'rust ms':>9} {'rust p99':>9} {'scipy ms':>9} {'ratio':>7}"
+        f" {'rust J':>10} {'scipy J':>10}"
     )
     for k in ks:
         d = rust(k)
