@@ -228,6 +228,21 @@ impl OptimizerConfig {
         Ok(())
     }
 
+    /// The lowest lower bound and the highest upper bound over the wells [sL/min]: the span
+    /// of a grid shared by the wells.
+    pub fn span(&self) -> (f64, f64) {
+        (
+            self.q_g_min_slpm
+                .iter()
+                .copied()
+                .fold(f64::INFINITY, f64::min),
+            self.q_g_max_slpm
+                .iter()
+                .copied()
+                .fold(f64::NEG_INFINITY, f64::max),
+        )
+    }
+
     /// The bounds the optimiser decides within: the rig's, narrowed to the model's range.
     pub fn decision_bounds(&self) -> ([f64; N_WELLS], [f64; N_WELLS]) {
         let [mlo, mhi] = self.model_q_g_slpm;
@@ -375,16 +390,7 @@ impl Curves {
                 }
             }
         }
-        let lo = cfg
-            .q_g_min_slpm
-            .iter()
-            .copied()
-            .fold(f64::INFINITY, f64::min);
-        let hi = cfg
-            .q_g_max_slpm
-            .iter()
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) = cfg.span();
         let n_grid = ((hi - lo) / cfg.grid_step_slpm).ceil() as usize + 1;
         let grid: Vec<f64> = (0..n_grid)
             .map(|g| (lo + g as f64 * cfg.grid_step_slpm).min(hi))
@@ -999,6 +1005,16 @@ fn active(
 mod tests {
     use super::*;
 
+    /// A posterior for `decide`'s signature: the tests hand the allocator its curves.
+    fn toy_posterior() -> Posterior<f64> {
+        twin_core::testing::persistence_posterior::<f64>(
+            &twin_core::testing::rig_spec(1, 4),
+            2,
+            0,
+            0.0,
+        )
+    }
+
     fn toy_curves(slopes: [f64; N_WELLS], members: usize, spread: f64) -> Curves {
         // Concave responses q_l = 5 + s (1 - exp(-q/2)) per well, member k shifted.
         let cfg = OptimizerConfig::default();
@@ -1072,12 +1088,7 @@ mod tests {
         let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
         a.curves = Some((1, c));
         (a.built_at, a.verified) = (0.0, Some(1));
-        let post = twin_core::testing::persistence_posterior::<f64>(
-            &twin_core::testing::rig_spec(1, 4),
-            2,
-            0,
-            0.0,
-        );
+        let post = toy_posterior();
         let s = Situation {
             node_state: "tracking",
             version: 1,
@@ -1113,12 +1124,7 @@ mod tests {
             max_spread: 1.0,
             ..Default::default()
         };
-        let post = twin_core::testing::persistence_posterior::<f64>(
-            &twin_core::testing::rig_spec(1, 4),
-            2,
-            0,
-            0.0,
-        );
+        let post = toy_posterior();
         let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
         a.curves = Some((1, toy_curves([3.0, 3.0, 3.0], 5, 0.1)));
         (a.built_at, a.verified) = (0.0, Some(1));
@@ -1143,12 +1149,7 @@ mod tests {
     #[test]
     fn a_posterior_that_does_not_reproduce_the_plant_is_not_used() {
         let cfg = OptimizerConfig::default();
-        let post = twin_core::testing::persistence_posterior::<f64>(
-            &twin_core::testing::rig_spec(1, 4),
-            2,
-            0,
-            0.0,
-        );
+        let post = toy_posterior();
         let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
         let level: [f64; 3] = std::array::from_fn(|w| {
             (0..c.members).map(|m| c.q_l(w, m, 2.5)).sum::<f64>() / c.members as f64
@@ -1181,12 +1182,7 @@ mod tests {
     #[test]
     fn moves_that_the_plant_does_not_bear_out_are_undone() {
         let cfg = OptimizerConfig::default();
-        let post = twin_core::testing::persistence_posterior::<f64>(
-            &twin_core::testing::rig_spec(1, 4),
-            2,
-            0,
-            0.0,
-        );
+        let post = toy_posterior();
         let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
         let level_at = |c: &Curves, u: [f64; 3]| -> [f64; 3] {
             std::array::from_fn(|w| {

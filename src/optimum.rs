@@ -75,16 +75,7 @@ const P_RES: f64 = 1e-3;
 impl OptimumOracle {
     /// An oracle for `params` under `cfg`'s weights, limit and bounds, on a grid of `step`.
     pub fn new(params: PlantParams, cfg: OptimizerConfig, step: f64) -> Self {
-        let lo = cfg
-            .q_g_min_slpm
-            .iter()
-            .copied()
-            .fold(f64::INFINITY, f64::min);
-        let hi = cfg
-            .q_g_max_slpm
-            .iter()
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) = cfg.span();
         let n = ((hi - lo) / step).round() as usize + 1;
         let grid = (0..n).map(|g| lo + g as f64 * step).collect();
         Self {

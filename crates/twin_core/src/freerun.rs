@@ -25,6 +25,28 @@ pub struct FreeRun {
     pub bands: Vec<Vec<Band>>,
 }
 
+/// `members`, or all `k` of them (kept in `all`); an error when empty or out of range.
+pub(crate) fn members_or_all<'a>(
+    members: Option<&'a [usize]>,
+    k: usize,
+    all: &'a mut Vec<usize>,
+) -> Result<&'a [usize]> {
+    let members = match members {
+        Some(m) => m,
+        None => {
+            *all = (0..k).collect();
+            all.as_slice()
+        }
+    };
+    if members.is_empty() || members.iter().any(|&m| m >= k) {
+        return Err(TwinError::Argument {
+            name: "members".into(),
+            problem: format!("empty or out of range for K = {k}"),
+        });
+    }
+    Ok(members)
+}
+
 /// Roll `members` (indices into the posterior; all when None) forward `horizon` samples from
 /// `hist`, which must be ready (filled to the largest lag) and built for `p`'s spec.
 pub fn free_run<T: Real>(
@@ -45,20 +67,8 @@ pub fn free_run<T: Real>(
             problem: "must be at least 1".into(),
         });
     }
-    let all: Vec<usize>;
-    let members = match members {
-        Some(m) => m,
-        None => {
-            all = (0..p.k).collect();
-            &all
-        }
-    };
-    if members.is_empty() || members.iter().any(|&m| m >= p.k) {
-        return Err(TwinError::Argument {
-            name: "members".into(),
-            problem: format!("empty or out of range for K = {}", p.k),
-        });
-    }
+    let mut all = Vec::new();
+    let members = members_or_all(members, p.k, &mut all)?;
     let n_nets = p.nets.len();
     let n_vars = hist.vars().len();
     // For each variable, the network predicting it (if any): those roll, the others hold.

@@ -99,20 +99,8 @@ pub fn steady_state<T: Real>(
             "max_iter must be at least 1 and tol positive".into(),
         ));
     }
-    let all: Vec<usize>;
-    let members = match members {
-        Some(m) => m,
-        None => {
-            all = (0..p.k).collect();
-            &all
-        }
-    };
-    if members.is_empty() || members.iter().any(|&m| m >= p.k) {
-        return Err(arg(
-            "members",
-            format!("empty or out of range for K = {}", p.k),
-        ));
-    }
+    let mut all = Vec::new();
+    let members = crate::freerun::members_or_all(members, p.k, &mut all)?;
     let nets = &p.spec.networks;
     // Each regressor column's source: a network's target at a lag (it rolls) or an exogenous
     // row (held).
