@@ -230,33 +230,15 @@ pub(crate) fn wait_for_twin(
     timeout_s: f64,
     shutdown: &AtomicBool,
 ) -> anyhow::Result<()> {
-    let start = Instant::now();
-    let mut warned = Instant::now();
-    loop {
-        if shutdown.load(Ordering::SeqCst) {
-            return Ok(());
-        }
-        if let Some(c) = acks.recv_timeout(Duration::from_millis(50))
-            && c.run_id == run_id
-            && c.seq >= seq
-            && !c.clock_held
-        {
-            return Ok(());
-        }
-        let waited = start.elapsed().as_secs_f64();
-        anyhow::ensure!(
-            waited < timeout_s,
-            "lockstep: the twin has not answered sample {seq} within {timeout_s} s"
-        );
-        if warned.elapsed() >= Duration::from_secs(10) {
-            warned = Instant::now();
-            tracing::info!(
-                seq,
-                waited_s = waited as u64,
-                "lockstep: waiting for the twin"
-            );
-        }
-    }
+    wait_for(
+        acks,
+        "the twin",
+        "answered",
+        seq,
+        timeout_s,
+        shutdown,
+        |c| c.run_id == run_id && c.seq >= seq && !c.clock_held,
+    )
 }
 
 /// Lockstep with the optimiser: block until it has decided at sample `seq` of this run (its
@@ -268,21 +250,49 @@ fn wait_for_decision(
     timeout_s: f64,
     shutdown: &AtomicBool,
 ) -> anyhow::Result<()> {
+    wait_for(
+        decisions,
+        "the optimiser",
+        "decided at",
+        seq,
+        timeout_s,
+        shutdown,
+        |d| d.run_id == run_id && d.seq >= seq,
+    )
+}
+
+/// Block until `sub` delivers a message that `done` accepts, saying every 10 s who it is
+/// waiting for; an error after `timeout_s`, nothing on shutdown.
+fn wait_for<T: bus::msg::BusMessage>(
+    sub: &bus::Subscription<T>,
+    who: &str,
+    verb: &str,
+    seq: u64,
+    timeout_s: f64,
+    shutdown: &AtomicBool,
+    done: impl Fn(&T) -> bool,
+) -> anyhow::Result<()> {
     let start = Instant::now();
+    let mut warned = Instant::now();
     loop {
         if shutdown.load(Ordering::SeqCst) {
             return Ok(());
         }
-        if let Some(d) = decisions.recv_timeout(Duration::from_millis(50))
-            && d.run_id == run_id
-            && d.seq >= seq
+        if sub
+            .recv_timeout(Duration::from_millis(50))
+            .is_some_and(|m| done(&m))
         {
             return Ok(());
         }
+        let waited = start.elapsed().as_secs_f64();
         anyhow::ensure!(
-            start.elapsed().as_secs_f64() < timeout_s,
-            "lockstep: the optimiser has not decided at sample {seq} within {timeout_s} s"
+            waited < timeout_s,
+            "lockstep: {who} has not {verb} sample {seq} within {timeout_s} s"
         );
+        if warned.elapsed() >= Duration::from_secs(10) {
+            warned = Instant::now();
+            tracing::info!(seq, waited_s = waited as u64, "lockstep: waiting for {who}");
+        }
     }
 }
 
