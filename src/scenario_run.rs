@@ -441,6 +441,15 @@ pub fn run_scenario(
         recorder.is_finished()
     })?;
 
+    // A key pair for this run only: the trainer signs its pushes with it and the twin trusts
+    // nothing else, the same check a deployment makes with `secure init`'s keys.
+    let run_key = bus::signing::generate_key();
+    let keys_dir = args.out.join("keys");
+    std::fs::create_dir_all(&keys_dir)
+        .with_context(|| format!("creating {}", keys_dir.display()))?;
+    let trainer_key = keys_dir.join("trainer.key.pem");
+    bus::signing::write_key_pair(&run_key, &trainer_key, &keys_dir.join("trainer.pub.pem"))?;
+
     let twin_ready = Arc::new(AtomicBool::new(false));
     let twin = {
         let mut settings = TwinFileConfig::default();
@@ -463,6 +472,7 @@ pub fn run_scenario(
             model: args.model.clone(),
             state_dir: None,
             settings,
+            trusted_keys: bus::signing::TrustedKeys::from_keys([run_key.verifying_key()]),
         };
         let (stop, ready) = (Arc::clone(&stop_daemons), Arc::clone(&twin_ready));
         std::thread::Builder::new()
@@ -496,7 +506,13 @@ pub fn run_scenario(
     let trainer = if args.no_trainer {
         None
     } else {
-        Some(start_trainer(args, port, &trainer_status, &shutdown)?)
+        Some(start_trainer(
+            args,
+            port,
+            &trainer_key,
+            &trainer_status,
+            &shutdown,
+        )?)
     };
     // Declarations travel client -> hub; give them a moment before the first sample.
     std::thread::sleep(Duration::from_millis(300));
@@ -863,6 +879,7 @@ fn attach_truth(trace: &mut Trace, truth: &[[f64; 3]]) {
 fn start_trainer(
     args: &ScenarioArgs,
     port: u16,
+    signing_key: &Path,
     status: &bus::Subscription<TrainerStatus>,
     shutdown: &AtomicBool,
 ) -> anyhow::Result<Trainer> {
@@ -876,7 +893,9 @@ fn start_trainer(
         .args(["--site", &args.site, "--model"])
         .arg(&args.model)
         .arg("--workdir")
-        .arg(args.out.join("trainer"));
+        .arg(args.out.join("trainer"))
+        .arg("--signing-key")
+        .arg(signing_key);
     if let Some(c) = &args.trainer_config {
         cmd.args(["--config", c]);
     }

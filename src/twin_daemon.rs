@@ -22,6 +22,7 @@ use bus::msg::{
     BusMessage, Cognitive, Forecast, LatencyStats, Meas, PosteriorReply, Pred, PushOutcome,
     RetrainRequest, TargetForecast, TargetPred, TrainerStatus, TwinStatus,
 };
+use bus::signing::{PosteriorSignature, SigningKey, TrustedKeys};
 use bus::{Bus, Role, SessionConfig};
 use serde::Deserialize;
 use twin_core::{
@@ -34,7 +35,8 @@ use crate::common::CommonArgs;
 use crate::twin_cognition::{CogOutput, Cognition, CognitionSettings};
 
 /// File name of the persisted posterior inside the state directory.
-pub const STATE_FILE: &str = "posterior.safetensors";
+/// The pointer file in the state directory naming the accepted posterior in force.
+pub const CURRENT_FILE: &str = "current";
 
 /// Command-line flags of `twin`.
 #[derive(Debug, Clone, clap::Parser)]
@@ -59,6 +61,10 @@ pub struct TwinArgs {
     /// Directory where the last accepted posterior is kept (overrides the config file).
     #[arg(long, value_name = "DIR")]
     pub state_dir: Option<PathBuf>,
+    /// PEM ed25519 public key whose signatures a pushed posterior may carry; repeat for
+    /// several (replaces the config file's `signing.trusted_keys`).
+    #[arg(long = "trusted-key", value_name = "FILE")]
+    pub trusted_keys: Vec<PathBuf>,
     /// Evaluate in f32 or f64 (overrides the config file).
     #[arg(long, value_name = "f32|f64")]
     pub precision: Option<Precision>,
@@ -115,6 +121,46 @@ pub struct TwinFileConfig {
     pub bounds: BTreeMap<String, [f64; 2]>,
     /// The cognitive tracker and node, the drift-source estimator, retrain requests.
     pub cognitive: CognitionSettings,
+    /// Which keys may sign a pushed posterior.
+    pub signing: SigningSettings,
+}
+
+/// `[signing]` of `config/twin.toml`: the twin accepts a pushed posterior only when it is
+/// signed by one of these keys (docs/SECURITY.md).
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SigningSettings {
+    /// PEM public keys (SubjectPublicKeyInfo, ed25519) of the trainers the twin trusts.
+    pub trusted_keys: Vec<PathBuf>,
+}
+
+/// Where `secure init` writes the trainer's public key, and where the twin looks by default.
+pub const DEFAULT_TRUSTED_KEY: &str = "state/keys/trainer.pub.pem";
+
+impl Default for SigningSettings {
+    fn default() -> Self {
+        Self {
+            trusted_keys: vec![PathBuf::from(DEFAULT_TRUSTED_KEY)],
+        }
+    }
+}
+
+impl SigningSettings {
+    /// Load the keys. A configured file that does not read is an error naming it; the default
+    /// file missing is not (a fresh checkout before `secure init`): the twin then rejects every
+    /// push and says why.
+    pub fn load(&self) -> anyhow::Result<TrustedKeys> {
+        let present: Vec<PathBuf> = if *self == Self::default() {
+            self.trusted_keys
+                .iter()
+                .filter(|p| p.exists())
+                .cloned()
+                .collect()
+        } else {
+            self.trusted_keys.clone()
+        };
+        TrustedKeys::load(&present).context("signing.trusted_keys")
+    }
 }
 
 impl Default for TwinFileConfig {
@@ -135,6 +181,7 @@ impl Default for TwinFileConfig {
             smoke_window: 16,
             bounds,
             cognitive: CognitionSettings::default(),
+            signing: SigningSettings::default(),
         }
     }
 }
@@ -176,6 +223,8 @@ pub struct TwinConfig {
     /// None: do not persist.
     pub state_dir: Option<PathBuf>,
     pub settings: TwinFileConfig,
+    /// The keys a pushed (or persisted) posterior must be signed by.
+    pub trusted_keys: TrustedKeys,
 }
 
 impl TwinConfig {
@@ -186,6 +235,9 @@ impl TwinConfig {
         };
         if let Some(p) = args.precision {
             settings.precision = p;
+        }
+        if !args.trusted_keys.is_empty() {
+            settings.signing.trusted_keys.clone_from(&args.trusted_keys);
         }
         if let Some(on) = args.identification {
             settings.cognitive.node.identification = on;
@@ -208,6 +260,7 @@ impl TwinConfig {
             site: args.common.site.clone(),
             model: args.model.clone(),
             state_dir,
+            trusted_keys: settings.signing.load()?,
             settings,
         })
     }
@@ -227,49 +280,116 @@ pub fn run_twin(
     }
 }
 
-/// Write `bytes` to `dir/STATE_FILE` atomically (temp file + rename), so that a twin killed
-/// mid-write still finds the previous posterior.
-fn persist(dir: &Path, bytes: &[u8]) -> std::io::Result<()> {
+/// Persist an accepted posterior and its signature so that a restart resumes it, and so that
+/// a twin killed at any instant (kill -9 mid-swap, power loss) finds a whole, verifiable pair:
+///
+/// 1. `dir/v<version>.safetensors` and its `.sig` are each written to a temp file, fsynced and
+///    renamed into place;
+/// 2. the pointer file `dir/current` (its content: the posterior's file name) is replaced the
+///    same way, and the directory is fsynced: the rename is the commit point.
+///
+/// The pair the pointer named before is kept until the next push (the one before it is
+/// removed), so a torn write can only ever leave an unreferenced file behind.
+fn persist(dir: &Path, version: u64, bytes: &[u8], sig: &[u8]) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
-    let tmp = dir.join(format!("{STATE_FILE}.tmp"));
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, dir.join(STATE_FILE))
+    let name = format!("v{version}.safetensors");
+    let file = dir.join(&name);
+    write_synced(&file, bytes)?;
+    write_synced(&bus::signing::sig_path(&file), sig)?;
+    sync_dir(dir)?;
+    let previous = std::fs::read_to_string(dir.join(CURRENT_FILE)).ok();
+    write_synced(&dir.join(CURRENT_FILE), format!("{name}\n").as_bytes())?;
+    sync_dir(dir)?;
+    // Prune everything but the new pair and the one it replaced.
+    let keep: Vec<String> = std::iter::once(name)
+        .chain(previous.map(|p| p.trim().to_string()))
+        .collect();
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            let base = n.strip_suffix(bus::signing::SIG_SUFFIX).unwrap_or(&n);
+            if base.starts_with('v')
+                && base.ends_with(".safetensors")
+                && !keep.iter().any(|k| k == base)
+            {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+    Ok(())
 }
 
-/// The posterior to serve at start: the persisted one when it is valid, compatible with the
-/// model file and not older; else the model file's.
+/// Write `path` whole or not at all: temp file, fsync, rename.
+fn write_synced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    drop(f);
+    std::fs::rename(&tmp, path)
+}
+
+/// fsync a directory, so that a rename in it survives a power loss.
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    std::fs::File::open(dir)?.sync_all()
+}
+
+/// A persisted posterior: its path, bytes and signature document.
+type Persisted = (PathBuf, Vec<u8>, Vec<u8>);
+
+/// The persisted posterior and its signature, as named by `dir/current`; `None` when nothing
+/// was persisted.
+fn read_persisted(dir: &Path) -> Option<Result<Persisted, String>> {
+    let pointer = dir.join(CURRENT_FILE);
+    let name = std::fs::read_to_string(&pointer).ok()?;
+    let path = dir.join(name.trim());
+    Some((|| {
+        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let sig_path = bus::signing::sig_path(&path);
+        let sig = std::fs::read(&sig_path).map_err(|e| format!("{}: {e}", sig_path.display()))?;
+        Ok((path, bytes, sig))
+    })())
+}
+
+/// The posterior to serve at start: the persisted one when it is whole, signed by a trusted
+/// key, compatible with the model file and not older; else the model file's.
 fn initial_posterior<T: Real>(
     config: &TwinConfig,
     model: &Posterior<T>,
     model_bytes: &[u8],
 ) -> (Posterior<T>, Vec<u8>) {
-    if let Some(dir) = &config.state_dir {
-        let path = dir.join(STATE_FILE);
-        if path.exists() {
-            let loaded = std::fs::read(&path)
-                .map_err(|e| e.to_string())
-                .and_then(|b| {
-                    let p = Posterior::<T>::from_bytes(&b).map_err(|e| e.to_string())?;
-                    model
-                        .spec
-                        .check_compatible(&p.spec)
-                        .map_err(|e| e.to_string())?;
-                    if p.spec.version < model.spec.version {
-                        return Err(format!(
-                            "version {} is older than the model file's {}",
-                            p.spec.version, model.spec.version
-                        ));
-                    }
-                    Ok((p, b))
-                });
-            match loaded {
-                Ok((p, b)) => {
-                    tracing::info!(path = %path.display(), version = p.spec.version, "resuming the persisted posterior");
-                    return (p, b);
-                }
-                Err(e) => {
-                    tracing::warn!(path = %path.display(), "ignoring the persisted posterior: {e}")
-                }
+    if let Some(dir) = &config.state_dir
+        && let Some(read) = read_persisted(dir)
+    {
+        let loaded = read.and_then(|(path, b, sig)| {
+            config
+                .trusted_keys
+                .verify(&b, Some(&sig))
+                .map_err(|e| format!("{}: {e}", path.display()))?;
+            let p =
+                Posterior::<T>::from_bytes(&b).map_err(|e| format!("{}: {e}", path.display()))?;
+            model
+                .spec
+                .check_compatible(&p.spec)
+                .map_err(|e| e.to_string())?;
+            if p.spec.version < model.spec.version {
+                return Err(format!(
+                    "version {} is older than the model file's {}",
+                    p.spec.version, model.spec.version
+                ));
+            }
+            Ok((p, b))
+        });
+        match loaded {
+            Ok((p, b)) => {
+                tracing::info!(dir = %dir.display(), version = p.spec.version, "resuming the persisted posterior");
+                return (p, b);
+            }
+            Err(e) => {
+                tracing::warn!(dir = %dir.display(), "ignoring the persisted posterior: {e}")
             }
         }
     }
@@ -340,8 +460,16 @@ fn run_typed<T: Real>(
     let frozen = model.mean_network();
     let (initial, initial_bytes) = initial_posterior(config, &model, &model_bytes);
     if let Some(dir) = &config.state_dir {
-        persist(dir, &initial_bytes)
-            .with_context(|| format!("writing the state directory {}", dir.display()))?;
+        // Fail at start, not at the first push, when the state directory is not writable.
+        std::fs::create_dir_all(dir)
+            .and_then(|()| sync_dir(dir))
+            .with_context(|| format!("creating the state directory {}", dir.display()))?;
+    }
+    if config.trusted_keys.is_empty() {
+        tracing::warn!(
+            "no trusted posterior key: every push will be rejected (config signing.trusted_keys; \
+             `cargo run --bin secure -- init` writes a trainer key pair)"
+        );
     }
     let swap = Arc::new(HotSwap::new(initial));
     let window: Arc<ArcSwap<SmokeWindow>> = Arc::new(ArcSwap::from_pointee(SmokeWindow::default()));
@@ -389,6 +517,7 @@ fn run_typed<T: Real>(
         let window = Arc::clone(&window);
         let counters = Arc::clone(&counters);
         let state_dir = config.state_dir.clone();
+        let trusted = config.trusted_keys.clone();
         let key = posterior_key.clone();
         let announce = announce.clone();
         let note_tx = Mutex::new(note_tx);
@@ -400,8 +529,16 @@ fn run_typed<T: Real>(
                     .payload()
                     .map(|p| p.to_bytes().to_vec())
                     .unwrap_or_default();
-                let outcome =
-                    handle_push(&swap, &bytes, &window.load(), &bounds, state_dir.as_deref());
+                let sig = query.attachment().map(|a| a.to_bytes().to_vec());
+                let outcome = handle_push(
+                    &swap,
+                    &bytes,
+                    sig.as_deref(),
+                    &trusted,
+                    &window.load(),
+                    &bounds,
+                    state_dir.as_deref(),
+                );
                 let note = match &outcome {
                     PushOutcome::Accepted { version } => {
                         counters.pushes_accepted.fetch_add(1, Ordering::Relaxed);
@@ -630,10 +767,16 @@ fn run_typed<T: Real>(
 fn handle_push<T: Real>(
     swap: &HotSwap<T>,
     bytes: &[u8],
+    sig: Option<&[u8]>,
+    trusted: &TrustedKeys,
     window: &SmokeWindow,
     bounds: &PhysicalBounds,
     state_dir: Option<&Path>,
 ) -> PushOutcome {
+    // The signature first: an unsigned or forged push is refused before its bytes are parsed.
+    if let Err(reason) = trusted.verify(bytes, sig) {
+        return PushOutcome::Rejected { reason };
+    }
     let new = match swap.validate(bytes, window, bounds) {
         Ok(p) => p,
         Err(e) => {
@@ -644,7 +787,7 @@ fn handle_push<T: Real>(
     };
     // Persist before serving: an accepted version must survive a restart.
     if let Some(dir) = state_dir
-        && let Err(e) = persist(dir, bytes)
+        && let Err(e) = persist(dir, new.spec.version, bytes, sig.unwrap_or_default())
     {
         return PushOutcome::Rejected {
             reason: format!("persisting to {}: {e}", dir.display()),
@@ -920,7 +1063,59 @@ impl<T: Real> StepLoop<T> {
     }
 }
 
-/// Push a posterior to a running twin and wait for its answer (tools and tests).
-pub fn push_posterior(bus: &Bus, bytes: Vec<u8>, timeout: Duration) -> anyhow::Result<PushOutcome> {
-    Ok(bus.push_posterior(bytes, timeout)?)
+/// Push a posterior to a running twin, signed with `key` when given, and wait for its answer
+/// (tools and tests).
+pub fn push_posterior(
+    bus: &Bus,
+    bytes: Vec<u8>,
+    key: Option<&SigningKey>,
+    timeout: Duration,
+) -> anyhow::Result<PushOutcome> {
+    let sig = key.map(|k| PosteriorSignature::sign(&bytes, k));
+    Ok(bus.push_posterior(bytes, sig.as_ref(), timeout)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn persisted_pairs_are_whole_and_pruned() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        assert!(read_persisted(d).is_none(), "nothing persisted yet");
+        persist(d, 3, b"three", b"sig3").unwrap();
+        persist(d, 4, b"four", b"sig4").unwrap();
+        let (path, bytes, sig) = read_persisted(d).unwrap().unwrap();
+        assert_eq!(path, d.join("v4.safetensors"));
+        assert_eq!(
+            (bytes.as_slice(), sig.as_slice()),
+            (&b"four"[..], &b"sig4"[..])
+        );
+        // A twin killed after writing v5's files but before the pointer: still v4, whole.
+        std::fs::write(d.join("v5.safetensors"), b"fi").unwrap();
+        let (_, bytes, _) = read_persisted(d).unwrap().unwrap();
+        assert_eq!(bytes, b"four");
+        // The next commit keeps only itself and the pair it replaced.
+        persist(d, 6, b"six", b"sig6").unwrap();
+        let mut names: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(
+            names,
+            [
+                "current",
+                "v4.safetensors",
+                "v4.safetensors.sig",
+                "v6.safetensors",
+                "v6.safetensors.sig"
+            ]
+        );
+        // A pointer to a missing file is an error naming it, not a silent fallback.
+        std::fs::write(d.join(CURRENT_FILE), "v9.safetensors\n").unwrap();
+        let e = read_persisted(d).unwrap().unwrap_err();
+        assert!(e.contains("v9.safetensors"), "{e}");
+    }
 }

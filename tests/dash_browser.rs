@@ -204,6 +204,9 @@ fn dashboard_in_a_real_browser() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("v1.safetensors");
     std::fs::write(&model, posterior_bytes(1, 8, 1)).unwrap();
+    let key = bus::signing::SigningKey::from_bytes(&[7; 32]);
+    let trusted = dir.path().join("trainer.pub.pem");
+    bus::signing::write_key_pair(&key, &dir.path().join("trainer.key.pem"), &trusted).unwrap();
 
     let mut plant_proc = plant(zport);
     let _twin = spawn(
@@ -216,6 +219,8 @@ fn dashboard_in_a_real_browser() {
             model.display().to_string(),
             "--state-dir".into(),
             dir.path().join("state").display().to_string(),
+            "--trusted-key".into(),
+            trusted.display().to_string(),
         ],
     );
     // The window is an hour so that nothing is trimmed during the test: "window kept" then
@@ -296,7 +301,13 @@ fn dashboard_in_a_real_browser() {
     assert_eq!(shown["panel"]["constraints"], "gas_limit", "{shown}");
     assert_eq!(shown["panel"]["sent"], "advisory (not sent)", "{shown}");
 
-    let outcome = push_posterior(&bus, posterior_bytes(2, 12, 2), Duration::from_secs(20)).unwrap();
+    let outcome = push_posterior(
+        &bus,
+        posterior_bytes(2, 12, 2),
+        Some(&key),
+        Duration::from_secs(20),
+    )
+    .unwrap();
     assert_eq!(outcome, PushOutcome::Accepted { version: 2 });
     let swap = page.step("marker swap v2");
     assert_eq!(swap["posterior"]["version"], 2, "{swap}");

@@ -17,12 +17,25 @@ use std::time::{Duration, Instant};
 
 use bus::msg::{Meas, Pred, PushOutcome, TwinStatus};
 use bus::session::free_port;
+use bus::signing::{SigningKey, TrustedKeys, write_key_pair};
 use bus::{Bus, Role, SessionConfig};
 use gaslift_twin::twin_daemon::{TwinConfig, TwinFileConfig, push_posterior, run_twin};
 use twin_core::testing::{persistence_posterior, rig_spec};
 use twin_core::{Evaluator, History, Posterior, Spec, band, to_safetensors};
 
 const T: Duration = Duration::from_secs(120);
+
+/// The trainer's key in these tests (the twin trusts its public half).
+fn key() -> SigningKey {
+    SigningKey::from_bytes(&[7; 32])
+}
+
+/// Write the test key pair into `dir`; the public key's path (for `--trusted-key`).
+fn trusted_key_file(dir: &Path) -> std::path::PathBuf {
+    let public = dir.join("trainer.pub.pem");
+    write_key_pair(&key(), &dir.join("trainer.key.pem"), &public).unwrap();
+    public
+}
 const K: usize = 12;
 const HIDDEN: usize = 20;
 
@@ -100,6 +113,7 @@ fn twin_config(port: u16, site: &str, model: &Path, state: Option<&Path>) -> Twi
             status_period_s: 0.2,
             ..TwinFileConfig::default()
         },
+        trusted_keys: TrustedKeys::from_keys([key().verifying_key()]),
     }
 }
 
@@ -243,7 +257,13 @@ fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
     }
     let mut accepted_at = Vec::new();
     for v in 2..=21u64 {
-        let outcome = push_posterior(&bus, posterior_bytes(v), Duration::from_secs(30)).unwrap();
+        let outcome = push_posterior(
+            &bus,
+            posterior_bytes(v),
+            Some(&key()),
+            Duration::from_secs(30),
+        )
+        .unwrap();
         assert_eq!(outcome, PushOutcome::Accepted { version: v });
         drain(&preds_sub, &mut preds);
         accepted_at.push(preds.last().map(|p| p.seq).unwrap_or(0));
@@ -414,8 +434,18 @@ fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
         ("older version", older, "not newer"),
         ("empty", Vec::new(), "safetensors"),
     ];
-    for (what, bytes, needle) in cases {
-        match push_posterior(&bus, bytes, Duration::from_secs(30)).unwrap() {
+    let stranger = SigningKey::from_bytes(&[9; 32]);
+    let cases = cases
+        .into_iter()
+        .map(|(what, bytes, needle)| (what, bytes, Some(key()), needle))
+        .chain([
+            // A good posterior, but unsigned or signed by a key the twin does not trust: a
+            // stolen bus credential alone cannot swap the model.
+            ("unsigned", good.clone(), None, "unsigned posterior"),
+            ("foreign key", good.clone(), Some(stranger), "untrusted key"),
+        ]);
+    for (what, bytes, signer, needle) in cases {
+        match push_posterior(&bus, bytes, signer.as_ref(), Duration::from_secs(30)).unwrap() {
             PushOutcome::Rejected { reason } => assert!(
                 reason.contains(needle),
                 "{what}: reason {reason:?} lacks {needle:?}"
@@ -448,7 +478,7 @@ fn bad_pushes_are_rejected_with_reasons_while_predictions_continue() {
     assert_eq!(last.targets[3].mean, want[3].0);
     // The good push is still accepted afterwards.
     assert_eq!(
-        push_posterior(&bus, good, Duration::from_secs(30)).unwrap(),
+        push_posterior(&bus, good, Some(&key()), Duration::from_secs(30)).unwrap(),
         PushOutcome::Accepted { version: 6 }
     );
     twin.stop().unwrap();
@@ -462,6 +492,7 @@ fn killed_twin_resumes_the_last_accepted_version_and_a_plant_restart_is_a_gap() 
     let model = dir.path().join("model.safetensors");
     let state = dir.path().join("state");
     std::fs::write(&model, posterior_bytes(1)).unwrap();
+    let trusted = trusted_key_file(dir.path());
     let spawn_twin = || {
         Daemon(
             Command::new(env!("CARGO_BIN_EXE_twin"))
@@ -470,6 +501,8 @@ fn killed_twin_resumes_the_last_accepted_version_and_a_plant_restart_is_a_gap() 
                     model.to_str().unwrap(),
                     "--state-dir",
                     state.to_str().unwrap(),
+                    "--trusted-key",
+                    trusted.to_str().unwrap(),
                     "--connect",
                     &ep(port),
                     "--site",
@@ -490,7 +523,13 @@ fn killed_twin_resumes_the_last_accepted_version_and_a_plant_restart_is_a_gap() 
     let p = preds_sub.recv_timeout(T).expect("predictions flow");
     assert_eq!(p.posterior_version, 1);
     assert_eq!(
-        push_posterior(&bus, posterior_bytes(3), Duration::from_secs(30)).unwrap(),
+        push_posterior(
+            &bus,
+            posterior_bytes(3),
+            Some(&key()),
+            Duration::from_secs(30)
+        )
+        .unwrap(),
         PushOutcome::Accepted { version: 3 }
     );
     let start = Instant::now();
@@ -521,7 +560,13 @@ fn killed_twin_resumes_the_last_accepted_version_and_a_plant_restart_is_a_gap() 
     assert_eq!(first_after.posterior_version, 3);
     // An older push is still refused after the restart.
     assert!(matches!(
-        push_posterior(&bus, posterior_bytes(2), Duration::from_secs(30)).unwrap(),
+        push_posterior(
+            &bus,
+            posterior_bytes(2),
+            Some(&key()),
+            Duration::from_secs(30)
+        )
+        .unwrap(),
         PushOutcome::Rejected { .. }
     ));
 

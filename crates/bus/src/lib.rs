@@ -9,6 +9,7 @@
 //! - [`session`]: zenoh session setup (loopback peer hub + client spokes by default,
 //!   `--listen`, `--connect`, `--config` overrides).
 //! - [`pubsub`]: typed publishers and subscriptions over a [`Bus`].
+//! - [`signing`]: ed25519 signatures of posteriors and the twin's trusted keys.
 //! - [`mcap_io`]: the MCAP recorder, reader and replayer.
 //!
 //! ```no_run
@@ -30,6 +31,7 @@ pub mod msg;
 pub mod pubsub;
 pub mod schema;
 pub mod session;
+pub mod signing;
 
 pub use error::{BusError, DecodeError};
 pub use keys::{DEFAULT_SITE, Keys};

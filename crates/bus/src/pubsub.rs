@@ -17,6 +17,7 @@ use crate::error::BusError;
 use crate::keys::Keys;
 use crate::msg::{BusMessage, PosteriorReply, PushOutcome};
 use crate::session::{Role, SessionConfig, open};
+use crate::signing::PosteriorSignature;
 
 /// A session with its site keys and decoder.
 #[derive(Debug, Clone)]
@@ -54,9 +55,12 @@ impl Bus {
     /// Push a posterior (safetensors bytes) to the twin's `twin/posterior` queryable and wait
     /// up to `timeout` for its answer: accepted with the version now serving, or rejected
     /// with the reason (the old posterior keeps serving). No twin answering is an error.
+    /// `signature` travels as the query's attachment ([`crate::signing`]); the twin refuses
+    /// a push without a signature by a key it trusts.
     pub fn push_posterior(
         &self,
         bytes: Vec<u8>,
+        signature: Option<&PosteriorSignature>,
         timeout: Duration,
     ) -> Result<PushOutcome, BusError> {
         let key = self.keys.twin_posterior();
@@ -67,10 +71,11 @@ impl Bus {
         // A push must not queue behind (or, with the default Drop policy, be dropped by) a
         // link saturated with measurements at --speed max: its own priority lane, and block
         // rather than drop.
-        let replies = self
-            .session
-            .get(key.clone())
-            .payload(bytes)
+        let mut get = self.session.get(key.clone()).payload(bytes);
+        if let Some(sig) = signature {
+            get = get.attachment(sig.to_json());
+        }
+        let replies = get
             .timeout(timeout)
             .congestion_control(CongestionControl::Block)
             .priority(Priority::InteractiveHigh)

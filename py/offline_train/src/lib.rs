@@ -322,19 +322,26 @@ impl PyPosterior {
 
 /// Push a posterior to a running twin and return the version it now serves.
 ///
-/// `path_or_bytes`: a safetensors file path or its bytes. Connects to `connect` (a zenoh
+/// `path_or_bytes`: a safetensors file path or its bytes. `signature`: the signature document
+/// (`bus::signing::PosteriorSignature` JSON, what `offline_train.signing.sign` returns), sent
+/// as the query's attachment; the twin rejects an unsigned push. Connects to `connect` (a zenoh
 /// endpoint, `tcp/HOST:PORT`), queries `gaslift/<site>/twin/posterior` and waits up to
 /// `timeout_s` for the answer. Raises `PushRejected` with the twin's reason, `TimeoutError`
 /// when nothing listens at `connect` or no twin answers, `NativeError` otherwise.
 #[pyfunction]
-#[pyo3(signature = (path_or_bytes, connect = bus::DEFAULT_ENDPOINT, site = bus::DEFAULT_SITE, timeout_s = 10.0))]
+#[pyo3(signature = (path_or_bytes, connect = bus::DEFAULT_ENDPOINT, site = bus::DEFAULT_SITE, timeout_s = 10.0, signature = None))]
 fn push_posterior(
     py: Python<'_>,
     path_or_bytes: &Bound<'_, PyAny>,
     connect: &str,
     site: &str,
     timeout_s: f64,
+    signature: Option<&[u8]>,
 ) -> PyResult<u64> {
+    let signature = signature
+        .map(bus::signing::PosteriorSignature::from_json)
+        .transpose()
+        .map_err(err)?;
     if !(timeout_s.is_finite() && timeout_s > 0.0) {
         return Err(err(format!("timeout_s must be positive, got {timeout_s}")));
     }
@@ -351,7 +358,7 @@ fn push_posterior(
     let keys = bus::Keys::new(site).map_err(err)?;
     let outcome = py.detach(|| -> Result<bus::msg::PushOutcome, bus::BusError> {
         let session = bus::open_tool(connect, timeout)?;
-        bus::Bus::from_session(session, keys).push_posterior(bytes, timeout)
+        bus::Bus::from_session(session, keys).push_posterior(bytes, signature.as_ref(), timeout)
     });
     match outcome {
         Ok(bus::msg::PushOutcome::Accepted { version }) => Ok(version),

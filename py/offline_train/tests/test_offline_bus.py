@@ -6,8 +6,10 @@ import time
 
 import numpy as np
 import pytest
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from offline_train import band as bandmod
-from offline_train import export, narx
+from offline_train import bus, export, narx, signing
 from offline_train.bus import PushRejected, parse_reply, push_posterior
 
 zenoh = pytest.importorskip("zenoh")
@@ -44,7 +46,8 @@ def _posterior(version: int, nan: bool = False) -> bytes:
     return blob
 
 
-def test_push_posterior_round_trip() -> None:
+def test_push_posterior_round_trip(tmp_path) -> None:
+    key = signing.generate(tmp_path / "k.pem", tmp_path / "k.pub.pem")
     port = _free_port()
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -55,6 +58,15 @@ def test_push_posterior_round_trip() -> None:
 
     def handler(query) -> None:
         try:
+            # The signature travels as the attachment; check it as the twin does.
+            doc = json.loads(query.attachment.to_bytes()) if query.attachment is not None else None
+            if doc is None:
+                raise ValueError("unsigned posterior")
+            pub = Ed25519PublicKey.from_public_bytes(bytes.fromhex(doc["public_key"]))
+            try:
+                pub.verify(bytes.fromhex(doc["signature"]), query.payload.to_bytes())
+            except InvalidSignature:
+                raise ValueError("bad signature") from None
             p = native.Posterior.from_bytes(query.payload.to_bytes())
             v = json.loads(p.spec_json)["version"]
             if v <= serving["version"]:
@@ -69,13 +81,20 @@ def test_push_posterior_round_trip() -> None:
         q = session.declare_queryable("gaslift/lab/twin/posterior", handler)
         time.sleep(0.3)
         ep = f"tcp/127.0.0.1:{port}"
-        assert push_posterior(_posterior(5), connect=ep) == 5
+        # Signed with a key object through the Rust client, and with the key file through
+        # a Python session.
+        assert push_posterior(_posterior(5), connect=ep, signing_key=key) == 5
+        with zenoh.open(bus._session_config(ep)) as s2:
+            time.sleep(0.3)
+            assert push_posterior(_posterior(6), connect=ep, session=s2, signing_key=tmp_path / "k.pem") == 6
+        with pytest.raises(PushRejected, match="unsigned"):
+            push_posterior(_posterior(7), connect=ep)
         with pytest.raises(PushRejected, match="not newer"):
-            push_posterior(_posterior(4), connect=ep)
+            push_posterior(_posterior(4), connect=ep, signing_key=key)
         with pytest.raises(PushRejected, match=r"(?i)finite|nan"):
-            push_posterior(_posterior(9, nan=True), connect=ep)
+            push_posterior(_posterior(9, nan=True), connect=ep, signing_key=key)
         q.undeclare()
-    assert serving["version"] == 5
+    assert serving["version"] == 6
 
 
 def test_native_push_reports_a_missing_hub_and_a_missing_twin(tmp_path) -> None:

@@ -18,7 +18,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from offline_train import doe, export, msgs, narx, serve
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+from offline_train import doe, export, msgs, narx, serve, signing
 from safetensors.numpy import load as st_load
 
 native = pytest.importorskip("offline_train._native")
@@ -273,8 +275,21 @@ def test_config_errors_name_the_field(tmp_path: Path) -> None:
         serve.load_config("nope")
 
 
-def test_queue_supersedes_and_reports_malformed(quick: serve.OnlineConfig) -> None:
-    svc = serve.Service("tcp/127.0.0.1:1", "lab", MODEL, quick, progress=lambda _s: None)
+@pytest.fixture(scope="module")
+def key_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A trainer key pair for this module (the twin's trusted key is ``.pub.pem`` beside it)."""
+    d = tmp_path_factory.mktemp("keys")
+    signing.generate(d / "trainer.key.pem", d / "trainer.pub.pem")
+    return d / "trainer.key.pem"
+
+
+def test_service_needs_its_signing_key(quick: serve.OnlineConfig, tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"signing key .*nope\.pem.*secure -- init"):
+        serve.Service("tcp/127.0.0.1:1", "lab", MODEL, quick, signing_key=tmp_path / "nope.pem")
+
+
+def test_queue_supersedes_and_reports_malformed(quick: serve.OnlineConfig, key_path: Path) -> None:
+    svc = serve.Service("tcp/127.0.0.1:1", "lab", MODEL, quick, progress=lambda _s: None, signing_key=key_path)
 
     def sample(obj) -> SimpleNamespace:
         b = obj if isinstance(obj, bytes) else json.dumps(obj).encode()
@@ -329,12 +344,19 @@ class FakeTwin:
         blob = query.payload.to_bytes()
         self.pushes.append(blob)
         try:
+            # As the twin does: the attachment must be an ed25519 signature of the bytes.
+            if query.attachment is None:
+                raise ValueError("unsigned posterior")
+            doc = json.loads(query.attachment.to_bytes())
+            Ed25519PublicKey.from_public_bytes(bytes.fromhex(doc["public_key"])).verify(
+                bytes.fromhex(doc["signature"]), blob
+            )
             v = json.loads(native.Posterior.from_bytes(blob).spec_json)["version"]
             if self.reject_first and len(self.pushes) == 1:
                 raise ValueError("smoke prediction failed (test)")
             out = {"status": "accepted", "version": v}
-        except (ValueError, native.NativeError) as e:
-            out = {"status": "rejected", "reason": str(e)}
+        except (ValueError, native.NativeError, InvalidSignature) as e:
+            out = {"status": "rejected", "reason": str(e) or type(e).__name__}
         query.reply(query.key_expr, json.dumps({"schema_version": 1, "outcome": out}))
 
     def put(self, rel: str, payload: bytes) -> None:
@@ -357,11 +379,13 @@ class FakeTwin:
         self.session.close()
 
 
-def test_service_over_zenoh_reports_rejection_and_pushes(quick: serve.OnlineConfig, parent: bytes) -> None:
+def test_service_over_zenoh_reports_rejection_and_pushes(
+    quick: serve.OnlineConfig, parent: bytes, key_path: Path
+) -> None:
     site = f"svc{os.getpid()}"
     twin = FakeTwin(site, reject_first=True)
     lines: list[str] = []
-    svc = serve.Service(twin.endpoint, site, MODEL, quick, progress=lines.append)
+    svc = serve.Service(twin.endpoint, site, MODEL, quick, progress=lines.append, signing_key=key_path)
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     try:
@@ -400,13 +424,14 @@ def _python_env() -> dict[str, str]:
     return {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
-def test_cli_serve_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
+def test_cli_serve_exits_cleanly_on_sigterm(tmp_path: Path, key_path: Path) -> None:
     site = f"sig{os.getpid()}"
     twin = FakeTwin(site)
     proc = subprocess.Popen(
         [
             *(sys.executable, "-m", "offline_train", "serve"),
             *("--connect", twin.endpoint, "--site", site, "--model", str(MODEL), "--config", "quick"),
+            *("--signing-key", str(key_path)),
         ],
         cwd=tmp_path,
         env=_python_env(),
@@ -427,12 +452,12 @@ def test_cli_serve_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
 
 @SLOW
 @pytest.mark.parametrize("mode", ["offline_doe", "process_data"])
-def test_turnaround_under_60_s(mode: str, tmp_path: Path) -> None:
+def test_turnaround_under_60_s(mode: str, tmp_path: Path, key_path: Path) -> None:
     """The service's target: request to push under 60 s (300 x 100 s DoE, or 5000 samples)."""
     site = f"ta{os.getpid()}"
     twin = FakeTwin(site)
     cfg = serve.load_config("online")
-    svc = serve.Service(twin.endpoint, site, MODEL, cfg, once=True, workdir=tmp_path)
+    svc = serve.Service(twin.endpoint, site, MODEL, cfg, once=True, workdir=tmp_path, signing_key=key_path)
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     try:

@@ -16,6 +16,7 @@ def push_posterior(
     connect: str = "tcp/127.0.0.1:7447",
     site: str = "lab",
     timeout_s: float = 10.0,
+    signature: bytes | None = None,
 ) -> int:
     """Push a posterior to the twin's ``twin/posterior`` queryable; the version now serving.
 

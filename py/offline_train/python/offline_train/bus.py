@@ -64,27 +64,37 @@ def push_posterior(
     site: str = "lab",
     timeout_s: float = 10.0,
     session=None,
+    signing_key=None,
 ) -> int:
     """Send a posterior to ``gaslift/<site>/twin/posterior``; return the accepted version.
 
     ``session``: an open ``zenoh.Session`` to push through (a long-running caller such as the
     online service keeps one, with its routes already known); ``None``: the Rust client
     connects to ``connect`` for this push (``ConnectionError`` when nothing listens there).
+    ``signing_key``: an ``Ed25519PrivateKey`` or the path of its PEM file
+    (``offline_train.signing``); the twin rejects an unsigned push, so ``None`` is only for
+    showing that it does.
     """
     data = path_or_bytes if isinstance(path_or_bytes, bytes) else Path(path_or_bytes).read_bytes()
     key = f"gaslift/{site}/twin/posterior"
+    sig = None
+    if signing_key is not None:
+        from . import signing
+
+        sk = signing.load_key(signing_key) if isinstance(signing_key, (str, Path)) else signing_key
+        sig = signing.sign(data, sk)
     if session is not None:
-        return _push(session, key, data, timeout_s, connect)
+        return _push(session, key, data, timeout_s, connect, sig)
     from . import _native
 
     try:
-        return _native.push_posterior(data, connect=connect, site=site, timeout_s=timeout_s)
+        return _native.push_posterior(data, connect=connect, site=site, timeout_s=timeout_s, signature=sig)
     except _native.PushRejected as e:
         raise PushRejected(str(e)) from None
 
 
-def _push(session, key: str, data: bytes, timeout_s: float, connect: str) -> int:
-    for reply in session.get(key, payload=data, timeout=timeout_s):
+def _push(session, key: str, data: bytes, timeout_s: float, connect: str, sig: bytes | None = None) -> int:
+    for reply in session.get(key, payload=data, timeout=timeout_s, attachment=sig):
         if reply.ok is not None:
             return parse_reply(reply.ok.payload.to_bytes())
         raise PushRejected(reply.err.payload.to_string())

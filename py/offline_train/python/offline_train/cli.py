@@ -28,6 +28,17 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("file", type=Path)
     q.add_argument("--connect", default="tcp/127.0.0.1:7447")
     q.add_argument("--site", default="lab")
+    q.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        help="PEM ed25519 key to sign with (default state/keys/trainer.key.pem)",
+    )
+    q = sub.add_parser("sign", help="write FILE.sig, the signature the twin checks, beside a posterior file")
+    q.add_argument("file", type=Path)
+    q.add_argument(
+        "--signing-key", type=Path, default=None, help="PEM ed25519 key (default state/keys/trainer.key.pem)"
+    )
     q = sub.add_parser("serve", help="online learning: answer the twin's retrain requests with new posteriors")
     q.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh endpoint (peer, no listen, no scouting)")
     q.add_argument("--site", default="lab")
@@ -35,6 +46,18 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--config", default="online", help="TOML file, or 'online' / 'quick' for the packaged ones")
     q.add_argument("--once", action="store_true", help="exit after the first request (exit code 1 if it failed)")
     q.add_argument("--workdir", type=Path, default=None, help="also write each new posterior and its provenance here")
+    q.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        help="PEM ed25519 key the pushes are signed with (default state/keys/trainer.key.pem)",
+    )
+    q.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        help="zenoh JSON5 config (TLS, roles; docs/SECURITY.md) instead of --connect",
+    )
     q = sub.add_parser("scenario-figure", help="the paper's scenario figure from a scenario run folder")
     q.add_argument("--run", type=Path, required=True, help="folder with trace.csv, events.json, scorecard.json")
     q.add_argument("--out", type=Path, default=None, help="output PNG (default RUN/scenario.png)")
@@ -77,7 +100,16 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "serve":
             from .serve import serve
 
-            return serve(args.connect, args.site, args.model, args.config, args.once, args.workdir)
+            return serve(
+                args.connect,
+                args.site,
+                args.model,
+                args.config,
+                args.once,
+                args.workdir,
+                signing_key=args.signing_key,
+                zenoh_config=args.zenoh_config,
+            )
         if args.cmd == "scenario-figure":
             from .scenario_figure import scenario_figure
 
@@ -96,8 +128,18 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.cmd == "push":
             from .bus import push_posterior
+            from .signing import DEFAULT_SIGNING_KEY
 
-            print(f"accepted version {push_posterior(args.file, connect=args.connect, site=args.site)}")
+            key = args.signing_key or DEFAULT_SIGNING_KEY
+            print(
+                f"accepted version {push_posterior(args.file, connect=args.connect, site=args.site, signing_key=key)}"
+            )
+            return 0
+        if args.cmd == "sign":
+            from . import signing
+
+            key = signing.load_key(args.signing_key or signing.DEFAULT_SIGNING_KEY)
+            print(f"wrote {signing.sign_file(args.file, key)}")
             return 0
         cfg = configmod.load(args.config)
         run = args.run or Path("runs") / cfg.name

@@ -693,8 +693,16 @@ class Service:
         once: bool = False,
         workdir: str | Path | None = None,
         progress: Progress | None = None,
+        signing_key: str | Path | None = None,
+        zenoh_config: str | Path | None = None,
     ) -> None:
+        from . import signing
+
         self.connect, self.site, self.cfg, self.once = connect, site, cfg, once
+        # The twin takes only signed posteriors: a missing key fails here, naming the file,
+        # rather than after the first training.
+        self.signing_key = signing.load_key(signing_key or signing.DEFAULT_SIGNING_KEY)
+        self.zenoh_config = None if zenoh_config is None else Path(zenoh_config)
         self.workdir = None if workdir is None else Path(workdir)
         self.say = progress or say
         p = Path(model)
@@ -764,9 +772,14 @@ class Service:
         rc = 0
         try:
             try:
-                session_cm = zenoh.open(bus._session_config(self.connect))
+                if self.zenoh_config is not None:
+                    conf = zenoh.Config.from_file(str(self.zenoh_config))
+                else:
+                    conf = bus._session_config(self.connect)
+                session_cm = zenoh.open(conf)
             except Exception as e:  # zenoh.ZError: no endpoint, bad config
-                raise RuntimeError(f"zenoh session to {self.connect}: {e}") from e
+                where = self.zenoh_config or self.connect
+                raise RuntimeError(f"zenoh session to {where}: {e}") from e
             with session_cm as session:
                 pub = session.declare_publisher(self.key("trainer/status"))
                 subs = [
@@ -823,7 +836,12 @@ class Service:
                 (self.workdir / f"{stem}.json").write_text(json.dumps(res.spec["provenance"], indent=2))
             tp = time.perf_counter()
             version = bus.push_posterior(
-                res.blob, self.connect, self.site, timeout_s=self.cfg.service.push_timeout_s, session=session
+                res.blob,
+                self.connect,
+                self.site,
+                timeout_s=self.cfg.service.push_timeout_s,
+                session=session,
+                signing_key=self.signing_key,
             )
             with self._cv:
                 self._current, self._current_src = res.blob, f"pushed v{version}"
@@ -856,5 +874,16 @@ def serve(
     config: str | Path = "online",
     once: bool = False,
     workdir: str | Path | None = None,
+    signing_key: str | Path | None = None,
+    zenoh_config: str | Path | None = None,
 ) -> int:
-    return Service(connect, site, model, load_config(config), once=once, workdir=workdir).run()
+    return Service(
+        connect,
+        site,
+        model,
+        load_config(config),
+        once=once,
+        workdir=workdir,
+        signing_key=signing_key,
+        zenoh_config=zenoh_config,
+    ).run()
