@@ -15,6 +15,7 @@ pub mod record_report;
 pub mod replay;
 pub mod scenario_report;
 pub mod scenario_run;
+pub mod secure;
 pub mod sensitivity;
 pub mod simulate;
 pub mod table;

@@ -2,8 +2,9 @@
 //! measures publish-to-receive latency from the send time the plant attaches to each sample
 //! (same host, same clock), checks sequence continuity, and prints the figures.
 //!
-//! `cargo run --release -p bus --example meas_latency -- PORT SITE [IDLE_S]`
-//! It ends after IDLE_S seconds (default 3) without a sample, once samples have arrived.
+//! `cargo run --release -p bus --example meas_latency -- PORT|CONFIG.json5 SITE [IDLE_S]`
+//! (a port: the loopback spoke; a file: that zenoh config, e.g. a role of the authenticated
+//! bus). It ends after IDLE_S seconds (default 3) without a sample, once samples have arrived.
 
 use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
@@ -15,15 +16,21 @@ use zenoh::Wait;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    let port: u16 = args
+    let target = args
         .get(1)
-        .ok_or("usage: meas_latency PORT SITE [IDLE_S]")?
-        .parse()?;
+        .ok_or("usage: meas_latency PORT|CONFIG SITE [IDLE_S]")?;
+    let opts = match target.parse::<u16>() {
+        Ok(port) => SessionConfig::spoke_to_port(port),
+        Err(_) => SessionConfig {
+            config_file: Some(target.into()),
+            ..SessionConfig::default()
+        },
+    };
     let site = args
         .get(2)
-        .ok_or("usage: meas_latency PORT SITE [IDLE_S]")?;
+        .ok_or("usage: meas_latency PORT|CONFIG SITE [IDLE_S]")?;
     let idle = Duration::from_secs_f64(args.get(3).map_or(Ok(3.0), |s| s.parse())?);
-    let session = bus::session::open(&SessionConfig::spoke_to_port(port), Role::Spoke)?;
+    let session = bus::session::open(&opts, Role::Spoke)?;
     let keys = bus::Keys::new(site)?;
     let (tx, rx) = std::sync::mpsc::sync_channel::<(u64, u64, Vec<u8>)>(1 << 20);
     let _sub = session
