@@ -58,9 +58,9 @@ async fn snapshot(State(s): State<Arc<Shared>>) -> Response {
 
 async fn config(State(s): State<Arc<Shared>>) -> Response {
     let body = serde_json::json!({
-        "site": s.bus.keys().site(),
+        "site": s.keys.site(),
         "window_s": s.settings.window_s,
-        "controls_enabled": s.cmd_pub.is_some(),
+        "controls_enabled": s.controls_enabled,
     });
     json(StatusCode::OK, body.to_string())
 }
@@ -75,7 +75,7 @@ fn error(status: StatusCode, reason: impl Into<String>) -> Response {
 /// `POST /api/cmd`: a `PlantCmd` (JSON, its schema) relayed to `plant/cmd`. The plant checks
 /// the values and answers on `plant/status`; this only checks the shape.
 async fn cmd(State(s): State<Arc<Shared>>, body: Bytes) -> Response {
-    if s.cmd_pub.is_none() {
+    if !s.controls_enabled {
         return error(StatusCode::FORBIDDEN, CONTROLS_OFF);
     }
     let cmd: PlantCmd = match bus::codec::decode(&body) {

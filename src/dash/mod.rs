@@ -27,14 +27,15 @@ use std::future::IntoFuture;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
+use bus::codec::Decoder;
 use bus::msg::{
     Cognitive, Decision, Meas, PlantCmd, PlantStatus, Pred, RetrainRequest, TwinStatus,
 };
-use bus::{Bus, DecodeError, Role, SessionConfig};
+use bus::{Bus, DecodeError, Keys, Role, SessionConfig};
 use serde::Deserialize;
 use zenoh::Wait;
 
@@ -186,8 +187,11 @@ pub(crate) struct Shared {
     inner: Mutex<Inner>,
     tx: tokio::sync::broadcast::Sender<Arc<str>>,
     messages: AtomicU64,
-    bus: Bus,
-    cmd_pub: Option<bus::Publisher<PlantCmd>>,
+    keys: Keys,
+    decoder: Decoder,
+    /// Set once the bus is up (the page is served before: the dashboard never waits on it).
+    cmd_pub: OnceLock<bus::Publisher<PlantCmd>>,
+    controls_enabled: bool,
     settings: DashFileConfig,
 }
 
@@ -207,10 +211,10 @@ impl Shared {
     /// Handle one sample from `gaslift/<site>/**`.
     fn on_sample(&self, key: &str, payload: &[u8]) {
         self.messages.fetch_add(1, Ordering::Relaxed);
-        let Some(topic) = self.bus.keys().topic_of(key) else {
+        let Some(topic) = self.keys.topic_of(key) else {
             return;
         };
-        let d = self.bus.decoder();
+        let d = &self.decoder;
         let now = Instant::now();
         let mut g = self.lock();
         let inner = &mut *g;
@@ -278,7 +282,7 @@ impl Shared {
 
     /// The status update: the window's panels plus counters and ages, filled in now.
     fn status_json(&self) -> String {
-        let counters = self.bus.decoder().snapshot();
+        let counters = self.decoder.snapshot();
         let messages = self.messages.load(Ordering::Relaxed);
         let mut g = self.lock();
         let now = Instant::now();
@@ -314,8 +318,11 @@ impl Shared {
 
     /// Relay an operator command (already decoded and validated against its schema).
     pub(crate) fn send_cmd(&self, cmd: &PlantCmd) -> Result<(), String> {
-        let Some(p) = &self.cmd_pub else {
+        if !self.controls_enabled {
             return Err(CONTROLS_OFF.into());
+        }
+        let Some(p) = self.cmd_pub.get() else {
+            return Err("waiting for the bus: the command was not sent".into());
         };
         p.put(cmd).map_err(|e| e.to_string())
     }
@@ -324,36 +331,29 @@ impl Shared {
 /// The answer to a command when controls are off.
 pub(crate) const CONTROLS_OFF: &str = "controls are disabled: the dashboard is read-only unless [controls] enabled = true in its config";
 
-/// Run the dashboard until `shutdown` is set. `on_bound` is called with the address served
-/// once the HTTP listener is bound.
-pub fn run_dash(
-    config: &DashConfig,
-    shutdown: Arc<AtomicBool>,
-    on_bound: impl FnOnce(SocketAddr) + Send + 'static,
+/// The endpoints a session config connects to, for people.
+fn describe_endpoints(s: &SessionConfig) -> String {
+    match (&s.config_file, s.connect.is_empty()) {
+        (_, false) => s.connect.join(", "),
+        (Some(f), true) => format!("as in {}", f.display()),
+        (None, true) => bus::DEFAULT_ENDPOINT.to_string(),
+    }
+}
+
+/// Open the bus (waiting for the hub), subscribe, and keep the subscription until `stop`.
+fn connect_bus(
+    shared: &Arc<Shared>,
+    session: &SessionConfig,
+    site: &str,
+    stop: &AtomicBool,
 ) -> anyhow::Result<()> {
-    config.settings.validate()?;
-    let bus = Bus::open(&config.session, Role::Spoke, &config.site).context("opening the bus")?;
-    let cmd_pub = if config.settings.controls.enabled {
-        tracing::warn!("operator controls are ENABLED: commands from the page go to plant/cmd");
-        Some(bus.publisher::<PlantCmd>()?)
-    } else {
-        None
-    };
-    let (tx, _) = tokio::sync::broadcast::channel(config.settings.stream_capacity);
-    let shared = Arc::new(Shared {
-        inner: Mutex::new(Inner {
-            window: Window::new(config.settings.window_s),
-            seen: [None; SOURCES],
-        }),
-        tx,
-        messages: AtomicU64::new(0),
-        bus: bus.clone(),
-        cmd_pub,
-        settings: config.settings.clone(),
-    });
+    let bus = Bus::open(session, Role::Spoke, site).context("opening the bus")?;
+    if shared.controls_enabled {
+        let _ = shared.cmd_pub.set(bus.publisher::<PlantCmd>()?);
+    }
     let all = bus.keys().all();
     let _sub = {
-        let shared = Arc::clone(&shared);
+        let shared = Arc::clone(shared);
         bus.session()
             .declare_subscriber(all.clone())
             .callback(move |sample| {
@@ -364,7 +364,67 @@ pub fn run_dash(
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to {all}: {e}"))?
     };
+    shared.lock().window.status.bus_waiting = None;
     tracing::info!("dash: listening to {all}");
+    while !stop.load(Ordering::SeqCst) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Ok(())
+}
+
+/// Run the dashboard until `shutdown` is set. `on_bound` is called with the address served
+/// once the HTTP listener is bound.
+pub fn run_dash(
+    config: &DashConfig,
+    shutdown: Arc<AtomicBool>,
+    on_bound: impl FnOnce(SocketAddr) + Send + 'static,
+) -> anyhow::Result<()> {
+    config.settings.validate()?;
+    let keys = Keys::new(&config.site)?;
+    let controls_enabled = config.settings.controls.enabled;
+    if controls_enabled {
+        tracing::warn!("operator controls are ENABLED: commands from the page go to plant/cmd");
+    }
+    let (tx, _) = tokio::sync::broadcast::channel(config.settings.stream_capacity);
+    let mut window = Window::new(config.settings.window_s);
+    let waiting = format!(
+        "waiting for the bus ({})",
+        describe_endpoints(&config.session)
+    );
+    window.status.bus_waiting = Some(waiting.clone());
+    let shared = Arc::new(Shared {
+        inner: Mutex::new(Inner {
+            window,
+            seen: [None; SOURCES],
+        }),
+        tx,
+        messages: AtomicU64::new(0),
+        keys,
+        decoder: Decoder::new(),
+        cmd_pub: OnceLock::new(),
+        controls_enabled,
+        settings: config.settings.clone(),
+    });
+    // The bus on a thread of its own: a spoke's open waits for the hub, and the page must be
+    // served (saying "waiting for the bus") meanwhile. zenoh reconnects it after a hub restart.
+    tracing::info!("dash: {waiting}");
+    {
+        let shared = Arc::clone(&shared);
+        let (session, site, stop) = (
+            config.session.clone(),
+            config.site.clone(),
+            Arc::clone(&shutdown),
+        );
+        std::thread::Builder::new()
+            .name("dash-bus".into())
+            .spawn(move || {
+                if let Err(e) = connect_bus(&shared, &session, &site, &stop) {
+                    tracing::error!("dash: the bus: {e:#}");
+                    shared.lock().window.status.bus_waiting = Some(format!("bus error: {e:#}"));
+                }
+            })
+            .context("starting the bus thread")?;
+    }
 
     // Two workers are plenty for a few pages; zenoh keeps its own runtime.
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -225,6 +225,9 @@ pub struct StatusView {
     pub messages: u64,
     /// Age of the newest message per source [ms], `null` when never seen.
     pub age_ms: Ages,
+    /// Why there is no bus yet ("waiting for the bus (tcp/127.0.0.1:7447)"); `null` once
+    /// connected.
+    pub bus_waiting: Option<String>,
 }
 
 /// Age of the newest message per source [ms].

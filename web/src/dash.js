@@ -142,6 +142,7 @@ function connState() {
   if (!st.sseOpen) return "down";
   const s = st.status;
   if (!s || Date.now() - st.statusAt > STALE_MS) return "stale";
+  if (s.bus_waiting) return "waiting";
   if (s.age_ms.meas == null || s.age_ms.meas > STALE_MS) return "stale";
   return "live";
 }
@@ -332,6 +333,7 @@ function redrawPanels() {
   const age = s?.age_ms?.meas;
   text("conn-text", state === "live" ? "live"
     : state === "down" ? "dashboard unreachable (reconnecting)"
+      : state === "waiting" ? s.bus_waiting
       : age == null ? "no plant data yet" : `no plant data for ${(age / 1000).toFixed(1)} s`);
   if (s) {
     text("plant-time", fmt(s.max_x, 6));

@@ -24,6 +24,8 @@
 //! `--listen`/`--connect` still apply on top of a file.
 
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use zenoh::Wait;
@@ -147,11 +149,46 @@ pub fn zenoh_config(opts: &SessionConfig, role: Role) -> Result<zenoh::Config, B
 }
 
 /// Open a session for `role` with `opts`.
+///
+/// A spoke's open waits for the hub; it says so (a warning after 1 s, again every 10 s, and
+/// a line when it connects), so that a daemon started before its hub is never silent.
 pub fn open(opts: &SessionConfig, role: Role) -> Result<zenoh::Session, BusError> {
     let cfg = zenoh_config(opts, role)?;
-    zenoh::open(cfg)
+    let target = cfg
+        .get_json("connect/endpoints")
+        .unwrap_or_else(|_| "?".into());
+    let opened = Arc::new(AtomicBool::new(false));
+    let waited = Arc::new(AtomicBool::new(false));
+    {
+        let (opened, waited, target) = (Arc::clone(&opened), Arc::clone(&waited), target.clone());
+        // A plain thread, not zenoh's runtime: the open itself may be what blocks it.
+        let _ = std::thread::Builder::new()
+            .name("bus-open-watch".into())
+            .spawn(move || {
+                let start = std::time::Instant::now();
+                let mut next = Duration::from_secs(1);
+                while !opened.load(Ordering::SeqCst) {
+                    if start.elapsed() >= next {
+                        waited.store(true, Ordering::SeqCst);
+                        tracing::warn!(
+                            "waiting for the hub at {target} for {:.0} s (start the plant, a replay \
+                             or `hub`; this process connects as soon as one listens)",
+                            start.elapsed().as_secs_f64()
+                        );
+                        next += Duration::from_secs(10);
+                    }
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            });
+    }
+    let r = zenoh::open(cfg)
         .wait()
-        .map_err(|e| BusError::zenoh("open session", e))
+        .map_err(|e| BusError::zenoh("open session", e));
+    opened.store(true, Ordering::SeqCst);
+    if r.is_ok() && waited.load(Ordering::SeqCst) {
+        tracing::info!("connected to the hub at {target}");
+    }
+    r
 }
 
 /// A short-lived client session for a tool (a posterior push): connects to `connect` and
