@@ -202,6 +202,7 @@ pub fn run_source(args: &SourceArgs, shutdown: Arc<AtomicBool>) -> anyhow::Resul
                     PlantEvent::Heartbeat {
                         samples_published: summary.samples,
                         sim_rate: (summary.samples - last_beat.1) as f64 * dt / wall,
+                        scenario: Some(format!("record {}", args.table.display())),
                     },
                 )?;
                 last_beat = (Instant::now(), summary.samples);

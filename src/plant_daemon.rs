@@ -620,6 +620,7 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
                 PlantEvent::Heartbeat {
                     samples_published: summary.samples,
                     sim_rate,
+                    scenario: Some(cfg.scenario.display().to_string()),
                 },
             )?;
             last_beat = (Instant::now(), summary.samples);

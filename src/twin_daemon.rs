@@ -19,8 +19,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use arc_swap::ArcSwap;
 use bus::msg::{
-    BusMessage, Cognitive, Forecast, LatencyStats, Meas, PosteriorReply, Pred, PushOutcome,
-    RetrainRequest, TargetForecast, TargetPred, TrainerStatus, TwinStatus,
+    BusMessage, Cognitive, Forecast, LatencyStats, Meas, PosteriorReply, PosteriorSummary, Pred,
+    PushOutcome, RetrainRequest, TargetForecast, TargetPred, TrainerStatus, TwinStatus,
 };
 use bus::signing::{PosteriorSignature, SigningKey, TrustedKeys};
 use bus::{Bus, Role, SessionConfig};
@@ -498,10 +498,20 @@ fn run_typed<T: Real>(
     let ctl = Bus::open(&config.session, Role::Spoke, &config.site)
         .context("opening the twin's control session")?;
     // Announce the serving posterior on the key so that recordings hold it.
+    // The summary of the posterior in force, repeated in every twin/status.
+    let summary: Arc<Mutex<Option<PosteriorSummary>>> = Arc::new(Mutex::new(None));
     let announce = {
         let session = ctl.session().clone();
         let key = posterior_key.clone();
+        let summary = Arc::clone(&summary);
         move |bytes: Vec<u8>| {
+            if let Ok(h) = crate::dash::window::read_posterior_header(&bytes) {
+                *summary.lock().unwrap_or_else(|e| e.into_inner()) = Some(PosteriorSummary {
+                    dtype: h.dtype,
+                    targets: h.targets,
+                    provenance: h.provenance,
+                });
+            }
             if let Err(e) = session.put(key.clone(), bytes).wait() {
                 tracing::warn!("announcing the serving posterior on {key}: {e}");
             }
@@ -685,6 +695,7 @@ fn run_typed<T: Real>(
                 pushes_rejected: counters.pushes_rejected.load(Ordering::Relaxed),
                 step_latency: LatencyStats::from_samples(&mut lat),
                 counters: bus.decoder().snapshot(),
+                posterior: summary.lock().unwrap_or_else(|e| e.into_inner()).clone(),
             };
             if let Err(e) = status_pub.put(&status) {
                 tracing::warn!("publishing twin/status: {e}");

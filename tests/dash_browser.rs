@@ -331,6 +331,9 @@ fn dashboard_in_a_real_browser() {
     page.step("marker swap v2");
     page.step("marker retrain rq-dash-1");
     page.step("decisions 4 (test decision 3)");
+    // What a user reads after the reload (a late joiner): distinct ticks, plain times, the
+    // posterior's dtype and the plant's scenario.
+    page.step("readable");
 
     let shot = Path::new(ROOT).join("target/artifacts/dash.png");
     page.step(&format!("screenshot {}", shot.display()));

@@ -506,11 +506,17 @@ impl Window {
     /// one seen is in force without a marker (it was not swapped in under our eyes).
     pub fn on_posterior(&mut self, mut info: PosteriorInfo, now_unix_ms: u64) -> Vec<Arc<str>> {
         let mut out = Vec::new();
-        if self
-            .posterior
-            .as_ref()
-            .is_some_and(|p| p.version == info.version)
+        if let Some(p) = self.posterior.as_mut()
+            && p.version == info.version
         {
+            // The version in force, known so far only from twin/status (no dtype, targets or
+            // provenance): fill in the details, keep when it came in, mark nothing.
+            if p.dtype.is_empty() && !info.dtype.is_empty() {
+                info.since_x = p.since_x;
+                info.since_unix_ms = p.since_unix_ms;
+                out.push(to_json(&Update::Posterior(&info)).into());
+                *p = info;
+            }
             return out;
         }
         let x = self.max_x;
@@ -529,9 +535,11 @@ impl Window {
     /// Plant status: kept for the status panel; a command result is remembered.
     pub fn on_plant_status(&mut self, s: PlantStatus) {
         match &s.event {
-            PlantEvent::Started { scenario, .. } => {
-                self.status.plant_scenario = Some(scenario.clone())
-            }
+            PlantEvent::Started { scenario, .. }
+            | PlantEvent::Heartbeat {
+                scenario: Some(scenario),
+                ..
+            } => self.status.plant_scenario = Some(scenario.clone()),
             PlantEvent::CmdAccepted { .. } | PlantEvent::CmdRejected { .. } => {
                 self.status.last_cmd = Some(s.event.clone())
             }
@@ -555,6 +563,24 @@ impl Window {
                 since_unix_ms: 0,
             };
             out = self.on_posterior(info, now_unix_ms);
+        }
+        // The status repeats the summary of the posterior in force: a late joiner learns its
+        // dtype, targets and provenance without having seen the announcement.
+        if let Some(sum) = &s.posterior
+            && let Some(p) = self.posterior.as_ref()
+            && p.version == s.posterior_version
+            && p.dtype.is_empty()
+        {
+            let info = PosteriorInfo {
+                version: p.version,
+                k: p.k,
+                dtype: sum.dtype.clone(),
+                targets: sum.targets.clone(),
+                provenance: sum.provenance.clone(),
+                since_x: p.since_x,
+                since_unix_ms: p.since_unix_ms,
+            };
+            out.extend(self.on_posterior(info, now_unix_ms));
         }
         self.status.twin = Some(s);
         out
@@ -650,6 +676,58 @@ mod tests {
         assert_eq!(x.first().copied(), Some(89.0));
         assert_eq!(x.last().copied(), Some(99.0));
         assert_eq!(w.len(), 11);
+    }
+
+    #[test]
+    fn a_late_joiner_learns_the_posterior_and_scenario_from_periodic_status() {
+        let mut w = Window::new(1000.0);
+        let status = |posterior| TwinStatus {
+            schema_version: 1,
+            twin_run_id: "t".into(),
+            plant_run_id: "r".into(),
+            seq: 9,
+            posterior_version: 3,
+            ensemble_size: 50,
+            samples_in: 10,
+            preds_out: 9,
+            gaps: 0,
+            pushes_accepted: 2,
+            pushes_rejected: 0,
+            step_latency: bus::msg::LatencyStats::default(),
+            counters: vec![],
+            posterior,
+        };
+        // An older twin's status (no summary): version and K only.
+        w.on_twin_status(status(None), 1);
+        assert_eq!(w.posterior.as_ref().unwrap().dtype, "");
+        // The summary fills in dtype, targets and provenance, without a swap marker.
+        let sum = bus::msg::PosteriorSummary {
+            dtype: "F32".into(),
+            targets: vec!["well1.q_l_lpm".into()],
+            provenance: serde_json::json!({"retrain_request_id": "rq-1"}),
+        };
+        let out = w.on_twin_status(status(Some(sum)), 2);
+        let p = w.posterior.as_ref().unwrap();
+        assert_eq!((p.version, p.dtype.as_str()), (3, "F32"));
+        assert_eq!(p.provenance["retrain_request_id"], "rq-1");
+        assert!(out.iter().all(|u| !u.contains("swapped in")), "{out:?}");
+        // The plant's heartbeat names the scenario for a dashboard that missed `started`.
+        w.on_plant_status(PlantStatus {
+            schema_version: 1,
+            run_id: "r".into(),
+            seq: 9,
+            t_s: 9.0,
+            event: bus::msg::PlantEvent::Heartbeat {
+                samples_published: 10,
+                sim_rate: 1.0,
+                scenario: Some("scenarios/scenario1.toml".into()),
+            },
+            counters: vec![],
+        });
+        assert_eq!(
+            w.status.plant_scenario.as_deref(),
+            Some("scenarios/scenario1.toml")
+        );
     }
 
     #[test]

@@ -15,6 +15,9 @@
 //                          `remember` and holds at least as many rows
 //   reload                 reload the page, wait until live, then `window_kept`
 //   cmd_forbidden          POST /api/cmd from the page: expect 403 (read-only default)
+//   readable               what a user reads is readable: no axis repeats a tick label, plant
+//                          times read "x = 41 s" (not "41.0000"), and the posterior's dtype and
+//                          the plant's scenario are shown when the snapshot has them
 //   screenshot PATH        full-page screenshot
 //   quit
 //
@@ -146,6 +149,28 @@ async function cmdForbidden() {
   return r;
 }
 
+async function readable() {
+  return waitFor("a readable page", new Function(`
+    const d = window.__dash;
+    const problems = [];
+    for (const c of d.axisLabels) {
+      c.axes.forEach((labels, i) => {
+        const shown = labels.filter((l) => l !== "");
+        if (new Set(shown).size !== shown.length) problems.push(c.id + " axis " + i + " repeats a tick: " + shown.join(" | "));
+      });
+    }
+    const text = document.body.innerText;
+    const padded = text.match(/x = -?\\d+\\.0000/);
+    if (padded) problems.push("padded time: " + padded[0]);
+    const shown = (id) => document.getElementById(id).textContent;
+    const po = d.posterior;
+    if (po && po.dtype && shown("post-dtype") !== po.dtype) problems.push("dtype shows " + shown("post-dtype") + ", snapshot " + po.dtype);
+    if (shown("plant-scenario") === "–") problems.push("scenario shows –");
+    if (!po || !po.dtype) problems.push("no dtype in the posterior " + JSON.stringify(po));
+    return { ok: problems.length === 0, problems, dtype: shown("post-dtype"), scenario: shown("plant-scenario"), since: shown("post-since") };
+  `));
+}
+
 async function screenshot(path) {
   mkdirSync(dirname(path), { recursive: true });
   await page.screenshot({ path, fullPage: true });
@@ -163,6 +188,7 @@ async function step(line) {
     case "window_kept": return windowKept();
     case "reload": return reload();
     case "cmd_forbidden": return cmdForbidden();
+    case "readable": return readable();
     case "screenshot": return screenshot(rest[0]);
     default: throw new Error(`unknown step ${JSON.stringify(line)}`);
   }

@@ -57,10 +57,28 @@ window.__dash = {
   get span() { return st.xs.length ? [st.xs[0], st.xs[st.xs.length - 1]] : null; },
   // Points drawn per chart (non-null values of the first series after x).
   get drawn() { return charts.map((c) => ({ id: c.id, points: c.points })); },
+  // The tick labels each chart's axes show now (uPlot's formatted values).
+  get axisLabels() { return charts.map((c) => ({ id: c.id, axes: c.u.axes.map((a) => (a._values || []).map(String)) })); },
 };
 
 const $ = (id) => document.getElementById(id);
 const fmt = (v, d = 4) => (v == null || !Number.isFinite(v) ? "–" : Number(v).toPrecision(d));
+// Plant time [s]: whole seconds as they are ("41 s", not "41.0000 s"), else one decimal more
+// than needed to tell 0.1-s samples apart.
+const fmtT = (v) => (v == null || !Number.isFinite(v) ? "–" : Number.isInteger(v) ? String(v) : Number(v).toFixed(2));
+// Axis ticks: as many decimals as the tick spacing needs, and more until no two ticks read
+// the same (a narrow band around 0.000349 or 1.01 must not print one value four times).
+function ticks(vals) {
+  const fin = vals.filter((v) => v != null && Number.isFinite(v));
+  if (fin.length < 2) return vals.map((v) => fmt(v, 3));
+  const step = Math.min(...fin.slice(1).map((v, i) => Math.abs(v - fin[i])).filter((d) => d > 0));
+  let dec = Number.isFinite(step) ? Math.max(0, Math.ceil(-Math.log10(step))) : 0;
+  for (; dec < 12; dec++) {
+    const txt = fin.map((v) => v.toFixed(dec));
+    if (new Set(txt).size === txt.length) break;
+  }
+  return vals.map((v) => (v == null || !Number.isFinite(v) ? "" : v.toFixed(dec)));
+}
 
 function row(x) {
   let r = st.rows.get(x);
@@ -197,7 +215,7 @@ function makeChart(parent, id, title, series, bands = [], perRow = 4, extra = {}
   parent.appendChild(el);
   const width = extra.width ?? (() => chartWidth(perRow));
   const height = extra.height ?? 170;
-  const yaxis = { size: 72, values: (u, vals) => vals.map((v) => fmt(v, 3)) };
+  const yaxis = { size: 72, values: (u, vals) => ticks(vals) };
   if (extra.ylabel) Object.assign(yaxis, { label: extra.ylabel, labelSize: 16 });
   const opts = {
     width: width(),
@@ -336,7 +354,7 @@ function redrawPanels() {
       : state === "waiting" ? s.bus_waiting
       : age == null ? "no plant data yet" : `no plant data for ${(age / 1000).toFixed(1)} s`);
   if (s) {
-    text("plant-time", fmt(s.max_x, 6));
+    text("plant-time", fmtT(s.max_x));
     text("n-messages", s.messages);
     let dropped = 0, malformed = 0;
     const body = $("counters").tBodies[0];
@@ -364,15 +382,15 @@ function redrawPanels() {
   text("post-version", po ? po.version : "–");
   text("post-k", po ? po.k : "–");
   text("post-dtype", po?.dtype || "–");
-  text("post-since", po ? `x = ${fmt(po.since_x, 6)} s (${new Date(po.since_unix_ms).toISOString().slice(11, 19)} UTC)` : "–");
+  text("post-since", po ? `x = ${fmtT(po.since_x)} s (${new Date(po.since_unix_ms).toISOString().slice(11, 19)} UTC)` : "–");
   text("post-prov", po ? JSON.stringify(po.provenance, null, 1) : "–");
   text("node-state", st.nodeState ?? "–");
-  text("node-source", st.source ? `${st.source.variable} = ${fmt(st.source.estimate, 4)} (well ${st.source.well}, x = ${fmt(st.source.x, 6)} s)` : "none");
+  text("node-source", st.source ? `${st.source.variable} = ${fmt(st.source.estimate, 4)} (well ${st.source.well}, x = ${fmtT(st.source.x)} s)` : "none");
   const tb = $("trackers").tBodies[0];
   const th = st.trackers.map((t) => `<tr class="${t.fired ? "fired" : ""}"><td>${t.name}</td><td>${t.outside}</td><td>${t.threshold}</td><td>${t.horizon}</td><td>${t.fired ? "FIRED" : ""}</td></tr>`).join("");
   if (tb.innerHTML !== th) tb.innerHTML = th;
   redrawDecision();
-  const ml = st.markers.slice(-50).reverse().map((m) => `<li data-kind="${m.kind}">x = ${fmt(m.x, 6)} s: ${m.label}</li>`).join("");
+  const ml = st.markers.slice(-50).reverse().map((m) => `<li data-kind="${m.kind}">x = ${fmtT(m.x)} s: ${m.label}</li>`).join("");
   const mk = $("markers");
   if (mk.innerHTML !== ml) mk.innerHTML = ml;
 }
@@ -400,7 +418,7 @@ function redrawDecision() {
   text("dec-post", d ? `v${d.posterior_version} / ${d.members}` : "–");
   text("dec-node", d ? d.node_state : "–");
   const age = st.status?.age_ms?.decision;
-  text("dec-at", d ? `x = ${fmt(d.x, 6)} s (t = ${fmt(d.t_s, 6)} s, seq ${d.seq})${age == null ? "" : `, ${(age / 1000).toFixed(1)} s ago`}` : "–");
+  text("dec-at", d ? `x = ${fmtT(d.x)} s (t = ${fmtT(d.t_s)} s, seq ${d.seq})${age == null ? "" : `, ${(age / 1000).toFixed(1)} s ago`}` : "–");
 }
 
 function tick() {

@@ -394,6 +394,10 @@ pub enum PlantEvent {
         samples_published: u64,
         /// Simulated seconds per wall second over the last interval.
         sim_rate: f64,
+        /// The run's scenario, as in `started` (repeated so that a late joiner knows it;
+        /// absent from plants older than this field).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        scenario: Option<String>,
     },
     /// A command was valid and is applied from the next sample.
     CmdAccepted {
@@ -988,6 +992,23 @@ pub struct TwinStatus {
     pub step_latency: LatencyStats,
     /// Decoder counters per key.
     pub counters: Vec<KeyCounters>,
+    /// What the posterior in force is and where it came from, repeated in every status so
+    /// that a late joiner (a dashboard started after the last swap) knows its provenance.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub posterior: Option<PosteriorSummary>,
+}
+
+/// The posterior in force, as [`TwinStatus`] repeats it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PosteriorSummary {
+    /// Element type of the file (`F32`, `F64`).
+    pub dtype: String,
+    /// Target variables predicted.
+    pub targets: Vec<String>,
+    /// The spec's free-form `provenance` (training data, sampler, seed, diagnostics,
+    /// `retrain_request_id`), untouched.
+    pub provenance: serde_json::Value,
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -167,6 +167,7 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
             event: PlantEvent::Heartbeat {
                 samples_published: 4,
                 sim_rate: 1.0,
+                scenario: Some("scenarios/baseline.toml".into()),
             },
             counters: vec![],
         },
@@ -256,6 +257,11 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
             pushes_rejected: 0,
             step_latency: LatencyStats::default(),
             counters: vec![],
+            posterior: Some(bus::msg::PosteriorSummary {
+                dtype: "F64".into(),
+                targets: vec!["well1.q_l_lpm".into()],
+                provenance: serde_json::json!({"sampler": "test"}),
+            }),
         },
     );
 }
