@@ -635,6 +635,24 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
     );
     summary.loop_wall_s = start.elapsed().as_secs_f64();
     tracing::info!(samples = summary.samples, "plant stopped");
+    // Closing the session drops what a slow recorder has not read yet (zenoh gives a flush a
+    // few seconds): wait until every recorder says it has the last sample.
+    if summary.samples > 0 {
+        let behind = bus::mcap_io::wait_for_recorders(
+            bus.session(),
+            bus.keys(),
+            &run_id,
+            summary.samples - 1,
+            RECORDER_WAIT,
+        );
+        if !behind.is_empty() {
+            tracing::warn!(
+                "closing with {} recorder(s) behind after {RECORDER_WAIT:?}: {}",
+                behind.len(),
+                behind.join(", ")
+            );
+        }
+    }
     drop(queryable);
     // The queryable's sender is gone, so the worker ends after its current request.
     let _ = worker.join();
@@ -646,6 +664,9 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
         .map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     result.map(|()| summary)
 }
+
+/// How long a plant waits at the end of a run for recorders to catch up.
+const RECORDER_WAIT: Duration = Duration::from_secs(120);
 
 fn declare_doe_queryable(
     bus: &Bus,

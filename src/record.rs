@@ -47,6 +47,24 @@ pub fn run_record(
     for ((topic, enc), n) in &summary.messages {
         tracing::info!(topic, encoding = enc, messages = n, "recorded");
     }
+    if summary.misses.is_empty() {
+        tracing::info!("no sample missing from plant/meas or twin/pred");
+    } else {
+        tracing::warn!(
+            missed = summary.missed(),
+            runs = summary.misses.len(),
+            "samples never arrived (each run of them is listed above and in the file's \
+             gaslift.recorder metadata, missed_samples)"
+        );
+    }
+    for (run_id, last_seq) in &summary.unfinished {
+        tracing::warn!(
+            run_id,
+            last_seq,
+            "the run's end (plant/status stopped) was not recorded: samples after last_seq may \
+             be missing, or the recording stopped first"
+        );
+    }
     for c in summary.counters.iter().filter(|c| c.dropped() > 0) {
         tracing::warn!(
             key = c.key,

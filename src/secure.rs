@@ -276,6 +276,26 @@ pub fn acl_json5() -> String {
             "ingress",
             &["plant/cmd", "twin/decision"],
         ),
+        // A recorder tells the plant how far it got, so that the plant waits for it to have
+        // the tail of a run before closing its links (bus::mcap_io::wait_for_recorders).
+        rule(
+            "recorder_progress",
+            &["declare_queryable", "reply"],
+            "ingress",
+            &["record/progress/*"],
+        ),
+        rule(
+            "plant_ask_progress",
+            &["query"],
+            "ingress",
+            &["record/progress/*"],
+        ),
+        rule(
+            "plant_hear_progress",
+            &["reply"],
+            "egress",
+            &["record/progress/*"],
+        ),
     ];
     let subjects: Vec<String> = ROLES
         .iter()
@@ -296,7 +316,6 @@ pub fn acl_json5() -> String {
     };
     let policies = [
         policy(&["subscribe", "receive"], &ROLES),
-        policy(&["plant_put"], &["plant"]),
         policy(
             &["twin_put", "twin_answer_pushes", "twin_take_pushes"],
             &["twin"],
@@ -306,6 +325,11 @@ pub fn acl_json5() -> String {
             &["trainer"],
         ),
         policy(&["operator_put"], &["operator"]),
+        policy(&["recorder_progress"], &["observer"]),
+        policy(
+            &["plant_put", "plant_ask_progress", "plant_hear_progress"],
+            &["plant"],
+        ),
     ];
     format!(
         "  // Default deny; each role allowed exactly its actions (src/secure.rs, docs/SECURITY.md).
@@ -339,6 +363,8 @@ fn router_config_text(endpoint: &str, ca: &str, cert: &str, key: &str) -> String
 {SCOUTING_OFF}
   transport: {{
     link: {{
+      // A stalled consumer back-pressures for up to 5 minutes before its link closes.
+      tx: {{ queue: {{ congestion_control: {{ block: {{ wait_before_close: {wait} }} }} }} }},
       tls: {{
         root_ca_certificate: "{ca}",
         listen_certificate: "{cert}",
@@ -350,7 +376,8 @@ fn router_config_text(endpoint: &str, ca: &str, cert: &str, key: &str) -> String
 {acl}
 }}
 "#,
-        acl = acl_json5()
+        acl = acl_json5(),
+        wait = bus::session::BLOCK_WAIT_BEFORE_CLOSE_US
     )
 }
 
@@ -371,6 +398,7 @@ fn client_config_text(role: &str, endpoint: &str, ca: &str, cert: &str, key: &st
 {SCOUTING_OFF}
   transport: {{
     link: {{
+      tx: {{ queue: {{ congestion_control: {{ block: {{ wait_before_close: {wait} }} }} }} }},
       tls: {{
         root_ca_certificate: "{ca}",
         connect_certificate: "{cert}",
@@ -381,7 +409,8 @@ fn client_config_text(role: &str, endpoint: &str, ca: &str, cert: &str, key: &st
     }},
   }},
 }}
-"#
+"#,
+        wait = bus::session::BLOCK_WAIT_BEFORE_CLOSE_US
     )
 }
 

@@ -37,7 +37,8 @@ impl Keys {
         &self.site
     }
 
-    fn key(&self, rest: &str) -> String {
+    /// `gaslift/<site>/<rest>`.
+    pub fn key(&self, rest: &str) -> String {
         format!("gaslift/{}/{rest}", self.site)
     }
 

@@ -78,6 +78,115 @@ pub struct RecordSummary {
     pub total: u64,
     /// Decoder counters per key (what did not validate against its type).
     pub counters: Vec<crate::msg::KeyCounters>,
+    /// Every run of samples missing from `plant/meas` and `twin/pred` (a jump in `seq`
+    /// within a run): what the bus lost, so that a recording never loses data silently.
+    pub misses: Vec<SeqMiss>,
+    /// Runs whose end (`plant/status` `stopped`) never reached the recording, with the last
+    /// `plant/meas` seq recorded: samples after it may be missing (or the recording stopped
+    /// first, as a Ctrl-C does).
+    pub unfinished: Vec<(String, u64)>,
+}
+
+impl RecordSummary {
+    /// Samples missing in all (the sum of the misses' counts).
+    pub fn missed(&self) -> u64 {
+        self.misses.iter().map(|m| m.count).sum()
+    }
+}
+
+/// A run of consecutive samples that never arrived.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct SeqMiss {
+    /// The topic (`plant/meas`, `twin/pred`).
+    pub topic: String,
+    /// The plant run.
+    pub run_id: String,
+    /// The first `seq` missing.
+    pub first_seq: u64,
+    /// How many in a row.
+    pub count: u64,
+}
+
+/// Follows `seq` per (topic, run) and reports each jump; a sample that comes late (lower
+/// than expected) is not a miss. Only the first sample of a run sets where it starts: a
+/// recorder that joins mid-run misses nothing it could have had.
+#[derive(Debug, Default)]
+struct SeqTracker {
+    next: HashMap<(String, String), u64>,
+    ended: std::collections::HashSet<String>,
+    last: Option<(String, u64)>,
+}
+
+impl SeqTracker {
+    /// The topics whose samples are numbered per run.
+    const TOPICS: [&'static str; 2] = ["plant/meas", "twin/pred"];
+
+    fn see(&mut self, topic: &str, payload: &[u8]) -> Option<SeqMiss> {
+        #[derive(serde::Deserialize)]
+        struct Numbered {
+            run_id: String,
+            seq: u64,
+        }
+        if topic == "plant/status" {
+            return self.see_status(payload);
+        }
+        if !Self::TOPICS.contains(&topic) {
+            return None;
+        }
+        let n: Numbered = serde_json::from_slice(payload).ok()?;
+        if topic == "plant/meas" {
+            self.last = Some((n.run_id.clone(), n.seq));
+        }
+        let next = self
+            .next
+            .entry((topic.to_string(), n.run_id.clone()))
+            .or_insert(n.seq);
+        let miss = (n.seq > *next).then(|| SeqMiss {
+            topic: topic.to_string(),
+            run_id: n.run_id,
+            first_seq: *next,
+            count: n.seq - *next,
+        });
+        *next = (*next).max(n.seq + 1);
+        miss
+    }
+
+    /// The plant's `stopped` says how many samples the run had: a shortfall at the tail is a
+    /// miss too (nothing after it would show the jump).
+    fn see_status(&mut self, payload: &[u8]) -> Option<SeqMiss> {
+        let s: crate::msg::PlantStatus = serde_json::from_slice(payload).ok()?;
+        let crate::msg::PlantEvent::Stopped { samples_published } = s.event else {
+            return None;
+        };
+        self.ended.insert(s.run_id.clone());
+        let next = self
+            .next
+            .get(&("plant/meas".to_string(), s.run_id.clone()))
+            .copied()?;
+        (samples_published > next).then(|| SeqMiss {
+            topic: "plant/meas".into(),
+            run_id: s.run_id,
+            first_seq: next,
+            count: samples_published - next,
+        })
+    }
+
+    /// The highest `plant/meas` seq of each run whose end (`stopped`) never arrived.
+    fn unfinished(&self) -> Vec<(String, u64)> {
+        let mut v: Vec<(String, u64)> = self
+            .next
+            .iter()
+            .filter(|((t, run), _)| t == "plant/meas" && !self.ended.contains(run))
+            .map(|((_, run), next)| (run.clone(), next.saturating_sub(1)))
+            .collect();
+        v.sort();
+        v
+    }
+
+    /// The highest `plant/meas` seq recorded (progress for the plant's end-of-run wait).
+    fn last_meas(&self) -> Option<(String, u64)> {
+        self.last.clone()
+    }
 }
 
 struct Received {
@@ -123,10 +232,12 @@ pub fn record(
         })
         .wait()
         .map_err(|e| BusError::zenoh(format!("declare subscriber on {all}"), e))?;
+    let progress = Arc::new(std::sync::Mutex::new(None));
+    let _progress_q = declare_progress(session, keys, Arc::clone(&progress))?;
     if let Some(r) = ready {
         r.store(true, Ordering::SeqCst);
     }
-    let result = write_loop(&rx, keys, opts, shutdown);
+    let result = write_loop(&rx, keys, opts, shutdown, &progress);
     drop(sub);
     result
 }
@@ -150,6 +261,7 @@ pub struct McapRecorder {
     schemas: HashMap<String, Option<schema::SchemaEntry>>,
     decoder: Arc<Decoder>,
     summary: RecordSummary,
+    seqs: SeqTracker,
     dirty: bool,
 }
 
@@ -188,6 +300,7 @@ impl McapRecorder {
             schemas: HashMap::new(),
             decoder: Arc::new(Decoder::new()),
             summary: RecordSummary::default(),
+            seqs: SeqTracker::default(),
             dirty: false,
         })
     }
@@ -208,6 +321,16 @@ impl McapRecorder {
         log_time_ns: u64,
     ) -> Result<(), BusError> {
         let topic = self.keys.topic_of(key).unwrap_or(key).to_string();
+        if let Some(miss) = self.seqs.see(&topic, payload) {
+            tracing::warn!(
+                topic = miss.topic,
+                run_id = miss.run_id,
+                first_seq = miss.first_seq,
+                count = miss.count,
+                "samples missing from the recording"
+            );
+            self.summary.misses.push(miss);
+        }
         let typed = self
             .schemas
             .entry(topic.clone())
@@ -293,6 +416,7 @@ impl McapRecorder {
     /// Write the summary section and close the file.
     pub fn finish(mut self) -> Result<RecordSummary, BusError> {
         self.summary.counters = self.decoder.snapshot();
+        self.summary.unfinished = self.seqs.unfinished();
         let counters = serde_json::to_string(&self.summary.counters).unwrap_or_default();
         self.writer
             .write_metadata(&mcap::records::Metadata {
@@ -300,6 +424,10 @@ impl McapRecorder {
                 metadata: BTreeMap::from([
                     ("site".to_string(), self.keys.site().to_string()),
                     ("decoder_counters".to_string(), counters),
+                    (
+                        "missed_samples".to_string(),
+                        serde_json::to_string(&self.summary.misses).unwrap_or_default(),
+                    ),
                 ]),
             })
             .map_err(|e| self.mcap_err(e))?;
@@ -311,6 +439,90 @@ impl McapRecorder {
     pub fn counters(&self) -> Vec<crate::msg::KeyCounters> {
         self.decoder.snapshot()
     }
+
+    /// The run and seq of the last `plant/meas` sample written.
+    pub fn last_meas(&self) -> Option<(String, u64)> {
+        self.seqs.last_meas()
+    }
+}
+
+/// What a recorder answers on `record/progress/<zid>` (the plant asks before it exits, so that
+/// a recorder behind a `--speed max` run gets the tail before the plant closes its links).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RecorderProgress {
+    /// The plant run of the last sample written.
+    pub run_id: String,
+    /// Its seq.
+    pub seq: u64,
+}
+
+/// Declare the progress queryable of a recorder: answers the last (run, seq) in `progress`.
+pub fn declare_progress(
+    session: &zenoh::Session,
+    keys: &Keys,
+    progress: Arc<std::sync::Mutex<Option<RecorderProgress>>>,
+) -> Result<zenoh::query::Queryable<()>, BusError> {
+    let key = keys.key(&format!("record/progress/{}", session.zid()));
+    session
+        .declare_queryable(key.clone())
+        .callback(move |q| {
+            let p = progress.lock().unwrap_or_else(|e| e.into_inner()).clone();
+            let body = serde_json::to_vec(&p).unwrap_or_default();
+            let _ = q.reply(q.key_expr().clone(), body).wait();
+        })
+        .wait()
+        .map_err(|e| BusError::zenoh(format!("declare queryable {key}"), e))
+}
+
+/// The plant's end-of-run wait: until every recorder on the site says it wrote `seq` of
+/// `run_id` (or `limit` passes). Returns the recorders that had not caught up.
+pub fn wait_for_recorders(
+    session: &zenoh::Session,
+    keys: &Keys,
+    run_id: &str,
+    seq: u64,
+    limit: Duration,
+) -> Vec<String> {
+    let key = keys.key("record/progress/*");
+    let start = Instant::now();
+    let mut said = Instant::now();
+    loop {
+        let mut behind = Vec::new();
+        if let Ok(replies) = session
+            .get(key.clone())
+            .timeout(Duration::from_secs(2))
+            .wait()
+        {
+            while let Ok(r) = replies.recv() {
+                let Ok(s) = r.result() else { continue };
+                let p: Option<RecorderProgress> = serde_json::from_slice(&s.payload().to_bytes())
+                    .ok()
+                    .flatten();
+                let caught_up = p
+                    .as_ref()
+                    .is_some_and(|p| p.run_id == run_id && p.seq >= seq);
+                if !caught_up {
+                    behind.push(format!(
+                        "{} at {}",
+                        s.key_expr(),
+                        p.map_or("nothing yet".into(), |p| format!("seq {}", p.seq))
+                    ));
+                }
+            }
+        }
+        if behind.is_empty() || start.elapsed() >= limit {
+            return behind;
+        }
+        if said.elapsed() >= Duration::from_secs(2) {
+            tracing::info!(
+                "waiting for {} recorder(s) to catch up to seq {seq}: {}",
+                behind.len(),
+                behind.join(", ")
+            );
+            said = Instant::now();
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
 }
 
 fn write_loop(
@@ -318,18 +530,28 @@ fn write_loop(
     keys: &Keys,
     opts: &RecorderOptions,
     shutdown: &AtomicBool,
+    progress: &std::sync::Mutex<Option<RecorderProgress>>,
 ) -> Result<RecordSummary, BusError> {
     let mut rec = McapRecorder::create(&opts.out, keys, opts.chunk_size)?;
     let mut last_flush = Instant::now();
     let tick = opts.flush_every.min(Duration::from_millis(100));
+    // Progress for the plant's end-of-run wait: written when idle and at each flush, not per
+    // message (the end of a run is idle time).
+    let tell = |rec: &McapRecorder| {
+        if let Some((run_id, seq)) = rec.last_meas() {
+            *progress.lock().unwrap_or_else(|e| e.into_inner()) =
+                Some(RecorderProgress { run_id, seq });
+        }
+    };
     loop {
         match rx.recv_timeout(tick) {
             Ok(m) => rec.write(&m.key, &m.encoding, &m.payload, m.log_time_ns)?,
-            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Timeout) => tell(&rec),
             Err(RecvTimeoutError::Disconnected) => break,
         }
         if last_flush.elapsed() >= opts.flush_every {
             rec.flush()?;
+            tell(&rec);
             last_flush = Instant::now();
         }
         if shutdown.load(Ordering::SeqCst) {
@@ -550,6 +772,32 @@ mod tests {
     use super::*;
     use crate::codec::encode;
     use crate::msg::{BusMessage, Meas, WellMeas};
+
+    #[test]
+    fn seq_tracker_reports_each_run_of_missing_samples() {
+        let mut t = SeqTracker::default();
+        let m = |run: &str, seq: u64| format!(r#"{{"run_id":"{run}","seq":{seq},"x":1}}"#);
+        let mut misses = Vec::new();
+        for (run, seq) in [
+            ("a", 5),
+            ("a", 6),
+            ("a", 9),
+            ("a", 10),
+            ("a", 8),
+            ("b", 0),
+            ("a", 14),
+        ] {
+            misses.extend(t.see("plant/meas", m(run, seq).as_bytes()));
+        }
+        // Joining at 5 is no miss; 7-8 and 11-13 are (8 arriving late does not undo it); a
+        // new run starts afresh; other topics are not followed.
+        let got: Vec<(String, u64, u64)> = misses
+            .iter()
+            .map(|m| (m.run_id.clone(), m.first_seq, m.count))
+            .collect();
+        assert_eq!(got, [("a".into(), 7, 2), ("a".into(), 11, 3)]);
+        assert!(t.see("twin/status", m("a", 99).as_bytes()).is_none());
+    }
 
     fn meas(seq: u64) -> Meas {
         Meas {

@@ -35,6 +35,11 @@ use crate::error::BusError;
 /// Where the hub listens and the spokes connect by default.
 pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
+/// How long a blocking put waits for a stalled consumer before zenoh closes the link [us]:
+/// five minutes (zenoh's default is 5 s). A consumer that stalls longer loses the samples in
+/// flight, and the recorder reports them as misses (`mcap_io::SeqMiss`).
+pub const BLOCK_WAIT_BEFORE_CLOSE_US: u64 = 300_000_000;
+
 /// Which side of the default topology a process takes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Role {
@@ -106,6 +111,14 @@ pub fn zenoh_config(opts: &SessionConfig, role: Role) -> Result<zenoh::Config, B
             insert(&mut cfg, "scouting/gossip/enabled", "false")?;
             // The admin space and timestamps are not needed; keep the session lean.
             insert(&mut cfg, "adminspace/enabled", "false")?;
+            // Lossless under back-pressure: a blocking put (measurements, predictions, events)
+            // to a consumer that stalls waits up to BLOCK_WAIT_BEFORE_CLOSE_US for room
+            // instead of zenoh's 5 s, after which zenoh closes the link and the tail is lost.
+            insert(
+                &mut cfg,
+                "transport/link/tx/queue/congestion_control/block/wait_before_close",
+                &BLOCK_WAIT_BEFORE_CLOSE_US.to_string(),
+            )?;
             match role {
                 Role::Hub => {
                     insert(&mut cfg, "mode", r#""peer""#)?;
@@ -234,6 +247,11 @@ mod tests {
             r#"["tcp/127.0.0.1:7447"]"#
         );
         assert_eq!(spoke.get_json("listen/endpoints").unwrap(), "[]");
+        assert_eq!(
+            hub.get_json("transport/link/tx/queue/congestion_control/block/wait_before_close")
+                .unwrap(),
+            BLOCK_WAIT_BEFORE_CLOSE_US.to_string()
+        );
     }
 
     #[test]
