@@ -145,6 +145,11 @@ pub struct ScenarioArgs {
     #[arg(long, value_name = "on|off", value_parser = parse_on_off,
           action = clap::ArgAction::Set)]
     pub optimizer: Option<bool>,
+    /// Run the bus on tcp/127.0.0.1:PORT instead of a free port, so that a dashboard or a
+    /// recorder can watch the run (`dash --connect tcp/127.0.0.1:PORT`; start it first, it
+    /// waits for the bus).
+    #[arg(long, value_name = "PORT")]
+    pub port: Option<u16>,
 }
 
 impl ScenarioArgs {
@@ -169,6 +174,7 @@ impl ScenarioArgs {
             tags: None,
             physics: None,
             optimizer: None,
+            port: None,
         }
     }
 
@@ -407,7 +413,10 @@ pub fn run_scenario(
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating output folder {}", args.out.display()))?;
     let t0 = Instant::now();
-    let port = bus::session::free_port().context("finding a free loopback port")?;
+    let port = match args.port {
+        Some(p) => p,
+        None => bus::session::free_port().context("finding a free loopback port")?,
+    };
     let hub = Bus::open(&SessionConfig::hub_on_port(port), Role::Hub, &args.site)?;
     let client = CommonArgs {
         config: Some(client_config(&args.out, port)?),

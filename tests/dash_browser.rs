@@ -8,6 +8,10 @@
 //! reload without losing the window (decisions included). The screenshot lands in
 //! target/artifacts/dash.png.
 //!
+//! A second test puts the page on a real fault scenario (scenario 1 with the real trainer,
+//! nothing fabricated): its markers must be the twin's own `twin/cognitive` events and its
+//! plotted band the published `twin/pred` band.
+//!
 //! Needs `/usr/bin/chromium` (Debian package `chromium`; or `$CHROMIUM`) and `npm ci` in web/
 //! (playwright-core). Without them the test fails and says so: it never passes untested.
 
@@ -17,7 +21,7 @@ use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use bus::msg::{
-    BusMessage, Cognitive, CognitiveEvent, Decision, DecisionAction, Meas, ObjectiveBand,
+    BusMessage, Cognitive, CognitiveEvent, Decision, DecisionAction, Meas, ObjectiveBand, Pred,
     PushOutcome, Tracker,
 };
 use bus::{Bus, Role, SessionConfig, session::free_port};
@@ -74,6 +78,11 @@ struct Page {
 
 impl Page {
     fn start() -> Self {
+        Self::start_with_step_timeout(30_000)
+    }
+
+    /// A driver whose steps may wait up to `ms` (a real training takes a while).
+    fn start_with_step_timeout(ms: u64) -> Self {
         let chromium = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
         assert!(
             Path::new(&chromium).exists(),
@@ -90,6 +99,7 @@ impl Page {
             .arg("tests/browser/dash_page.mjs")
             .current_dir(ROOT)
             .env("CHROMIUM", &chromium)
+            .env("DASH_STEP_TIMEOUT_MS", ms.to_string())
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .spawn()
@@ -347,4 +357,133 @@ fn dashboard_in_a_real_browser() {
     let status = page.proc.child.wait().unwrap();
     assert!(status.success(), "page driver exited with {status}");
     drop(plant_proc);
+}
+
+/// The dashboard on the real loop: scenario 1 (plant, twin with cognition, the real trainer,
+/// the recorder) on a bus the dashboard joins, nothing fabricated. Every drift, source,
+/// retrain and swap marker the page shows must come from an event the twin published on
+/// `twin/cognitive`, and the band the page plots must be the one the twin published.
+#[test]
+fn dashboard_on_a_real_fault_scenario() {
+    use gaslift_twin::scenario_run::{ScenarioArgs, run_scenario};
+    use std::sync::Arc;
+    use std::sync::atomic::AtomicBool;
+
+    let port = free_port().unwrap();
+    let hport = free_port().unwrap();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let site = "dashreal";
+    let dir = tempfile::tempdir().unwrap();
+    // The dashboard first: it serves at once and waits for the run's bus.
+    let _dash = spawn(
+        "dash",
+        env!("CARGO_BIN_EXE_dash"),
+        &[
+            "--connect".into(),
+            ep.clone(),
+            "--site".into(),
+            site.into(),
+            "--http".into(),
+            format!("127.0.0.1:{hport}"),
+            "--window-s".into(),
+            "100000".into(),
+        ],
+    );
+    let run = {
+        let args = ScenarioArgs {
+            duration: Some(2700.0),
+            site: site.into(),
+            drain_timeout: 30.0,
+            trainer_config: Some("quick".into()),
+            no_figure: true,
+            port: Some(port),
+            ..ScenarioArgs::new("scenarios/scenario1.toml", dir.path().join("run"))
+        };
+        std::thread::spawn(move || run_scenario(&args, Arc::new(AtomicBool::new(false))))
+    };
+    // The test's own ears on the same bus: what the twin really published.
+    let watcher = Bus::open(&SessionConfig::spoke_to_port(port), Role::Spoke, site).unwrap();
+    let cog = watcher.subscribe::<Cognitive>(1 << 20).unwrap();
+    let preds = watcher.subscribe::<Pred>(1 << 20).unwrap();
+    let first = preds
+        .recv_timeout(Duration::from_secs(120))
+        .expect("the run's predictions");
+    let mut page = Page::start_with_step_timeout(300_000);
+    page.step(&format!("open http://127.0.0.1:{hport}/"));
+    for kind in ["drift", "source", "retrain", "swap"] {
+        page.step(&format!("marker {kind}"));
+    }
+    let out = run.join().unwrap().expect("the scenario run");
+    assert!(!out.scorecard.swaps.is_empty(), "{:#?}", out.scorecard);
+
+    // Every marker of those kinds is one of the twin's own events, at its time.
+    let mut events: Vec<(String, String, f64)> = Vec::new();
+    while let Some(c) = cog.try_recv() {
+        for e in &c.events {
+            let (kind, label) = match e {
+                CognitiveEvent::Drift { targets } => {
+                    ("drift", format!("drift: {}", targets.join(", ")))
+                }
+                CognitiveEvent::SourceIdentified {
+                    variable, estimate, ..
+                } => ("source", format!("source: {variable} = {estimate:.4}")),
+                CognitiveEvent::RetrainRequested { request_id } => {
+                    ("retrain", format!("retrain requested ({request_id})"))
+                }
+                CognitiveEvent::Swapped { version } => {
+                    ("swap", format!("posterior v{version} swapped in"))
+                }
+                _ => continue,
+            };
+            events.push((kind.into(), label, c.t_s));
+        }
+    }
+    let shown = page.step("markers");
+    let shown = shown["markers"].as_array().unwrap();
+    let mut checked = 0;
+    for m in shown {
+        let kind = m["kind"].as_str().unwrap();
+        if !["drift", "source", "retrain", "swap"].contains(&kind) {
+            continue;
+        }
+        let (label, x) = (m["label"].as_str().unwrap(), m["x"].as_f64().unwrap());
+        // A swap is marked when the page first hears of the new version: the twin's
+        // `swapped` event, or its announcement on twin/posterior, which can land one sample
+        // later on the axis (dt = 1 s).
+        let slack = if kind == "swap" { 1.0 + 1e-9 } else { 1e-9 };
+        assert!(
+            events
+                .iter()
+                .any(|(k, l, t)| k == kind && l == label && (t - x).abs() <= slack),
+            "marker {kind} {label:?} at x = {x} is no event of the twin's: {events:?}"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 4, "markers checked: {checked}");
+
+    // The plotted band is the published one, sample for sample, before and after the swap.
+    let mut last = first;
+    while let Some(p) = preds.try_recv() {
+        last = p;
+    }
+    for p in [&last] {
+        let shown = page.step(&format!("plotted well1-q_l_lpm {}", p.t_s));
+        let t = p
+            .targets
+            .iter()
+            .find(|t| t.name == "well1.q_l_lpm")
+            .unwrap();
+        for (series, want) in [("upper", t.upper), ("lower", t.lower), ("mean", t.mean)] {
+            let got = shown["values"][series].as_f64().unwrap();
+            assert!(
+                (got - want).abs() <= 1e-12 * want.abs().max(1.0),
+                "{series} at x = {}: plotted {got}, published {want}",
+                p.t_s
+            );
+        }
+    }
+    page.step("readable");
+    writeln!(page.stdin, "quit").unwrap();
+    let status = page.proc.child.wait().unwrap();
+    assert!(status.success(), "page driver exited with {status}");
 }

@@ -15,6 +15,9 @@
 //                          `remember` and holds at least as many rows
 //   reload                 reload the page, wait until live, then `window_kept`
 //   cmd_forbidden          POST /api/cmd from the page: expect 403 (read-only default)
+//   markers                every marker the page holds (kind, label, x)
+//   plotted ID X           what chart ID plots at x = X (each series' value), waiting until
+//                          the page has that point
 //   readable               what a user reads is readable: no axis repeats a tick label, plant
 //                          times read "x = 41 s" (not "41.0000"), and the posterior's dtype and
 //                          the plant's scenario are shown when the snapshot has them
@@ -171,6 +174,17 @@ async function readable() {
   `));
 }
 
+async function markers() {
+  return page.evaluate(() => ({ markers: window.__dash.markers }));
+}
+
+async function plotted(id, x) {
+  return waitFor(`chart ${id} to plot x = ${x}`, new Function(`
+    const v = window.__dash.plottedAt(${JSON.stringify(id)}, ${Number(x)});
+    return { ok: v !== null, values: v };
+  `));
+}
+
 async function screenshot(path) {
   mkdirSync(dirname(path), { recursive: true });
   await page.screenshot({ path, fullPage: true });
@@ -189,6 +203,8 @@ async function step(line) {
     case "reload": return reload();
     case "cmd_forbidden": return cmdForbidden();
     case "readable": return readable();
+    case "markers": return markers();
+    case "plotted": return plotted(rest[0], rest[1]);
     case "screenshot": return screenshot(rest[0]);
     default: throw new Error(`unknown step ${JSON.stringify(line)}`);
   }

@@ -57,6 +57,14 @@ window.__dash = {
   get span() { return st.xs.length ? [st.xs[0], st.xs[st.xs.length - 1]] : null; },
   // Points drawn per chart (non-null values of the first series after x).
   get drawn() { return charts.map((c) => ({ id: c.id, points: c.points })); },
+  // What a chart plots at x: each series' label and value (uPlot's own data arrays).
+  plottedAt(id, x) {
+    const c = charts.find((c) => c.id === id);
+    if (!c) return null;
+    const i = c.u.data[0].indexOf(x);
+    if (i < 0) return null;
+    return Object.fromEntries(c.series.map((s, k) => [s.label, c.u.data[k + 1][i]]));
+  },
   // The tick labels each chart's axes show now (uPlot's formatted values).
   get axisLabels() { return charts.map((c) => ({ id: c.id, axes: c.u.axes.map((a) => (a._values || []).map(String)) })); },
 };
