@@ -402,6 +402,131 @@ fn router_restart(dir: &Path) -> Row {
     }
 }
 
+/// The trainer killed (SIGKILL) while it trains: the twin times out, says so on
+/// twin/cognitive, and keeps predicting throughout.
+fn trainer_killed_during_training(dir: &Path) -> Row {
+    use bus::msg::{Cognitive, CognitiveEvent, TrainerState, TrainerStatus};
+    let port = free_port().unwrap();
+    let site = "faulttrainer";
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let (sk, pk) = (dir.join("trainer.key.pem"), dir.join("trainer.pub.pem"));
+    write_key_pair(&key(), &sk, &pk).unwrap();
+    // Scenario 1's fault (CV101 at 1800 s) at 100 times real time.
+    let _plant = Daemon(
+        Command::new(env!("CARGO_BIN_EXE_plant"))
+            .args(["--scenario", "scenarios/scenario1.toml", "--speed", "100"])
+            .args(["--listen", &ep, "--site", site])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .stdin(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let bus = Bus::open(&SessionConfig::spoke_to_port(port), Role::Spoke, site).unwrap();
+    let cog = bus.subscribe::<Cognitive>(1 << 16).unwrap();
+    let preds = bus.subscribe::<Pred>(1 << 20).unwrap();
+    let trainer_status = bus.subscribe::<TrainerStatus>(1024).unwrap();
+    let timeout_s = 15.0;
+    let twin_cfg = dir.join("twin.toml");
+    std::fs::write(
+        &twin_cfg,
+        format!("[cognitive.node]\ntraining_timeout_s = {timeout_s}\n"),
+    )
+    .unwrap();
+    let _twin = Daemon(
+        Command::new(env!("CARGO_BIN_EXE_twin"))
+            .arg("--twin-config")
+            .arg(&twin_cfg)
+            .arg("--trusted-key")
+            .arg(&pk)
+            .arg("--state-dir")
+            .arg(dir.join("state"))
+            .args(["--connect", &ep, "--site", site])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .stdin(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let mut trainer = Daemon(
+        Command::new(gaslift_twin::common::python_interpreter(None))
+            .args([
+                "-m",
+                "offline_train",
+                "serve",
+                "--connect",
+                &ep,
+                "--site",
+                site,
+            ])
+            .args(["--config", "quick", "--signing-key"])
+            .arg(&sk)
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("starting the trainer (scripts/setup.sh makes .venv)"),
+    );
+    let start = Instant::now();
+    loop {
+        assert!(
+            start.elapsed() < Duration::from_secs(240),
+            "the trainer never took a request"
+        );
+        if let Some(st) = trainer_status.recv_timeout(Duration::from_millis(200))
+            && st.state == TrainerState::Accepted
+        {
+            break;
+        }
+    }
+    let _ = trainer.0.kill();
+    let _ = trainer.0.wait();
+    let killed = Instant::now();
+    while preds.try_recv().is_some() {}
+    let mut during = 0u64;
+    let said = loop {
+        assert!(
+            killed.elapsed() < Duration::from_secs_f64(timeout_s + 60.0),
+            "the twin never said the training timed out"
+        );
+        while preds.try_recv().is_some() {
+            during += 1;
+        }
+        let Some(c) = cog.recv_timeout(Duration::from_millis(100)) else {
+            continue;
+        };
+        if let Some(reason) = c.events.iter().find_map(|e| match e {
+            CognitiveEvent::Transition { reason, .. } if reason.contains("timed out") => {
+                Some(reason.clone())
+            }
+            _ => None,
+        }) {
+            break reason;
+        }
+    };
+    let waited = killed.elapsed().as_secs_f64();
+    let mut after = 0u64;
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(3) {
+        if preds.recv_timeout(Duration::from_millis(100)).is_some() {
+            after += 1;
+        }
+    }
+    assert!(
+        during > 0 && after > 0,
+        "predictions stopped ({during} during, {after} after)"
+    );
+    Row {
+        fault: "trainer killed (SIGKILL) while training",
+        expected: "the twin times out, says so on twin/cognitive, and keeps predicting",
+        observed: format!(
+            "after {waited:.1} s: \"{}\"; {during} predictions while it waited, {after} in the next 3 s",
+            said.chars().take(140).collect::<String>()
+        ),
+    }
+}
+
 #[test]
 fn fault_injection_suite() {
     let tmp = tempfile::tempdir().unwrap();
@@ -415,6 +540,7 @@ fn fault_injection_suite() {
         kill_during_hot_swap(&d("swap")),
         recorder_disk_full(&d("disk")),
         router_restart(&d("hub")),
+        trainer_killed_during_training(&d("trainer")),
     ];
     println!("\n| fault | expected | observed |\n|---|---|---|");
     for r in &rows {
