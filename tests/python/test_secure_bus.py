@@ -8,8 +8,11 @@ Needs the binaries: `cargo build --bins` (or set GASLIFT_BIN_DIR).
 
 from __future__ import annotations
 
+import json
+import os
 import queue
 import subprocess
+import sys
 import time
 
 import pytest
@@ -80,3 +83,101 @@ def test_python_roles_through_the_hub(secure_hub) -> None:
     )
     with pytest.raises(zenoh.ZError):
         zenoh.open(conf)
+
+
+def _posterior_v(version: int, out) -> None:
+    """The shipped posterior relabelled as `version` (a push must be newer than what serves)."""
+    from safetensors.numpy import load, save
+
+    blob = (ROOT / "models" / "default.safetensors").read_bytes()
+    n = int.from_bytes(blob[:8], "little")
+    meta = json.loads(blob[8 : 8 + n])["__metadata__"]
+    spec = json.loads(meta["spec"])
+    spec["version"] = version
+    out.write_bytes(save(load(blob), metadata={**meta, "spec": json.dumps(spec)}))
+
+
+def test_python_push_on_the_secure_bus_is_the_trainers_alone(
+    secure_hub, tmp_path
+) -> None:
+    """`offline_train push --zenoh-config` with the trainer's config reaches the real twin and is
+    accepted; the same signed file pushed with the operator's config never reaches it."""
+    keys, _port = secure_hub
+    z = keys / "zenoh"
+    procs = [
+        subprocess.Popen(
+            [
+                str(bin_path("plant")),
+                "--config",
+                str(z / "plant.json5"),
+                "--speed",
+                "20",
+            ]
+            + ["--duration", "100000", "--site", "pysec"],
+            cwd=ROOT,
+            stderr=subprocess.DEVNULL,
+        ),
+        subprocess.Popen(
+            [
+                str(bin_path("twin")),
+                "--config",
+                str(z / "twin.json5"),
+                "--site",
+                "pysec",
+                "--no-cognition",
+            ]
+            + [
+                "--trusted-key",
+                str(keys / "trainer.pub.pem"),
+                "--state-dir",
+                str(tmp_path / "state"),
+            ],
+            cwd=ROOT,
+            stderr=subprocess.DEVNULL,
+        ),
+    ]
+    try:
+        post = tmp_path / "v7.safetensors"
+        _posterior_v(7, post)
+
+        def push(role: str) -> subprocess.CompletedProcess:
+            cmd = [
+                sys.executable,
+                "-m",
+                "offline_train",
+                "push",
+                str(post),
+                "--site",
+                "pysec",
+            ]
+            cmd += [
+                "--zenoh-config",
+                str(z / f"{role}.json5"),
+                "--signing-key",
+                str(keys / "trainer.key.pem"),
+            ]
+            return subprocess.run(
+                cmd,
+                check=False,
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=120,
+                env={**os.environ},
+            )
+
+        # The twin needs a moment to come up behind the router.
+        for _ in range(20):
+            r = push("trainer")
+            if r.returncode == 0:
+                break
+            time.sleep(1)
+        assert r.returncode == 0 and "accepted version 7" in r.stdout, (
+            r.stdout + r.stderr
+        )
+        r = push("operator")
+        assert r.returncode != 0 and "no twin answered" in r.stderr, r.stdout + r.stderr
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()

@@ -34,6 +34,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="PEM ed25519 key to sign with (default state/keys/trainer.key.pem)",
     )
+    q.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        help="zenoh JSON5 config (the trainer role of the authenticated bus; docs/SECURITY.md) instead of --connect",
+    )
     q = sub.add_parser("sign", help="write FILE.sig, the signature the twin checks, beside a posterior file")
     q.add_argument("file", type=Path)
     q.add_argument(
@@ -131,9 +137,19 @@ def main(argv: list[str] | None = None) -> int:
             from .signing import DEFAULT_SIGNING_KEY
 
             key = args.signing_key or DEFAULT_SIGNING_KEY
-            print(
-                f"accepted version {push_posterior(args.file, connect=args.connect, site=args.site, signing_key=key)}"
-            )
+            if args.zenoh_config is not None:
+                import time
+
+                import zenoh
+
+                with zenoh.open(zenoh.Config.from_file(str(args.zenoh_config))) as session:
+                    time.sleep(0.5)  # let the router tell this client where the twin is
+                    v = push_posterior(
+                        args.file, connect=str(args.zenoh_config), site=args.site, signing_key=key, session=session
+                    )
+            else:
+                v = push_posterior(args.file, connect=args.connect, site=args.site, signing_key=key)
+            print(f"accepted version {v}")
             return 0
         if args.cmd == "sign":
             from . import signing
