@@ -62,6 +62,10 @@ impl NodeState {
     }
 }
 
+/// How many times the failure hold-off doubles for failures in a row (at most 16 times the
+/// configured hold-off).
+pub const MAX_HOLDOFF_DOUBLINGS: u32 = 4;
+
 /// Node settings. Defaults follow the paper (MH 100, sensitivity 1, 5000 s of process data).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -78,7 +82,9 @@ pub struct NodeConfig {
     /// Longest time from a retrain request to the swap, on the caller's clock [s].
     pub training_timeout_s: f64,
     /// Samples after a failed training during which the trackers do not trigger, so that
-    /// the drift that is still there does not re-request at once.
+    /// the drift that is still there does not re-request at once. It doubles with each failure
+    /// in a row (a trainer that is down is asked again less and less often), up to
+    /// [`MAX_HOLDOFF_DOUBLINGS`] times, and starts over after a swap.
     pub failure_holdoff_samples: usize,
     /// For a continuing degradation, the DoE spans the opening from now to this far ahead
     /// along the estimated slope [s].
@@ -330,6 +336,8 @@ pub struct CognitiveNode {
     in_flight: Option<RetrainPlan>,
     requested_clock_s: f64,
     quiet_left: usize,
+    /// Failed trainings since the last swap (the hold-off's backoff).
+    failures_in_a_row: u32,
     /// The last swap, when it came from a DoE retraining: (its sample, the wells it named).
     doe_swap: Option<(u64, Vec<usize>)>,
     /// Collecting process data because a DoE retraining failed to restore the coverage: the
@@ -361,6 +369,7 @@ impl CognitiveNode {
             in_flight: None,
             requested_clock_s: 0.0,
             quiet_left: 0,
+            failures_in_a_row: 0,
             doe_swap: None,
             doe_failed: false,
         })
@@ -519,7 +528,13 @@ impl CognitiveNode {
     fn fail_to_tracking(&mut self, clock_s: f64, id: u64, reason: String, step: &mut Step) {
         self.in_flight = None;
         self.trackers.reset();
-        self.quiet_left = self.config.failure_holdoff_samples;
+        // Backoff: 1, 2, 4, ... times the configured hold-off for failures in a row.
+        let doublings = self.failures_in_a_row.min(MAX_HOLDOFF_DOUBLINGS);
+        self.failures_in_a_row = self.failures_in_a_row.saturating_add(1);
+        self.quiet_left = self
+            .config
+            .failure_holdoff_samples
+            .saturating_mul(1usize << doublings);
         let detail = EventDetail::Failed {
             id,
             reason: reason.clone(),
@@ -597,6 +612,7 @@ impl CognitiveNode {
             step,
         );
         self.trackers.reset();
+        self.failures_in_a_row = 0;
         self.quiet_left = self.config.refractory_samples;
         self.go(
             clock_s,

@@ -374,6 +374,31 @@ fn failed_and_timed_out_trainings_return_to_tracking() {
     // A continuing degradation: the DoE spans the opening along the slope.
     assert_eq!(states[0].slope_per_s, Some(-2e-4));
     assert!((states[0].v_o_end - (0.55 - 2e-4 * 1800.0)).abs() < 1e-12);
+    // Backoff: the second failure in a row holds the trackers off twice as long (600), so the
+    // drift that is still there asks again only after that.
+    let timed_out = d
+        .events
+        .iter()
+        .rev()
+        .find(|e| e.reason.contains("timed out"))
+        .unwrap();
+    assert!(
+        timed_out.reason.contains("hold off for 600 samples"),
+        "{}",
+        timed_out.reason
+    );
+    d.samples(302, &["well3.m_l_kg"], Some(ramp));
+    assert_eq!(
+        d.last_request_id(),
+        second,
+        "asked again before the doubled hold-off"
+    );
+    d.samples(300, &["well3.m_l_kg"], Some(ramp));
+    assert_eq!(
+        d.last_request_id(),
+        second + 1,
+        "no retry after the doubled hold-off"
+    );
     d.snapshot("failure_and_timeout");
 }
 
