@@ -52,11 +52,11 @@ fn key() -> SigningKey {
     SigningKey::from_bytes(&[7; 32])
 }
 
-fn plant(port: u16, site: &str) -> Daemon {
+/// The plant binary with `args` (pace, endpoints, site), quiet.
+fn plant(args: &[&str]) -> Daemon {
     Daemon(
         Command::new(env!("CARGO_BIN_EXE_plant"))
-            .args(["--speed", "100", "--duration", "1000000", "--site", site])
-            .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+            .args(args)
             .current_dir(env!("CARGO_MANIFEST_DIR"))
             .stdin(Stdio::null())
             .stderr(Stdio::null())
@@ -155,7 +155,17 @@ fn kill_during_hot_swap(dir: &Path) -> Row {
     let state = dir.join("state");
     let trusted = dir.join("trainer.pub.pem");
     write_key_pair(&key(), &dir.join("trainer.key.pem"), &trusted).unwrap();
-    let _plant = plant(port, site);
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let _plant = plant(&[
+        "--speed",
+        "100",
+        "--duration",
+        "1000000",
+        "--site",
+        site,
+        "--listen",
+        &ep,
+    ]);
     let bus = Bus::open(&SessionConfig::spoke_to_port(port), Role::Spoke, site).unwrap();
     let status = bus.subscribe::<TwinStatus>(1024).unwrap();
     let mut serving = 1u64;
@@ -241,17 +251,19 @@ fn kill_during_hot_swap(dir: &Path) -> Row {
 fn recorder_disk_full(dir: &Path) -> Row {
     let port = free_port().unwrap();
     let site = "faultdisk";
-    let _plant = Daemon(
-        Command::new(env!("CARGO_BIN_EXE_plant"))
-            .args(["--speed", "max", "--duration", "1000000", "--site", site])
-            .args(["--wait-subscriber", "30"])
-            .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .stdin(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let _plant = plant(&[
+        "--speed",
+        "max",
+        "--duration",
+        "1000000",
+        "--site",
+        site,
+        "--wait-subscriber",
+        "30",
+        "--listen",
+        &ep,
+    ]);
     let out = dir.join("full.mcap");
     // SIGXFSZ ignored, so that a write past the limit fails (EFBIG) as a full disk does
     // (ENOSPC) instead of killing the process.
@@ -326,17 +338,17 @@ fn router_restart(dir: &Path) -> Row {
         config: Some(w.router_config.clone()),
     };
     let hub = open_hub(&hub_args).unwrap();
-    let _plant = Daemon(
-        Command::new(env!("CARGO_BIN_EXE_plant"))
-            .args(["--speed", "50", "--duration", "1000000", "--site", site])
-            .arg("--config")
-            .arg(role_config_path(&keys, "plant"))
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .stdin(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let plant_cfg = role_config_path(&keys, "plant");
+    let _plant = plant(&[
+        "--speed",
+        "50",
+        "--duration",
+        "1000000",
+        "--site",
+        site,
+        "--config",
+        plant_cfg.to_str().unwrap(),
+    ]);
     let model = dir.join("hub_model.safetensors");
     std::fs::write(&model, posterior_bytes(1)).unwrap();
     let cfg = TwinConfig {
@@ -412,16 +424,16 @@ fn trainer_killed_during_training(dir: &Path) -> Row {
     let (sk, pk) = (dir.join("trainer.key.pem"), dir.join("trainer.pub.pem"));
     write_key_pair(&key(), &sk, &pk).unwrap();
     // Scenario 1's fault (CV101 at 1800 s) at 100 times real time.
-    let _plant = Daemon(
-        Command::new(env!("CARGO_BIN_EXE_plant"))
-            .args(["--scenario", "scenarios/scenario1.toml", "--speed", "100"])
-            .args(["--listen", &ep, "--site", site])
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .stdin(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _plant = plant(&[
+        "--scenario",
+        "scenarios/scenario1.toml",
+        "--speed",
+        "100",
+        "--listen",
+        &ep,
+        "--site",
+        site,
+    ]);
     let bus = Bus::open(&SessionConfig::spoke_to_port(port), Role::Spoke, site).unwrap();
     let cog = bus.subscribe::<Cognitive>(1 << 16).unwrap();
     let preds = bus.subscribe::<Pred>(1 << 20).unwrap();

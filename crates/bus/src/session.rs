@@ -172,7 +172,8 @@ pub fn open(opts: &SessionConfig, role: Role) -> Result<zenoh::Session, BusError
         .unwrap_or_else(|_| "?".into());
     let opened = Arc::new(AtomicBool::new(false));
     let waited = Arc::new(AtomicBool::new(false));
-    {
+    // Only a session that connects somewhere can wait; a listening hub opens at once.
+    if target != "[]" {
         let (opened, waited, target) = (Arc::clone(&opened), Arc::clone(&waited), target.clone());
         // A plain thread, not zenoh's runtime: the open itself may be what blocks it.
         let _ = std::thread::Builder::new()
