@@ -39,6 +39,7 @@ PYTHON = [
     "py/offline_train/python/offline_train/band.py",
     "py/offline_train/python/offline_train/bus.py",
     "py/offline_train/python/offline_train/adapt.py",
+    "py/offline_train/python/offline_train/freerun.py",
 ]
 FORBIDDEN = re.compile(r"\b(truth|GroundTruth|WellTruth|ground_truth)\b")
 

@@ -36,6 +36,21 @@ pub enum Risk {
     Cvar,
 }
 
+/// How each member's tabulated response is smoothed before the solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CurveFit {
+    /// Least-squares quadratic in Q_g over the usable range (a gas-lift performance curve's
+    /// usual form): a relu network's response has kinks of a few hundredths of a L/min, which
+    /// on a flat optimum decide where the gas goes.
+    Quadratic,
+    /// Local linear regression with a Gaussian kernel of `curve_bandwidth_slpm`: removes the
+    /// kinks, keeps the curvature over wider spans.
+    LocalLinear,
+    /// The tabulated response as it is (linear between grid points).
+    None,
+}
+
 /// Optimiser settings (`config/optimize.toml`, a scenario's `[optimizer]` table). Defaults
 /// are the rig's (Matias et al. 2022): weights 20/10/30, 7.5 sL/min of gas, 1-5.5 per well.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,6 +101,10 @@ pub struct OptimizerConfig {
     /// Share of the members whose response must stay physical (finite, within 6 sigma of
     /// their training targets) at a grid point for the point to be usable (0, 1].
     pub min_valid_share: f64,
+    /// Smoothing of each member's response curve over its usable range.
+    pub curve_fit: CurveFit,
+    /// Kernel width of `local_linear` [sL/min].
+    pub curve_bandwidth_slpm: f64,
     /// The injection range the twin's posterior was trained on (the offline design's box,
     /// and the retraining DoE's) [sL/min]: the optimiser never proposes a setpoint outside it,
     /// where the networks extrapolate (a retrained member's steady state can run away
@@ -93,6 +112,11 @@ pub struct OptimizerConfig {
     pub model_q_g_slpm: [f64; 2],
     /// Node states in which the optimiser holds (the twin is not sure of itself).
     pub hold_states: Vec<String>,
+    /// Hold on a posterior retrained along a continuing degradation (its DoE drew each
+    /// experiment's opening between now and the end of the degradation, provenance
+    /// `data_detail.v_o_end`): the networks do not see the opening, so their response to
+    /// the gas at one opening is a blend over the range, and its slopes are not identified.
+    pub hold_along_degradation: bool,
 }
 
 impl Default for OptimizerConfig {
@@ -118,6 +142,8 @@ impl Default for OptimizerConfig {
             horizon_s: 100.0,
             max_level_error_lpm: 0.5,
             min_valid_share: 0.8,
+            curve_fit: CurveFit::LocalLinear,
+            curve_bandwidth_slpm: 0.5,
             hold_states: [
                 "drift_suspected",
                 "source_identified",
@@ -128,6 +154,7 @@ impl Default for OptimizerConfig {
             ]
             .map(String::from)
             .to_vec(),
+            hold_along_degradation: true,
         }
     }
 }
@@ -159,6 +186,12 @@ impl OptimizerConfig {
         pos("grid_step_slpm", self.grid_step_slpm)?;
         pos("horizon_s", self.horizon_s)?;
         pos("max_level_error_lpm", self.max_level_error_lpm)?;
+        if !(self.curve_bandwidth_slpm.is_finite() && self.curve_bandwidth_slpm > 0.0) {
+            return Err((
+                "curve_bandwidth_slpm".into(),
+                format!("must be > 0, got {}", self.curve_bandwidth_slpm),
+            ));
+        }
         if !(self.min_valid_share > 0.0 && self.min_valid_share <= 1.0) {
             return bad(
                 "min_valid_share",
@@ -462,10 +495,19 @@ impl Curves {
         }
         let q_l = q_l_net
             .iter()
-            .map(|&net| {
+            .enumerate()
+            .map(|(w, &net)| {
                 let mut v = Vec::with_capacity(keep.len() * n_grid);
                 for &m in &keep {
+                    let start = v.len();
                     v.extend((0..n_grid).map(|g| ss.value(net, g, m)));
+                    let (a, b) = range[w];
+                    let (x, y) = (&grid[a..=b], &mut v[start + a..=start + b]);
+                    match cfg.curve_fit {
+                        CurveFit::Quadratic => fit_quadratic(x, y),
+                        CurveFit::LocalLinear => local_linear(x, y, cfg.curve_bandwidth_slpm),
+                        CurveFit::None => {}
+                    }
                 }
                 v
             })
@@ -508,6 +550,81 @@ impl Curves {
                 .map(|i| weights[i] * self.q_l(i, m, u[i]))
                 .sum::<f64>()
         }));
+    }
+}
+
+/// The wells whose openings a posterior's retraining DoE drew along a continuing degradation
+/// (provenance `data_detail.v_o` .. `data_detail.v_o_end`), said in words; `None` for any
+/// other posterior.
+pub fn trained_along_degradation<T: Real>(post: &Posterior<T>) -> Option<String> {
+    let d = post.spec.provenance.get("data_detail")?;
+    let floats = |k: &str| -> Option<Vec<f64>> {
+        d.get(k)?
+            .as_array()?
+            .iter()
+            .map(serde_json::Value::as_f64)
+            .collect()
+    };
+    let (v0, v1) = (floats("v_o")?, floats("v_o_end")?);
+    let moved: Vec<String> = v0
+        .iter()
+        .zip(&v1)
+        .enumerate()
+        .filter(|(_, (a, b))| (*a - *b).abs() > 1e-9)
+        .map(|(i, (a, b))| format!("well {} v_o {a:.3} .. {b:.3}", i + 1))
+        .collect();
+    (!moved.is_empty()).then(|| moved.join(", "))
+}
+
+/// Replace `y` by its least-squares quadratic in `x` (unchanged with fewer than 3 points or
+/// a singular fit). Solved in centred, scaled coordinates so the 3x3 normal equations stay
+/// well conditioned.
+fn fit_quadratic(x: &[f64], y: &mut [f64]) {
+    let n = x.len();
+    if n < 3 {
+        return;
+    }
+    let mid = 0.5 * (x[0] + x[n - 1]);
+    let half = (0.5 * (x[n - 1] - x[0])).max(1e-12);
+    let mut ata = nalgebra::Matrix3::<f64>::zeros();
+    let mut aty = nalgebra::Vector3::<f64>::zeros();
+    for (xi, yi) in x.iter().zip(y.iter()) {
+        let t = (xi - mid) / half;
+        let row = nalgebra::Vector3::new(1.0, t, t * t);
+        ata += row * row.transpose();
+        aty += row * *yi;
+    }
+    let Some(c) = ata.cholesky().map(|ch| ch.solve(&aty)) else {
+        return;
+    };
+    for (xi, yi) in x.iter().zip(y.iter_mut()) {
+        let t = (xi - mid) / half;
+        *yi = c[0] + c[1] * t + c[2] * t * t;
+    }
+}
+
+/// Replace `y` by its local linear regression in `x` with a Gaussian kernel of width `h`
+/// (unbiased at the ends of the range, unlike a moving average).
+fn local_linear(x: &[f64], y: &mut [f64], h: f64) {
+    if x.len() < 3 || h <= 0.0 {
+        return;
+    }
+    let raw = y.to_vec();
+    for (k, out) in y.iter_mut().enumerate() {
+        let (mut s0, mut s1, mut s2, mut t0, mut t1) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for (xi, yi) in x.iter().zip(&raw) {
+            let d = xi - x[k];
+            let w = (-0.5 * (d / h).powi(2)).exp();
+            s0 += w;
+            s1 += w * d;
+            s2 += w * d * d;
+            t0 += w * yi;
+            t1 += w * d * yi;
+        }
+        let det = s0 * s2 - s1 * s1;
+        if det.abs() > 1e-12 * s0 * s2.max(1e-12) {
+            *out = (s2 * t0 - s1 * t1) / det;
+        }
     }
 }
 
@@ -751,6 +868,18 @@ impl Allocator {
                 format!(
                     "held: the twin is {} (drifting or retraining); keeping the last setpoints",
                     s.node_state
+                ),
+                0.0,
+            );
+        }
+        if cfg.hold_along_degradation
+            && let Some(why) = trained_along_degradation(post)
+        {
+            return held(
+                self,
+                format!(
+                    "held: posterior version {} was retrained along a continuing degradation ({why}): its response to the gas at one opening is a blend over that range; keeping the last setpoints",
+                    s.version
                 ),
                 0.0,
             );
@@ -1005,6 +1134,45 @@ fn active(
 mod tests {
     use super::*;
 
+    #[test]
+    fn smoothing_keeps_smooth_curves_and_removes_kinks() {
+        let x: Vec<f64> = (0..=40).map(|g| 1.0 + 0.1 * g as f64).collect();
+        // A straight line: local linear regression reproduces it, ends included.
+        let mut y: Vec<f64> = x.iter().map(|q| 5.0 + 0.3 * q).collect();
+        local_linear(&x, &mut y, 0.5);
+        for (q, v) in x.iter().zip(&y) {
+            assert!((v - (5.0 + 0.3 * q)).abs() < 1e-9, "{q}: {v}");
+        }
+        // A quadratic: the least-squares quadratic reproduces it.
+        let f = |q: f64| 5.0 + 0.5 * q - 0.04 * q * q;
+        let mut y: Vec<f64> = x.iter().map(|&q| f(q)).collect();
+        fit_quadratic(&x, &mut y);
+        for (q, v) in x.iter().zip(&y) {
+            assert!((v - f(*q)).abs() < 1e-9, "{q}: {v}");
+        }
+        // A relu kink (slope 0.1 then 0.4 at 3 sL/min): both smooth the jump in slope.
+        let kinked: Vec<f64> = x
+            .iter()
+            .map(|&q| 5.0 + 0.1 * q + 0.3 * (q - 3.0).max(0.0))
+            .collect();
+        let slope = |y: &[f64], g: usize| (y[g + 1] - y[g]) / 0.1;
+        for smooth in [
+            |x: &[f64], y: &mut [f64]| local_linear(x, y, 0.5),
+            |x: &[f64], y: &mut [f64]| fit_quadratic(x, y),
+        ] {
+            let mut y = kinked.clone();
+            smooth(&x, &mut y);
+            let jump: f64 = (1..y.len() - 1)
+                .map(|g| (slope(&y, g) - slope(&y, g - 1)).abs())
+                .fold(0.0, f64::max);
+            assert!(jump < 0.05, "largest slope change {jump}");
+            // Smoothing moves no point far from the curve it smooths.
+            for (a, b) in y.iter().zip(&kinked) {
+                assert!((a - b).abs() < 0.1, "{a} vs {b}");
+            }
+        }
+    }
+
     /// A posterior for `decide`'s signature: the tests hand the allocator its curves.
     fn toy_posterior() -> Posterior<f64> {
         twin_core::testing::persistence_posterior::<f64>(
@@ -1144,6 +1312,40 @@ mod tests {
         s.node_state = "tracking";
         let o = a.decide(&post, &s);
         assert!(!o.moved && o.reason.contains("disagree"), "{}", o.reason);
+    }
+
+    #[test]
+    fn it_holds_on_a_posterior_retrained_along_a_degradation() {
+        let cfg = OptimizerConfig::default();
+        let mut post = toy_posterior();
+        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
+        a.curves = Some((1, toy_curves([3.0, 1.0, 1.0], 5, 0.1)));
+        (a.built_at, a.verified) = (0.0, Some(1));
+        let s = Situation {
+            node_state: "tracking",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: None,
+        };
+        // A DoE at one state (v_o_end null), as after a step: it decides.
+        post.spec.provenance = serde_json::json!({
+            "data_detail": {"mode": "offline_doe", "v_o": [0.4, 0.4, 0.6], "v_o_end": null}
+        });
+        assert_eq!(trained_along_degradation(&post), None);
+        assert!(a.decide(&post, &s).moved);
+        // Along a continuing degradation of well 3: it holds, and says which well and range.
+        post.spec.provenance["data_detail"]["v_o_end"] = serde_json::json!([0.4, 0.4, 0.3]);
+        let why = trained_along_degradation(&post).unwrap();
+        assert_eq!(why, "well 3 v_o 0.600 .. 0.300");
+        let before = a.setpoints();
+        let o = a.decide(&post, &s);
+        assert!(!o.moved && o.reason.contains("continuing degradation") && o.reason.contains(&why));
+        assert_eq!(o.setpoints, before);
+        // Unless told not to.
+        a.cfg.hold_along_degradation = false;
+        assert!(a.decide(&post, &s).moved);
     }
 
     #[test]

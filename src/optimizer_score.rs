@@ -95,6 +95,15 @@ pub fn simulate_baseline(
     duration_s: Option<f64>,
     driver: Option<(&Posterior<f64>, &OptimizerConfig)>,
 ) -> anyhow::Result<Vec<ScoreSample>> {
+    Ok(simulate_baseline_decisions(scenario, duration_s, driver)?.0)
+}
+
+/// [`simulate_baseline`], with the driver's decisions (plant time, outcome).
+pub fn simulate_baseline_decisions(
+    scenario: &Scenario,
+    duration_s: Option<f64>,
+    driver: Option<(&Posterior<f64>, &OptimizerConfig)>,
+) -> anyhow::Result<(Vec<ScoreSample>, Vec<(f64, crate::allocation::Outcome)>)> {
     let mut sim = ScenarioRun::new(
         scenario,
         RunOptions {
@@ -122,6 +131,7 @@ pub fn simulate_baseline(
     let mut seen = Seen::default();
     let mut alloc: Option<Allocator> = None;
     let mut out = Vec::new();
+    let mut decisions = Vec::new();
     while let Some(s) = sim.next_sample()? {
         // The decision sees the sensors only.
         let m = sample_to_meas("baseline", &s, false);
@@ -159,8 +169,9 @@ pub fn simulate_baseline(
             }
             setpoints = o.setpoints;
         }
+        decisions.push((s.t_s, o));
     }
-    Ok(out)
+    Ok((out, decisions))
 }
 
 /// The true optimum and equal split objective of every sample of `scenario`'s schedule.

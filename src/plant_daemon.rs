@@ -830,7 +830,40 @@ fn serve_doe(
         q_g_slpm: (req.q_g_slpm[0], req.q_g_slpm[1]),
         p_pump_bar: (req.p_pump_bar[0], req.p_pump_bar[1]),
     };
-    let mut design = lhs_design(req.n_experiments as usize, &bounds, start.v_o, req.seed);
+    let n = req.n_experiments as usize;
+    let mut design = match &req.focus {
+        None => lhs_design(n, &bounds, start.v_o, req.seed),
+        Some(f) => {
+            if !(0.0..=1.0).contains(&f.share) {
+                return Err(format!("focus.share must be in [0, 1], is {}", f.share));
+            }
+            let (lo, hi) = (f.p_pump_bar[0], f.p_pump_bar[1]);
+            if lo >= hi {
+                return Err(format!(
+                    "focus.p_pump_bar bounds [{lo}, {hi}]: low must be below high"
+                ));
+            }
+            for v in [lo, hi] {
+                lim.check("p_pump_bar", v)
+                    .map_err(|e| format!("focus.p_pump_bar bounds: {e}"))?;
+            }
+            // The focused experiments are a Latin hypercube of their own (as the trainer's
+            // DoE does), the rest spans the whole range.
+            let n_focus = (f.share * n as f64).round() as usize;
+            let focus = DoeBounds {
+                p_pump_bar: (lo, hi),
+                ..bounds
+            };
+            let mut d = lhs_design(n_focus, &focus, start.v_o, req.seed);
+            d.extend(lhs_design(
+                n - n_focus,
+                &bounds,
+                start.v_o,
+                req.seed.wrapping_add(2),
+            ));
+            d
+        }
+    };
     if let Some(end) = &req.v_o_end {
         let end = openings("v_o_end", end)?;
         // A continuing degradation: openings stratified between now and the end of the
@@ -944,6 +977,7 @@ mod tests {
             noise: false,
             chunk_samples: Some(12),
             physics: None,
+            focus: None,
         };
         let u = Inputs::rig();
         let chunks = serve_doe(&req, &sc, u, &DoeConfig::default()).unwrap();
@@ -976,7 +1010,43 @@ mod tests {
                 .unwrap_err()
                 .contains("v_o")
         );
+        // A focus: that share of the experiments at pump pressures within its bounds.
         req.v_o = None;
+        req.n_experiments = 10;
+        req.focus = Some(bus::msg::DoeFocus {
+            p_pump_bar: [1.35, 1.45],
+            share: 0.6,
+        });
+        let chunks = serve_doe(&req, &sc, u, &DoeConfig::default()).unwrap();
+        let p: Vec<f64> = chunks
+            .iter()
+            .flat_map(|c| {
+                c.columns
+                    .iter()
+                    .find(|c| c.name == "p_pump_bar")
+                    .unwrap()
+                    .values
+                    .clone()
+            })
+            .collect();
+        // One value per experiment (10 samples each), read mid-experiment.
+        let per_exp: Vec<f64> = (0..10).map(|e| p[e * 10 + 5]).collect();
+        let inside = per_exp
+            .iter()
+            .filter(|&&x| (1.35..=1.45).contains(&x))
+            .count();
+        assert!(inside >= 6, "{per_exp:?}");
+        req.focus = Some(bus::msg::DoeFocus {
+            p_pump_bar: [1.45, 1.35],
+            share: 0.6,
+        });
+        assert!(
+            serve_doe(&req, &sc, u, &DoeConfig::default())
+                .unwrap_err()
+                .contains("focus.p_pump_bar")
+        );
+        req.focus = None;
+        req.n_experiments = 3;
         req.q_g_slpm = [5.0, 1.0];
         assert!(
             serve_doe(&req, &sc, u, &DoeConfig::default())

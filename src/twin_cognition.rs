@@ -6,8 +6,8 @@
 use std::collections::VecDeque;
 
 use bus::msg::{
-    BusMessage, Cognitive, CognitiveEvent, DoeRequest, Meas, Pred, RetrainData, RetrainRequest,
-    Tracker, TrainerState, TrainerStatus,
+    BusMessage, Cognitive, CognitiveEvent, DoeFocus, DoeRequest, Meas, Pred, RetrainData,
+    RetrainRequest, Tracker, TrainerState, TrainerStatus,
 };
 use cognitive::identify::{Identifier, IdentifierConfig, RigSample, WellReading};
 use cognitive::node::{
@@ -33,6 +33,13 @@ pub struct RetrainDoe {
     /// Seed of the design (the request id is added so that two requests differ).
     pub seed: u64,
     pub noise: bool,
+    /// Share of the experiments drawn at pump pressures within `focus_p_pump_bar` of the
+    /// measured one (mean of the last minute) instead of over `p_pump_bar` (0: none): the
+    /// optimiser reads the retrained networks' steady state where the plant runs, and a
+    /// design spread over 1.3-4 bar leaves few experiments there.
+    pub focus_share: f64,
+    /// Half-width of the focused pump pressure range [bar].
+    pub focus_p_pump_bar: f64,
 }
 
 impl Default for RetrainDoe {
@@ -46,6 +53,8 @@ impl Default for RetrainDoe {
             p_pump_bar: [1.3, 4.0],
             seed: 7,
             noise: true,
+            focus_share: 0.5,
+            focus_p_pump_bar: 0.15,
         }
     }
 }
@@ -115,6 +124,16 @@ impl CognitionSettings {
             d.experiment_s.is_finite() && d.experiment_s > 0.0,
             "cognitive.doe.experiment_s must be > 0, is {}",
             d.experiment_s
+        );
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&d.focus_share),
+            "cognitive.doe.focus_share must be in [0, 1], is {}",
+            d.focus_share
+        );
+        anyhow::ensure!(
+            d.focus_p_pump_bar.is_finite() && d.focus_p_pump_bar > 0.0,
+            "cognitive.doe.focus_p_pump_bar must be > 0, is {}",
+            d.focus_p_pump_bar
         );
         for (name, b) in [("q_g_slpm", d.q_g_slpm), ("p_pump_bar", d.p_pump_bar)] {
             anyhow::ensure!(
@@ -395,6 +414,7 @@ impl Cognition {
                                     noise: d.noise,
                                     chunk_samples: None,
                                     physics: Some(self.physics_toml.clone()),
+                                    focus: self.doe_focus(),
                                 },
                             }
                         }
@@ -518,6 +538,35 @@ pub fn target_samples(p: &Pred) -> Vec<TargetSample> {
         })
         .collect()
 }
+
+impl Cognition {
+    /// The focus of a retraining DoE: pump pressures around the measured one (the mean of the
+    /// last minute of samples), within the design's bounds.
+    fn doe_focus(&self) -> Option<DoeFocus> {
+        let d = &self.settings.doe;
+        let last: Vec<f64> = self
+            .history
+            .iter()
+            .rev()
+            .take(FOCUS_SAMPLES)
+            .map(|m| m.p_pump_bar)
+            .filter(|p| p.is_finite())
+            .collect();
+        if d.focus_share <= 0.0 || last.is_empty() {
+            return None;
+        }
+        let p = last.iter().sum::<f64>() / last.len() as f64;
+        let lo = (p - d.focus_p_pump_bar).max(d.p_pump_bar[0]);
+        let hi = (p + d.focus_p_pump_bar).min(d.p_pump_bar[1]);
+        (lo < hi).then_some(DoeFocus {
+            p_pump_bar: [lo, hi],
+            share: d.focus_share,
+        })
+    }
+}
+
+/// Samples whose pump pressure sets a DoE's focus (a minute at 1 Hz).
+const FOCUS_SAMPLES: usize = 60;
 
 fn rig_sample(m: &Meas) -> RigSample {
     RigSample {

@@ -535,6 +535,21 @@ pub struct DoeRequest {
     /// itself.
     #[serde(default)]
     pub physics: Option<String>,
+    /// A share of the experiments drawn at pump pressures around the operating point (their
+    /// own Latin hypercube) instead of over `p_pump_bar`: what the optimiser reads of a
+    /// retrained posterior is its steady state where the plant runs. `null`: none.
+    #[serde(default)]
+    pub focus: Option<DoeFocus>,
+}
+
+/// The focused part of a DoE ([`DoeRequest::focus`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DoeFocus {
+    /// Pump pressure bounds of the focused experiments [bar a], `[low, high]`.
+    pub p_pump_bar: [f64; 2],
+    /// Share of the experiments in the focus [0, 1].
+    pub share: f64,
 }
 
 fn default_true() -> bool {
@@ -550,6 +565,10 @@ bus_message!(DoeRequest, "gaslift.DoeRequest", 1, "plant/doe", |s, c| {
     }
     if let Some(v) = &s.v_o_end {
         c.v("v_o_end", v);
+    }
+    if let Some(f) = &s.focus {
+        c.v("focus.p_pump_bar", &f.p_pump_bar)
+            .f(|| "focus.share".into(), f.share);
     }
 });
 

@@ -173,6 +173,28 @@ def test_offline_doe_along_a_degradation_slope(parent: bytes, quick: serve.Onlin
     assert td.detail["v_o_end"] == [0.3, 0.4, 0.6]
 
 
+def test_offline_doe_with_a_focus_on_the_operating_pump_pressure() -> None:
+    focus = {"p_pump_bar": [1.3, 1.5], "share": 0.5}
+    d = msgs.DoeRequest.from_json(doe_request(40, v_o_end=[0.3, 0.4, 0.6], focus=focus)["data"]["doe"])
+    assert d.focus == msgs.DoeFocus((1.3, 1.5), 0.5)
+    assert msgs.DoeRequest.from_json(d.to_json()) == d
+    td = serve.doe_data(d, 1.0)
+    exp = td.columns["experiment"]
+    p = np.array([td.columns["p_pump_bar"][exp == e][50] for e in np.unique(exp)])
+    # Half of the experiments in the focus, the rest over the whole range (and some of them
+    # well above it); the degradation dimension still spans both halves.
+    assert np.sum((p >= 1.29) & (p <= 1.51)) >= 20, p
+    assert np.sum(p > 2.0) >= 10, p
+    v1 = np.array([td.columns["well1.v_o"][exp == e][0] for e in np.unique(exp)])
+    assert v1[:20].min() < 0.33 and v1[:20].max() > 0.42
+    assert td.detail["focus"] == focus and "20 of them in [1.3, 1.5] bar" in td.description
+    for bad, what in (({"p_pump_bar": [1.5, 1.3], "share": 0.5}, "p_pump_bar"), ({**focus, "share": 2}, "share")):
+        with pytest.raises(msgs.MessageError, match=rf"focus\.{what}"):
+            msgs.DoeRequest.from_json(doe_request(40, focus=bad)["data"]["doe"])
+    with pytest.raises(msgs.MessageError, match=r"focus\.extra"):
+        msgs.DoeRequest.from_json(doe_request(40, focus={**focus, "extra": 1})["data"]["doe"])
+
+
 def test_process_data_request_retrains_well1_only(parent: bytes, quick: serve.OnlineConfig) -> None:
     raw = json.dumps(process_request(meas_series(2000))).encode()
     req = msgs.RetrainRequest.from_bytes(raw)

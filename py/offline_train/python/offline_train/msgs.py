@@ -102,6 +102,8 @@ class DoeRequest:
     chunk_samples: int | None = None
     physics: str | None = None
     """The physics file (TOML text) the design runs on; ``None``: the nominal rig."""
+    focus: DoeFocus | None = None
+    """A share of the experiments drawn at pump pressures around the operating point."""
     schema_version: int = SCHEMA_VERSION
 
     def to_json(self) -> dict[str, Any]:
@@ -118,6 +120,7 @@ class DoeRequest:
             "noise": self.noise,
             "chunk_samples": self.chunk_samples,
             "physics": self.physics,
+            "focus": None if self.focus is None else self.focus.to_json(),
         }
 
     @classmethod
@@ -126,7 +129,7 @@ class DoeRequest:
             d,
             where,
             {"schema_version", "request_id", "n_experiments", "experiment_s", "q_g_slpm", "p_pump_bar", "seed"},
-            frozenset({"v_o", "v_o_end", "noise", "chunk_samples", "physics"}),
+            frozenset({"v_o", "v_o_end", "noise", "chunk_samples", "physics", "focus"}),
         )
         _version(d, where)
         q = _floats(d["q_g_slpm"], f"{where}.q_g_slpm", 2)
@@ -152,7 +155,31 @@ class DoeRequest:
             noise=noise,
             chunk_samples=None if chunk is None else _int(chunk, f"{where}.chunk_samples"),
             physics=physics,
+            focus=None if d.get("focus") is None else DoeFocus.from_json(d["focus"], f"{where}.focus"),
         )
+
+
+@dataclass
+class DoeFocus:
+    """``bus::msg::DoeFocus``: ``share`` of the experiments draw the pump pressure from
+    ``p_pump_bar`` (around the operating point) instead of the whole range."""
+
+    p_pump_bar: tuple[float, float]
+    share: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"p_pump_bar": list(self.p_pump_bar), "share": self.share}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "focus") -> DoeFocus:
+        d = _obj(d, where, {"p_pump_bar", "share"})
+        p = _floats(d["p_pump_bar"], f"{where}.p_pump_bar", 2)
+        share = _float(d["share"], f"{where}.share")
+        if not 0 <= share <= 1:
+            raise MessageError(f"{where}.share: expected a fraction in [0, 1], got {share}")
+        if not 0 < p[0] < p[1]:
+            raise MessageError(f"{where}.p_pump_bar: expected 0 < low < high, got {list(p)}")
+        return cls(p_pump_bar=(p[0], p[1]), share=share)
 
 
 WELL_FIELDS = ("q_g_slpm", "q_l_lpm", "p_rh_bar")

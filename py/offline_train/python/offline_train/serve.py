@@ -44,7 +44,7 @@ from safetensors.numpy import save as st_save
 from tqdm.auto import tqdm
 
 from . import band as bandmod
-from . import bus, doe, export, mcmc, narx
+from . import bus, doe, export, freerun, mcmc, narx
 from .config import BandConfig, _fill
 from .msgs import (
     WELL_FIELDS,
@@ -107,6 +107,7 @@ class OnlineConfig:
     mcmc: mcmc.MCMCConfig = field(default_factory=_online_mcmc_default)
     """``keep`` is not a setting here: it follows from the serving posterior's K."""
     process: ProcessConfig = field(default_factory=ProcessConfig)
+    freerun: freerun.FreeRunConfig = field(default_factory=freerun.FreeRunConfig)
     band: OnlineBandConfig = field(default_factory=OnlineBandConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
 
@@ -118,6 +119,16 @@ class OnlineConfig:
             raise ValueError(f"{where}: finetune.lr must be positive, got {f.lr}")
         if not 0 < f.val_fraction < 1:
             raise ValueError(f"{where}: finetune.val_fraction must be in (0, 1), got {f.val_fraction}")
+        fr = self.freerun
+        if fr.method not in ("lbfgs", "adam"):
+            raise ValueError(f"{where}: freerun.method must be 'lbfgs' or 'adam', got {fr.method!r}")
+        if fr.iters < 1 or fr.patience < 1 or fr.check_every < 1 or fr.max_experiments < 1:
+            raise ValueError(
+                f"{where}: freerun.iters, freerun.patience, freerun.check_every and freerun.max_experiments "
+                "must be >= 1"
+            )
+        if not fr.lr > 0 or not fr.clip > 0:
+            raise ValueError(f"{where}: freerun.lr and freerun.clip must be positive")
         if self.process.block_samples < 20:
             raise ValueError(f"{where}: process.block_samples must be >= 20, got {self.process.block_samples}")
         if not 0 <= self.band.target_coverage < 1:
@@ -193,7 +204,22 @@ def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
             raise ValueError(f"data.doe.{name}: openings must be in (0, 1], got {v.tolist()}")
     if d.n_experiments < 2:
         raise ValueError(f"data.doe.n_experiments must be >= 2, got {d.n_experiments}")
-    design = doe.lhs_design(d.n_experiments, d.q_g_slpm, d.p_pump_bar, d.seed, extra_dims=0 if v_end is None else 1)
+    extra = 0 if v_end is None else 1
+    n_focus = 0 if d.focus is None else round(d.focus.share * d.n_experiments)
+    if n_focus == 1 or d.n_experiments - n_focus == 1:
+        raise ValueError(
+            f"data.doe.focus.share: {d.focus.share if d.focus else 0} of {d.n_experiments} experiments leaves a "
+            "Latin hypercube of one experiment"
+        )
+    # The focused experiments are a Latin hypercube of their own over the narrower pump range:
+    # what the optimiser reads (the steady state at the pump pressure the plant runs at) must
+    # be right, and the rest keeps the retrained networks good over the whole range.
+    parts = []
+    if n_focus:
+        parts.append(doe.lhs_design(n_focus, d.q_g_slpm, d.focus.p_pump_bar, d.seed, extra_dims=extra))
+    if d.n_experiments - n_focus:
+        parts.append(doe.lhs_design(d.n_experiments - n_focus, d.q_g_slpm, d.p_pump_bar, d.seed + 1, extra_dims=extra))
+    design = np.concatenate(parts)
     if v_end is None:
         v = v0
     else:
@@ -211,9 +237,10 @@ def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
     if len(np.unique(data["experiment"])) < 2:
         raise ValueError(f"data.doe: only {len(np.unique(data['experiment']))} experiment(s) left in the envelope")
     along = "" if v_end is None else f" .. {v_end.tolist()} (drawn per experiment)"
+    focus = "" if not n_focus else f" ({n_focus} of them in {list(d.focus.p_pump_bar)} bar)"
     desc = (
         f"plant_sim LHS {d.n_experiments} x {d.experiment_s} s at v_o {v0.tolist()}{along}, "
-        f"Q_g {list(d.q_g_slpm)} sL/min, P_pump {list(d.p_pump_bar)} bar, seed {d.seed}, "
+        f"Q_g {list(d.q_g_slpm)} sL/min, P_pump {list(d.p_pump_bar)} bar{focus}, seed {d.seed}, "
         f"noise {'on' if d.noise else 'off'}, physics {'of the request' if d.physics else 'nominal'}; "
         f"{len(bad)} experiment(s) dropped"
     )
@@ -228,6 +255,7 @@ def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
         "noise": d.noise,
         "dropped_experiments": bad.tolist(),
         "physics": "request" if d.physics else "nominal",
+        "focus": None if d.focus is None else d.focus.to_json(),
         "rows": len(data["experiment"]),
     }
     return TrainingData(data, desc, detail)
@@ -361,6 +389,18 @@ def calibration_level(target: float, noise_k: float, levels: dict[str, float], n
     return usable[-1]
 
 
+@dataclass
+class Finetuned:
+    """A network after the one-step fine-tune (stage 1 of :func:`retrain_net`)."""
+
+    theta: np.ndarray
+    """Flat weights ``[1, P]``."""
+    k: int
+    xy: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+    info: dict[str, object]
+    times: dict[str, float]
+
+
 def retrain_net(
     spec: narx.NetSpec,
     theta_parent: np.ndarray,
@@ -374,6 +414,20 @@ def retrain_net(
     levels: dict[str, float] | None = None,
 ) -> NetResult:
     """Fine-tune from the posterior mean, sample K draws around it, recalibrate noise_std."""
+    ft = finetune_net(spec, theta_parent, data, train_ids, val_ids, cfg, seed)
+    return sample_net(spec, ft, band_spec, target_coverage, cfg, seed, levels)
+
+
+def finetune_net(
+    spec: narx.NetSpec,
+    theta_parent: np.ndarray,
+    data: dict[str, np.ndarray],
+    train_ids: np.ndarray,
+    val_ids: np.ndarray,
+    cfg: OnlineConfig,
+    seed: int,
+) -> Finetuned:
+    """Stage 1: fine-tune the parent's mean network on the one-step error."""
     k = theta_parent.shape[0]
     exp = data["experiment"]
     times: dict[str, float] = {}
@@ -383,7 +437,7 @@ def retrain_net(
         x, y, _ = narx.build_xy(data, exp, spec.regressors, spec.target, np.flatnonzero(np.isin(exp, ids)))
         xy[name] = ((x - spec.x_mean) / spec.x_std, (y - spec.y_mean) / spec.y_std, x, y)
     x_tr, y_tr, _, _ = xy["train"]
-    x_va, y_va, x_va_raw, y_va_raw = xy["val"]
+    x_va, y_va, _, _ = xy["val"]
     if len(y_tr) < 50 or len(y_va) < 20:
         raise ValueError(
             f"{spec.name}: {len(y_tr)} training and {len(y_va)} validation rows after the lags, need 50 and 20"
@@ -407,10 +461,40 @@ def retrain_net(
         _load_flat(tr.model, theta_mean)
         mse_after = mse_before
     theta_ft = tr.model.flat()[0]
-    with torch.no_grad():
-        r = tr.model(torch.as_tensor(x_tr, dtype=torch.float32)).numpy() - y_tr
-    sigma_s = max(float(np.sqrt(np.mean(r**2))), 1e-6)
     times["finetune"] = time.perf_counter() - t0
+    info = {
+        "rows_train": len(y_tr),
+        "rows_val": len(y_va),
+        "epochs": len(res.val_loss),
+        "best_epoch": res.best_epoch,
+        "kept_parent_mean": kept_parent,
+        "val_mse_before": mse_before,
+        "val_mse_after": mse_after,
+    }
+    xy["train"] = (x_tr, y_tr, xy["train"][2], xy["train"][3])
+    return Finetuned(theta_ft.numpy().astype(np.float64).reshape(1, -1), k, xy, info, times)
+
+
+def sample_net(
+    spec: narx.NetSpec,
+    ft: Finetuned,
+    band_spec: bandmod.BandSpec,
+    target_coverage: float,
+    cfg: OnlineConfig,
+    seed: int,
+    levels: dict[str, float] | None = None,
+) -> NetResult:
+    """Stages 2 and 3: K draws around the (refined) fine-tuned weights, noise_std recalibrated."""
+    k, times = ft.k, dict(ft.times)
+    x_tr, y_tr, _, _ = ft.xy["train"]
+    _, y_va, x_va_raw, y_va_raw = ft.xy["val"]
+    theta_ft = torch.as_tensor(ft.theta[0], dtype=torch.float32)
+    with torch.no_grad():
+        r = narx.mlp_forward(
+            theta_ft.unsqueeze(0), torch.as_tensor(x_tr, dtype=torch.float32), spec.layer_sizes, spec.activation
+        )
+        r = r[0].numpy() - y_tr
+    sigma_s = max(float(np.sqrt(np.mean(r**2))), 1e-6)
 
     # 2. MCMC around the fine-tuned weights: K draws (pooled over chains, evenly thinned).
     t0 = time.perf_counter()
@@ -481,13 +565,9 @@ def retrain_net(
     times["calibrate"] = time.perf_counter() - t0
     ys2 = spec.y_std**2
     info = {
-        "rows_train": len(y_tr),
-        "rows_val": len(y_va),
-        "epochs": len(res.val_loss),
-        "best_epoch": res.best_epoch,
-        "kept_parent_mean": kept_parent,
-        "val_mse_before": mse_before * ys2,
-        "val_mse_after": mse_after * ys2,
+        **ft.info,
+        "val_mse_before": float(ft.info["val_mse_before"]) * ys2,
+        "val_mse_after": float(ft.info["val_mse_after"]) * ys2,
         "val_mse_ensemble_mean": float(np.mean((mean_pred - y_va_raw) ** 2)),
         "val_coverage": bandmod.coverage(y_va_raw, lo, hi),
         "calibration_level": level,
@@ -584,21 +664,46 @@ def handle_request(
         f"{len(train_ids)}/{len(val_ids)} train/val experiments ({wall['data']:.1f} s)"
     )
 
+    names = [n.name for n in parent.nets]
+    spec_of = {n.name: n for n in parent.nets}
+    tuned: dict[str, Finetuned] = {}
+    for j, name in enumerate(todo):
+        i = names.index(name)
+        tuned[name] = finetune_net(
+            parent.nets[i], parent.thetas[i], td.columns, train_ids, val_ids, cfg, cfg.seed + 1000 * j + 1
+        )
+    # Free run, one well at a time: its networks feed each other's lags.
+    freeruns: dict[str, dict[str, object]] = {}
+    if cfg.freerun.enabled:
+        wells = dict.fromkeys(spec_of[n].target.split(".")[0] for n in todo)
+        for well in wells:
+            group = [n for n in todo if spec_of[n].target.startswith(f"{well}.")]
+            t0 = time.perf_counter()
+            fr = freerun.refine(
+                [spec_of[n] for n in group],
+                {n: tuned[n].theta for n in group},
+                td.columns,
+                train_ids,
+                val_ids,
+                cfg.freerun,
+                cfg.seed + 7,
+            )
+            for n in group:
+                tuned[n].theta = fr.thetas[n]
+                tuned[n].times["freerun"] = (time.perf_counter() - t0) / len(group)
+            freeruns[well] = fr.info
+            inf = fr.info
+            if "skipped" in inf:
+                log(f"{tag} {well}: free run skipped: {inf['skipped']}")
+            else:
+                log(
+                    f"{tag} {well}: free run {inf['steps']} steps, validation simulation MSE (scaled) "
+                    f"{inf['val_sim_mse_before']:.3g} -> {inf['val_sim_mse_after']:.3g}"
+                    f"{'' if fr.kept else ' (not kept)'} ({inf['wall_s']:.1f} s)"
+                )
     results: dict[str, NetResult] = {}
     for j, name in enumerate(todo):
-        i = [n.name for n in parent.nets].index(name)
-        r = retrain_net(
-            parent.nets[i],
-            parent.thetas[i],
-            td.columns,
-            train_ids,
-            val_ids,
-            band_spec,
-            target,
-            cfg,
-            cfg.seed + 1000 * j + 1,
-            levels,
-        )
+        r = sample_net(spec_of[name], tuned[name], band_spec, target, cfg, cfg.seed + 1000 * j + 1, levels)
         results[name] = r
         for st, s in r.times.items():
             wall[st] = wall.get(st, 0.0) + s
@@ -643,6 +748,7 @@ def handle_request(
         "seed": cfg.seed,
         "config": cfg.name,
         "retrained": {n: r.info for n, r in results.items()},
+        "free_run": freeruns,
         "unchanged": [n.name for n in parent.nets if n.name not in results],
         "band": {"noise_k": band_spec.noise_k, "target_coverage": target, "levels": levels},
         "wall_s": wall,

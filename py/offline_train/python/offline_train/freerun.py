@@ -1,0 +1,203 @@
+"""Free-run (simulation-error) refinement of a well's networks after the one-step fine-tune.
+
+One-step training fixes what a network says one sample ahead from measured lags. Its steady
+state -- where the network settles when its own predictions are fed back with the inputs
+held, which is all the optimiser reads (``twin_core::steady_state``) -- is the ratio of two
+small quantities near a unit root, and one-step training leaves it loose: a retrained
+network can predict every next sample within the noise and still settle 0.3 L/min off, with
+the wrong slope dQ_l/dQ_g. This stage rolls the well's networks together over each
+experiment from its first measured lags, feeding their own predictions back, and descends
+the mean squared simulation error (scaled per target), with early stopping on the validation
+experiments' simulation error. It keeps the refined weights only when that error fell.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from . import narx
+
+
+@dataclass
+class FreeRunConfig:
+    enabled: bool = True
+    method: str = "lbfgs"
+    """``lbfgs`` (full batch, strong Wolfe line search) or ``adam``."""
+    iters: int = 40
+    """Optimiser steps at most (L-BFGS: its function evaluations)."""
+    lr: float = 3e-4
+    patience: int = 8
+    """Validation checks (every ``check_every`` steps) without improvement before stopping."""
+    check_every: int = 5
+    max_experiments: int = 256
+    """Training experiments per step at most (a random subset each step above it)."""
+    clip: float = 1.0
+    """Gradient norm clip: a free run's gradient can grow along the feedback."""
+
+
+@dataclass
+class FreeRunResult:
+    thetas: dict[str, np.ndarray]
+    """Refined flat weights per network name, ``[1, P]`` (the input's when not kept)."""
+    kept: bool
+    info: dict[str, object] = field(default_factory=dict)
+
+
+def _forward(theta: torch.Tensor, x: torch.Tensor, sizes: list[int], activation: str) -> torch.Tensor:
+    """``theta [P]``, ``x [E, I]`` (scaled) -> ``[E]``."""
+    return narx.mlp_forward(theta.unsqueeze(0), x, sizes, activation)[0]
+
+
+def _segments(exp: np.ndarray, ids: np.ndarray) -> tuple[list[np.ndarray], int]:
+    """Row indices of the experiments in ``ids`` that have the most common length."""
+    pos = narx.experiment_positions(exp)
+    starts = np.flatnonzero(pos == 0)
+    lengths = np.diff(np.r_[starts, len(exp)])
+    keep = np.isin(exp[starts], ids)
+    if not keep.any():
+        return [], 0
+    n = Counter(lengths[keep].tolist()).most_common(1)[0][0]
+    return [np.arange(s, s + n) for s, ln, k in zip(starts, lengths, keep, strict=True) if k and ln == n], int(n)
+
+
+class _Rollout:
+    """The free run of a group of networks over a set of equal-length experiments."""
+
+    def __init__(self, specs: list[narx.NetSpec], data: dict[str, np.ndarray], rows: list[np.ndarray]) -> None:
+        self.specs = specs
+        self.targets = [s.target for s in specs]
+        self.vars = sorted({r.var for s in specs for r in s.regressors} | set(self.targets))
+        idx = np.stack(rows)  # [E, n]
+        self.cols = {
+            v: torch.as_tensor(np.asarray(data[v], dtype=np.float64)[idx], dtype=torch.float32) for v in self.vars
+        }
+        self.lag = max(max(r.lags) for s in specs for r in s.regressors)
+        self.n = idx.shape[1]
+        self.scale = [
+            (
+                torch.as_tensor(s.x_mean, dtype=torch.float32),
+                torch.as_tensor(s.x_std, dtype=torch.float32),
+                float(s.y_mean),
+                float(s.y_std),
+            )
+            for s in specs
+        ]
+
+    def loss(self, thetas: list[torch.Tensor], sel: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean over experiments, steps and targets of the scaled squared simulation error."""
+        cols = self.cols if sel is None else {v: c[sel] for v, c in self.cols.items()}
+        # Column t of every variable: measured for the exogenous ones and for the targets'
+        # first `lag` samples, the networks' own predictions after.
+        hist: dict[str, list[torch.Tensor]] = {v: [cols[v][:, t] for t in range(self.n)] for v in self.vars}
+        err = []
+        for t in range(self.lag, self.n):
+            outs = []
+            for s, th, (xm, xs, ym, ys) in zip(self.specs, thetas, self.scale, strict=True):
+                x = torch.stack([hist[r.var][t - lag] for r in s.regressors for lag in r.lags], dim=1)
+                outs.append(_forward(th, (x - xm) / xs, s.layer_sizes, s.activation) * ys + ym)
+            for s, y, (_, _, _, ys) in zip(self.specs, outs, self.scale, strict=True):
+                hist[s.target][t] = y
+                err.append(((y - cols[s.target][:, t]) / ys) ** 2)
+        return torch.stack(err).mean()
+
+
+def refine(
+    specs: list[narx.NetSpec],
+    thetas: dict[str, np.ndarray],
+    data: dict[str, np.ndarray],
+    train_ids: np.ndarray,
+    val_ids: np.ndarray,
+    cfg: FreeRunConfig,
+    seed: int,
+) -> FreeRunResult:
+    """Refine the networks ``specs`` (one well's: every regressor is one of their targets or
+    an input column of ``data``) from ``thetas`` (flat ``[1, P]`` or ``[P]`` per name)."""
+    t0 = time.perf_counter()
+    targets = {s.target for s in specs}
+    for s in specs:
+        for r in s.regressors:
+            if r.var not in targets and r.var not in data:
+                return FreeRunResult(thetas, False, {"skipped": f"{s.name} reads {r.var}, not in the group or data"})
+    exp = np.asarray(data["experiment"])
+    tr_rows, n = _segments(exp, train_ids)
+    va_rows, n_va = _segments(exp, val_ids)
+    lag = max(max(r.lags) for s in specs for r in s.regressors)
+    if not tr_rows or not va_rows or min(n, n_va) < lag + 10:
+        return FreeRunResult(thetas, False, {"skipped": "too few or too short experiments for a free run"})
+    tr, va = _Rollout(specs, data, tr_rows), _Rollout(specs, data, va_rows)
+    params = [
+        torch.nn.Parameter(torch.as_tensor(np.asarray(thetas[s.name]).reshape(-1), dtype=torch.float32)) for s in specs
+    ]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        best = before = float(va.loss(params))
+        train_before = float(tr.loss(params))
+    best_state = [p.detach().clone() for p in params]
+    since, steps = 0, 0
+    e_tr = len(tr_rows)
+    if cfg.method == "lbfgs":
+        lb = torch.optim.LBFGS(params, lr=1.0, max_iter=cfg.iters, history_size=10, line_search_fn="strong_wolfe")
+        u0 = max(train_before, 1e-12)
+
+        def closure() -> torch.Tensor:
+            nonlocal steps
+            steps += 1
+            lb.zero_grad(set_to_none=True)
+            # Scaled to O(1) so that L-BFGS's tolerances mean something.
+            loss = tr.loss(params) / u0
+            if torch.isfinite(loss):
+                loss.backward()
+            return loss
+
+        lb.step(closure)
+        with torch.no_grad():
+            v = float(va.loss(params))
+        if math.isfinite(v) and v < best and all(bool(torch.isfinite(p).all()) for p in params):
+            best = v
+            best_state = [p.detach().clone() for p in params]
+    for it in range(cfg.iters if cfg.method == "adam" else 0):
+        sel = None
+        if e_tr > cfg.max_experiments:
+            sel = torch.randperm(e_tr, generator=gen)[: cfg.max_experiments]
+        opt.zero_grad(set_to_none=True)
+        loss = tr.loss(params, sel)
+        if not torch.isfinite(loss):
+            break
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.clip)
+        opt.step()
+        steps = it + 1
+        if steps % cfg.check_every == 0:
+            with torch.no_grad():
+                v = float(va.loss(params))
+            if math.isfinite(v) and v < best:
+                best, since = v, 0
+                best_state = [p.detach().clone() for p in params]
+            else:
+                since += 1
+                if since >= cfg.patience:
+                    break
+    kept = best < before
+    out = dict(thetas)
+    if kept:
+        for s, p in zip(specs, best_state, strict=True):
+            out[s.name] = p.numpy().astype(np.float64).reshape(1, -1)
+    info = {
+        "networks": [s.name for s in specs],
+        "experiments_train": len(tr_rows),
+        "experiments_val": len(va_rows),
+        "steps": steps,
+        "val_sim_mse_before": before,
+        "val_sim_mse_after": best if kept else before,
+        "train_sim_mse_before": train_before,
+        "kept": kept,
+        "wall_s": time.perf_counter() - t0,
+    }
+    return FreeRunResult(out, kept, info)
