@@ -2,7 +2,7 @@
 //! simulated plant's exact ones at given valve openings, and the regret of deciding on them.
 //! Usage: `cargo run --release --example curve_check -- POSTERIOR V1 V2 V3 [QG1 QG2 QG3]`
 
-use gaslift_twin::allocation::{Curves, N_WELLS, OptimizerConfig, solve};
+use gaslift_twin::allocation::{Curves, OptimizerConfig, solve};
 use gaslift_twin::optimum::{OptimumOracle, true_q_l};
 use plant_sim::{Inputs, IntegratorOptions, Plant, PlantParams};
 use twin_core::Posterior;
@@ -47,14 +47,14 @@ fn main() -> anyhow::Result<()> {
         "members {} of {}, settled {:.3}, ranges {:?}",
         c.members, c.of, c.settled_share, c.range
     );
-    for w in 0..N_WELLS {
-        let mut line = format!("well{} v_o {:.2}:", w + 1, v_o[w]);
+    for (w, v) in v_o.iter().enumerate() {
+        let mut line = format!("well{} v_o {v:.2}:", w + 1);
         for q in [1.0, 2.0, 3.0, 4.0, 5.0] {
             let vals: Vec<f64> = (0..c.members).map(|m| c.q_l(w, m, q)).collect();
             let mean = vals.iter().sum::<f64>() / vals.len() as f64;
             let sd =
                 (vals.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / vals.len() as f64).sqrt();
-            let t = true_q_l(&params, w, q, p_pump, v_o[w])?;
+            let t = true_q_l(&params, w, q, p_pump, *v)?;
             line += &format!("  {q:.0}: {mean:.2}±{sd:.2} ({t:.2})");
         }
         println!("{line}");

@@ -98,12 +98,15 @@ pub fn simulate_baseline(
     Ok(simulate_baseline_decisions(scenario, duration_s, driver)?.0)
 }
 
-/// [`simulate_baseline`], with the driver's decisions (plant time, outcome).
+/// A baseline run: its samples and the driver's decisions (plant time, outcome).
+pub type BaselineRun = (Vec<ScoreSample>, Vec<(f64, crate::allocation::Outcome)>);
+
+/// [`simulate_baseline`], with the driver's decisions.
 pub fn simulate_baseline_decisions(
     scenario: &Scenario,
     duration_s: Option<f64>,
     driver: Option<(&Posterior<f64>, &OptimizerConfig)>,
-) -> anyhow::Result<(Vec<ScoreSample>, Vec<(f64, crate::allocation::Outcome)>)> {
+) -> anyhow::Result<BaselineRun> {
     let mut sim = ScenarioRun::new(
         scenario,
         RunOptions {
