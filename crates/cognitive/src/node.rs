@@ -94,6 +94,18 @@ pub struct NodeConfig {
     /// (a wrong source, or a model that cannot reproduce the plant): the node then retrains on
     /// process data instead of asking the estimator again.
     pub doe_verify_samples: usize,
+    /// After a swap of a DoE retraining along a continuing degradation, retrain once more at
+    /// the settled state as soon as the estimator names those wells again with no slope left
+    /// (the degradation stopped): the posterior trained along the slope is a blend of the
+    /// openings it spanned, which follows the plant but says little of its response to the
+    /// inputs at the one opening it settled at (what the optimiser needs). Off by default:
+    /// a retraining from the blended posterior does not always get the slopes right
+    /// (docs/OPTIMIZER.md has the runs).
+    pub settled_retrain: bool,
+    /// The degradation has stopped when the estimator's slope is within this many of its
+    /// standard deviations of zero (stricter than its own test for a continuing degradation,
+    /// which a curving tail, an exponential's, can fail while the valve still moves).
+    pub settled_slope_z: f64,
 }
 
 impl Default for NodeConfig {
@@ -108,6 +120,8 @@ impl Default for NodeConfig {
             failure_holdoff_samples: 300,
             doe_horizon_s: 1800.0,
             doe_verify_samples: 900,
+            settled_retrain: false,
+            settled_slope_z: 2.0,
         }
     }
 }
@@ -134,6 +148,12 @@ impl NodeConfig {
             return Err(ConfigError::new(
                 "doe_horizon_s",
                 format!("must be a finite number >= 0 (got {})", self.doe_horizon_s),
+            ));
+        }
+        if !(self.settled_slope_z.is_finite() && self.settled_slope_z > 0.0) {
+            return Err(ConfigError::new(
+                "settled_slope_z",
+                format!("must be a finite number > 0 (got {})", self.settled_slope_z),
             ));
         }
         Ok(())
@@ -343,6 +363,9 @@ pub struct CognitiveNode {
     /// Collecting process data because a DoE retraining failed to restore the coverage: the
     /// estimator's answer is not taken again until a swap.
     doe_failed: bool,
+    /// The wells whose openings the posterior serving was trained along a continuing
+    /// degradation (its DoE spanned a range): watched for the degradation to stop.
+    along_slope: Vec<usize>,
 }
 
 /// Parses the well number of a target named `well{i}.<var>`.
@@ -372,6 +395,7 @@ impl CognitiveNode {
             failures_in_a_row: 0,
             doe_swap: None,
             doe_failed: false,
+            along_slope: Vec::new(),
         })
     }
 
@@ -590,6 +614,17 @@ impl CognitiveNode {
             }) if answered => Some((self.latest.0, wells.clone())),
             _ => None,
         };
+        self.along_slope = match &plan {
+            Some(RetrainPlan {
+                mode: RetrainMode::OfflineDoe { states, .. },
+                ..
+            }) if answered => states
+                .iter()
+                .filter(|d| d.slope_per_s.is_some())
+                .map(|d| d.well)
+                .collect(),
+            _ => Vec::new(),
+        };
         if answered
             && let Some(RetrainPlan {
                 mode: RetrainMode::OfflineDoe { states, .. },
@@ -668,7 +703,7 @@ impl CognitiveNode {
                 let fired: Vec<TargetStatus> =
                     step.trackers.iter().filter(|t| t.fired).cloned().collect();
                 if fired.is_empty() {
-                    return;
+                    return self.watch_settling(clock_s, s, step);
                 }
                 let list = fired
                     .iter()
@@ -742,6 +777,35 @@ impl CognitiveNode {
             // Training waits for notifications; the transient states are never at rest.
             _ => {}
         }
+    }
+
+    /// Retrain at the settled state once a degradation the serving posterior was trained
+    /// along has stopped: the estimator names those wells (their opening is away from the
+    /// reference the swap set) and none of the wells it names is still moving.
+    fn watch_settling(&mut self, clock_s: f64, s: &Sample, step: &mut Step) {
+        if !self.config.settled_retrain || self.along_slope.is_empty() {
+            return;
+        }
+        let named = self.named_wells(s);
+        let z = self.config.settled_slope_z;
+        let settled = !named.is_empty()
+            && named
+                .iter()
+                .all(|w| !w.continuing && w.slope_per_s.abs() <= z * w.slope_std_per_s)
+            && named.iter().any(|w| self.along_slope.contains(&w.well));
+        if !settled {
+            return;
+        }
+        let wells = std::mem::take(&mut self.along_slope);
+        self.note(
+            clock_s,
+            format!(
+                "the degradation the serving posterior was trained along has stopped (well(s) \
+                 {wells:?}): retraining at the settled state"
+            ),
+            step,
+        );
+        self.identified(clock_s, s, named, step);
     }
 
     fn suspect(&mut self, clock_s: f64, s: &Sample, step: &mut Step) {

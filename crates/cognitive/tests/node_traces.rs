@@ -214,7 +214,11 @@ fn identified_step_is_retrained_from_a_doe_and_settles() {
 
 /// A node that named well 1, had it retrained from a DoE and swapped the answer in.
 fn swapped_after_a_doe(named: Verdict) -> Driver {
-    let mut d = Driver::new(paper_node());
+    swapped_after_a_doe_with(paper_node(), named)
+}
+
+fn swapped_after_a_doe_with(config: NodeConfig, named: Verdict) -> Driver {
+    let mut d = Driver::new(config);
     d.samples(150, &[], None);
     d.samples(5, &["well1.m_l_kg"], Some(named));
     let id = d.last_request_id();
@@ -263,6 +267,68 @@ fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() 
     d.samples(300 + 900 + 10, &[], None);
     d.samples(3, &["well1.m_l_kg"], Some(named));
     assert_eq!(d.node.state(), Training);
+}
+
+#[test]
+fn a_retraining_along_a_slope_is_repeated_at_the_settled_state() {
+    let ramp = |estimate| Verdict {
+        well: 1,
+        estimate,
+        slope: Some(-1e-3),
+    };
+    let settled = Verdict {
+        well: 1,
+        estimate: 0.3,
+        slope: None,
+    };
+    let on = NodeConfig {
+        settled_retrain: true,
+        ..paper_node()
+    };
+    let mut d = swapped_after_a_doe_with(on.clone(), ramp(0.61));
+    let first = d.last_request_id();
+    // The valve still closing after the refractory period: nothing is asked (the posterior
+    // trained along the slope follows it).
+    d.samples(300, &[], None);
+    d.samples(60, &[], Some(ramp(0.45)));
+    assert_eq!(d.node.state(), Tracking);
+    assert_eq!(d.last_request_id(), first);
+    // It stopped: one more DoE, at the settled opening and with no slope.
+    d.samples(1, &[], Some(settled));
+    assert_eq!(d.node.state(), Training);
+    let second = d.last_request_id();
+    assert_eq!(second, first + 1);
+    let Some(Action::RequestRetrain(plan)) = d.actions.last() else {
+        panic!("{:?}", d.actions.last());
+    };
+    let RetrainMode::OfflineDoe { states, .. } = &plan.mode else {
+        panic!();
+    };
+    assert_eq!((states[0].well, states[0].slope_per_s), (1, None));
+    assert_eq!((states[0].v_o, states[0].v_o_end), (0.3, 0.3));
+    assert!(
+        d.events
+            .iter()
+            .any(|e| e.reason.contains("has stopped") && e.reason.contains("[1]"))
+    );
+    // After that swap (a DoE at one state) the same answer asks nothing more.
+    d.feed(Input::RetrainAccepted { id: second });
+    d.feed(Input::PosteriorSwapped {
+        version: 3,
+        id: Some(second),
+    });
+    d.samples(700, &[], Some(settled));
+    assert_eq!(d.last_request_id(), second);
+    assert_eq!(d.node.state(), Tracking);
+    d.snapshot("settled_retrain");
+    // A step's DoE swap, or the setting off (the default): a named, settled well asks nothing.
+    let mut d = swapped_after_a_doe_with(on, settled);
+    d.samples(700, &[], Some(settled));
+    assert_eq!(d.last_request_id(), 1);
+    assert!(!NodeConfig::default().settled_retrain);
+    let mut d = swapped_after_a_doe(ramp(0.61));
+    d.samples(700, &[], Some(settled));
+    assert_eq!(d.last_request_id(), 1);
 }
 
 #[test]
