@@ -391,7 +391,7 @@ def calibration_level(target: float, noise_k: float, levels: dict[str, float], n
 
 @dataclass
 class Finetuned:
-    """A network after the one-step fine-tune (stage 1 of :func:`retrain_net`)."""
+    """A network after the one-step fine-tune (:func:`finetune_net`), before :func:`sample_net`."""
 
     theta: np.ndarray
     """Flat weights ``[1, P]``."""
@@ -399,23 +399,6 @@ class Finetuned:
     xy: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
     info: dict[str, object]
     times: dict[str, float]
-
-
-def retrain_net(
-    spec: narx.NetSpec,
-    theta_parent: np.ndarray,
-    data: dict[str, np.ndarray],
-    train_ids: np.ndarray,
-    val_ids: np.ndarray,
-    band_spec: bandmod.BandSpec,
-    target_coverage: float,
-    cfg: OnlineConfig,
-    seed: int,
-    levels: dict[str, float] | None = None,
-) -> NetResult:
-    """Fine-tune from the posterior mean, sample K draws around it, recalibrate noise_std."""
-    ft = finetune_net(spec, theta_parent, data, train_ids, val_ids, cfg, seed)
-    return sample_net(spec, ft, band_spec, target_coverage, cfg, seed, levels)
 
 
 def finetune_net(
