@@ -188,6 +188,13 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
     assert_eq!(id.well, 1, "{id:?}");
     assert!((id.estimate - 0.4).abs() < 0.05, "{id:?}");
     assert!(!c.swaps.is_empty(), "no swap; trainer log:\n{log}\n{c:#?}");
+    // The DoE focused half of its experiments on the measured pump pressure (1.4 bar), and the
+    // trainer refined well 1's networks on their free run.
+    assert!(
+        log.contains("150 of them in [1.3, 1.5"),
+        "no focused DoE in the trainer log:\n{log}"
+    );
+    assert!(log.contains("well1: free run"), "no free run:\n{log}");
     assert!(
         c.recovery_time_s.is_some(),
         "coverage not recovered: {c:#?}"
