@@ -57,6 +57,8 @@ fn main() -> anyhow::Result<()> {
             let t = true_q_l(&params, w, q, p_pump, *v)?;
             line += &format!("  {q:.0}: {mean:.2}±{sd:.2} ({t:.2})");
         }
+        let (below, at) = c.convexity(w);
+        line += &format!("  convexity {below:+.3} L/min at {at:.1}");
         println!("{line}");
     }
     let (u, b) = solve(&c, &cfg, &sp).expect("a solution");

@@ -117,6 +117,12 @@ pub struct OptimizerConfig {
     /// `data_detail.v_o_end`): the networks do not see the opening, so their response to
     /// the gas at one opening is a blend over the range, and its slopes are not identified.
     pub hold_along_degradation: bool,
+    /// Hold when a well's members-mean response curve lies further than this below the chord
+    /// between the ends of its usable range [L/min]: a gas-lift well's liquid flow rises with
+    /// the gas at a falling rate (its performance curve is concave over the rig's range), so
+    /// a convex curve is a network that has not identified the slopes the allocation rests
+    /// on, and acting on it sends the gas where it pays least.
+    pub max_convexity_lpm: f64,
 }
 
 impl Default for OptimizerConfig {
@@ -155,6 +161,7 @@ impl Default for OptimizerConfig {
             .map(String::from)
             .to_vec(),
             hold_along_degradation: true,
+            max_convexity_lpm: 0.03,
         }
     }
 }
@@ -186,6 +193,7 @@ impl OptimizerConfig {
         pos("grid_step_slpm", self.grid_step_slpm)?;
         pos("horizon_s", self.horizon_s)?;
         pos("max_level_error_lpm", self.max_level_error_lpm)?;
+        pos("max_convexity_lpm", self.max_convexity_lpm)?;
         if !(self.curve_bandwidth_slpm.is_finite() && self.curve_bandwidth_slpm > 0.0) {
             return Err((
                 "curve_bandwidth_slpm".into(),
@@ -540,6 +548,19 @@ impl Curves {
         let g = (pos.floor() as usize).min(n - 2);
         let f = (q - self.grid[g]) / (self.grid[g + 1] - self.grid[g]);
         row[g] + f * (row[g + 1] - row[g])
+    }
+
+    /// How far the members' mean curve of `well` (0-based) lies below the chord between the
+    /// ends of its usable range at the range's middle [L/min] (0 or less for a concave curve),
+    /// and that middle [sL/min]. The middle, not the worst point: it weighs the slope of the
+    /// upper half against the lower half's (the shape the allocation rests on), where a
+    /// network's kink near one end would dominate a worst point.
+    pub fn convexity(&self, well: usize) -> (f64, f64) {
+        let (a, b) = self.range[well];
+        let m = self.members.max(1) as f64;
+        let mean = |q: f64| (0..self.members).map(|k| self.q_l(well, k, q)).sum::<f64>() / m;
+        let mid = 0.5 * (a + b);
+        (0.5 * (mean(a) + mean(b)) - mean(mid), mid)
     }
 
     /// Every member's objective at `u`, into `out`.
@@ -908,6 +929,21 @@ impl Allocator {
         let Some((_, curves)) = &self.curves else {
             return held(self, "held: no response curves".into(), curves_ms);
         };
+        for w in 0..N_WELLS {
+            let (below, at) = curves.convexity(w);
+            if below > cfg.max_convexity_lpm {
+                return held(
+                    self,
+                    format!(
+                        "held: posterior version {}'s response curve of well {} is convex ({below:.3} L/min below its chord at the middle of its range, {at:.2} sL/min, more than {}): a gas-lift well's is concave, so its slopes are not identified; keeping the last setpoints",
+                        s.version,
+                        w + 1,
+                        cfg.max_convexity_lpm
+                    ),
+                    curves_ms,
+                );
+            }
+        }
         if let Some((v, why)) = &self.distrusted
             && *v == s.version
         {
@@ -1345,6 +1381,52 @@ mod tests {
         assert_eq!(o.setpoints, before);
         // Unless told not to.
         a.cfg.hold_along_degradation = false;
+        assert!(a.decide(&post, &s).moved);
+    }
+
+    #[test]
+    fn it_holds_on_a_convex_response_curve() {
+        let post = toy_posterior();
+        let s = Situation {
+            node_state: "tracking",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: None,
+        };
+        let mut a = Allocator::new(OptimizerConfig::default(), [2.5; 3]);
+        let concave = toy_curves([3.0, 1.0, 1.0], 5, 0.1);
+        for w in 0..N_WELLS {
+            assert!(concave.convexity(w).0 <= 0.0, "{:?}", concave.convexity(w));
+        }
+        a.curves = Some((1, concave.clone()));
+        (a.built_at, a.verified) = (0.0, Some(1));
+        assert!(a.decide(&post, &s).moved);
+        // Well 2's curve bent the other way: 5 + 0.1 (q - 1)^2, 0.1 * 2.25^2 L/min below its
+        // chord at the middle of 1..5.5.
+        let mut convex = concave;
+        let n = convex.grid.len();
+        for m in 0..convex.members {
+            for g in 0..n {
+                let q = convex.grid[g];
+                convex.q_l[1][m * n + g] = 5.0 + 0.1 * (q - 1.0).powi(2);
+            }
+        }
+        let (below, at) = convex.convexity(1);
+        assert!((below - 0.1 * 2.25f64.powi(2)).abs() < 0.01 && (at - 3.25).abs() < 1e-9);
+        let mut a = Allocator::new(OptimizerConfig::default(), [2.5; 3]);
+        a.curves = Some((1, convex));
+        (a.built_at, a.verified) = (0.0, Some(1));
+        let o = a.decide(&post, &s);
+        assert!(
+            !o.moved && o.reason.contains("well 2 is convex"),
+            "{}",
+            o.reason
+        );
+        assert_eq!(o.setpoints, [2.5; 3]);
+        // A tolerance above the bend lets it decide.
+        a.cfg.max_convexity_lpm = 1.0;
         assert!(a.decide(&post, &s).moved);
     }
 

@@ -117,6 +117,7 @@ pub fn simulate_baseline_decisions(
     let cfg = driver.map_or_else(OptimizerConfig::default, |(_, c)| OptimizerConfig {
         // Without self-awareness: no check of the posterior against the plant either.
         max_level_error_lpm: f64::MAX,
+        max_convexity_lpm: f64::MAX,
         ..c.clone()
     });
     let equal = cfg.project(&[cfg.gas_limit_slpm / N_WELLS as f64; N_WELLS]);

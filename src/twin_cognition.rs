@@ -442,6 +442,7 @@ impl Cognition {
                         posterior_version: plan.parent_version.unwrap_or(self.version),
                         wells: plan.wells.iter().map(|&w| w as u32).collect(),
                         data,
+                        init_version: plan.init_version,
                     });
                 }
                 Action::CancelRetrain { id, reason } => events.push(CognitiveEvent::Note {

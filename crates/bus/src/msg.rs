@@ -845,6 +845,13 @@ pub struct RetrainRequest {
     pub wells: Vec<u32>,
     /// Where the training data comes from.
     pub data: RetrainData,
+    /// Start the retrained wells' networks from this posterior version's instead of the
+    /// serving one's (a retraining at a settled state after one along a degradation, whose
+    /// networks are a blend of the openings it spanned); the trainer falls back to the
+    /// serving networks, and says so, when it does not hold that version. Absent: the serving
+    /// ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_version: Option<u64>,
 }
 
 /// Training data of a [`RetrainRequest`].

@@ -238,6 +238,7 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
                 recording: None,
                 samples: None,
             },
+            init_version: Some(1),
         },
     );
     check_key(

@@ -208,6 +208,12 @@ pub struct RetrainPlan {
     /// Posterior version in service when the request was made.
     pub parent_version: Option<u64>,
     pub mode: RetrainMode,
+    /// Start the retrained wells' networks from this version's, not the serving one's: a
+    /// retraining at the settled state starts from the posterior that served before the
+    /// retraining along the degradation (whose networks are a blend of the openings it
+    /// spanned, a bias a fine-tune from them keeps).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_version: Option<u64>,
 }
 
 /// What the daemon should do.
@@ -366,6 +372,11 @@ pub struct CognitiveNode {
     /// The wells whose openings the posterior serving was trained along a continuing
     /// degradation (its DoE spanned a range): watched for the degradation to stop.
     along_slope: Vec<usize>,
+    /// The posterior version that served before the first retraining along that degradation:
+    /// the settled retraining starts from its networks.
+    slope_base: Option<u64>,
+    /// `init_version` of the next request (set for a settled retraining).
+    next_init: Option<u64>,
 }
 
 /// Parses the well number of a target named `well{i}.<var>`.
@@ -396,6 +407,8 @@ impl CognitiveNode {
             doe_swap: None,
             doe_failed: false,
             along_slope: Vec::new(),
+            slope_base: None,
+            next_init: None,
         })
     }
 
@@ -614,6 +627,7 @@ impl CognitiveNode {
             }) if answered => Some((self.latest.0, wells.clone())),
             _ => None,
         };
+        let was_along = !self.along_slope.is_empty();
         self.along_slope = match &plan {
             Some(RetrainPlan {
                 mode: RetrainMode::OfflineDoe { states, .. },
@@ -625,6 +639,14 @@ impl CognitiveNode {
                 .collect(),
             _ => Vec::new(),
         };
+        // A second retraining along the same degradation keeps the first one's base: the
+        // posterior it replaces is already a blend.
+        self.slope_base = match (&plan, self.along_slope.is_empty()) {
+            (_, true) => None,
+            (Some(p), false) if !was_along => p.parent_version,
+            (_, false) => self.slope_base,
+        };
+        self.next_init = None;
         if answered
             && let Some(RetrainPlan {
                 mode: RetrainMode::OfflineDoe { states, .. },
@@ -797,15 +819,21 @@ impl CognitiveNode {
             return;
         }
         let wells = std::mem::take(&mut self.along_slope);
+        self.next_init = self.slope_base.take();
+        let from = self.next_init.map_or_else(String::new, |v| {
+            format!(" from the networks of posterior version {v}, which served before it")
+        });
         self.note(
             clock_s,
             format!(
                 "the degradation the serving posterior was trained along has stopped (well(s) \
-                 {wells:?}): retraining at the settled state"
+                 {wells:?}): retraining at the settled state{from}"
             ),
             step,
         );
         self.identified(clock_s, s, named, step);
+        // Taken by the request, if one went out: not left for a later one.
+        self.next_init = None;
     }
 
     fn suspect(&mut self, clock_s: f64, s: &Sample, step: &mut Step) {
@@ -1006,6 +1034,7 @@ impl CognitiveNode {
             targets: self.drift.iter().map(|t| t.target.clone()).collect(),
             parent_version: self.posterior_version,
             mode,
+            init_version: self.next_init.take(),
         };
         self.next_id += 1;
         self.requested_clock_s = clock_s;

@@ -306,6 +306,18 @@ fn a_retraining_along_a_slope_is_repeated_at_the_settled_state() {
     };
     assert_eq!((states[0].well, states[0].slope_per_s), (1, None));
     assert_eq!((states[0].v_o, states[0].v_o_end), (0.3, 0.3));
+    // From the networks of the posterior that served before the retraining along the slope,
+    // not from that blend.
+    let first_parent = d
+        .actions
+        .iter()
+        .find_map(|a| match a {
+            Action::RequestRetrain(p) if p.id == first => Some(p.parent_version),
+            _ => None,
+        })
+        .expect("the first request");
+    assert!(first_parent.is_some());
+    assert_eq!(plan.init_version, first_parent);
     assert!(
         d.events
             .iter()

@@ -20,6 +20,7 @@ import pytest
 import torch
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+from offline_train import band as bandmod
 from offline_train import doe, export, msgs, narx, serve, signing
 from safetensors.numpy import load as st_load
 
@@ -163,6 +164,46 @@ def test_offline_doe_request_retrains_well1_only(parent: bytes, quick: serve.Onl
     assert any("fine-tune" in s for s in lines) and any("data:" in s for s in lines)
     before, after = fresh_mae(parent, "well1.q_l"), fresh_mae(res.blob, "well1.q_l")
     assert after < 0.3 * before, (before, after)
+
+
+def _blurred(parent: bytes, version: int) -> bytes:
+    """``parent`` as version ``version`` with well 1's weights halved (a bad starting point)."""
+    p = export.read(parent)
+    thetas = [t * 0.5 if n.name.startswith("well1.") else t for n, t in zip(p.nets, p.thetas, strict=True)]
+    band = bandmod.BandSpec(**{k: p.spec["band"][k] for k in ("kind", "lower_q", "upper_q", "noise_k")})
+    return export.to_bytes(p.nets, thetas, version, band, p.spec.get("provenance") or {}, dt_s=p.spec["dt_s"])
+
+
+def test_init_version_starts_the_fine_tune_from_that_posterior(parent: bytes, quick: serve.OnlineConfig) -> None:
+    """A settled retraining starts the wells' networks from the version before the blend."""
+    serving = _blurred(parent, 2)
+    plain = msgs.RetrainRequest.from_json(doe_request(30, version=2))
+    from_blur = serve.handle_request(plain, serving, quick, lambda _: None)
+    req = msgs.RetrainRequest.from_json({**doe_request(30, version=2), "init_version": 1})
+    assert msgs.RetrainRequest.from_json(req.to_json()) == req
+    lines: list[str] = []
+    res = serve.handle_request(req, serving, quick, lines.append, parent)
+    assert any("init: well1.q_l, well1.p_rh from posterior v1" in s for s in lines), lines
+    prov = export.read(res.blob).spec["provenance"]
+    assert prov["init_version"] == 1 and prov["parent_version"] == 2
+    # The fine-tune's starting error is the init posterior's, not the serving one's.
+    reference = serve.handle_request(msgs.RetrainRequest.from_json(doe_request(30)), parent, quick, lambda _: None)
+    start = {n: i["val_mse_before"] for n, i in prov["retrained"].items()}
+    ref = {n: i["val_mse_before"] for n, i in export.read(reference.blob).spec["provenance"]["retrained"].items()}
+    blur = {n: i["val_mse_before"] for n, i in export.read(from_blur.blob).spec["provenance"]["retrained"].items()}
+    for n in start:
+        assert start[n] == pytest.approx(ref[n], rel=1e-6) and blur[n] != pytest.approx(ref[n], rel=0.1), (
+            n,
+            start,
+            ref,
+            blur,
+        )
+    # Not at hand (a restarted trainer): the serving networks, and it says so.
+    lines.clear()
+    res = serve.handle_request(req, serving, quick, lines.append, None)
+    assert (
+        any("is not at hand" in s for s in lines) and export.read(res.blob).spec["provenance"]["init_version"] is None
+    )
 
 
 def test_offline_doe_along_a_degradation_slope(parent: bytes, quick: serve.OnlineConfig) -> None:

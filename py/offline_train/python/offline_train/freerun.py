@@ -31,6 +31,10 @@ class FreeRunConfig:
     """``lbfgs`` (full batch, strong Wolfe line search) or ``adam``."""
     iters: int = 40
     """Optimiser steps at most (L-BFGS: its function evaluations)."""
+    iters_settled: int = 200
+    """``iters`` of a retraining at a settled state (a request with an ``init_version``): nothing
+    waits on it (the serving posterior follows the plant), and the optimiser's slopes rest on the
+    steady state this stage sets."""
     lr: float = 3e-4
     patience: int = 8
     """Validation checks (every ``check_every`` steps) without improvement before stopping."""

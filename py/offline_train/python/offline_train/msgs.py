@@ -368,10 +368,12 @@ class RetrainRequest:
     posterior_version: int
     wells: list[int]
     data: OfflineDoe | ProcessData
+    init_version: int | None = None
+    """Start the retrained wells' networks from this posterior version's (``None``: the serving one's)."""
     schema_version: int = SCHEMA_VERSION
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out = {
             "schema_version": self.schema_version,
             "request_id": self.request_id,
             "run_id": self.run_id,
@@ -381,13 +383,21 @@ class RetrainRequest:
             "wells": list(self.wells),
             "data": self.data.to_json(),
         }
+        if self.init_version is not None:
+            out["init_version"] = self.init_version
+        return out
 
     def to_bytes(self) -> bytes:
         return json.dumps(self.to_json()).encode()
 
     @classmethod
     def from_json(cls, d: Any) -> RetrainRequest:
-        d = _obj(d, "", {"schema_version", "request_id", "run_id", "seq", "t_s", "posterior_version", "wells", "data"})
+        d = _obj(
+            d,
+            "",
+            {"schema_version", "request_id", "run_id", "seq", "t_s", "posterior_version", "wells", "data"},
+            frozenset({"init_version"}),
+        )
         _version(d, "")
         if not isinstance(d["wells"], list):
             raise MessageError(f"wells: expected a list of well numbers, got {d['wells']!r}")
@@ -400,6 +410,7 @@ class RetrainRequest:
             posterior_version=_int(d["posterior_version"], "posterior_version"),
             wells=wells,
             data=_data_from_json(d["data"], "data"),
+            init_version=None if d.get("init_version") is None else _int(d["init_version"], "init_version"),
         )
 
     @classmethod

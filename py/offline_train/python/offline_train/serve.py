@@ -122,10 +122,10 @@ class OnlineConfig:
         fr = self.freerun
         if fr.method not in ("lbfgs", "adam"):
             raise ValueError(f"{where}: freerun.method must be 'lbfgs' or 'adam', got {fr.method!r}")
-        if fr.iters < 1 or fr.patience < 1 or fr.check_every < 1 or fr.max_experiments < 1:
+        if min(fr.iters, fr.iters_settled, fr.patience, fr.check_every, fr.max_experiments) < 1:
             raise ValueError(
-                f"{where}: freerun.iters, freerun.patience, freerun.check_every and freerun.max_experiments "
-                "must be >= 1"
+                f"{where}: freerun.iters, freerun.iters_settled, freerun.patience, freerun.check_every and "
+                "freerun.max_experiments must be >= 1"
             )
         if not fr.lr > 0 or not fr.clip > 0:
             raise ValueError(f"{where}: freerun.lr and freerun.clip must be positive")
@@ -361,6 +361,8 @@ class NetResult:
 # A draw whose validation MSE exceeds this many times the median draw's is screened out (as
 # the pipeline's DRAW_SCREEN_FACTOR).
 SCREEN_FACTOR = 10.0
+MAX_VERSIONS_KEPT = 16
+"""Posterior versions a service keeps for requests' ``init_version`` (about 1 MB each)."""
 
 # Validation rows outside the band that a coverage level must leave for its noise_k to be
 # estimated rather than set by the one or two largest residuals.
@@ -602,10 +604,36 @@ def _nets_of_wells(nets: list[narx.NetSpec], wells: list[int]) -> list[str]:
     return out
 
 
+def _same_net(a: narx.NetSpec, b: narx.NetSpec) -> bool:
+    """Whether two networks share architecture, inputs and scalers (their weights fit either)."""
+    return (
+        a.name == b.name
+        and a.target == b.target
+        and [(r.var, list(r.lags)) for r in a.regressors] == [(r.var, list(r.lags)) for r in b.regressors]
+        and list(a.hidden) == list(b.hidden)
+        and a.activation == b.activation
+        and np.array_equal(np.asarray(a.x_mean), np.asarray(b.x_mean))
+        and np.array_equal(np.asarray(a.x_std), np.asarray(b.x_std))
+        and a.y_mean == b.y_mean
+        and a.y_std == b.y_std
+    )
+
+
 def handle_request(
-    req: RetrainRequest, parent_bytes: bytes, cfg: OnlineConfig, progress: Progress | None = None
+    req: RetrainRequest,
+    parent_bytes: bytes,
+    cfg: OnlineConfig,
+    progress: Progress | None = None,
+    init_bytes: bytes | None = None,
 ) -> RetrainResult:
-    """Build the new posterior for ``req`` from the serving one (``parent_bytes``)."""
+    """Build the new posterior for ``req`` from the serving one (``parent_bytes``).
+
+    ``init_bytes``: the posterior of ``req.init_version``, whose networks of the retrained wells
+    the fine-tune starts from instead of the serving ones (a retraining at a settled state after
+    one along a degradation: the serving networks are a blend of the openings the degradation
+    spanned, whose bias a fine-tune from them keeps). The rest of the posterior is the serving
+    one's. ``None`` where that version is not at hand: the serving networks, and it says so.
+    """
     log = progress or say
     tag = f"[retrain {req.request_id}]"
     torch.set_num_threads(cfg.torch_threads)
@@ -649,15 +677,37 @@ def handle_request(
 
     names = [n.name for n in parent.nets]
     spec_of = {n.name: n for n in parent.nets}
+    start = {name: parent.thetas[names.index(name)] for name in todo}
+    init_used: int | None = None
+    if req.init_version is not None:
+        if init_bytes is None:
+            log(
+                f"{tag} init: posterior v{req.init_version} is not at hand; starting from the serving v{parent_version}"
+            )
+        else:
+            init = export.read(init_bytes)
+            init_of = {n.name: (n, init.thetas[i]) for i, n in enumerate(init.nets)}
+            same = [n for n in todo if n in init_of and _same_net(init_of[n][0], spec_of[n])]
+            for n in same:
+                start[n] = init_of[n][1]
+            init_used = int(init.spec["version"]) if same else None
+            other = [n for n in todo if n not in same]
+            log(
+                f"{tag} init: {', '.join(same) or 'no network'} from posterior v{init.spec['version']}"
+                + (f"; {', '.join(other)} from the serving v{parent_version} (not the same network)" if other else "")
+            )
     tuned: dict[str, Finetuned] = {}
     for j, name in enumerate(todo):
         i = names.index(name)
         tuned[name] = finetune_net(
-            parent.nets[i], parent.thetas[i], td.columns, train_ids, val_ids, cfg, cfg.seed + 1000 * j + 1
+            parent.nets[i], start[name], td.columns, train_ids, val_ids, cfg, cfg.seed + 1000 * j + 1
         )
     # Free run, one well at a time: its networks feed each other's lags.
     freeruns: dict[str, dict[str, object]] = {}
-    if cfg.freerun.enabled:
+    fr_cfg = cfg.freerun
+    if req.init_version is not None:
+        fr_cfg = dataclasses.replace(fr_cfg, iters=fr_cfg.iters_settled)
+    if fr_cfg.enabled:
         wells = dict.fromkeys(spec_of[n].target.split(".")[0] for n in todo)
         for well in wells:
             group = [n for n in todo if spec_of[n].target.startswith(f"{well}.")]
@@ -668,7 +718,7 @@ def handle_request(
                 td.columns,
                 train_ids,
                 val_ids,
-                cfg.freerun,
+                fr_cfg,
                 cfg.seed + 7,
             )
             for n in group:
@@ -717,6 +767,7 @@ def handle_request(
     spec["provenance"] = {
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "parent_version": parent_version,
+        "init_version": init_used,
         "retrain_request_id": req.request_id,
         "run_id": req.run_id,
         "request_seq": req.seq,
@@ -799,12 +850,20 @@ class Service:
             raise FileNotFoundError(f"--model {p}: no such file")
         self._current = p.read_bytes()
         self._current_src = str(p)
-        export.read(self._current)  # fail at start, not at the first request
+        # Every posterior version this service has held, for a request's init_version.
+        self._versions: dict[int, bytes] = {}
+        self._remember(self._current, export.read(self._current).spec)  # fail at start, not at the first request
         self.trainer_id = f"trainer-{os.getpid()}"
         self._cv = threading.Condition()
         self._queue: list[_Job] = []
         self._stop = threading.Event()
         self.last_status: TrainerStatus | None = None
+
+    def _remember(self, blob: bytes, spec: dict[str, Any]) -> None:
+        v = int(spec.get("version", 0))
+        self._versions[v] = blob
+        while len(self._versions) > MAX_VERSIONS_KEPT:
+            del self._versions[min(self._versions)]
 
     def stop(self) -> None:
         self._stop.set()
@@ -837,12 +896,14 @@ class Service:
     def _on_posterior(self, sample: Any) -> None:
         data = sample.payload.to_bytes()
         try:
-            v = export.read(data).spec["version"]
+            spec = export.read(data).spec
+            v = spec["version"]
         except Exception as e:  # a bad announcement must not replace a good posterior
             self.say(f"[serve] ignoring an unreadable posterior on {self.key('twin/posterior')}: {e}")
             return
         with self._cv:
             self._current, self._current_src = data, f"twin/posterior v{v}"
+            self._remember(data, spec)
         self.say(f"[serve] current posterior: v{v} from the twin")
 
     def _publish(self, pub: Any, state: str, request_id: str | None = None, **kw: Any) -> None:
@@ -917,7 +978,8 @@ class Service:
         try:
             with self._cv:
                 parent = self._current
-            res = handle_request(req, parent, self.cfg, self.say)
+                init = None if req.init_version is None else self._versions.get(req.init_version)
+            res = handle_request(req, parent, self.cfg, self.say, init)
             if self.workdir is not None:
                 self.workdir.mkdir(parents=True, exist_ok=True)
                 stem = f"posterior_v{res.version}"
@@ -934,6 +996,7 @@ class Service:
             )
             with self._cv:
                 self._current, self._current_src = res.blob, f"pushed v{version}"
+                self._remember(res.blob, res.spec)
             wall = time.perf_counter() - t0
             self.say(
                 f"[retrain {req.request_id}] push: accepted as v{version} ({time.perf_counter() - tp:.1f} s); "
