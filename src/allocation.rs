@@ -1219,6 +1219,18 @@ mod tests {
         )
     }
 
+    /// The twin tracking on posterior version 1 at t = 0, with no measurement yet.
+    fn tracking_v1() -> Situation<'static> {
+        Situation {
+            node_state: "tracking",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: None,
+        }
+    }
+
     fn toy_curves(slopes: [f64; N_WELLS], members: usize, spread: f64) -> Curves {
         // Concave responses q_l = 5 + s (1 - exp(-q/2)) per well, member k shifted.
         let cfg = OptimizerConfig::default();
@@ -1293,14 +1305,7 @@ mod tests {
         a.curves = Some((1, c));
         (a.built_at, a.verified) = (0.0, Some(1));
         let post = toy_posterior();
-        let s = Situation {
-            node_state: "tracking",
-            version: 1,
-            p_pump_bar: 1.3,
-            start: &[],
-            t_s: 0.0,
-            measured_q_l: None,
-        };
+        let s = tracking_v1();
         let mut last = [2.5; 3];
         let mut moved = 0;
         for _ in 0..60 {
@@ -1357,14 +1362,7 @@ mod tests {
         let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
         a.curves = Some((1, toy_curves([3.0, 1.0, 1.0], 5, 0.1)));
         (a.built_at, a.verified) = (0.0, Some(1));
-        let s = Situation {
-            node_state: "tracking",
-            version: 1,
-            p_pump_bar: 1.3,
-            start: &[],
-            t_s: 0.0,
-            measured_q_l: None,
-        };
+        let s = tracking_v1();
         // A DoE at one state (v_o_end null), as after a step: it decides.
         post.spec.provenance = serde_json::json!({
             "data_detail": {"mode": "offline_doe", "v_o": [0.4, 0.4, 0.6], "v_o_end": null}
@@ -1387,14 +1385,7 @@ mod tests {
     #[test]
     fn it_holds_on_a_convex_response_curve() {
         let post = toy_posterior();
-        let s = Situation {
-            node_state: "tracking",
-            version: 1,
-            p_pump_bar: 1.3,
-            start: &[],
-            t_s: 0.0,
-            measured_q_l: None,
-        };
+        let s = tracking_v1();
         let mut a = Allocator::new(OptimizerConfig::default(), [2.5; 3]);
         let concave = toy_curves([3.0, 1.0, 1.0], 5, 0.1);
         for w in 0..N_WELLS {
