@@ -646,7 +646,6 @@ impl CognitiveNode {
             (Some(p), false) if !was_along => p.parent_version,
             (_, false) => self.slope_base,
         };
-        self.next_init = None;
         if answered
             && let Some(RetrainPlan {
                 mode: RetrainMode::OfflineDoe { states, .. },

@@ -605,18 +605,9 @@ def _nets_of_wells(nets: list[narx.NetSpec], wells: list[int]) -> list[str]:
 
 
 def _same_net(a: narx.NetSpec, b: narx.NetSpec) -> bool:
-    """Whether two networks share architecture, inputs and scalers (their weights fit either)."""
-    return (
-        a.name == b.name
-        and a.target == b.target
-        and [(r.var, list(r.lags)) for r in a.regressors] == [(r.var, list(r.lags)) for r in b.regressors]
-        and list(a.hidden) == list(b.hidden)
-        and a.activation == b.activation
-        and np.array_equal(np.asarray(a.x_mean), np.asarray(b.x_mean))
-        and np.array_equal(np.asarray(a.x_std), np.asarray(b.x_std))
-        and a.y_mean == b.y_mean
-        and a.y_std == b.y_std
-    )
+    """Whether two networks share architecture, inputs and scalers (their weights fit either):
+    their written specs but for the noise level, which each retraining recalibrates."""
+    return {**a.to_json(), "noise_std": 0.0} == {**b.to_json(), "noise_std": 0.0}
 
 
 def handle_request(
