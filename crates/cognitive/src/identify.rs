@@ -262,6 +262,16 @@ pub struct WellEstimate {
     pub slope_std_per_s: f64,
     /// The slope is significant and a line fits the window: a continuing degradation.
     pub continuing: bool,
+    /// Slope of the last segment of a two-line fit of the window (a line before the change
+    /// point, a line after it, at least `slope_min_segment_samples` long) [1/s]: where a ramp
+    /// has stopped inside the window, the flat part after it, which the constant-then-line
+    /// fit above cannot isolate until the ramp has left the window.
+    #[serde(default)]
+    pub tail_slope_per_s: f64,
+    /// Its standard deviation, from that segment's own scatter [1/s] (infinite until the
+    /// window holds a segment).
+    #[serde(default = "infinite")]
+    pub tail_slope_std_per_s: f64,
     /// Median normalised innovation squared over the fit window (2 dof; 1.39 when the model
     /// explains the data); NaN until the window has its first 30 samples.
     pub fit_median_nis: f64,
@@ -273,6 +283,10 @@ pub struct WellEstimate {
     pub confidence: f64,
     /// The decision rule holds and the model explains the data: this well's valve moved.
     pub identified: bool,
+}
+
+fn infinite() -> f64 {
+    f64::INFINITY
 }
 
 /// The estimator's answer for one sample.
@@ -460,12 +474,18 @@ impl WellFilter {
     /// began inside the window gets its own slope (a single line through the flat part
     /// before it would halve it); a step gets a flat line after it. Returns (slope of the
     /// last segment, its std, the model fits the window).
-    fn slope(&self, cfg: &IdentifierConfig) -> (f64, f64, bool) {
+    fn slope(&self, cfg: &IdentifierConfig) -> Slope {
         const CANDIDATE_STRIDE: usize = 5;
         let min_segment = cfg.slope_min_segment_samples;
         let n = self.window.len();
         if n < min_segment {
-            return (0.0, f64::INFINITY, false);
+            return Slope {
+                slope: 0.0,
+                std: f64::INFINITY,
+                fits: false,
+                tail: 0.0,
+                tail_std: f64::INFINITY,
+            };
         }
         let (t0, v0) = (self.window[0].0, self.window[0].1);
         // Prefix sums of w, w t, w v, w t^2, w t v, w v^2 (t and v relative to the first
@@ -498,12 +518,22 @@ impl WellFilter {
             (vv - tv * tv / tt, tv / tt, 1.0 / tt)
         };
         let mut best = (f64::INFINITY, 0.0, f64::INFINITY);
+        // The two-line fit: (chi2, last segment's chi2, its length, slope, slope variance).
+        let mut tail = (f64::INFINITY, 0.0, 0usize, 0.0, f64::INFINITY);
         let mut c = 0;
         while c + min_segment <= n {
             let (chi_line, slope, var) = line(sums(c, n));
             let chi2 = constant(sums(0, c)) + chi_line;
             if chi2 < best.0 {
                 best = (chi2, slope, var);
+            }
+            let before = if c >= 3 {
+                line(sums(0, c)).0
+            } else {
+                constant(sums(0, c))
+            };
+            if before + chi_line < tail.0 {
+                tail = (before + chi_line, chi_line, n - c, slope, var);
             }
             c += CANDIDATE_STRIDE;
         }
@@ -512,8 +542,28 @@ impl WellFilter {
         // Scatter beyond the flow noise (the holdup estimates' slowly varying error) widens
         // the slope's uncertainty by the usual sqrt(reduced chi2).
         let spread = (best.0 / dof).max(1.0);
-        (best.1, (best.2 * spread).sqrt(), fits)
+        // The tail's own scatter only: the line before it is allowed to misfit (a ramp that
+        // began after a flat stretch), which says nothing of the tail.
+        let tail_spread = (tail.1 / (tail.2.saturating_sub(2).max(1)) as f64).max(1.0);
+        Slope {
+            slope: best.1,
+            std: (best.2 * spread).sqrt(),
+            fits,
+            tail: tail.3,
+            tail_std: (tail.4 * tail_spread).sqrt(),
+        }
     }
+}
+
+/// The slope fits of one well's window.
+struct Slope {
+    /// Last segment of the constant-then-line fit [1/s], its std, and whether it fits.
+    slope: f64,
+    std: f64,
+    fits: bool,
+    /// Last segment of the two-line fit [1/s] and its std.
+    tail: f64,
+    tail_std: f64,
 }
 
 /// Longest run of missing samples bridged by prediction; a longer one restarts the filters.
@@ -678,7 +728,13 @@ impl Identifier {
                 && change.abs() > cfg.min_change
                 && change.abs() > cfg.z_threshold * std;
             f.over = if moved { f.over + 1 } else { 0 };
-            let (slope, slope_std, fits) = f.slope(cfg);
+            let Slope {
+                slope,
+                std: slope_std,
+                fits,
+                tail,
+                tail_std,
+            } = f.slope(cfg);
             let fit_median_nis = if f.nis.len() >= 30 {
                 // A reused buffer: no allocation per sample.
                 f.scratch.clear();
@@ -711,6 +767,8 @@ impl Identifier {
                 slope_per_s: slope,
                 slope_std_per_s: slope_std,
                 continuing: fits && slope.abs() > cfg.slope_z * slope_std,
+                tail_slope_per_s: tail,
+                tail_slope_std_per_s: tail_std,
                 fit_median_nis,
                 explained,
                 confidence: if explained {

@@ -98,14 +98,18 @@ pub struct NodeConfig {
     /// the settled state as soon as the estimator names those wells again with no slope left
     /// (the degradation stopped): the posterior trained along the slope is a blend of the
     /// openings it spanned, which follows the plant but says little of its response to the
-    /// inputs at the one opening it settled at (what the optimiser needs). Off by default:
-    /// a retraining from the blended posterior does not always get the slopes right
-    /// (docs/OPTIMIZER.md has the runs).
+    /// inputs at the one opening it settled at (what the optimiser needs; docs/OPTIMIZER.md
+    /// has the runs).
     pub settled_retrain: bool,
     /// The degradation has stopped when the estimator's slope is within this many of its
     /// standard deviations of zero (stricter than its own test for a continuing degradation,
     /// which a curving tail, an exponential's, can fail while the valve still moves).
     pub settled_slope_z: f64,
+    /// ... or when the slope of the estimate's flat tail after the ramp (the estimator's
+    /// two-line fit), plus `settled_slope_z` of its standard deviations, is below this
+    /// fraction of the rate the serving posterior was retrained for: a ramp that stopped,
+    /// told about 120 samples after it did instead of once it has left the 600-sample window.
+    pub settled_rate_fraction: f64,
 }
 
 impl Default for NodeConfig {
@@ -120,8 +124,9 @@ impl Default for NodeConfig {
             failure_holdoff_samples: 300,
             doe_horizon_s: 1800.0,
             doe_verify_samples: 900,
-            settled_retrain: false,
+            settled_retrain: true,
             settled_slope_z: 2.0,
+            settled_rate_fraction: 0.25,
         }
     }
 }
@@ -154,6 +159,15 @@ impl NodeConfig {
             return Err(ConfigError::new(
                 "settled_slope_z",
                 format!("must be a finite number > 0 (got {})", self.settled_slope_z),
+            ));
+        }
+        if !(self.settled_rate_fraction >= 0.0 && self.settled_rate_fraction < 1.0) {
+            return Err(ConfigError::new(
+                "settled_rate_fraction",
+                format!(
+                    "must be a number in [0, 1) (got {})",
+                    self.settled_rate_fraction
+                ),
             ));
         }
         Ok(())
@@ -370,8 +384,9 @@ pub struct CognitiveNode {
     /// estimator's answer is not taken again until a swap.
     doe_failed: bool,
     /// The wells whose openings the posterior serving was trained along a continuing
-    /// degradation (its DoE spanned a range): watched for the degradation to stop.
-    along_slope: Vec<usize>,
+    /// degradation (its DoE spanned a range), with the rate it was retrained for [1/s]:
+    /// watched for the degradation to stop.
+    along_slope: Vec<(usize, f64)>,
     /// The posterior version that served before the first retraining along that degradation:
     /// the settled retraining starts from its networks.
     slope_base: Option<u64>,
@@ -634,8 +649,7 @@ impl CognitiveNode {
                 ..
             }) if answered => states
                 .iter()
-                .filter(|d| d.slope_per_s.is_some())
-                .map(|d| d.well)
+                .filter_map(|d| d.slope_per_s.map(|r| (d.well, r.abs())))
                 .collect(),
             _ => Vec::new(),
         };
@@ -809,15 +823,30 @@ impl CognitiveNode {
         }
         let named = self.named_wells(s);
         let z = self.config.settled_slope_z;
-        let settled = !named.is_empty()
-            && named
+        let rate = |well: usize| {
+            self.along_slope
                 .iter()
-                .all(|w| !w.continuing && w.slope_per_s.abs() <= z * w.slope_std_per_s)
-            && named.iter().any(|w| self.along_slope.contains(&w.well));
+                .find(|(w, _)| *w == well)
+                .map(|(_, r)| *r)
+        };
+        let stopped = |w: &WellEstimate| {
+            let flat = w.slope_per_s.abs() <= z * w.slope_std_per_s;
+            let tail_flat = rate(w.well).is_some_and(|r| {
+                w.tail_slope_per_s.abs() + z * w.tail_slope_std_per_s
+                    <= self.config.settled_rate_fraction * r
+            });
+            !w.continuing && (flat || tail_flat)
+        };
+        let settled = !named.is_empty()
+            && named.iter().all(stopped)
+            && named.iter().any(|w| rate(w.well).is_some());
         if !settled {
             return;
         }
-        let wells = std::mem::take(&mut self.along_slope);
+        let wells: Vec<usize> = std::mem::take(&mut self.along_slope)
+            .into_iter()
+            .map(|(w, _)| w)
+            .collect();
         self.next_init = self.slope_base.take();
         let from = self.next_init.map_or_else(String::new, |v| {
             format!(" from the networks of posterior version {v}, which served before it")

@@ -148,3 +148,44 @@ fn no_fault_names_no_well() {
         assert!(!w.continuing, "{w:?}");
     }
 }
+
+#[test]
+fn a_stopped_ramp_shows_in_the_tail_slope_soon_after_it_stops() {
+    // The rig's CV101 ramp: 0.8 -> 0.3 over 390 s, then flat.
+    const RATE: f64 = 0.5 / 390.0;
+    let (start, end) = (300usize, 690usize);
+    let v = |k: usize| 0.8 - RATE * (k.clamp(start, end) - start) as f64;
+    let samples = common::simulate(1500, 15, |k| with_v_o(0, v(k))).samples;
+    let reports = run(&samples);
+    // The node's settled test (cognitive::node, settled_rate_fraction 0.25, z 2).
+    let tail_flat = |r: &IdentificationReport| {
+        let w = &r.wells[0];
+        w.tail_slope_per_s.abs() + 2.0 * w.tail_slope_std_per_s <= 0.25 * RATE
+    };
+    let old_flat = |r: &IdentificationReport| {
+        let w = &r.wells[0];
+        !w.continuing && w.slope_per_s.abs() <= 2.0 * w.slope_std_per_s
+    };
+    // While the valve moves, the tail carries the ramp's slope and never reads flat.
+    let mid = &reports[start + 300].wells[0];
+    assert!(
+        (mid.tail_slope_per_s + RATE).abs() < 0.25 * RATE,
+        "tail slope mid-ramp {mid:?}"
+    );
+    assert!(
+        reports[start + 130..=end].iter().all(|r| !tail_flat(r)),
+        "the tail read flat while the valve moved"
+    );
+    let first = |f: &dyn Fn(&IdentificationReport) -> bool| {
+        reports[end..].iter().position(f).map(|k| k as u64)
+    };
+    let tail_at = first(&tail_flat).expect("the tail reads flat after the ramp");
+    let old_at = first(&old_flat);
+    eprintln!("stopped ramp: tail flat {tail_at} samples after, constant-then-line {old_at:?}");
+    assert!(
+        (60..=300).contains(&tail_at),
+        "tail flat {tail_at} samples after the ramp stopped"
+    );
+    // Once flat it stays flat.
+    assert!(reports[end + tail_at as usize + 50..].iter().all(tail_flat));
+}

@@ -36,6 +36,10 @@ struct Driver {
     clock_s: f64,
     events: Vec<Event>,
     actions: Vec<Action>,
+    /// The named wells' ramp stopped a few minutes ago: the estimator's 600-sample
+    /// constant-then-line fit still reads the ramp's slope (no longer a line: not
+    /// continuing), its two-line fit's tail is flat.
+    stopped_ramp: bool,
 }
 
 impl Driver {
@@ -48,6 +52,7 @@ impl Driver {
             clock_s: 0.0,
             events: Vec::new(),
             actions: Vec::new(),
+            stopped_ramp: false,
         }
     }
 
@@ -70,7 +75,14 @@ impl Driver {
                     upper: 1.0,
                 })
                 .collect();
-            let identification = Some(report(self.seq, verdict));
+            let mut identification = Some(report(self.seq, verdict));
+            if self.stopped_ramp {
+                for w in identification.iter_mut().flat_map(|r| &mut r.wells) {
+                    if w.identified {
+                        (w.continuing, w.slope_per_s, w.slope_std_per_s) = (false, -5e-4, 1e-4);
+                    }
+                }
+            }
             self.feed(Input::Sample(Sample {
                 seq: self.seq,
                 t_s: self.seq as f64,
@@ -130,6 +142,8 @@ fn report(seq: u64, verdict: Option<Verdict>) -> IdentificationReport {
                 slope_per_s: v.and_then(|v| v.slope).unwrap_or(0.0),
                 slope_std_per_s: 1e-5,
                 continuing: v.is_some_and(|v| v.slope.is_some()),
+                tail_slope_per_s: v.and_then(|v| v.slope).unwrap_or(0.0),
+                tail_slope_std_per_s: 1e-5,
                 fit_median_nis: 1.4,
                 explained: true,
                 confidence: if v.is_some() { 1.0 } else { 0.0 },
@@ -333,12 +347,40 @@ fn a_retraining_along_a_slope_is_repeated_at_the_settled_state() {
     assert_eq!(d.last_request_id(), second);
     assert_eq!(d.node.state(), Tracking);
     d.snapshot("settled_retrain");
-    // A step's DoE swap, or the setting off (the default): a named, settled well asks nothing.
+    // A ramp that stopped a few minutes ago: the long window still has its slope, the tail
+    // is flat against the rate retrained for (1e-3 /s) ...
+    let mut d = swapped_after_a_doe_with(on.clone(), ramp(0.61));
+    d.samples(360, &[], Some(ramp(0.45)));
+    d.stopped_ramp = true;
+    d.samples(1, &[], Some(settled));
+    assert_eq!(d.node.state(), Training);
+    assert_eq!(d.last_request_id(), 2);
+    // ... but not against a slower one, nor with the tail test off.
+    for (rate, fraction) in [(-1e-5, 0.25), (-1e-3, 0.0)] {
+        let slow = Verdict {
+            slope: Some(rate),
+            ..ramp(0.61)
+        };
+        let cfg = NodeConfig {
+            settled_rate_fraction: fraction,
+            ..on.clone()
+        };
+        let mut d = swapped_after_a_doe_with(cfg, slow);
+        d.samples(360, &[], Some(slow));
+        d.stopped_ramp = true;
+        d.samples(60, &[], Some(settled));
+        assert_eq!(d.last_request_id(), 1, "rate {rate}, fraction {fraction}");
+    }
+    // A step's DoE swap, or the setting off: a named, settled well asks nothing.
     let mut d = swapped_after_a_doe_with(on, settled);
     d.samples(700, &[], Some(settled));
     assert_eq!(d.last_request_id(), 1);
-    assert!(!NodeConfig::default().settled_retrain);
-    let mut d = swapped_after_a_doe(ramp(0.61));
+    assert!(NodeConfig::default().settled_retrain);
+    let off = NodeConfig {
+        settled_retrain: false,
+        ..paper_node()
+    };
+    let mut d = swapped_after_a_doe_with(off, ramp(0.61));
     d.samples(700, &[], Some(settled));
     assert_eq!(d.last_request_id(), 1);
 }

@@ -70,3 +70,15 @@ def test_a_group_reading_a_variable_it_does_not_have_is_skipped(parent, drifted)
     r = freerun.refine(specs, thetas, data, np.arange(30), np.arange(30, 40), freerun.FreeRunConfig(), seed=0)
     assert not r.kept
     assert "p_pump_bar" in str(r.info["skipped"])
+
+
+def test_focus_experiments_are_those_drawn_in_the_focused_pump_band(drifted) -> None:
+    # The fixture's design spans P_pump 1.3-2.0 bar; its experiments below 1.5 bar are the
+    # "focus", told from the recorded pressure alone.
+    exp = np.asarray(drifted["experiment"])
+    ids = np.unique(exp)
+    p = np.array([np.asarray(drifted["p_pump_bar"])[exp == e].mean() for e in ids])
+    near = freerun.focus_experiments(drifted, (1.3, 1.5))
+    assert 0 < len(near) < len(ids)
+    np.testing.assert_array_equal(near, ids[p <= 1.5 + 2e-4])
+    assert len(freerun.focus_experiments(drifted, (2.5, 3.0))) == 0

@@ -43,6 +43,13 @@ class FreeRunConfig:
     """Training experiments per step at most (a random subset each step above it)."""
     clip: float = 1.0
     """Gradient norm clip: a free run's gradient can grow along the feedback."""
+    focus_only: bool = True
+    """Roll only the experiments of a focused DoE (``DoeRequest.focus``: the pump pressure the
+    plant runs at), for training and for the keep-or-not check: the networks' steady state
+    there is what the optimiser reads, and a small network's fit over the whole pump range
+    leaves it a few hundredths of a L/min off, enough to bend a flat optimum's slopes."""
+    min_focus_experiments: int = 20
+    """Fewer focused training experiments than this (or no validation one): all of them."""
 
 
 @dataclass
@@ -68,6 +75,17 @@ def _segments(exp: np.ndarray, ids: np.ndarray) -> tuple[list[np.ndarray], int]:
         return [], 0
     n = Counter(lengths[keep].tolist()).most_common(1)[0][0]
     return [np.arange(s, s + n) for s, ln, k in zip(starts, lengths, keep, strict=True) if k and ln == n], int(n)
+
+
+def focus_experiments(data: dict[str, np.ndarray], p_pump_bar: tuple[float, float]) -> np.ndarray:
+    """The experiments whose mean pump pressure lies in ``p_pump_bar`` (the focused DoE's band)."""
+    exp = np.asarray(data["experiment"])
+    ids, inv = np.unique(exp, return_inverse=True)
+    p = np.bincount(inv, weights=np.asarray(data["p_pump_bar"], dtype=np.float64)) / np.bincount(inv)
+    lo, hi = p_pump_bar
+    # The design draws within [lo, hi]; a hair of slack for the mean of a noisy pressure.
+    tol = 1e-3 * (hi - lo)
+    return ids[(p >= lo - tol) & (p <= hi + tol)]
 
 
 class _Rollout:

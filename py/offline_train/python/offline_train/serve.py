@@ -122,10 +122,13 @@ class OnlineConfig:
         fr = self.freerun
         if fr.method not in ("lbfgs", "adam"):
             raise ValueError(f"{where}: freerun.method must be 'lbfgs' or 'adam', got {fr.method!r}")
-        if min(fr.iters, fr.iters_settled, fr.patience, fr.check_every, fr.max_experiments) < 1:
+        if (
+            min(fr.iters, fr.iters_settled, fr.patience, fr.check_every, fr.max_experiments, fr.min_focus_experiments)
+            < 1
+        ):
             raise ValueError(
-                f"{where}: freerun.iters, freerun.iters_settled, freerun.patience, freerun.check_every and "
-                "freerun.max_experiments must be >= 1"
+                f"{where}: freerun.iters, freerun.iters_settled, freerun.patience, freerun.check_every, "
+                "freerun.max_experiments and freerun.min_focus_experiments must be >= 1"
             )
         if not fr.lr > 0 or not fr.clip > 0:
             raise ValueError(f"{where}: freerun.lr and freerun.clip must be positive")
@@ -698,6 +701,16 @@ def handle_request(
     fr_cfg = cfg.freerun
     if req.init_version is not None:
         fr_cfg = dataclasses.replace(fr_cfg, iters=fr_cfg.iters_settled)
+    fr_train, fr_val, fr_on = train_ids, val_ids, "all experiments"
+    focus = req.data.doe.focus if isinstance(req.data, OfflineDoe) else None
+    if fr_cfg.enabled and fr_cfg.focus_only and focus is not None and focus.share > 0:
+        near = freerun.focus_experiments(td.columns, focus.p_pump_bar)
+        ft, fv = np.intersect1d(train_ids, near), np.intersect1d(val_ids, near)
+        if len(ft) >= fr_cfg.min_focus_experiments and len(fv) >= 1:
+            fr_train, fr_val = ft, fv
+            fr_on = f"the {len(ft)}/{len(fv)} focused experiments"
+        else:
+            fr_on = f"all experiments (only {len(ft)}/{len(fv)} focused)"
     if fr_cfg.enabled:
         wells = dict.fromkeys(spec_of[n].target.split(".")[0] for n in todo)
         for well in wells:
@@ -707,11 +720,12 @@ def handle_request(
                 [spec_of[n] for n in group],
                 {n: tuned[n].theta for n in group},
                 td.columns,
-                train_ids,
-                val_ids,
+                fr_train,
+                fr_val,
                 fr_cfg,
                 cfg.seed + 7,
             )
+            fr.info["on"] = fr_on
             for n in group:
                 tuned[n].theta = fr.thetas[n]
                 tuned[n].times["freerun"] = (time.perf_counter() - t0) / len(group)
@@ -721,7 +735,7 @@ def handle_request(
                 log(f"{tag} {well}: free run skipped: {inf['skipped']}")
             else:
                 log(
-                    f"{tag} {well}: free run {inf['steps']} steps, validation simulation MSE (scaled) "
+                    f"{tag} {well}: free run on {fr_on}, {inf['steps']} steps, validation simulation MSE (scaled) "
                     f"{inf['val_sim_mse_before']:.3g} -> {inf['val_sim_mse_after']:.3g}"
                     f"{'' if fr.kept else ' (not kept)'} ({inf['wall_s']:.1f} s)"
                 )
