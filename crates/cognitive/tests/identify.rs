@@ -189,3 +189,33 @@ fn a_stopped_ramp_shows_in_the_tail_slope_soon_after_it_stops() {
     // Once flat it stays flat.
     assert!(reports[end + tail_at as usize + 50..].iter().all(tail_flat));
 }
+
+#[test]
+fn the_tail_never_reads_flat_while_a_ramp_goes_on() {
+    // The false "stopped" rate of the node's settled test: ramps at the rate retrained for
+    // (the rig's, and scenario 3's slower one) over five noise seeds, every sample from 130
+    // after the ramp began to its end.
+    let mut flat = 0;
+    let mut checked = 0;
+    for (rate, seed) in [
+        (0.5 / 390.0, 21),
+        (0.5 / 390.0, 22),
+        (2e-4, 23),
+        (2e-4, 24),
+        (1e-4, 25),
+    ] {
+        let (start, n) = (300usize, 1800usize);
+        let end = (start + (0.5 / rate) as usize).min(n);
+        let v = move |k: usize| 0.8 - rate * (k.clamp(start, end) - start) as f64;
+        let samples = common::simulate(n, seed, |k| with_v_o(0, v(k))).samples;
+        for r in &run(&samples)[start + 130..end] {
+            let w = &r.wells[0];
+            checked += 1;
+            if w.tail_slope_per_s.abs() + 2.0 * w.tail_slope_std_per_s <= 0.25 * rate {
+                flat += 1;
+            }
+        }
+    }
+    eprintln!("moving ramps: tail read flat in {flat} of {checked} samples");
+    assert_eq!(flat, 0, "of {checked}");
+}

@@ -3,6 +3,8 @@ decoding, and the service over real zenoh on loopback against a Python stand-in 
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import queue
@@ -204,6 +206,20 @@ def test_init_version_starts_the_fine_tune_from_that_posterior(parent: bytes, qu
     assert (
         any("is not at hand" in s for s in lines) and export.read(res.blob).spec["provenance"]["init_version"] is None
     )
+
+
+def test_the_free_run_rolls_a_focused_does_focused_experiments(parent: bytes, quick: serve.OnlineConfig) -> None:
+    focus = {"p_pump_bar": [1.3, 1.5], "share": 0.5}
+    req = msgs.RetrainRequest.from_json(doe_request(60, focus=focus))
+    fr = export.read(serve.handle_request(req, parent, quick, lambda _: None).blob).spec["provenance"]["free_run"]
+    info = fr["well1"]
+    assert info["on"].startswith("the ") and "focused experiments" in info["on"], info
+    # Only the focused ones: the 30 drawn in the band, and the few of the other 30 that fell in it.
+    assert info["experiments_train"] >= 20 and 30 <= info["experiments_train"] + info["experiments_val"] <= 40, info
+    # Too few focused ones: all of them, and it says so.
+    few = dataclasses.replace(quick, freerun=dataclasses.replace(quick.freerun, min_focus_experiments=40))
+    fr = export.read(serve.handle_request(req, parent, few, lambda _: None).blob).spec["provenance"]["free_run"]
+    assert fr["well1"]["on"].startswith("all experiments (only") and fr["well1"]["experiments_train"] > 30, fr
 
 
 def test_offline_doe_along_a_degradation_slope(parent: bytes, quick: serve.OnlineConfig) -> None:
