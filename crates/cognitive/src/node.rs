@@ -81,6 +81,10 @@ pub struct NodeConfig {
     pub refractory_samples: usize,
     /// Longest time from a retrain request to the swap, on the caller's clock [s].
     pub training_timeout_s: f64,
+    /// The same for a retraining at the settled state (a request with an `init_version`): the
+    /// trainer's free run gets more evaluations there (`[freerun] iters_settled`), and nothing
+    /// waits on it: the posterior trained along the degradation keeps following the plant.
+    pub settled_training_timeout_s: f64,
     /// Samples after a failed training during which the trackers do not trigger, so that
     /// the drift that is still there does not re-request at once. It doubles with each failure
     /// in a row (a trainer that is down is asked again less and less often), up to
@@ -121,6 +125,7 @@ impl Default for NodeConfig {
             data_wait_samples: 5000,
             refractory_samples: 300,
             training_timeout_s: 120.0,
+            settled_training_timeout_s: 360.0,
             failure_holdoff_samples: 300,
             doe_horizon_s: 1800.0,
             doe_verify_samples: 900,
@@ -138,6 +143,15 @@ impl NodeConfig {
             return Err(ConfigError::new(
                 "data_wait_samples",
                 "must be at least 1 sample (got 0)",
+            ));
+        }
+        if !(self.settled_training_timeout_s.is_finite() && self.settled_training_timeout_s > 0.0) {
+            return Err(ConfigError::new(
+                "settled_training_timeout_s",
+                format!(
+                    "must be a finite number > 0 (got {})",
+                    self.settled_training_timeout_s
+                ),
             ));
         }
         if !(self.training_timeout_s.is_finite() && self.training_timeout_s > 0.0) {
@@ -560,21 +574,33 @@ impl CognitiveNode {
             return;
         }
         let waited = clock_s - self.requested_clock_s;
-        if waited <= self.config.training_timeout_s {
+        let Some(limit) = self.in_flight.as_ref().map(|p| self.timeout_s(p)) else {
+            return;
+        };
+        if waited <= limit {
             return;
         }
         let Some(plan) = self.in_flight.take() else {
             return;
         };
         let reason = format!(
-            "training of request {} timed out after {waited:.1} s (limit {} s); old posterior keeps serving",
-            plan.id, self.config.training_timeout_s
+            "training of request {} timed out after {waited:.1} s (limit {limit} s); old posterior keeps serving",
+            plan.id
         );
         step.actions.push(Action::CancelRetrain {
             id: plan.id,
             reason: reason.clone(),
         });
         self.fail_to_tracking(clock_s, plan.id, reason, step);
+    }
+
+    /// How long the trainer may take over `plan`.
+    fn timeout_s(&self, plan: &RetrainPlan) -> f64 {
+        if plan.init_version.is_some() {
+            self.config.settled_training_timeout_s
+        } else {
+            self.config.training_timeout_s
+        }
     }
 
     fn fail_to_tracking(&mut self, clock_s: f64, id: u64, reason: String, step: &mut Step) {
@@ -1073,7 +1099,8 @@ impl CognitiveNode {
             NodeState::Training,
             format!(
                 "retrain request {} sent; times out after {} s",
-                plan.id, self.config.training_timeout_s
+                plan.id,
+                self.timeout_s(&plan)
             ),
             Some(EventDetail::RetrainRequested { plan }),
             step,

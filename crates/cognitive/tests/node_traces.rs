@@ -355,6 +355,14 @@ fn a_retraining_along_a_slope_is_repeated_at_the_settled_state() {
     d.samples(1, &[], Some(settled));
     assert_eq!(d.node.state(), Training);
     assert_eq!(d.last_request_id(), 2);
+    // A settled retraining has its own, longer timeout (its free run is longer, and the
+    // posterior trained along the slope keeps serving meanwhile).
+    d.wait(on.training_timeout_s + 60.0);
+    assert_eq!(d.node.state(), Training);
+    d.wait(on.settled_training_timeout_s - on.training_timeout_s);
+    assert_eq!(d.node.state(), Tracking);
+    let limit = format!("(limit {} s)", on.settled_training_timeout_s);
+    assert!(d.events.iter().any(|e| e.reason.contains(&limit)));
     // ... but not against a slower one, nor with the tail test off.
     for (rate, fraction) in [(-1e-5, 0.25), (-1e-3, 0.0)] {
         let slow = Verdict {

@@ -4,7 +4,6 @@ decoding, and the service over real zenoh on loopback against a Python stand-in 
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import os
 import queue
