@@ -113,6 +113,7 @@ pub struct NodeConfig {
     /// two-line fit), plus `settled_slope_z` of its standard deviations, is below this
     /// fraction of the rate the serving posterior was retrained for: a ramp that stopped,
     /// told about 120 samples after it did instead of once it has left the 600-sample window.
+    /// 0 switches this test off.
     pub settled_rate_fraction: f64,
 }
 
