@@ -119,7 +119,8 @@ impl Default for IdentifierConfig {
     }
 }
 
-fn positive(field: &str, v: f64) -> Result<(), ConfigError> {
+/// A finite number > 0, or an error naming `field` (node.rs uses it too).
+pub(crate) fn positive(field: &str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
@@ -472,8 +473,8 @@ impl WellFilter {
     /// Segmented weighted least squares over the window: a constant before a change point
     /// and a line after it, the change point chosen by the least chi-square. A ramp that
     /// began inside the window gets its own slope (a single line through the flat part
-    /// before it would halve it); a step gets a flat line after it. Returns (slope of the
-    /// last segment, its std, the model fits the window).
+    /// before it would halve it); a step gets a flat line after it. Also the last segment of
+    /// a two-line fit (`WellEstimate::tail_slope_per_s`).
     fn slope(&self, cfg: &IdentifierConfig) -> Slope {
         const CANDIDATE_STRIDE: usize = 5;
         let min_segment = cfg.slope_min_segment_samples;

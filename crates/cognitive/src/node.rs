@@ -146,36 +146,18 @@ impl NodeConfig {
                 "must be at least 1 sample (got 0)",
             ));
         }
-        if !(self.settled_training_timeout_s.is_finite() && self.settled_training_timeout_s > 0.0) {
-            return Err(ConfigError::new(
-                "settled_training_timeout_s",
-                format!(
-                    "must be a finite number > 0 (got {})",
-                    self.settled_training_timeout_s
-                ),
-            ));
-        }
-        if !(self.training_timeout_s.is_finite() && self.training_timeout_s > 0.0) {
-            return Err(ConfigError::new(
-                "training_timeout_s",
-                format!(
-                    "must be a finite number > 0 (got {})",
-                    self.training_timeout_s
-                ),
-            ));
-        }
+        crate::identify::positive(
+            "settled_training_timeout_s",
+            self.settled_training_timeout_s,
+        )?;
+        crate::identify::positive("training_timeout_s", self.training_timeout_s)?;
         if !(self.doe_horizon_s.is_finite() && self.doe_horizon_s >= 0.0) {
             return Err(ConfigError::new(
                 "doe_horizon_s",
                 format!("must be a finite number >= 0 (got {})", self.doe_horizon_s),
             ));
         }
-        if !(self.settled_slope_z.is_finite() && self.settled_slope_z > 0.0) {
-            return Err(ConfigError::new(
-                "settled_slope_z",
-                format!("must be a finite number > 0 (got {})", self.settled_slope_z),
-            ));
-        }
+        crate::identify::positive("settled_slope_z", self.settled_slope_z)?;
         if !(self.settled_rate_fraction >= 0.0 && self.settled_rate_fraction < 1.0) {
             return Err(ConfigError::new(
                 "settled_rate_fraction",
