@@ -1016,6 +1016,7 @@ mod tests {
         req.focus = Some(bus::msg::DoeFocus {
             p_pump_bar: [1.35, 1.45],
             share: 0.6,
+            p_pump_now_bar: None,
         });
         let chunks = serve_doe(&req, &sc, u, &DoeConfig::default()).unwrap();
         let p: Vec<f64> = chunks
@@ -1039,6 +1040,7 @@ mod tests {
         req.focus = Some(bus::msg::DoeFocus {
             p_pump_bar: [1.45, 1.35],
             share: 0.6,
+            p_pump_now_bar: None,
         });
         assert!(
             serve_doe(&req, &sc, u, &DoeConfig::default())

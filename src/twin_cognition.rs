@@ -562,6 +562,7 @@ impl Cognition {
         (lo < hi).then_some(DoeFocus {
             p_pump_bar: [lo, hi],
             share: d.focus_share,
+            p_pump_now_bar: Some(p),
         })
     }
 }

@@ -550,6 +550,11 @@ pub struct DoeFocus {
     pub p_pump_bar: [f64; 2],
     /// Share of the experiments in the focus [0, 1].
     pub share: f64,
+    /// The measured pump pressure the focus is drawn around [bar a] (the bounds are clipped to
+    /// the design's, so they do not give it back): where the trainer's hold experiments sit.
+    /// `null`: the middle of `p_pump_bar`.
+    #[serde(default)]
+    pub p_pump_now_bar: Option<f64>,
 }
 
 fn default_true() -> bool {
@@ -568,7 +573,8 @@ bus_message!(DoeRequest, "gaslift.DoeRequest", 1, "plant/doe", |s, c| {
     }
     if let Some(f) = &s.focus {
         c.v("focus.p_pump_bar", &f.p_pump_bar)
-            .f(|| "focus.share".into(), f.share);
+            .f(|| "focus.share".into(), f.share)
+            .o(|| "focus.p_pump_now_bar".into(), f.p_pump_now_bar);
     }
 });
 

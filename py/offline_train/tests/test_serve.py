@@ -208,17 +208,28 @@ def test_init_version_starts_the_fine_tune_from_that_posterior(parent: bytes, qu
 
 
 def test_the_free_run_rolls_a_focused_does_focused_experiments(parent: bytes, quick: serve.OnlineConfig) -> None:
-    focus = {"p_pump_bar": [1.3, 1.5], "share": 0.5}
+    focus = {"p_pump_bar": [1.3, 1.5], "share": 0.5, "p_pump_now_bar": 1.38}
     req = msgs.RetrainRequest.from_json(doe_request(60, focus=focus))
-    fr = export.read(serve.handle_request(req, parent, quick, lambda _: None).blob).spec["provenance"]["free_run"]
-    info = fr["well1"]
+    held = dataclasses.replace(quick, freerun=dataclasses.replace(quick.freerun, holds=True))
+    prov = export.read(serve.handle_request(req, parent, held, lambda _: None).blob).spec["provenance"]
+    info = prov["free_run"]["well1"]
     assert info["on"].startswith("the ") and "focused experiments" in info["on"], info
+    # And the hold experiments: 9 training ones (1, 1.5, .., 5 sL/min) and 8 validation ones
+    # between them, at the measured pump pressure, not the band's middle.
+    assert info["hold_experiments"] == 17 and "9/8 hold experiments" in info["on"], info
+    assert info["holds"]["p_pump_bar"] == 1.38 and info["holds"]["train_q_g_slpm"][::8] == [1.0, 5.0], info
+    n_doe = info["experiments_train"] + info["experiments_val"] - info["hold_experiments"]
     # Only the focused ones: the 30 drawn in the band, and the few of the other 30 that fell in it.
-    assert info["experiments_train"] >= 20 and 30 <= info["experiments_train"] + info["experiments_val"] <= 40, info
-    # Too few focused ones: all of them, and it says so.
+    assert info["experiments_train"] >= 20 and 30 <= n_doe <= 40, info
+    # The members are the pooled draws that hold the steady state best.
+    for name in ("well1.q_l", "well1.p_rh"):
+        sel = prov["retrained"][name]["member_selection"]
+        assert sel["pool"] > 13 and sel["hold_mse_kept_max"] <= sel["hold_mse_pool_median"], sel
+    # Too few focused ones: all of them, and it says so (holds off, the default: none).
     few = dataclasses.replace(quick, freerun=dataclasses.replace(quick.freerun, min_focus_experiments=40))
     fr = export.read(serve.handle_request(req, parent, few, lambda _: None).blob).spec["provenance"]["free_run"]
     assert fr["well1"]["on"].startswith("all experiments (only") and fr["well1"]["experiments_train"] > 30, fr
+    assert fr["well1"]["hold_experiments"] == 0 and "holds" not in fr["well1"], fr
 
 
 def test_offline_doe_along_a_degradation_slope(parent: bytes, quick: serve.OnlineConfig) -> None:
@@ -249,6 +260,13 @@ def test_offline_doe_with_a_focus_on_the_operating_pump_pressure() -> None:
             msgs.DoeRequest.from_json(doe_request(40, focus=bad)["data"]["doe"])
     with pytest.raises(msgs.MessageError, match=r"focus\.extra"):
         msgs.DoeRequest.from_json(doe_request(40, focus={**focus, "extra": 1})["data"]["doe"])
+    # The measured pump pressure is optional (an older twin leaves it out: the band's middle).
+    assert d.focus.p_pump_now_bar is None and d.focus.p_pump_at_bar == 1.4
+    now = msgs.DoeRequest.from_json(doe_request(40, focus={**focus, "p_pump_now_bar": 1.35})["data"]["doe"])
+    assert now.focus.p_pump_at_bar == 1.35 and msgs.DoeRequest.from_json(now.to_json()) == now
+    for bad in (-1.0, "x"):
+        with pytest.raises(msgs.MessageError, match=r"focus\.p_pump_now_bar"):
+            msgs.DoeRequest.from_json(doe_request(40, focus={**focus, "p_pump_now_bar": bad})["data"]["doe"])
 
 
 def test_process_data_request_retrains_well1_only(parent: bytes, quick: serve.OnlineConfig) -> None:
@@ -349,6 +367,14 @@ def test_config_errors_name_the_field(tmp_path: Path) -> None:
     p.write_text("[mcmc]\nn_chains = 1\n")
     with pytest.raises(ValueError, match=r"mcmc.n_chains must be >= 2"):
         serve.load_config(p)
+    for bad, match in (
+        ("hold_share = 1.0", r"freerun.hold_share must be in \(0, 1\), got 1.0"),
+        ("hold_step_slpm = 0", r"freerun.hold_step_slpm must be a finite number > 0"),
+        ("pool_factor = 0", r"freerun.pool_factor must be >= 1"),
+    ):
+        p.write_text(f"[freerun]\n{bad}\n")
+        with pytest.raises(ValueError, match=match):
+            serve.load_config(p)
     with pytest.raises(FileNotFoundError, match=r"online_nope\.toml"):
         serve.load_config("nope")
 

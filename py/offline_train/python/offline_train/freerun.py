@@ -50,6 +50,30 @@ class FreeRunConfig:
     leaves it a few hundredths of a L/min off, enough to bend a flat optimum's slopes."""
     min_focus_experiments: int = 20
     """Fewer focused training experiments than this (or no validation one): all of them."""
+    holds: bool = False
+    """With a focused DoE at one opening: add hold experiments to the free run, each the plant
+    model started at its steady state with the inputs held, noise-free (serve.hold_data). The
+    DoE's 100-s steps show the steady state only as far as a step settles, through the noise,
+    and the few that land near the ends of the gas range leave the ends loose; a network that
+    starts on the steady state and has to stay there for a horizon is meant to pin the level
+    and slope the optimiser reads. Off by default: on the held-out rig variant's settled
+    well-3 retraining (replayed with trainer seeds 0, 1, 2) it did not beat the plain free run
+    (mean gain of that state 68-80 % against 75 %), and the ends of the gas range stayed 0.05
+    to 0.1 L/min off (docs/OPTIMIZER.md)."""
+    select_members: bool = True
+    """With hold experiments: the sampler keeps ``pool_factor`` times more draws, and the K
+    members are those whose free run holds the steady state best (``member_picker``). The
+    sampler's likelihood is the one-step one, whose chains drift back toward the one-step
+    optimum's looser steady state. It narrows the members' spread at the ends of the gas
+    range (0.12 to 0.02 L/min) more than it removes their bias there."""
+    pool_factor: int = 4
+    hold_share: float = 0.25
+    """Share of the free run's loss (training and validation alike) the hold experiments carry
+    together, each part relative to its error before the free run: a focused DoE has over a
+    hundred noisy experiments, and the noise-free holds start far below their error floor."""
+    hold_step_slpm: float = 0.5
+    """Gas grid of the hold experiments: training ones every ``hold_step_slpm`` over the DoE's
+    Q_g range (its ends included), validation ones halfway between."""
 
 
 @dataclass
@@ -91,8 +115,19 @@ def focus_experiments(data: dict[str, np.ndarray], p_pump_bar: tuple[float, floa
 class _Rollout:
     """The free run of a group of networks over a set of equal-length experiments."""
 
-    def __init__(self, specs: list[narx.NetSpec], data: dict[str, np.ndarray], rows: list[np.ndarray]) -> None:
+    def __init__(
+        self,
+        specs: list[narx.NetSpec],
+        data: dict[str, np.ndarray],
+        rows: list[np.ndarray],
+        weights: np.ndarray | None = None,
+    ) -> None:
         self.specs = specs
+        # Per experiment, summing to 1; ``None``: equal (the plain mean).
+        self.weights: torch.Tensor | None = None
+        if weights is not None:
+            w = np.asarray(weights, dtype=np.float64)
+            self.weights = torch.as_tensor(w / w.sum(), dtype=torch.float32)
         self.targets = [s.target for s in specs]
         self.vars = sorted({r.var for s in specs for r in s.regressors} | set(self.targets))
         idx = np.stack(rows)  # [E, n]
@@ -112,7 +147,21 @@ class _Rollout:
         ]
 
     def loss(self, thetas: list[torch.Tensor], sel: torch.Tensor | None = None) -> torch.Tensor:
-        """Mean over experiments, steps and targets of the scaled squared simulation error."""
+        """Weighted mean over experiments (mean over steps and targets) of the scaled squared
+        simulation error."""
+        err = self._errors(thetas, sel)
+        if self.weights is None:
+            return err.mean()
+        w = self.weights if sel is None else self.weights[sel] / self.weights[sel].sum()
+        return (err.mean(dim=0) * w).sum()
+
+    def per_experiment(self, thetas: list[torch.Tensor], sel: torch.Tensor | None = None) -> torch.Tensor:
+        """``[E]``: each experiment's mean over steps and targets of the scaled squared
+        simulation error."""
+        return self._errors(thetas, sel).mean(dim=0)
+
+    def _errors(self, thetas: list[torch.Tensor], sel: torch.Tensor | None) -> torch.Tensor:
+        """``[steps x targets, E]`` scaled squared simulation errors."""
         cols = self.cols if sel is None else {v: c[sel] for v, c in self.cols.items()}
         # Column t of every variable: measured for the exogenous ones and for the targets'
         # first `lag` samples, the networks' own predictions after.
@@ -126,7 +175,7 @@ class _Rollout:
             for s, y, (_, _, _, ys) in zip(self.specs, outs, self.scale, strict=True):
                 hist[s.target][t] = y
                 err.append(((y - cols[s.target][:, t]) / ys) ** 2)
-        return torch.stack(err).mean()
+        return torch.stack(err)
 
 
 def refine(
@@ -137,9 +186,13 @@ def refine(
     val_ids: np.ndarray,
     cfg: FreeRunConfig,
     seed: int,
+    hold_ids: np.ndarray | None = None,
 ) -> FreeRunResult:
     """Refine the networks ``specs`` (one well's: every regressor is one of their targets or
-    an input column of ``data``) from ``thetas`` (flat ``[1, P]`` or ``[P]`` per name)."""
+    an input column of ``data``) from ``thetas`` (flat ``[1, P]`` or ``[P]`` per name).
+
+    ``hold_ids``: the experiments among ``train_ids`` and ``val_ids`` that are hold
+    experiments; they carry ``cfg.hold_share`` of each loss together."""
     t0 = time.perf_counter()
     targets = {s.target for s in specs}
     for s in specs:
@@ -152,7 +205,25 @@ def refine(
     lag = max(max(r.lags) for s in specs for r in s.regressors)
     if not tr_rows or not va_rows or min(n, n_va) < lag + 10:
         return FreeRunResult(thetas, False, {"skipped": "too few or too short experiments for a free run"})
+    holds = np.asarray([] if hold_ids is None else hold_ids)
+
     tr, va = _Rollout(specs, data, tr_rows), _Rollout(specs, data, va_rows)
+    for ro, rows in ((tr, tr_rows), (va, va_rows)):
+        # Each part relative to its own starting error: the noise-free holds start orders of
+        # magnitude below the noisy DoE's floor, and as plain experiments their gradient would
+        # not count.
+        is_hold = np.isin(exp[[r[0] for r in rows]], holds)
+        if 0 < is_hold.sum() < len(rows):
+            with torch.no_grad():
+                e0 = ro.per_experiment(
+                    [torch.as_tensor(np.asarray(thetas[s.name]).reshape(-1), dtype=torch.float32) for s in specs]
+                ).numpy()
+            hold0 = max(float(e0[is_hold].mean()), 1e-12) if np.isfinite(e0[is_hold]).all() else 1.0
+            doe0 = max(float(e0[~is_hold].mean()), 1e-12) if np.isfinite(e0[~is_hold]).all() else 1.0
+            w = np.where(
+                is_hold, cfg.hold_share / hold0 / is_hold.sum(), (1 - cfg.hold_share) / doe0 / (~is_hold).sum()
+            )
+            ro.weights = torch.as_tensor(w / w.sum(), dtype=torch.float32)
     params = [
         torch.nn.Parameter(torch.as_tensor(np.asarray(thetas[s.name]).reshape(-1), dtype=torch.float32)) for s in specs
     ]
@@ -215,6 +286,7 @@ def refine(
         "networks": [s.name for s in specs],
         "experiments_train": len(tr_rows),
         "experiments_val": len(va_rows),
+        "hold_experiments": int(np.isin(exp[[r[0] for r in tr_rows + va_rows]], holds).sum()),
         "steps": steps,
         "val_sim_mse_before": before,
         "val_sim_mse_after": best if kept else before,
@@ -223,3 +295,53 @@ def refine(
         "wall_s": time.perf_counter() - t0,
     }
     return FreeRunResult(out, kept, info)
+
+
+class member_picker:  # noqa: N801 -- used as the function sample_net calls
+    """Picks the K members, of one network's pooled draws, whose free run over the hold
+    experiments strays least (the well's other networks at their refined weights), and
+    records what it saw in ``info``."""
+
+    def __init__(
+        self,
+        specs: list[narx.NetSpec],
+        refined: dict[str, np.ndarray],
+        name: str,
+        data: dict[str, np.ndarray],
+        holds: dict[str, np.ndarray],
+        k: int,
+    ) -> None:
+        exp = np.asarray(data["experiment"])
+        rows, _ = _segments(exp, np.r_[holds["train"], holds["val"]])
+        self.ro = _Rollout(specs, data, rows)
+        self.specs, self.name, self.k = specs, name, k
+        self.fixed = {n: torch.as_tensor(np.asarray(t).reshape(-1), dtype=torch.float32) for n, t in refined.items()}
+        self.info: dict[str, object] = {}
+
+    def errors(self, draws: np.ndarray) -> np.ndarray:
+        """Scaled hold simulation MSE of each draw ``[N, P]`` (inf where it runs away)."""
+        out = np.empty(len(draws))
+        with torch.no_grad():
+            for j, d in enumerate(draws):
+                th = [
+                    torch.as_tensor(d, dtype=torch.float32) if s.name == self.name else self.fixed[s.name]
+                    for s in self.specs
+                ]
+                e = float(self.ro.loss(th))
+                out[j] = e if math.isfinite(e) else math.inf
+        return out
+
+    def __call__(self, pooled: np.ndarray) -> np.ndarray:
+        err = self.errors(pooled)
+        rows = np.argsort(err, kind="stable")[: self.k]
+        if len(rows) < self.k:  # fewer draws than members: some serve twice
+            rows = rows[np.round(np.linspace(0, len(rows) - 1, self.k)).astype(int)]
+        refined = float(self.errors(self.fixed[self.name].numpy()[None])[0])
+        fin = err[np.isfinite(err)]
+        self.info = {
+            "pool": len(pooled),
+            "hold_mse_refined": refined,
+            "hold_mse_pool_median": float(np.median(fin)) if len(fin) else math.inf,
+            "hold_mse_kept_max": float(err[rows].max()),
+        }
+        return rows

@@ -166,20 +166,35 @@ class DoeFocus:
 
     p_pump_bar: tuple[float, float]
     share: float
+    p_pump_now_bar: float | None = None
+    """The measured pump pressure the focus is around; ``None``: the middle of ``p_pump_bar``."""
 
     def to_json(self) -> dict[str, Any]:
-        return {"p_pump_bar": list(self.p_pump_bar), "share": self.share}
+        d: dict[str, Any] = {"p_pump_bar": list(self.p_pump_bar), "share": self.share}
+        if self.p_pump_now_bar is not None:
+            d["p_pump_now_bar"] = self.p_pump_now_bar
+        return d
+
+    @property
+    def p_pump_at_bar(self) -> float:
+        """Where the hold experiments sit: the measured pump pressure, else the band's middle."""
+        if self.p_pump_now_bar is not None:
+            return self.p_pump_now_bar
+        return 0.5 * (self.p_pump_bar[0] + self.p_pump_bar[1])
 
     @classmethod
     def from_json(cls, d: Any, where: str = "focus") -> DoeFocus:
-        d = _obj(d, where, {"p_pump_bar", "share"})
+        d = _obj(d, where, {"p_pump_bar", "share"}, frozenset({"p_pump_now_bar"}))
         p = _floats(d["p_pump_bar"], f"{where}.p_pump_bar", 2)
         share = _float(d["share"], f"{where}.share")
+        now = d.get("p_pump_now_bar")
+        if now is not None and not _float(now, f"{where}.p_pump_now_bar") > 0:
+            raise MessageError(f"{where}.p_pump_now_bar: expected a pressure > 0 bar a, got {now}")
         if not 0 <= share <= 1:
             raise MessageError(f"{where}.share: expected a fraction in [0, 1], got {share}")
         if not 0 < p[0] < p[1]:
             raise MessageError(f"{where}.p_pump_bar: expected 0 < low < high, got {list(p)}")
-        return cls(p_pump_bar=(p[0], p[1]), share=share)
+        return cls(p_pump_bar=(p[0], p[1]), share=share, p_pump_now_bar=None if now is None else float(now))
 
 
 WELL_FIELDS = ("q_g_slpm", "q_l_lpm", "p_rh_bar")

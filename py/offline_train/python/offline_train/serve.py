@@ -123,15 +123,27 @@ class OnlineConfig:
         if fr.method not in ("lbfgs", "adam"):
             raise ValueError(f"{where}: freerun.method must be 'lbfgs' or 'adam', got {fr.method!r}")
         if (
-            min(fr.iters, fr.iters_settled, fr.patience, fr.check_every, fr.max_experiments, fr.min_focus_experiments)
+            min(
+                fr.iters,
+                fr.iters_settled,
+                fr.patience,
+                fr.check_every,
+                fr.max_experiments,
+                fr.min_focus_experiments,
+                fr.pool_factor,
+            )
             < 1
         ):
             raise ValueError(
                 f"{where}: freerun.iters, freerun.iters_settled, freerun.patience, freerun.check_every, "
-                "freerun.max_experiments and freerun.min_focus_experiments must be >= 1"
+                "freerun.max_experiments, freerun.min_focus_experiments and freerun.pool_factor must be >= 1"
             )
         if not fr.lr > 0 or not fr.clip > 0:
             raise ValueError(f"{where}: freerun.lr and freerun.clip must be positive")
+        if not (math.isfinite(fr.hold_step_slpm) and fr.hold_step_slpm > 0):
+            raise ValueError(f"{where}: freerun.hold_step_slpm must be a finite number > 0, got {fr.hold_step_slpm}")
+        if not 0 < fr.hold_share < 1:
+            raise ValueError(f"{where}: freerun.hold_share must be in (0, 1), got {fr.hold_share}")
         if self.process.block_samples < 20:
             raise ValueError(f"{where}: process.block_samples must be >= 20, got {self.process.block_samples}")
         if not 0 <= self.band.target_coverage < 1:
@@ -262,6 +274,52 @@ def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
         "rows": len(data["experiment"]),
     }
     return TrainingData(data, desc, detail)
+
+
+def hold_data(d: DoeRequest, dt_s: float, step_slpm: float, first_id: int) -> tuple[dict[str, np.ndarray], dict]:
+    """Hold experiments for the free run of a focused DoE at one opening (``d.v_o``).
+
+    Each one is the requester's plant model (``d.physics``) started at its steady state for one
+    gas injection, at the measured pump pressure (``DoeFocus.p_pump_now_bar``, else the middle
+    of the focus's band), with the inputs held for one
+    experiment's length and no noise: what a network rolled from that state on its own
+    predictions must keep saying. The training grid runs every ``step_slpm`` over the DoE's Q_g
+    range, its ends included; the validation grid halfway between. The three wells get the same
+    injection (they are separate given P_pump). Returns the columns (experiment ids from
+    ``first_id``) and ``{"train": ids, "val": ids, ...}``; no columns when the model fails.
+    """
+    lo, hi = d.q_g_slpm
+    n = max(1, math.floor((hi - lo) / step_slpm + 1e-9))
+    train_q = lo + step_slpm * np.arange(n + 1)
+    if train_q[-1] < hi - 1e-9:
+        train_q = np.r_[train_q, hi]
+    val_q = 0.5 * (train_q[:-1] + train_q[1:])
+    q = np.r_[train_q, val_q]
+    # At the measured pump pressure: the plant's Q_l moves about 0.1 L/min per 0.01 bar of it
+    # there, so holds at the band's middle (clipped to the design, 1.425 bar for a plant at 1.4)
+    # pin the wrong level.
+    p_mid = d.focus.p_pump_at_bar
+    rows = np.column_stack([q, q, q, np.full_like(q, p_mid)])
+    # The batch chains its experiments (each starts at the steady state of the one before):
+    # every row twice, and the second of each pair starts on its own steady state.
+    design = np.repeat(rows, 2, axis=0)
+    info: dict[str, Any] = {"p_pump_bar": p_mid, "train_q_g_slpm": train_q.tolist(), "val_q_g_slpm": val_q.tolist()}
+    try:
+        data = doe.simulate(design, d.v_o, d.experiment_s, dt_s, False, 0, physics_toml=d.physics)
+    except RuntimeError as e:
+        return {}, {**info, "skipped": str(e), "train": np.array([], int), "val": np.array([], int)}
+    keep = np.isin(data["experiment"], np.arange(1, len(design), 2))
+    bad = set(doe.unphysical_experiments(data).tolist())
+    exp = data["experiment"]
+    keep &= ~np.isin(exp, list(bad))
+    cols = {k: v[keep] for k, v in data.items()}
+    # Pair j's hold -> id first_id + j (train ones first, then validation).
+    cols["experiment"] = first_id + (cols["experiment"] - 1) // 2
+    ids = np.unique(cols["experiment"]) - first_id
+    info["train"] = first_id + ids[ids < len(train_q)]
+    info["val"] = first_id + ids[ids >= len(train_q)]
+    info["dropped"] = sorted({(e - 1) // 2 for e in bad if e % 2 == 1})
+    return cols, info
 
 
 def process_data(p: ProcessData, block_samples: int) -> TrainingData:
@@ -471,8 +529,12 @@ def sample_net(
     cfg: OnlineConfig,
     seed: int,
     levels: dict[str, float] | None = None,
+    pick: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> NetResult:
-    """Stages 2 and 3: K draws around the (refined) fine-tuned weights, noise_std recalibrated."""
+    """Stages 2 and 3: K draws around the (refined) fine-tuned weights, noise_std recalibrated.
+
+    ``pick``: given the screened pooled draws ``[N, P]``, the rows of the K members (else K
+    evenly spaced ones); the sampler then keeps ``pool_factor`` times more draws per chain."""
     k, times = ft.k, dict(ft.times)
     x_tr, y_tr, _, _ = ft.xy["train"]
     _, y_va, x_va_raw, y_va_raw = ft.xy["val"]
@@ -492,6 +554,8 @@ def sample_net(
             f"mcmc.n_samples - mcmc.burn_in = {cfg.mcmc.n_samples - cfg.mcmc.burn_in} steps cannot give "
             f"{keep} draws per chain (K = {k} over {cfg.mcmc.n_chains} chains)"
         )
+    if pick is not None:
+        keep = min(keep * cfg.freerun.pool_factor, cfg.mcmc.n_samples - cfg.mcmc.burn_in)
     mc = dataclasses.replace(cfg.mcmc, keep=max(4, keep), seed=seed)
     sizes, act = spec.layer_sizes, spec.activation
 
@@ -531,7 +595,8 @@ def sample_net(
         raise RuntimeError(f"{spec.name}: every MCMC draw left the data (validation MSE not finite)")
     screened = int((~good).sum())
     pooled = pooled[good]
-    draws = pooled[np.round(np.linspace(0, len(pooled) - 1, k)).astype(int)]
+    rows = np.round(np.linspace(0, len(pooled) - 1, k)).astype(int) if pick is None else pick(pooled)
+    draws = pooled[rows]
     times["mcmc"] = time.perf_counter() - t0
 
     # 3. noise_std: the smallest that gives the target coverage on validation with the file's
@@ -711,6 +776,18 @@ def handle_request(
             fr_on = f"the {len(ft)}/{len(fv)} focused experiments"
         else:
             fr_on = f"all experiments (only {len(ft)}/{len(fv)} focused)"
+    fr_data, holds = td.columns, None
+    doe_req = req.data.doe if isinstance(req.data, OfflineDoe) else None
+    if fr_cfg.enabled and fr_cfg.holds and focus is not None and focus.share > 0 and doe_req.v_o_end is None:
+        t0 = time.perf_counter()
+        cols, holds = hold_data(doe_req, dt_s, fr_cfg.hold_step_slpm, int(td.columns["experiment"].max()) + 1)
+        if cols:
+            fr_data = {k: np.concatenate([v, cols[k]]) for k, v in td.columns.items() if k in cols}
+            fr_train, fr_val = np.r_[fr_train, holds["train"]], np.r_[fr_val, holds["val"]]
+            fr_on += f" and {len(holds['train'])}/{len(holds['val'])} hold experiments"
+        else:
+            fr_on += f" (no hold experiments: {holds['skipped']})"
+        wall["holds"] = time.perf_counter() - t0
     if fr_cfg.enabled:
         wells = dict.fromkeys(spec_of[n].target.split(".")[0] for n in todo)
         for well in wells:
@@ -719,13 +796,16 @@ def handle_request(
             fr = freerun.refine(
                 [spec_of[n] for n in group],
                 {n: tuned[n].theta for n in group},
-                td.columns,
+                fr_data,
                 fr_train,
                 fr_val,
                 fr_cfg,
                 cfg.seed + 7,
+                None if holds is None else np.r_[holds["train"], holds["val"]],
             )
             fr.info["on"] = fr_on
+            if holds is not None:
+                fr.info["holds"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in holds.items()}
             for n in group:
                 tuned[n].theta = fr.thetas[n]
                 tuned[n].times["freerun"] = (time.perf_counter() - t0) / len(group)
@@ -741,7 +821,16 @@ def handle_request(
                 )
     results: dict[str, NetResult] = {}
     for j, name in enumerate(todo):
-        r = sample_net(spec_of[name], tuned[name], band_spec, target, cfg, cfg.seed + 1000 * j + 1, levels)
+        well = spec_of[name].target.split(".")[0]
+        pick = None
+        if holds is not None and fr_cfg.select_members and len(holds["train"]) + len(holds["val"]):
+            group = [spec_of[n] for n in todo if spec_of[n].target.startswith(f"{well}.")]
+            pick = freerun.member_picker(
+                group, {n.name: tuned[n.name].theta for n in group}, name, fr_data, holds, parent.k
+            )
+        r = sample_net(spec_of[name], tuned[name], band_spec, target, cfg, cfg.seed + 1000 * j + 1, levels, pick)
+        if pick is not None:
+            r.info["member_selection"] = pick.info
         results[name] = r
         for st, s in r.times.items():
             wall[st] = wall.get(st, 0.0) + s
