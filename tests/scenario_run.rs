@@ -194,6 +194,12 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         log.contains("150 of them in [1.3, 1.5"),
         "no focused DoE in the trainer log:\n{log}"
     );
+    // The request carries the measured pump pressure the band was drawn around (the band is
+    // clipped to the design's 1.3 bar, so its middle is not it).
+    assert!(
+        log.contains("bar around 1.40"),
+        "no measured pump pressure in the DoE:\n{log}"
+    );
     assert!(log.contains("well1: free run"), "no free run:\n{log}");
     assert!(
         c.recovery_time_s.is_some(),

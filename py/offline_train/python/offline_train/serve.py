@@ -252,7 +252,8 @@ def doe_data(d: DoeRequest, dt_s: float) -> TrainingData:
     if len(np.unique(data["experiment"])) < 2:
         raise ValueError(f"data.doe: only {len(np.unique(data['experiment']))} experiment(s) left in the envelope")
     along = "" if v_end is None else f" .. {v_end.tolist()} (drawn per experiment)"
-    focus = "" if not n_focus else f" ({n_focus} of them in {list(d.focus.p_pump_bar)} bar)"
+    around = "" if d.focus is None or d.focus.p_pump_now_bar is None else f" around {d.focus.p_pump_now_bar:.3f}"
+    focus = "" if not n_focus else f" ({n_focus} of them in {list(d.focus.p_pump_bar)} bar{around})"
     desc = (
         f"plant_sim LHS {d.n_experiments} x {d.experiment_s} s at v_o {v0.tolist()}{along}, "
         f"Q_g {list(d.q_g_slpm)} sL/min, P_pump {list(d.p_pump_bar)} bar{focus}, seed {d.seed}, "
