@@ -123,6 +123,16 @@ pub struct OptimizerConfig {
     /// a convex curve is a network that has not identified the slopes the allocation rests
     /// on, and acting on it sends the gas where it pays least.
     pub max_convexity_lpm: f64,
+    /// Centre each well's members on the posterior's steady reference where it has one for
+    /// that well's liquid flow at the pump pressure in force (`Spec::steady_reference`: the
+    /// requester's plant model at the state a retraining identified, noise-free, the data
+    /// the networks were trained on): every member's curve moves by the reference minus
+    /// the members' mean, so the spread stays the members' and the level and slopes are the
+    /// reference's. A retrained network's steady state was 0.05-0.1 L/min off at the ends of
+    /// the gas range, and on a flat optimum that decided where the gas went.
+    pub steady_reference: bool,
+    /// How far outside the reference's pump pressures it still applies [bar].
+    pub steady_reference_p_tol_bar: f64,
 }
 
 impl Default for OptimizerConfig {
@@ -150,6 +160,8 @@ impl Default for OptimizerConfig {
             min_valid_share: 0.8,
             curve_fit: CurveFit::LocalLinear,
             curve_bandwidth_slpm: 0.5,
+            steady_reference: true,
+            steady_reference_p_tol_bar: 0.01,
             hold_states: [
                 "drift_suspected",
                 "source_identified",
@@ -198,6 +210,13 @@ impl OptimizerConfig {
             return Err((
                 "curve_bandwidth_slpm".into(),
                 format!("must be > 0, got {}", self.curve_bandwidth_slpm),
+            ));
+        }
+        if !(self.steady_reference_p_tol_bar.is_finite() && self.steady_reference_p_tol_bar >= 0.0)
+        {
+            return Err((
+                "steady_reference_p_tol_bar".into(),
+                format!("must be >= 0, got {}", self.steady_reference_p_tol_bar),
             ));
         }
         if !(self.min_valid_share > 0.0 && self.min_valid_share <= 1.0) {
@@ -366,6 +385,9 @@ pub struct Curves {
     pub of: usize,
     /// Pump pressure the curves hold for [bar a].
     pub p_pump_bar: f64,
+    /// Per well, the largest move the steady reference made to the members' mean over the
+    /// usable range [L/min]; `None`: the well's curves are the members' own.
+    pub referenced: [Option<f64>; N_WELLS],
     /// Wall time of the build [ms].
     pub build_ms: f64,
 }
@@ -501,7 +523,7 @@ impl Curves {
                 }
             }
         }
-        let q_l = q_l_net
+        let mut q_l = q_l_net
             .iter()
             .enumerate()
             .map(|(w, &net)| {
@@ -519,7 +541,37 @@ impl Curves {
                 }
                 v
             })
-            .collect();
+            .collect::<Vec<Vec<f64>>>();
+        let mut referenced = [None; N_WELLS];
+        if cfg.steady_reference {
+            for (w, curves) in q_l.iter_mut().enumerate() {
+                let target = &nets[q_l_net[w]].target;
+                let Some(r) = post
+                    .spec
+                    .steady_reference
+                    .iter()
+                    .find(|r| &r.target == target)
+                else {
+                    continue;
+                };
+                let (a, b) = range[w];
+                let mut moved: Option<f64> = None;
+                for g in a..=b {
+                    let Some(want) = r.at(p_pump_bar, grid[g], cfg.steady_reference_p_tol_bar)
+                    else {
+                        break;
+                    };
+                    let mean = (0..keep.len()).map(|j| curves[j * n_grid + g]).sum::<f64>()
+                        / keep.len() as f64;
+                    let d = want - mean;
+                    for j in 0..keep.len() {
+                        curves[j * n_grid + g] += d;
+                    }
+                    moved = Some(moved.unwrap_or(0.0).max(d.abs()));
+                }
+                referenced[w] = moved;
+            }
+        }
         Ok(Self {
             range: std::array::from_fn(|w| (grid[range[w].0], grid[range[w].1])),
             grid,
@@ -528,6 +580,7 @@ impl Curves {
             settled_share: settled as f64 / total.max(1) as f64,
             of: post.k,
             p_pump_bar,
+            referenced,
             build_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }
@@ -915,6 +968,13 @@ impl Allocator {
             match Curves::build(post, &cfg, s.p_pump_bar, s.start, &self.setpoints) {
                 Ok(c) => {
                     curves_ms = c.build_ms;
+                    if c.referenced.iter().any(Option::is_some) {
+                        tracing::debug!(
+                            version = s.version,
+                            moved_lpm = ?c.referenced,
+                            "curves centred on the posterior's steady reference"
+                        );
+                    }
                     self.curves = Some((s.version, c));
                     self.built_at = s.t_s;
                     self.failed = None;
@@ -1257,6 +1317,7 @@ mod tests {
             members,
             of: members,
             p_pump_bar: 1.3,
+            referenced: [None; N_WELLS],
             build_ms: 0.0,
         }
     }

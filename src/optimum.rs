@@ -276,4 +276,71 @@ mod shipped {
             }
         }
     }
+
+    #[test]
+    fn a_steady_reference_centres_the_members_and_keeps_their_spread() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/models/default.safetensors");
+        let mut post = Posterior::<f64>::from_file(path).unwrap();
+        let cfg = OptimizerConfig::default().narrowed();
+        let start: Vec<(String, f64)> = (1..=3)
+            .flat_map(|i| {
+                [
+                    (format!("well{i}.q_l_lpm"), 7.5),
+                    (format!("well{i}.p_rh_bar"), 1.02),
+                ]
+            })
+            .collect();
+        let own = Curves::build(&post, &cfg, 1.4, &start, &[2.5; 3]).unwrap();
+        // Well 2's reference: the plant model's steady state at 1.35 and 1.45 bar.
+        let params = plant_sim::PlantParams::default();
+        let qs: Vec<f64> = (0..=8).map(|j| 1.0 + 0.5 * j as f64).collect();
+        let values = [1.35, 1.45]
+            .iter()
+            .map(|&p| {
+                qs.iter()
+                    .map(|&q| true_q_l(&params, 1, q, p, 0.4).unwrap())
+                    .collect()
+            })
+            .collect();
+        post.spec.steady_reference = vec![twin_core::SteadyReference {
+            target: "well2.q_l_lpm".into(),
+            p_pump_bar: vec![1.35, 1.45],
+            q_g_slpm: qs,
+            values,
+            source: "test".into(),
+        }];
+        post.spec.validate().unwrap();
+        let c = Curves::build(&post, &cfg, 1.4, &start, &[2.5; 3]).unwrap();
+        assert_eq!(c.referenced[0], None);
+        assert_eq!(c.referenced[2], None);
+        assert!(c.referenced[1].unwrap() > 0.0, "{:?}", c.referenced);
+        let mean = |c: &Curves, q: f64| {
+            (0..c.members).map(|m| c.q_l(1, m, q)).sum::<f64>() / c.members as f64
+        };
+        for q in [1.0, 2.0, 3.5, 5.0] {
+            let r = post.spec.steady_reference[0].at(1.4, q, 0.0).unwrap();
+            assert!(
+                (mean(&c, q) - r).abs() < 1e-9,
+                "at {q}: {} vs {r}",
+                mean(&c, q)
+            );
+            // Every member moved by the same amount: the spread is the members' own.
+            let d0 = c.q_l(1, 0, q) - own.q_l(1, 0, q);
+            for m in 1..c.members {
+                assert!((c.q_l(1, m, q) - own.q_l(1, m, q) - d0).abs() < 1e-9);
+            }
+            // The other wells are untouched.
+            assert_eq!(c.q_l(0, 3, q), own.q_l(0, 3, q));
+        }
+        // Outside the reference's pressures it does not apply; nor when switched off.
+        let far = Curves::build(&post, &cfg, 1.6, &start, &[2.5; 3]).unwrap();
+        assert_eq!(far.referenced, [None; 3]);
+        let off = OptimizerConfig {
+            steady_reference: false,
+            ..cfg.clone()
+        };
+        let c = Curves::build(&post, &off, 1.4, &start, &[2.5; 3]).unwrap();
+        assert_eq!(c.referenced, [None; 3]);
+        assert_eq!(c.q_l(1, 2, 3.0), own.q_l(1, 2, 3.0));
+    }
 }

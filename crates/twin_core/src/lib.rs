@@ -52,5 +52,5 @@ pub use hotswap::{HotSwap, PhysicalBounds, SmokeWindow, smoke};
 pub use posterior::{Posterior, to_safetensors};
 pub use reduction::{ReductionPoint, random_subset, reduce, reduction_curve};
 pub use scalar::Real;
-pub use spec::{Activation, BandKind, BandSpec, NetworkSpec, Regressor, Spec};
+pub use spec::{Activation, BandKind, BandSpec, NetworkSpec, Regressor, Spec, SteadyReference};
 pub use steady::{SteadyOptions, SteadyStates, steady_state};

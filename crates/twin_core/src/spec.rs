@@ -88,6 +88,121 @@ pub struct Spec {
     /// Free-form, carried through untouched.
     #[serde(default)]
     pub provenance: serde_json::Value,
+    /// Steady states the networks were trained to reproduce, where the trainer knows them
+    /// noise-free: the requester's plant model at the state a retraining identified (docs/
+    /// CONTRACTS.md). Empty: none (the offline posterior, a retraining along a degradation).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub steady_reference: Vec<SteadyReference>,
+}
+
+/// One target's steady state on a grid of its well's gas injection and the pump pressure
+/// ([`Spec::steady_reference`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SteadyReference {
+    /// The variable, a network's target (`well3.q_l_lpm`).
+    pub target: String,
+    /// Pump pressures [bar a], increasing.
+    pub p_pump_bar: Vec<f64>,
+    /// The well's gas injections [sL/min], increasing (at least two).
+    pub q_g_slpm: Vec<f64>,
+    /// `values[i][j]`: the steady state at `p_pump_bar[i]`, `q_g_slpm[j]`, in the target's unit.
+    pub values: Vec<Vec<f64>>,
+    /// Where it comes from, for a person (kept, never interpreted).
+    #[serde(default)]
+    pub source: String,
+}
+
+impl SteadyReference {
+    /// The steady state at pump pressure `p` and injection `q`: linear in both between grid
+    /// points, `q` held at the grid's ends; `None` when `p` lies outside the pressures (by
+    /// more than `p_tol_bar`), where nothing was computed.
+    pub fn at(&self, p: f64, q: f64, p_tol_bar: f64) -> Option<f64> {
+        let ps = &self.p_pump_bar;
+        if !(p >= ps[0] - p_tol_bar && p <= ps[ps.len() - 1] + p_tol_bar) {
+            return None;
+        }
+        let (i, fp) = bracket(ps, p);
+        let (j, fq) = bracket(&self.q_g_slpm, q);
+        let row = |i: usize| {
+            let r = &self.values[i];
+            if j + 1 < r.len() {
+                r[j] + fq * (r[j + 1] - r[j])
+            } else {
+                r[j]
+            }
+        };
+        Some(if i + 1 < ps.len() {
+            row(i) + fp * (row(i + 1) - row(i))
+        } else {
+            row(i)
+        })
+    }
+
+    fn validate(&self, field: &str, targets: &[&str]) -> Result<()> {
+        if !targets.contains(&self.target.as_str()) {
+            return Err(spec_err(
+                format!("{field}.target"),
+                format!("{:?} is no network's target", self.target),
+            ));
+        }
+        for (name, v, min) in [
+            ("p_pump_bar", &self.p_pump_bar, 1),
+            ("q_g_slpm", &self.q_g_slpm, 2),
+        ] {
+            if v.len() < min {
+                return Err(spec_err(
+                    format!("{field}.{name}"),
+                    format!("needs at least {min} entries, has {}", v.len()),
+                ));
+            }
+            if v.iter().any(|x| !x.is_finite()) || v.windows(2).any(|w| w[1] <= w[0]) {
+                return Err(spec_err(
+                    format!("{field}.{name}"),
+                    "must be finite and increasing",
+                ));
+            }
+        }
+        if self.values.len() != self.p_pump_bar.len() {
+            return Err(spec_err(
+                format!("{field}.values"),
+                format!(
+                    "has {} rows, p_pump_bar has {} entries",
+                    self.values.len(),
+                    self.p_pump_bar.len()
+                ),
+            ));
+        }
+        for (i, r) in self.values.iter().enumerate() {
+            if r.len() != self.q_g_slpm.len() || r.iter().any(|x| !x.is_finite()) {
+                return Err(spec_err(
+                    format!("{field}.values[{i}]"),
+                    format!(
+                        "must hold {} finite numbers (one per q_g_slpm)",
+                        self.q_g_slpm.len()
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Index `i` and fraction `f` of `x` between `grid[i]` and `grid[i + 1]`, clamped to the
+/// grid (`f` in [0, 1]; the last index with `f = 0` for a one-point grid).
+fn bracket(grid: &[f64], x: f64) -> (usize, f64) {
+    let n = grid.len();
+    if n == 1 || x <= grid[0] {
+        return (0, 0.0);
+    }
+    if x >= grid[n - 1] {
+        return (n - 2, 1.0);
+    }
+    let i = grid
+        .partition_point(|&g| g <= x)
+        .saturating_sub(1)
+        .min(n - 2);
+    (i, (x - grid[i]) / (grid[i + 1] - grid[i]))
 }
 
 impl NetworkSpec {
@@ -171,6 +286,19 @@ impl Spec {
                 "band.noise_k",
                 format!("must be >= 0, is {}", b.noise_k),
             ));
+        }
+        let targets: Vec<&str> = self.networks.iter().map(|n| n.target.as_str()).collect();
+        for (i, r) in self.steady_reference.iter().enumerate() {
+            r.validate(&format!("steady_reference[{i}]"), &targets)?;
+            if self.steady_reference[..i]
+                .iter()
+                .any(|o| o.target == r.target)
+            {
+                return Err(spec_err(
+                    format!("steady_reference[{i}].target"),
+                    format!("{} appears twice", r.target),
+                ));
+            }
         }
         for (i, n) in self.networks.iter().enumerate() {
             let f = |field: &str| format!("networks[{i}] ({}).{field}", n.name);
@@ -284,5 +412,80 @@ impl Spec {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::rig_spec;
+
+    fn reference() -> SteadyReference {
+        SteadyReference {
+            target: "well1.q_l_lpm".into(),
+            p_pump_bar: vec![1.3, 1.5],
+            q_g_slpm: vec![1.0, 2.0, 3.0],
+            values: vec![vec![4.0, 4.5, 4.8], vec![6.0, 6.5, 6.8]],
+            source: "test".into(),
+        }
+    }
+
+    #[test]
+    fn a_steady_reference_interpolates_in_both_and_knows_its_pressures() {
+        let r = reference();
+        assert_eq!(r.at(1.3, 1.0, 0.0), Some(4.0));
+        assert!((r.at(1.4, 1.5, 0.0).unwrap() - 5.25).abs() < 1e-12);
+        // Held at the ends of the gas grid, not at the pressure's.
+        assert_eq!(r.at(1.5, 9.0, 0.0), Some(6.8));
+        assert_eq!(r.at(1.6, 2.0, 0.0), None);
+        assert_eq!(r.at(1.51, 2.0, 0.02), Some(6.5));
+        let one = SteadyReference {
+            p_pump_bar: vec![1.4],
+            values: vec![vec![4.0, 4.5, 4.8]],
+            ..reference()
+        };
+        assert_eq!(one.at(1.4, 2.5, 0.0), Some(4.65));
+        assert_eq!(one.at(1.41, 2.5, 0.0), None);
+    }
+
+    #[test]
+    fn a_bad_steady_reference_names_its_field() {
+        let mut spec = rig_spec(2, 4);
+        spec.steady_reference = vec![reference()];
+        spec.validate().unwrap();
+        let back = Spec::from_json(&spec.to_json()).unwrap();
+        assert_eq!(back.steady_reference, spec.steady_reference);
+        let cases: Vec<(Box<dyn Fn(&mut SteadyReference)>, &str)> = vec![
+            (
+                Box::new(|r| r.target = "well9.q_l_lpm".into()),
+                "steady_reference[0].target",
+            ),
+            (
+                Box::new(|r| r.q_g_slpm = vec![1.0, 1.0, 3.0]),
+                "steady_reference[0].q_g_slpm",
+            ),
+            (
+                Box::new(|r| r.p_pump_bar.clear()),
+                "steady_reference[0].p_pump_bar",
+            ),
+        ];
+        for (mutate, field) in cases {
+            let mut bad = spec.clone();
+            mutate(&mut bad.steady_reference[0]);
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
+        let mut bad = spec.clone();
+        bad.steady_reference[0].values[1][2] = f64::NAN;
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("steady_reference[0].values[1]"), "{e}");
+        let mut bad = spec.clone();
+        bad.steady_reference[0].values.pop();
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("steady_reference[0].values"), "{e}");
+        let mut bad = spec.clone();
+        bad.steady_reference.push(reference());
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("steady_reference[1].target"), "{e}");
     }
 }

@@ -88,6 +88,7 @@ pub fn rig_spec(version: u64, hidden: usize) -> Spec {
         networks,
         band: BandSpec::default(),
         provenance: serde_json::json!({"generator": "twin_core::testing::persistence_posterior"}),
+        steady_reference: Vec::new(),
     }
 }
 

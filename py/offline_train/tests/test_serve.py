@@ -211,7 +211,8 @@ def test_the_free_run_rolls_a_focused_does_focused_experiments(parent: bytes, qu
     focus = {"p_pump_bar": [1.3, 1.5], "share": 0.5, "p_pump_now_bar": 1.38}
     req = msgs.RetrainRequest.from_json(doe_request(60, focus=focus))
     held = dataclasses.replace(quick, freerun=dataclasses.replace(quick.freerun, holds=True))
-    prov = export.read(serve.handle_request(req, parent, held, lambda _: None).blob).spec["provenance"]
+    spec = export.read(serve.handle_request(req, parent, held, lambda _: None).blob).spec
+    prov = spec["provenance"]
     info = prov["free_run"]["well1"]
     assert info["on"].startswith("the ") and "focused experiments" in info["on"], info
     # And the hold experiments: 9 training ones (1, 1.5, .., 5 sL/min) and 8 validation ones
@@ -225,11 +226,45 @@ def test_the_free_run_rolls_a_focused_does_focused_experiments(parent: bytes, qu
     for name in ("well1.q_l", "well1.p_rh"):
         sel = prov["retrained"][name]["member_selection"]
         assert sel["pool"] > 13 and sel["hold_mse_kept_max"] <= sel["hold_mse_pool_median"], sel
+    # The posterior carries the plant model's steady states of the retrained well at the
+    # request's opening, over the gas range and the focus band (and the measured pressure).
+    (ref,) = spec["steady_reference"]
+    assert ref["target"] == "well1.q_l_lpm" and ref["q_g_slpm"][0] == 1.0 and ref["q_g_slpm"][-1] == 5.0, ref
+    assert 1.38 in ref["p_pump_bar"] and ref["p_pump_bar"][0] == 1.3 and ref["p_pump_bar"][-1] == 1.5, ref
+    v = np.asarray(ref["values"])
+    assert v.shape == (len(ref["p_pump_bar"]), 17)
+    # A gas-lift well's liquid rises with the gas at a falling rate, and with the pump pressure.
+    assert np.all(np.diff(v, axis=1) > 0) and np.all(np.diff(v, 2, axis=1) < 0) and np.all(np.diff(v, axis=0) > 0)
     # Too few focused ones: all of them, and it says so (holds off, the default: none).
     few = dataclasses.replace(quick, freerun=dataclasses.replace(quick.freerun, min_focus_experiments=40))
     fr = export.read(serve.handle_request(req, parent, few, lambda _: None).blob).spec["provenance"]["free_run"]
     assert fr["well1"]["on"].startswith("all experiments (only") and fr["well1"]["experiments_train"] > 30, fr
     assert fr["well1"]["hold_experiments"] == 0 and "holds" not in fr["well1"], fr
+
+
+def test_the_steady_reference_is_the_plant_models_and_only_at_one_opening(
+    parent: bytes, quick: serve.OnlineConfig
+) -> None:
+    focus = {"p_pump_bar": [1.3, 1.5], "share": 0.5, "p_pump_now_bar": 1.4}
+    d = msgs.DoeRequest.from_json(doe_request(40, focus=focus)["data"]["doe"])
+    (ref,) = serve.steady_reference(d, [1])
+    # The same numbers as a step held until it settled, from elsewhere, in the same model.
+    step = doe.simulate(np.array([[2.5, 2.5, 2.5, 1.4], [3.0, 3.0, 3.0, 1.4]]), list(d.v_o), 400.0, 1.0, False, 0)
+    settled = step["well1.q_l_lpm"][step["experiment"] == 1][-1]
+    i, j = ref["p_pump_bar"].index(1.4), ref["q_g_slpm"].index(3.0)
+    assert abs(ref["values"][i][j] - settled) < 1e-6, (ref["values"][i][j], settled)
+    # Along a degradation (no one opening) there is none, and none when switched off; a
+    # well retrained later keeps the other wells' references.
+    along = msgs.RetrainRequest.from_json(doe_request(40, v_o_end=[0.3, 0.4, 0.6], focus=focus))
+    assert "steady_reference" not in export.read(serve.handle_request(along, parent, quick, lambda _: None).blob).spec
+    off = dataclasses.replace(quick, steady_reference=False)
+    req = msgs.RetrainRequest.from_json(doe_request(40, focus=focus))
+    assert "steady_reference" not in export.read(serve.handle_request(req, parent, off, lambda _: None).blob).spec
+    with_ref = serve.handle_request(req, parent, quick, lambda _: None).blob
+    req3 = msgs.RetrainRequest.from_json(doe_request(40, wells=(3,), version=2, focus=focus))
+    spec = export.read(serve.handle_request(req3, with_ref, quick, lambda _: None).blob).spec
+    assert [r["target"] for r in spec["steady_reference"]] == ["well1.q_l_lpm", "well3.q_l_lpm"]
+    assert spec["steady_reference"][0] == export.read(with_ref).spec["steady_reference"][0]
 
 
 def test_offline_doe_along_a_degradation_slope(parent: bytes, quick: serve.OnlineConfig) -> None:

@@ -110,6 +110,9 @@ class OnlineConfig:
     freerun: freerun.FreeRunConfig = field(default_factory=freerun.FreeRunConfig)
     band: OnlineBandConfig = field(default_factory=OnlineBandConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+    steady_reference: bool = True
+    """Ship the plant model's steady states at a focused DoE's state with the posterior
+    (``steady_reference``), for the optimiser to centre the members on."""
 
     def validate(self, where: str) -> None:
         f = self.finetune
@@ -321,6 +324,41 @@ def hold_data(d: DoeRequest, dt_s: float, step_slpm: float, first_id: int) -> tu
     info["val"] = first_id + ids[ids >= len(train_q)]
     info["dropped"] = sorted({(e - 1) // 2 for e in bad if e % 2 == 1})
     return cols, info
+
+
+def steady_reference(d: DoeRequest, wells: list[int], q_step_slpm: float = 0.25, n_p: int = 6) -> list[dict[str, Any]]:
+    """The requester's plant model's noise-free steady liquid flow of ``wells`` (1-based) at the
+    DoE's opening, on a grid of the gas injection over the DoE's range and of the pump pressure
+    over the focus band (``n_p`` points, and the measured pressure): the posterior's
+    ``steady_reference`` (docs/CONTRACTS.md). The networks are trained on this model's
+    experiments, so it is what their steady state should be; the optimiser centres the members
+    on it (``twin_core::SteadyReference``)."""
+    lo, hi = d.focus.p_pump_bar
+    ps = np.unique(np.r_[np.linspace(lo, hi, n_p), [d.focus.p_pump_at_bar]].round(6))
+    q_lo, q_hi = d.q_g_slpm
+    qs = np.unique(np.r_[np.arange(q_lo, q_hi, q_step_slpm), [q_hi]].round(6))
+    pp, qq = np.meshgrid(ps, qs, indexing="ij")
+    rows = np.column_stack([qq.ravel()] * 3 + [pp.ravel()])
+    # Chained experiments start on the steady state of the one before: every row twice, and
+    # the second's first sample is the row's own steady state.
+    data = doe.simulate(np.repeat(rows, 2, axis=0), d.v_o, 2.0, 1.0, False, 0, physics_toml=d.physics)
+    exp = np.asarray(data["experiment"])
+    first = np.unique(exp, return_index=True)[1][1::2]
+    out = []
+    for w in wells:
+        v = np.asarray(data[f"well{w}.q_l_lpm"])[first].reshape(len(ps), len(qs))
+        if not np.isfinite(v).all():
+            raise ValueError(f"well {w}: the plant model has no steady state over the whole grid")
+        out.append(
+            {
+                "target": f"well{w}.q_l_lpm",
+                "p_pump_bar": ps.tolist(),
+                "q_g_slpm": qs.tolist(),
+                "values": v.tolist(),
+                "source": f"plant model of DoE {d.request_id} at v_o {d.v_o[w - 1]:.4f}, noise-free steady states",
+            }
+        )
+    return out
 
 
 def process_data(p: ProcessData, block_samples: int) -> TrainingData:
@@ -858,6 +896,27 @@ def handle_request(
             tensors[key] = np.ascontiguousarray(parts[pname].numpy().astype(dtype).reshape(raw[key].shape))
         nd["noise_std"] = results[nd["name"]].noise_std
     spec["version"] = version
+    # The unchanged wells keep the parent's reference; a retrained one gets its own, at a
+    # focused DoE's one opening (along a degradation or from process data there is none).
+    retrained_wells = sorted({int(spec_of[n].target.split(".")[0][4:]) for n in todo})
+    refs = [
+        r
+        for r in parent.spec.get("steady_reference") or []
+        if int(r["target"].split(".")[0][4:]) not in retrained_wells
+    ]
+    ref_note = "none"
+    if cfg.steady_reference and doe_req is not None and doe_req.v_o_end is None and focus is not None:
+        t1 = time.perf_counter()
+        try:
+            refs += steady_reference(doe_req, retrained_wells)
+            ref_note = f"wells {retrained_wells} at {doe_req.v_o}"
+        except (RuntimeError, ValueError) as e:
+            ref_note = f"none: {e}"
+        wall["steady_reference"] = time.perf_counter() - t1
+    spec.pop("steady_reference", None)
+    if refs:
+        spec["steady_reference"] = sorted(refs, key=lambda r: r["target"])
+    log(f"{tag} steady reference: {ref_note}")
     wall["assemble"] = time.perf_counter() - t0
     spec["provenance"] = {
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
