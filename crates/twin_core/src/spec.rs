@@ -455,7 +455,8 @@ mod tests {
         spec.validate().unwrap();
         let back = Spec::from_json(&spec.to_json()).unwrap();
         assert_eq!(back.steady_reference, spec.steady_reference);
-        let cases: Vec<(Box<dyn Fn(&mut SteadyReference)>, &str)> = vec![
+        type Mutate = Box<dyn Fn(&mut SteadyReference)>;
+        let cases: Vec<(Mutate, &str)> = vec![
             (
                 Box::new(|r| r.target = "well9.q_l_lpm".into()),
                 "steady_reference[0].target",
