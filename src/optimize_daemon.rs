@@ -382,6 +382,15 @@ pub fn run_optimize(
             sent,
             solve_ms: outcome.solve_ms,
             curves_ms: outcome.curves_ms,
+            referenced_wells: alloc
+                .curves()
+                .map(|c| {
+                    (0..N_WELLS)
+                        .filter(|&w| c.referenced[w].is_some())
+                        .map(|w| w as u32 + 1)
+                        .collect()
+                })
+                .unwrap_or_default(),
         };
         // After the commands, on the same session: a lockstep plant that waits for this
         // decision has its setpoints queued already.

@@ -184,6 +184,7 @@ fn decision(m: &Meas, k: u64, n: u64) -> Decision {
         sent: !last,
         solve_ms: 1.25,
         curves_ms: if k == 0 { 40.0 } else { 0.0 },
+        referenced_wells: Vec::new(),
     }
 }
 

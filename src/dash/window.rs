@@ -201,6 +201,7 @@ pub enum Update<'a> {
         sent: bool,
         solve_ms: f64,
         curves_ms: f64,
+        referenced_wells: &'a [u32],
     },
     /// A marker on the time axis.
     Marker(&'a Marker),
@@ -459,6 +460,7 @@ impl Window {
             sent: d.sent,
             solve_ms: d.solve_ms,
             curves_ms: d.curves_ms,
+            referenced_wells: &d.referenced_wells,
         });
         self.push(x, json, &mut out);
         out
@@ -848,6 +850,7 @@ mod tests {
             sent: true,
             solve_ms: 1.5,
             curves_ms: 0.0,
+            referenced_wells: vec![3],
         };
         let out = w.on_decision(&d);
         assert_eq!(out.len(), 1, "{out:?}");
@@ -859,6 +862,7 @@ mod tests {
         assert_eq!(v["expected"]["lower"], 292.0);
         assert!(v["optimum_expected"].is_null());
         assert_eq!(v["active_constraints"][0], "gas_limit");
+        assert_eq!(v["referenced_wells"][0], 3);
         // A late-joining page gets it in the snapshot.
         let snap: serde_json::Value = serde_json::from_str(&w.snapshot_json()).unwrap();
         let n = snap["items"]

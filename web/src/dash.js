@@ -423,6 +423,8 @@ function redrawDecision() {
   text("dec-expected", d ? band(d.expected) : "–");
   text("dec-measured", d ? fmt(d.measured_objective, 4) : "–");
   text("dec-solve", d ? `${fmt(d.solve_ms, 3)} ms / ${fmt(d.curves_ms, 3)} ms` : "–");
+  const refd = d?.referenced_wells ?? [];
+  text("dec-ref", !d ? "–" : refd.length ? `wells ${refd.join(", ")} (the trainer's plant model at the retraining's state)` : "none (the members' own)");
   text("dec-post", d ? `v${d.posterior_version} / ${d.members}` : "–");
   text("dec-node", d ? d.node_state : "–");
   const age = st.status?.age_ms?.decision;

@@ -1090,6 +1090,11 @@ pub struct Decision {
     pub solve_ms: f64,
     /// Wall time spent on the members' steady-state curves this period [ms] (0 when cached).
     pub curves_ms: f64,
+    /// Wells (1-based) whose response curves were centred on the posterior's steady
+    /// reference (the trainer's plant model at the state a retraining identified); the
+    /// others' are the members' own.
+    #[serde(default)]
+    pub referenced_wells: Vec<u32>,
 }
 
 /// Moved or held.
