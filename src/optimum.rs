@@ -241,19 +241,24 @@ mod shipped {
     use crate::allocation::{Curves, OptimizerConfig};
     use twin_core::Posterior;
 
-    #[test]
-    fn the_shipped_posterior_gives_curves_over_the_whole_model_range_close_to_the_plant() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/models/default.safetensors");
-        let post = Posterior::<f64>::from_file(path).unwrap();
-        let cfg = OptimizerConfig::default().narrowed();
-        let start: Vec<(String, f64)> = (1..=3)
+    /// Measured outputs near the rig's operating point, where the members' free runs start.
+    fn rig_start() -> Vec<(String, f64)> {
+        (1..=3)
             .flat_map(|i| {
                 [
                     (format!("well{i}.q_l_lpm"), 7.5),
                     (format!("well{i}.p_rh_bar"), 1.02),
                 ]
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn the_shipped_posterior_gives_curves_over_the_whole_model_range_close_to_the_plant() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/models/default.safetensors");
+        let post = Posterior::<f64>::from_file(path).unwrap();
+        let cfg = OptimizerConfig::default().narrowed();
+        let start = rig_start();
         let c = Curves::build(&post, &cfg, 1.4, &start, &[2.5; 3]).unwrap();
         assert_eq!(c.members, post.k);
         assert!(c.settled_share > 0.99, "{}", c.settled_share);
@@ -282,14 +287,7 @@ mod shipped {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/models/default.safetensors");
         let mut post = Posterior::<f64>::from_file(path).unwrap();
         let cfg = OptimizerConfig::default().narrowed();
-        let start: Vec<(String, f64)> = (1..=3)
-            .flat_map(|i| {
-                [
-                    (format!("well{i}.q_l_lpm"), 7.5),
-                    (format!("well{i}.p_rh_bar"), 1.02),
-                ]
-            })
-            .collect();
+        let start = rig_start();
         let own = Curves::build(&post, &cfg, 1.4, &start, &[2.5; 3]).unwrap();
         // Well 2's reference: the plant model's steady state at 1.35 and 1.45 bar.
         let params = plant_sim::PlantParams::default();
