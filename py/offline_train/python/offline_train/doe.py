@@ -109,6 +109,19 @@ def simulate(
     return data
 
 
+def simulate_settled(
+    rows: np.ndarray, v_o: Sequence[float], duration_s: float, dt_s: float, physics_toml: str | None = None
+) -> dict[str, np.ndarray]:
+    """Each design row ``[N, 4]`` held for ``duration_s`` from its own steady state, noise-free:
+    experiment ``j`` of the result is row ``j``. The batch chains its experiments (each starts
+    on the steady state of the one before), so every row runs twice and the second is kept."""
+    data = simulate(np.repeat(rows, 2, axis=0), v_o, duration_s, dt_s, False, 0, physics_toml=physics_toml)
+    keep = data["experiment"] % 2 == 1
+    out = {k: v[keep] for k, v in data.items()}
+    out["experiment"] = (out["experiment"] - 1) // 2
+    return out
+
+
 # Physical envelope of the rig model (PLANT_MODEL.md): the pipe volume A*(L_w+L_r) =
 # 1.2566e-3 m3 holds at most rho_l*V = 1.2523 kg of liquid, and the riser head cannot fall
 # below atmospheric pressure (1.01 bar a) while fluid flows out through the top valve.

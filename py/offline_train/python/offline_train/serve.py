@@ -304,25 +304,19 @@ def hold_data(d: DoeRequest, dt_s: float, step_slpm: float, first_id: int) -> tu
     # pin the wrong level.
     p_mid = d.focus.p_pump_at_bar
     rows = np.column_stack([q, q, q, np.full_like(q, p_mid)])
-    # The batch chains its experiments (each starts at the steady state of the one before):
-    # every row twice, and the second of each pair starts on its own steady state.
-    design = np.repeat(rows, 2, axis=0)
     info: dict[str, Any] = {"p_pump_bar": p_mid, "train_q_g_slpm": train_q.tolist(), "val_q_g_slpm": val_q.tolist()}
     try:
-        data = doe.simulate(design, d.v_o, d.experiment_s, dt_s, False, 0, physics_toml=d.physics)
+        data = doe.simulate_settled(rows, d.v_o, d.experiment_s, dt_s, physics_toml=d.physics)
     except RuntimeError as e:
         return {}, {**info, "skipped": str(e), "train": np.array([], int), "val": np.array([], int)}
-    keep = np.isin(data["experiment"], np.arange(1, len(design), 2))
-    bad = set(doe.unphysical_experiments(data).tolist())
-    exp = data["experiment"]
-    keep &= ~np.isin(exp, list(bad))
-    cols = {k: v[keep] for k, v in data.items()}
-    # Pair j's hold -> id first_id + j (train ones first, then validation).
-    cols["experiment"] = first_id + (cols["experiment"] - 1) // 2
-    ids = np.unique(cols["experiment"]) - first_id
+    bad = doe.unphysical_experiments(data)
+    cols = doe.drop_experiments(data, bad)
+    # Row j's hold -> id first_id + j (train ones first, then validation).
+    ids = np.unique(cols["experiment"])
+    cols["experiment"] = first_id + cols["experiment"]
     info["train"] = first_id + ids[ids < len(train_q)]
     info["val"] = first_id + ids[ids >= len(train_q)]
-    info["dropped"] = sorted({(e - 1) // 2 for e in bad if e % 2 == 1})
+    info["dropped"] = bad.tolist()
     return cols, info
 
 
@@ -339,11 +333,9 @@ def steady_reference(d: DoeRequest, wells: list[int], q_step_slpm: float = 0.25,
     qs = np.unique(np.r_[np.arange(q_lo, q_hi, q_step_slpm), [q_hi]].round(6))
     pp, qq = np.meshgrid(ps, qs, indexing="ij")
     rows = np.column_stack([qq.ravel()] * 3 + [pp.ravel()])
-    # Chained experiments start on the steady state of the one before: every row twice, and
-    # the second's first sample is the row's own steady state.
-    data = doe.simulate(np.repeat(rows, 2, axis=0), d.v_o, 2.0, 1.0, False, 0, physics_toml=d.physics)
-    exp = np.asarray(data["experiment"])
-    first = np.unique(exp, return_index=True)[1][1::2]
+    # Each row's first sample is its own steady state.
+    data = doe.simulate_settled(rows, d.v_o, 2.0, 1.0, physics_toml=d.physics)
+    first = np.unique(data["experiment"], return_index=True)[1]
     out = []
     for w in wells:
         v = np.asarray(data[f"well{w}.q_l_lpm"])[first].reshape(len(ps), len(qs))
