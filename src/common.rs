@@ -61,12 +61,14 @@ pub fn init_tracing() {
         .try_init();
 }
 
-/// A shutdown flag set by Ctrl-C (SIGINT).
+/// A shutdown flag set by Ctrl-C (SIGINT), SIGTERM or SIGHUP: a service manager's stop, a
+/// `kill` and a closed terminal end a daemon as Ctrl-C does, with its results written and its
+/// children (a scenario run's trainer) stopped, rather than killing it where it stands.
 pub fn shutdown_on_ctrl_c() -> anyhow::Result<Arc<AtomicBool>> {
     let flag = Arc::new(AtomicBool::new(false));
     let f = Arc::clone(&flag);
     ctrlc::set_handler(move || f.store(true, Ordering::SeqCst))
-        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C handler: {e}"))?;
+        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C / SIGTERM handler: {e}"))?;
     Ok(flag)
 }
 

@@ -188,3 +188,44 @@ fn dashboard_and_twin_before_the_plant_and_after_its_restart() {
         s["age_ms"]["meas"].as_u64().is_some_and(|a| a < 2000)
     });
 }
+
+/// Ask a child to stop as a service manager does (SIGTERM), and wait for it to go.
+fn terminate(d: &mut Daemon, what: &str) -> std::process::ExitStatus {
+    let pid = d.0.id().to_string();
+    let sent = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+    assert!(sent.success(), "kill -TERM {pid}");
+    let start = Instant::now();
+    loop {
+        if let Some(st) = d.0.try_wait().unwrap() {
+            return st;
+        }
+        assert!(start.elapsed() < T, "{what} still running after SIGTERM");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn sigterm_stops_the_daemons_as_ctrl_c_does() {
+    let port = free_port().unwrap();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let dir = tempfile::tempdir().unwrap();
+    let (mut twin, twin_log) = spawn(
+        env!("CARGO_BIN_EXE_twin"),
+        &[
+            "--connect".into(),
+            ep,
+            "--site".into(),
+            "order".into(),
+            "--state-dir".into(),
+            dir.path().join("state").display().to_string(),
+        ],
+    );
+    wait_line(&twin_log, "waiting for the hub", Duration::from_secs(30));
+    let mut plant = plant(port);
+    wait_line(&twin_log, "connected to the hub", T);
+    // Killed by the signal, a process has no exit code; stopped by its handler, it exits 0.
+    let st = terminate(&mut twin, "the twin");
+    assert!(st.success(), "the twin on SIGTERM: {st}");
+    let st = terminate(&mut plant, "the plant");
+    assert!(st.success(), "the plant on SIGTERM: {st}");
+}
