@@ -98,6 +98,20 @@ pub struct OptimizerConfig {
     /// of the last samples) [L/min]: a posterior whose free run does not reproduce the plant
     /// where it stands is not trusted to say where it would go.
     pub max_level_error_lpm: f64,
+    /// Before its first move the optimiser cannot know how long the setpoints it found have
+    /// stood (the plant ran before it started): it checks the posterior against the plant
+    /// once the sensors show the plant standing still over this window [s] ([`stood_still`])
+    /// instead of waiting `horizon_s` of its own. 0 always waits the horizon; after its own
+    /// moves it always does.
+    pub settled_window_s: f64,
+    /// Standing still: no well's mean measured injection over one third of the window further
+    /// than this from its mean over another [sL/min].
+    pub settled_q_g_slpm: f64,
+    /// Standing still: each well's mean measured liquid flow over the later half of the
+    /// window within this of the earlier half's [L/min] (noise of 0.2 L/min gives the
+    /// difference of two 15-s means a sigma of 0.07 L/min; half the level check's tolerance
+    /// is still far inside what the check can tell).
+    pub settled_q_l_lpm: f64,
     /// Share of the members whose response must stay physical (finite, within 6 sigma of
     /// their training targets) at a grid point for the point to be usable (0, 1].
     pub min_valid_share: f64,
@@ -157,6 +171,9 @@ impl Default for OptimizerConfig {
             model_q_g_slpm: [1.0, 5.0],
             horizon_s: 100.0,
             max_level_error_lpm: 0.5,
+            settled_window_s: 30.0,
+            settled_q_g_slpm: 0.05,
+            settled_q_l_lpm: 0.25,
             min_valid_share: 0.8,
             curve_fit: CurveFit::LocalLinear,
             curve_bandwidth_slpm: 0.5,
@@ -206,6 +223,14 @@ impl OptimizerConfig {
         pos("horizon_s", self.horizon_s)?;
         pos("max_level_error_lpm", self.max_level_error_lpm)?;
         pos("max_convexity_lpm", self.max_convexity_lpm)?;
+        pos("settled_q_g_slpm", self.settled_q_g_slpm)?;
+        pos("settled_q_l_lpm", self.settled_q_l_lpm)?;
+        if !(self.settled_window_s.is_finite() && self.settled_window_s >= 0.0) {
+            return bad(
+                "settled_window_s",
+                format!("must be >= 0, got {}", self.settled_window_s),
+            );
+        }
         if !(self.curve_bandwidth_slpm.is_finite() && self.curve_bandwidth_slpm > 0.0) {
             return Err((
                 "curve_bandwidth_slpm".into(),
@@ -840,6 +865,71 @@ pub struct Situation<'a> {
     pub t_s: f64,
     /// Measured liquid flows, averaged over the last samples [L/min].
     pub measured_q_l: Option<[f64; N_WELLS]>,
+    /// The sensors show the plant standing still over the settle window ([`stood_still`]).
+    pub plant_settled: bool,
+}
+
+/// One measured sample as [`stood_still`] reads it: plant time [s], the injections
+/// [sL/min] and the liquid flows [L/min].
+pub type MeasuredSample = (f64, [f64; N_WELLS], [f64; N_WELLS]);
+
+/// Whether, by its sensors alone, the plant stood still over the `settled_window_s` up to
+/// `t_s`: the samples cover the window (the earliest within its first tenth, at least nine,
+/// three in each third), no well's mean measured injection over one third of the window is
+/// further than `settled_q_g_slpm` from its mean over another, and no well's mean liquid flow
+/// moved by more than `settled_q_l_lpm` from the window's earlier half to its later. A gas step
+/// inside the window (past its first seconds) fails the first test; a plant still settling
+/// from one before it, the second. Means, not single samples: the rig's flow controllers
+/// wander by 0.03 sL/min from sample to sample (the records in `../shared/data/rig/`).
+pub fn stood_still<'a>(
+    samples: impl IntoIterator<Item = &'a MeasuredSample>,
+    t_s: f64,
+    cfg: &OptimizerConfig,
+) -> bool {
+    let w = cfg.settled_window_s;
+    if w.is_nan() || w <= 0.0 {
+        return false;
+    }
+    let from = t_s - w;
+    let eps = 1e-9 * w.max(1.0);
+    let win: Vec<&MeasuredSample> = samples
+        .into_iter()
+        .filter(|s| s.0 >= from - eps && s.0 <= t_s + eps)
+        .collect();
+    let first = win.iter().map(|s| s.0).fold(f64::INFINITY, f64::min);
+    if win.len() < 9 || first > from + 0.1 * w {
+        return false;
+    }
+    let finite = |s: &&MeasuredSample| s.1.iter().chain(&s.2).all(|v| v.is_finite());
+    if !win.iter().all(finite) {
+        return false;
+    }
+    // Which third and which half of the window a sample falls in.
+    let third = |t: f64| (((t - from) / w * 3.0).floor().max(0.0) as usize).min(2);
+    let late = |t: f64| t >= from + 0.5 * w;
+    let mut n3 = [0usize; 3];
+    let mut n2 = [0usize; 2];
+    let mut q_g3 = [[0.0; N_WELLS]; 3];
+    let mut q_l2 = [[0.0; N_WELLS]; 2];
+    for s in &win {
+        let (k, h) = (third(s.0), usize::from(late(s.0)));
+        n3[k] += 1;
+        n2[h] += 1;
+        for i in 0..N_WELLS {
+            q_g3[k][i] += s.1[i];
+            q_l2[h][i] += s.2[i];
+        }
+    }
+    if n3.iter().any(|n| *n < 3) {
+        return false;
+    }
+    (0..N_WELLS).all(|i| {
+        let means = [0, 1, 2].map(|k| q_g3[k][i] / n3[k] as f64);
+        let spread = means.iter().fold(f64::NEG_INFINITY, |a, m| a.max(*m))
+            - means.iter().fold(f64::INFINITY, |a, m| a.min(*m));
+        spread <= cfg.settled_q_g_slpm
+            && (q_l2[1][i] / n2[1] as f64 - q_l2[0][i] / n2[0] as f64).abs() <= cfg.settled_q_l_lpm
+    })
 }
 
 /// The decision maker: settings, the setpoints in force and the curves of the posterior
@@ -865,6 +955,9 @@ pub struct Allocator {
     /// A posterior version that failed the check after its own moves: not used again for
     /// decisions (its moves are undone) until another version is in force.
     distrusted: Option<(u64, String)>,
+    /// Whether this optimiser has moved the setpoints yet (before, the plant's own
+    /// standing still stands in for the horizon: `settled_window_s`).
+    moved_yet: bool,
 }
 
 /// Pump pressure change [bar] that rebuilds the curves.
@@ -885,6 +978,7 @@ impl Allocator {
             verified: None,
             anchor: None,
             distrusted: None,
+            moved_yet: false,
         }
     }
 
@@ -1024,8 +1118,9 @@ impl Allocator {
             };
         }
         let since = *self.steady_since.get_or_insert(s.t_s);
+        let stood = s.t_s - since >= cfg.horizon_s || (!self.moved_yet && s.plant_settled);
         if let Some(q) = s.measured_q_l
-            && s.t_s - since >= cfg.horizon_s
+            && stood
         {
             for (w, measured) in q.iter().enumerate() {
                 let model = (0..curves.members)
@@ -1069,8 +1164,8 @@ impl Allocator {
             return held(
                 self,
                 format!(
-                    "held: checking posterior version {} against the plant (setpoints unchanged for {:.0} s first)",
-                    s.version, cfg.horizon_s
+                    "held: checking posterior version {} against the plant (setpoints unchanged for {:.0} s first, or before the first move the plant standing still for {:.0} s)",
+                    s.version, cfg.horizon_s, cfg.settled_window_s
                 ),
                 curves_ms,
             );
@@ -1143,6 +1238,7 @@ impl Allocator {
             );
             self.setpoints = next;
             self.steady_since = Some(s.t_s);
+            self.moved_yet = true;
         }
         let mut j = Vec::new();
         curves.objectives(&cfg.weights, &out.setpoints, &mut j);
@@ -1176,6 +1272,7 @@ impl Allocator {
         if feasible {
             self.setpoints = next;
             self.steady_since = Some(t_s);
+            self.moved_yet = true;
         }
         let expected = self.curves().map(|c| {
             let mut js = Vec::new();
@@ -1288,6 +1385,7 @@ mod tests {
             start: &[],
             t_s: 0.0,
             measured_q_l: None,
+            plant_settled: false,
         }
     }
 
@@ -1405,6 +1503,7 @@ mod tests {
             start: &[],
             t_s: 0.0,
             measured_q_l: None,
+            plant_settled: false,
         };
         let o = a.decide(&post, &s);
         assert!(!o.moved && o.reason.contains("training"), "{}", o.reason);
@@ -1500,6 +1599,7 @@ mod tests {
             start: &[],
             t_s: 0.0,
             measured_q_l: Some([level[0], level[1] - 1.0, level[2]]),
+            plant_settled: false,
         };
         // Not yet checked: the setpoints must first stand for a horizon.
         let o = a.decide(&post, &s);
@@ -1513,6 +1613,98 @@ mod tests {
         s.measured_q_l = Some(level);
         let o = a.decide(&post, &s);
         assert!(o.moved, "{}", o.reason);
+    }
+
+    #[test]
+    fn the_plant_stands_still_only_when_its_sensors_show_it() {
+        let cfg = OptimizerConfig::default();
+        // 1 Hz samples with the noise of the rig's records (a fixed pseudo-random sequence).
+        let noise = |k: usize, amp: f64| amp * (((k * 7919) % 997) as f64 / 997.0 - 0.5) * 3.4;
+        let samples = |q_g: &dyn Fn(f64) -> f64, q_l: &dyn Fn(f64) -> f64| -> Vec<MeasuredSample> {
+            (0..=60)
+                .map(|k| {
+                    let t = k as f64;
+                    (
+                        t,
+                        [q_g(t) + noise(k, 0.03), 2.5 + noise(k + 1, 0.006), 2.5],
+                        [q_l(t) + noise(k + 2, 0.2), 8.5 + noise(k + 3, 0.2), 9.8],
+                    )
+                })
+                .collect()
+        };
+        let flat = samples(&|_| 2.5, &|_| 10.3);
+        assert!(stood_still(&flat, 60.0, &cfg));
+        // Not before the window is covered, nor with it off.
+        assert!(!stood_still(&flat, 20.0, &cfg));
+        let off = OptimizerConfig {
+            settled_window_s: 0.0,
+            ..cfg.clone()
+        };
+        assert!(!stood_still(&flat, 60.0, &off));
+        // A step of 0.2 sL/min in well 1's gas 5 s into the window.
+        let stepped = samples(&|t| if t < 35.0 { 2.5 } else { 2.7 }, &|_| 10.3);
+        assert!(!stood_still(&stepped, 60.0, &cfg));
+        // ... but 10 s earlier it is outside the window, and the flows have settled.
+        let stepped = samples(&|t| if t < 25.0 { 2.5 } else { 2.7 }, &|_| 10.3);
+        assert!(stood_still(&stepped, 60.0, &cfg));
+        // Well 1's flow still settling: 0.6 L/min over the window.
+        let settling = samples(&|_| 2.5, &|t| 10.3 + 0.02 * (t - 30.0).max(0.0));
+        assert!(!stood_still(&settling, 60.0, &cfg));
+        // A gap at the start of the window: not covered.
+        let gap: Vec<MeasuredSample> = flat.iter().filter(|s| s.0 > 35.0).copied().collect();
+        assert!(!stood_still(&gap, 60.0, &cfg));
+        // A flow that is not a number never stands still.
+        let mut bad = flat.clone();
+        bad[50].2[2] = f64::NAN;
+        assert!(!stood_still(&bad, 60.0, &cfg));
+    }
+
+    #[test]
+    fn before_its_first_move_a_plant_standing_still_stands_in_for_the_horizon() {
+        let cfg = OptimizerConfig::default();
+        let post = toy_posterior();
+        let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
+        let level_at = |c: &Curves, u: [f64; 3]| -> [f64; 3] {
+            std::array::from_fn(|w| {
+                (0..c.members).map(|m| c.q_l(w, m, u[w])).sum::<f64>() / c.members as f64
+            })
+        };
+        let start = level_at(&c, [2.5; 3]);
+        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
+        a.curves = Some((1, c));
+        a.built_at = 0.0;
+        let mut s = Situation {
+            node_state: "tracking",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: Some(start),
+            plant_settled: false,
+        };
+        assert!(a.decide(&post, &s).reason.contains("checking"));
+        // 30 s in, not standing still by the sensors: still checking.
+        s.t_s = 30.0;
+        assert!(a.decide(&post, &s).reason.contains("checking"));
+        // Standing still: checked, and it moves at once.
+        s.plant_settled = true;
+        assert!(a.decide(&post, &s).moved);
+        // After its own move, the horizon again, whatever the sensors say.
+        for k in 1..=5 {
+            s.t_s = 30.0 + 10.0 * k as f64;
+            a.built_at = s.t_s;
+            s.measured_q_l = Some(level_at(a.curves().unwrap(), a.setpoints()));
+            a.decide(&post, &s);
+        }
+        let now = a.setpoints();
+        // A new version: not checked until the setpoints stood a horizon.
+        s.version = 2;
+        a.curves.as_mut().unwrap().0 = 2;
+        s.t_s = 90.0;
+        a.built_at = 90.0;
+        let o = a.decide(&post, &s);
+        assert!(!o.moved && o.reason.contains("checking"), "{}", o.reason);
+        assert_eq!(a.setpoints(), now);
     }
 
     #[test]
@@ -1536,6 +1728,7 @@ mod tests {
             start: &[],
             t_s: 0.0,
             measured_q_l: Some(start),
+            plant_settled: false,
         };
         a.decide(&post, &s);
         a.built_at = 99.0;
@@ -1593,6 +1786,13 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(bad.validate().unwrap_err().0, "gas_limit_slpm");
+        let bad = OptimizerConfig {
+            settled_window_s: -1.0,
+            ..Default::default()
+        };
+        let (field, problem) = bad.validate().unwrap_err();
+        assert_eq!(field, "settled_window_s");
+        assert!(problem.contains(">= 0"), "{problem}");
         assert!(OptimizerConfig::default().validate().is_ok());
     }
 }

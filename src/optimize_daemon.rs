@@ -20,7 +20,9 @@ use bus::{Bus, Role, SessionConfig};
 use twin_core::Posterior;
 use zenoh::Wait;
 
-use crate::allocation::{Allocator, Band, N_WELLS, OptimizerConfig, Situation};
+use crate::allocation::{
+    Allocator, Band, MeasuredSample, N_WELLS, OptimizerConfig, Situation, stood_still,
+};
 use crate::common::CommonArgs;
 
 /// Flags of `optimize`.
@@ -128,7 +130,13 @@ pub(crate) struct Seen {
     pub(crate) q_l_hist: std::collections::VecDeque<[f64; N_WELLS]>,
     pub(crate) last: Option<(u64, f64)>,
     pub(crate) dt_s: Option<f64>,
+    /// The last [`HISTORY`] samples, for [`stood_still`].
+    pub(crate) history: std::collections::VecDeque<MeasuredSample>,
 }
+
+/// Samples kept for the settle test (10 min at the rig's 1 Hz; a longer
+/// `settled_window_s` than the history covers never passes).
+const HISTORY: usize = 600;
 
 impl Seen {
     pub(crate) fn add(&mut self, m: &Meas) {
@@ -164,6 +172,10 @@ impl Seen {
             if self.q_l_hist.len() > SMOOTH {
                 self.q_l_hist.pop_front();
             }
+            self.history.push_back((m.t_s, q_g, q_l));
+            if self.history.len() > HISTORY {
+                self.history.pop_front();
+            }
             self.start = m
                 .wells
                 .iter()
@@ -194,6 +206,13 @@ impl Seen {
         let n = self.q_g.len();
         (n > 0)
             .then(|| std::array::from_fn(|i| self.q_g.iter().map(|q| q[i]).sum::<f64>() / n as f64))
+    }
+
+    /// Whether the plant stood still by its sensors over `cfg`'s settle window up to the
+    /// latest sample.
+    pub(crate) fn stood_still(&self, cfg: &OptimizerConfig) -> bool {
+        self.last
+            .is_some_and(|(_, t)| stood_still(&self.history, t, cfg))
     }
 }
 
@@ -311,6 +330,7 @@ pub fn run_optimize(
                     start: &seen.start,
                     t_s: m.t_s,
                     measured_q_l: seen.mean_q_l(),
+                    plant_settled: seen.stood_still(settings),
                 },
             );
             o.reason = format!(
@@ -328,6 +348,7 @@ pub fn run_optimize(
                     start: &seen.start,
                     t_s: m.t_s,
                     measured_q_l: seen.mean_q_l(),
+                    plant_settled: seen.stood_still(settings),
                 },
             )
         };

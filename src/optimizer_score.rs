@@ -162,6 +162,7 @@ pub fn simulate_baseline_decisions(
                 start: &seen.start,
                 t_s: m.t_s,
                 measured_q_l: seen.mean_q_l(),
+                plant_settled: seen.stood_still(&cfg),
             },
         );
         if o.moved {
