@@ -1615,6 +1615,33 @@ mod tests {
         assert!(o.moved, "{}", o.reason);
     }
 
+    /// The members' mean response of `c` at `u`: what a plant that agrees with them measures.
+    fn level_at(c: &Curves, u: [f64; 3]) -> [f64; 3] {
+        std::array::from_fn(|w| {
+            (0..c.members).map(|m| c.q_l(w, m, u[w])).sum::<f64>() / c.members as f64
+        })
+    }
+
+    /// An allocator at the equal split on toy curves (version 1, built at t = 0), and the
+    /// situation at t = 0 of a plant that agrees with them.
+    fn agreeing_start() -> (Allocator, Situation<'static>) {
+        let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
+        let start = level_at(&c, [2.5; 3]);
+        let mut a = Allocator::new(OptimizerConfig::default(), [2.5; 3]);
+        a.curves = Some((1, c));
+        a.built_at = 0.0;
+        let s = Situation {
+            node_state: "tracking",
+            version: 1,
+            p_pump_bar: 1.3,
+            start: &[],
+            t_s: 0.0,
+            measured_q_l: Some(start),
+            plant_settled: false,
+        };
+        (a, s)
+    }
+
     #[test]
     fn the_plant_stands_still_only_when_its_sensors_show_it() {
         let cfg = OptimizerConfig::default();
@@ -1661,27 +1688,8 @@ mod tests {
 
     #[test]
     fn before_its_first_move_a_plant_standing_still_stands_in_for_the_horizon() {
-        let cfg = OptimizerConfig::default();
         let post = toy_posterior();
-        let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
-        let level_at = |c: &Curves, u: [f64; 3]| -> [f64; 3] {
-            std::array::from_fn(|w| {
-                (0..c.members).map(|m| c.q_l(w, m, u[w])).sum::<f64>() / c.members as f64
-            })
-        };
-        let start = level_at(&c, [2.5; 3]);
-        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
-        a.curves = Some((1, c));
-        a.built_at = 0.0;
-        let mut s = Situation {
-            node_state: "tracking",
-            version: 1,
-            p_pump_bar: 1.3,
-            start: &[],
-            t_s: 0.0,
-            measured_q_l: Some(start),
-            plant_settled: false,
-        };
+        let (mut a, mut s) = agreeing_start();
         assert!(a.decide(&post, &s).reason.contains("checking"));
         // 30 s in, not standing still by the sensors: still checking.
         s.t_s = 30.0;
@@ -1711,25 +1719,7 @@ mod tests {
     fn moves_that_the_plant_does_not_bear_out_are_undone() {
         let cfg = OptimizerConfig::default();
         let post = toy_posterior();
-        let c = toy_curves([3.0, 3.0, 3.0], 5, 0.1);
-        let level_at = |c: &Curves, u: [f64; 3]| -> [f64; 3] {
-            std::array::from_fn(|w| {
-                (0..c.members).map(|m| c.q_l(w, m, u[w])).sum::<f64>() / c.members as f64
-            })
-        };
-        let start = level_at(&c, [2.5; 3]);
-        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
-        a.curves = Some((1, c));
-        a.built_at = 0.0;
-        let mut s = Situation {
-            node_state: "tracking",
-            version: 1,
-            p_pump_bar: 1.3,
-            start: &[],
-            t_s: 0.0,
-            measured_q_l: Some(start),
-            plant_settled: false,
-        };
+        let (mut a, mut s) = agreeing_start();
         a.decide(&post, &s);
         a.built_at = 99.0;
         s.t_s = 100.0;
