@@ -67,8 +67,12 @@ pub fn init_tracing() {
 pub fn shutdown_on_ctrl_c() -> anyhow::Result<Arc<AtomicBool>> {
     let flag = Arc::new(AtomicBool::new(false));
     let f = Arc::clone(&flag);
-    ctrlc::set_handler(move || f.store(true, Ordering::SeqCst))
-        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C / SIGTERM handler: {e}"))?;
+    ctrlc::set_handler(move || {
+        f.store(true, Ordering::SeqCst);
+        // A daemon still waiting for its hub has nothing to write: it exits at once.
+        bus::session::request_shutdown();
+    })
+    .map_err(|e| anyhow::anyhow!("installing the Ctrl-C / SIGTERM handler: {e}"))?;
     Ok(flag)
 }
 

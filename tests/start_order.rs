@@ -209,6 +209,24 @@ fn sigterm_stops_the_daemons_as_ctrl_c_does() {
     let port = free_port().unwrap();
     let ep = format!("tcp/127.0.0.1:{port}");
     let dir = tempfile::tempdir().unwrap();
+    // Still waiting for its hub (zenoh's open blocks): it exits too.
+    let (mut waiting, waiting_log) = spawn(
+        env!("CARGO_BIN_EXE_twin"),
+        &[
+            "--connect".into(),
+            format!("tcp/127.0.0.1:{}", free_port().unwrap()),
+            "--site".into(),
+            "order".into(),
+            "--state-dir".into(),
+            dir.path().join("waiting").display().to_string(),
+        ],
+    );
+    wait_line(&waiting_log, "waiting for the hub", Duration::from_secs(30));
+    let st = terminate(&mut waiting, "the twin waiting for its hub");
+    assert!(
+        st.success(),
+        "the twin waiting for its hub, on SIGTERM: {st}"
+    );
     let (mut twin, twin_log) = spawn(
         env!("CARGO_BIN_EXE_twin"),
         &[

@@ -161,10 +161,21 @@ pub fn zenoh_config(opts: &SessionConfig, role: Role) -> Result<zenoh::Config, B
     Ok(cfg)
 }
 
+/// Set by [`request_shutdown`].
+static SHUTDOWN: AtomicBool = AtomicBool::new(false);
+
+/// The process was asked to stop (a daemon's Ctrl-C / SIGTERM handler calls this). A spoke
+/// still waiting in [`open`] for its hub then exits at once, with status 0: zenoh's open
+/// cannot be interrupted, and nothing is open yet that would need closing.
+pub fn request_shutdown() {
+    SHUTDOWN.store(true, Ordering::SeqCst);
+}
+
 /// Open a session for `role` with `opts`.
 ///
 /// A spoke's open waits for the hub; it says so (a warning after 1 s, again every 10 s, and
-/// a line when it connects), so that a daemon started before its hub is never silent.
+/// a line when it connects), so that a daemon started before its hub is never silent. Asked
+/// to stop while it waits ([`request_shutdown`]), the process exits.
 pub fn open(opts: &SessionConfig, role: Role) -> Result<zenoh::Session, BusError> {
     let cfg = zenoh_config(opts, role)?;
     let target = cfg
@@ -182,6 +193,10 @@ pub fn open(opts: &SessionConfig, role: Role) -> Result<zenoh::Session, BusError
                 let start = std::time::Instant::now();
                 let mut next = Duration::from_secs(1);
                 while !opened.load(Ordering::SeqCst) {
+                    if SHUTDOWN.load(Ordering::SeqCst) {
+                        tracing::info!("asked to stop while waiting for the hub at {target}: exiting");
+                        std::process::exit(0);
+                    }
                     if start.elapsed() >= next {
                         waited.store(true, Ordering::SeqCst);
                         tracing::warn!(
