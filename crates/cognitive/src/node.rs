@@ -98,6 +98,12 @@ pub struct NodeConfig {
     /// (a wrong source, or a model that cannot reproduce the plant): the node then retrains on
     /// process data instead of asking the estimator again.
     pub doe_verify_samples: usize,
+    /// ... unless the estimator names each of the retrained wells again with an opening
+    /// further than this from the range the DoE spanned: then the plant has moved on since
+    /// the estimate (a ramp that went on after the estimator saw it as a step) rather than the
+    /// retraining having failed, and the node retrains by DoE at the new estimate, once; a
+    /// second such drift in a row falls back to process data [1]. 0 always falls back.
+    pub doe_moved_on_v_o: f64,
     /// After a swap of a DoE retraining along a continuing degradation, retrain once more at
     /// the settled state as soon as the estimator names those wells again with no slope left
     /// (the degradation stopped): the posterior trained along the slope is a blend of the
@@ -130,6 +136,7 @@ impl Default for NodeConfig {
             failure_holdoff_samples: 300,
             doe_horizon_s: 1800.0,
             doe_verify_samples: 900,
+            doe_moved_on_v_o: 0.05,
             settled_retrain: true,
             settled_slope_z: 2.0,
             settled_rate_fraction: 0.25,
@@ -158,6 +165,15 @@ impl NodeConfig {
             ));
         }
         crate::identify::positive("settled_slope_z", self.settled_slope_z)?;
+        if !(self.doe_moved_on_v_o.is_finite() && self.doe_moved_on_v_o >= 0.0) {
+            return Err(ConfigError::new(
+                "doe_moved_on_v_o",
+                format!(
+                    "must be a finite number >= 0 (got {})",
+                    self.doe_moved_on_v_o
+                ),
+            ));
+        }
         if !(self.settled_rate_fraction >= 0.0 && self.settled_rate_fraction < 1.0) {
             return Err(ConfigError::new(
                 "settled_rate_fraction",
@@ -352,6 +368,17 @@ pub struct NodeStatus {
 /// run past a closed valve, and a closed well has no steady state to design around.
 pub const MIN_DOE_V_O: f64 = 0.05;
 
+/// A swap of a DoE retraining, watched for a drift that would say it did not work.
+#[derive(Debug, Clone, Serialize)]
+struct DoeSwap {
+    /// The sample it came at.
+    seq: u64,
+    /// The wells it retrained.
+    wells: Vec<usize>,
+    /// For each, the range of openings its DoE spanned: (well, lowest, highest).
+    spans: Vec<(usize, f64, f64)>,
+}
+
 /// The cognitive node.
 #[derive(Debug, Clone, Serialize)]
 pub struct CognitiveNode {
@@ -375,8 +402,11 @@ pub struct CognitiveNode {
     quiet_left: usize,
     /// Failed trainings since the last swap (the hold-off's backoff).
     failures_in_a_row: u32,
-    /// The last swap, when it came from a DoE retraining: (its sample, the wells it named).
-    doe_swap: Option<(u64, Vec<usize>)>,
+    /// The last swap, when it came from a DoE retraining.
+    doe_swap: Option<DoeSwap>,
+    /// The DoE retraining in force was itself asked because the plant had moved on after
+    /// the one before it (`doe_moved_on_v_o`): a drift soon after it falls back.
+    moved_on: bool,
     /// Collecting process data because a DoE retraining failed to restore the coverage: the
     /// estimator's answer is not taken again until a swap.
     doe_failed: bool,
@@ -417,6 +447,7 @@ impl CognitiveNode {
             quiet_left: 0,
             failures_in_a_row: 0,
             doe_swap: None,
+            moved_on: false,
             doe_failed: false,
             along_slope: Vec::new(),
             slope_base: None,
@@ -645,12 +676,22 @@ impl CognitiveNode {
         self.doe_failed = false;
         self.doe_swap = match &plan {
             Some(RetrainPlan {
-                mode: RetrainMode::OfflineDoe { .. },
+                mode: RetrainMode::OfflineDoe { states, .. },
                 wells,
                 ..
-            }) if answered => Some((self.latest.0, wells.clone())),
+            }) if answered => Some(DoeSwap {
+                seq: self.latest.0,
+                wells: wells.clone(),
+                spans: states
+                    .iter()
+                    .map(|d| (d.well, d.v_o.min(d.v_o_end), d.v_o.max(d.v_o_end)))
+                    .collect(),
+            }),
             _ => None,
         };
+        if self.doe_swap.is_none() {
+            self.moved_on = false;
+        }
         let was_along = !self.along_slope.is_empty();
         self.along_slope = match &plan {
             Some(RetrainPlan {
@@ -769,13 +810,57 @@ impl CognitiveNode {
                 let verify = self.config.refractory_samples + self.config.doe_verify_samples;
                 // Only a drift of the retrained wells' own targets says that retraining did
                 // not work; another well's drift is a new question for the estimator.
-                if let Some((at, wells)) = self.doe_swap.take()
+                let swap = self.doe_swap.take();
+                if let Some(DoeSwap {
+                    seq: at,
+                    wells,
+                    spans,
+                }) = swap
                     && s.seq.saturating_sub(at) <= verify as u64
                     && self
                         .drift
                         .iter()
                         .any(|t| well_of(&t.target).is_some_and(|w| wells.contains(&w)))
                 {
+                    // The estimator names every retrained well away from what its DoE
+                    // spanned: the valve went on moving after the estimate. A new DoE at the
+                    // new estimate, once; a model that cannot reproduce the plant at the
+                    // state it was trained for falls back to process data.
+                    let named = self.named_wells(s);
+                    let moved_on = self.config.doe_moved_on_v_o > 0.0
+                        && !self.moved_on
+                        && spans.iter().all(|(w, lo, hi)| {
+                            named.iter().any(|e| {
+                                e.well == *w
+                                    && (e.estimate < lo - self.config.doe_moved_on_v_o
+                                        || e.estimate > hi + self.config.doe_moved_on_v_o)
+                            })
+                        });
+                    if moved_on {
+                        let list = spans
+                            .iter()
+                            .map(|(w, lo, hi)| {
+                                let now = named.iter().find(|e| e.well == *w).map(|e| e.estimate);
+                                format!(
+                                    "well{w} {:.3} (the DoE spanned {lo:.3}..{hi:.3})",
+                                    now.unwrap_or(f64::NAN)
+                                )
+                            })
+                            .collect::<Vec<_>>()
+                            .join(", ");
+                        self.note(
+                            clock_s,
+                            format!(
+                                "drift again {} samples after the DoE retraining at well(s) \
+                                 {wells:?}, and the estimator says the plant moved on since: \
+                                 {list}; retraining by DoE at the new estimate",
+                                s.seq - at
+                            ),
+                            step,
+                        );
+                        self.moved_on = true;
+                        return self.identified(clock_s, s, named, step);
+                    }
                     self.go(
                         clock_s,
                         NodeState::SourceUnidentified,
@@ -791,6 +876,8 @@ impl CognitiveNode {
                     self.doe_failed = true;
                     return self.start_collecting(clock_s, s, step);
                 }
+                // A drift long after the swap: the retraining before it had held.
+                self.moved_on = false;
                 self.suspect(clock_s, s, step);
             }
             NodeState::DriftSuspected => self.suspect(clock_s, s, step),

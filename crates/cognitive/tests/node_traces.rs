@@ -284,6 +284,69 @@ fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() 
 }
 
 #[test]
+fn a_drift_after_a_doe_retraining_where_the_valve_moved_on_retrains_at_the_new_estimate_once() {
+    let named = Verdict {
+        well: 1,
+        estimate: 0.61,
+        slope: None,
+    };
+    let mut d = swapped_after_a_doe(named);
+    d.samples(400, &[], None);
+    // The estimator names well 1 at 0.45: 0.16 below the opening the DoE was at.
+    let moved = Verdict {
+        well: 1,
+        estimate: 0.45,
+        slope: None,
+    };
+    d.samples(3, &["well1.m_l_kg"], Some(moved));
+    assert_eq!(d.node.state(), Training);
+    assert!(
+        d.events
+            .iter()
+            .any(|e| e.reason.contains("the plant moved on since: well1 0.450")),
+        "{:?}",
+        d.events.iter().map(|e| &e.reason).collect::<Vec<_>>()
+    );
+    let Some(Action::RequestRetrain(plan)) = d
+        .actions
+        .iter()
+        .rev()
+        .find(|a| matches!(a, Action::RequestRetrain(_)))
+    else {
+        panic!("a retrain request");
+    };
+    let RetrainMode::OfflineDoe { states, .. } = &plan.mode else {
+        panic!("a DoE retraining: {:?}", plan.mode);
+    };
+    assert_eq!(states[0].v_o, 0.45);
+    // Swapped in, and the band is left again soon after with the valve moved once more:
+    // the second time in a row is not taken as the plant moving on.
+    let id = d.last_request_id();
+    d.feed(Input::RetrainAccepted { id });
+    d.feed(Input::PosteriorSwapped {
+        version: 3,
+        id: Some(id),
+    });
+    d.samples(400, &[], None);
+    let again = Verdict {
+        well: 1,
+        estimate: 0.30,
+        slope: None,
+    };
+    d.samples(3, &["well1.m_l_kg"], Some(again));
+    assert_eq!(d.node.state(), CollectingData);
+    // Switched off, the first such drift falls back already.
+    let off = NodeConfig {
+        doe_moved_on_v_o: 0.0,
+        ..paper_node()
+    };
+    let mut d = swapped_after_a_doe_with(off, named);
+    d.samples(400, &[], None);
+    d.samples(3, &["well1.m_l_kg"], Some(moved));
+    assert_eq!(d.node.state(), CollectingData);
+}
+
+#[test]
 fn a_retraining_along_a_slope_is_repeated_at_the_settled_state() {
     let ramp = |estimate| Verdict {
         well: 1,
