@@ -283,21 +283,22 @@ fn a_doe_retraining_that_does_not_restore_coverage_falls_back_to_process_data() 
     assert_eq!(d.node.state(), Training);
 }
 
+/// The estimator naming `well` at `estimate`, with no slope.
+fn a_step(well: usize, estimate: f64) -> Verdict {
+    Verdict {
+        well,
+        estimate,
+        slope: None,
+    }
+}
+
 #[test]
 fn a_drift_after_a_doe_retraining_where_the_valve_moved_on_retrains_at_the_new_estimate_once() {
-    let named = Verdict {
-        well: 1,
-        estimate: 0.61,
-        slope: None,
-    };
+    let named = a_step(1, 0.61);
     let mut d = swapped_after_a_doe(named);
     d.samples(400, &[], None);
     // The estimator names well 1 at 0.45: 0.16 below the opening the DoE was at.
-    let moved = Verdict {
-        well: 1,
-        estimate: 0.45,
-        slope: None,
-    };
+    let moved = a_step(1, 0.45);
     d.samples(3, &["well1.m_l_kg"], Some(moved));
     assert_eq!(d.node.state(), Training);
     assert!(
@@ -328,11 +329,7 @@ fn a_drift_after_a_doe_retraining_where_the_valve_moved_on_retrains_at_the_new_e
         id: Some(id),
     });
     d.samples(400, &[], None);
-    let again = Verdict {
-        well: 1,
-        estimate: 0.30,
-        slope: None,
-    };
+    let again = a_step(1, 0.30);
     d.samples(3, &["well1.m_l_kg"], Some(again));
     assert_eq!(d.node.state(), CollectingData);
     // Switched off, the first such drift falls back already.
