@@ -373,9 +373,8 @@ pub const MIN_DOE_V_O: f64 = 0.05;
 struct DoeSwap {
     /// The sample it came at.
     seq: u64,
-    /// The wells it retrained.
-    wells: Vec<usize>,
-    /// For each, the range of openings its DoE spanned: (well, lowest, highest).
+    /// Each well it retrained, with the range of openings its DoE spanned there:
+    /// (well, lowest, highest).
     spans: Vec<(usize, f64, f64)>,
 }
 
@@ -677,11 +676,9 @@ impl CognitiveNode {
         self.doe_swap = match &plan {
             Some(RetrainPlan {
                 mode: RetrainMode::OfflineDoe { states, .. },
-                wells,
                 ..
             }) if answered => Some(DoeSwap {
                 seq: self.latest.0,
-                wells: wells.clone(),
                 spans: states
                     .iter()
                     .map(|d| (d.well, d.v_o.min(d.v_o_end), d.v_o.max(d.v_o_end)))
@@ -810,18 +807,14 @@ impl CognitiveNode {
                 let verify = self.config.refractory_samples + self.config.doe_verify_samples;
                 // Only a drift of the retrained wells' own targets says that retraining did
                 // not work; another well's drift is a new question for the estimator.
-                let swap = self.doe_swap.take();
-                if let Some(DoeSwap {
-                    seq: at,
-                    wells,
-                    spans,
-                }) = swap
+                if let Some(DoeSwap { seq: at, spans }) = self.doe_swap.take()
                     && s.seq.saturating_sub(at) <= verify as u64
                     && self
                         .drift
                         .iter()
-                        .any(|t| well_of(&t.target).is_some_and(|w| wells.contains(&w)))
+                        .any(|t| well_of(&t.target).is_some_and(|w| spans.iter().any(|d| d.0 == w)))
                 {
+                    let wells: Vec<usize> = spans.iter().map(|d| d.0).collect();
                     // The estimator names every retrained well away from what its DoE
                     // spanned: the valve went on moving after the estimate. A new DoE at the
                     // new estimate, once; a model that cannot reproduce the plant at the
