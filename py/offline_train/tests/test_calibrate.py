@@ -1,7 +1,9 @@
 """Calibration: it recovers known parameters from a record of a plant whose parameters are not
 the published ones, its intervals cover them, it scores held-out records, and bad input names
 the file and field. The record is simulated with sensor noise by the same physics (plant_sim)
-and written in the data source's table format with a tag map, as a user's historian export."""
+and written in the data source's table format with a tag map, as a user's historian export.
+The shipped rig fit is checked against the rig's records themselves: its scores and its
+parameters are recomputed, not read back."""
 
 from __future__ import annotations
 
@@ -12,7 +14,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from offline_train import _native, calibrate
+from conftest import in_ci
+from offline_train import _native, calibrate, rig
 
 TAGS = """schema_version = 1
 [table]
@@ -102,14 +105,108 @@ def test_bad_input_names_the_file_and_field(tmp_path: Path) -> None:
         _native.normalize_physics("schema_version = 1\nreference_v_o = [0.8, 1.5, 0.6]\n")
 
 
-def test_shipped_calibrated_file_is_valid_and_held_out_is_stated() -> None:
-    root = Path(__file__).resolve().parents[3]
-    text = (root / "models" / "physics" / "rig_calibrated.toml").read_text()
-    parsed = tomllib.loads(_native.normalize_physics(text))
-    fit = parsed["fit"]
+ROOT = Path(__file__).resolve().parents[3]
+SHIPPED = ROOT / "models" / "physics" / "rig_calibrated.toml"
+# Where the rig's records are: the copies in the repository first (a clean clone has them),
+# then the developers' full set beside the checkout (docs/CALIBRATION.md).
+RIG_DIRS = [ROOT / "tests" / "data" / "rig", ROOT.parent / "shared" / "data" / "rig"]
+
+
+def _rig_mat(name: str) -> Path:
+    for d in RIG_DIRS:
+        if (d / f"{name}.mat").exists():
+            return d / f"{name}.mat"
+    where = " or ".join(str(d) for d in RIG_DIRS)
+    if in_ci():
+        pytest.fail(f"CI=true: the rig record {name}.mat is in neither {where}; the shipped fit cannot be checked")
+    pytest.skip(f"the rig record {name}.mat is in neither {where}")
+
+
+@pytest.fixture(scope="module")
+def shipped() -> tuple[str, dict]:
+    text = SHIPPED.read_text()
+    return text, tomllib.loads(_native.normalize_physics(text))
+
+
+@pytest.fixture(scope="module")
+def rig_records(shipped: tuple[str, dict], tmp_path_factory: pytest.TempPathFactory) -> dict[str, calibrate.Record]:
+    """The records the shipped file names, converted as `import-rig` does (about 1 s)."""
+    fit = shipped[1]["fit"]
+    out = tmp_path_factory.mktemp("rig")
+    recs = {}
+    for table in fit["fitted_on"] + fit["held_out"]:
+        name = Path(table).stem
+        parquet, _ = rig.import_rig(_rig_mat(name), out / table)
+        recs[name] = calibrate.read_record(parquet)
+    return recs
+
+
+def test_shipped_calibrated_file_is_valid_and_held_out_is_stated(shipped: tuple[str, dict]) -> None:
+    fit = shipped[1]["fit"]
+    assert fit["held_out"] and fit["fitted_on"]
     assert set(fit["held_out"]).isdisjoint(fit["fitted_on"])
-    for name in fit["held_out"]:
-        s = fit["scores"][name.removesuffix(".parquet")]
+    # Its provenance names every record it read and the seconds of each.
+    for table in fit["fitted_on"] + fit["held_out"]:
+        s = fit["seen"][Path(table).stem]
+        assert s["file"] == table
+        assert s["role"] == ("held_out" if table in fit["held_out"] else "fitted")
+        assert fit["window_s"][0] <= s["window_s"][0] < s["window_s"][1] <= fit["window_s"][1] + 1.0
+
+
+def test_shipped_calibrated_scores_recompute_from_the_records(
+    shipped: tuple[str, dict], rig_records: dict[str, calibrate.Record]
+) -> None:
+    """The held-out target recomputed from the records with the shipped parameters, and the
+    scores the file stores equal to the recomputed ones (a stale file fails). The window is the
+    file's own (240 s per record): six records, two model runs each, well under a second."""
+    text, parsed = shipped
+    fit = parsed["fit"]
+    window_s = tuple(fit["window_s"])
+    v_ref = np.array(parsed["reference_v_o"])
+    noise = parsed["sensor_noise"]
+    nominal = calibrate.nominal_physics(noise["q_l_lpm"], noise["p_rh_mbar"])
+    held = {Path(t).stem for t in fit["held_out"]}
+    scores = {
+        name: calibrate.score(
+            rec, window_s, v_ref, text, nominal, "held_out" if name in held else "fitted", whole_record=False
+        )
+        for name, rec in rig_records.items()
+    }
+    for name in held:
+        s = scores[name]
         for i in range(3):
             # The target of issue 13: held-out Q_l RMSE at most 2x the sensor noise.
-            assert s["q_l_rmse_lpm_calibrated"][i] <= 2 * s["q_l_noise_lpm"][i]
+            assert s["q_l_rmse_lpm_calibrated"][i] <= 2 * s["q_l_noise_lpm"][i], (name, i, s)
+    for name, s in scores.items():
+        stored = fit["scores"][name]
+        assert stored["role"] == s["role"]
+        assert stored["window_s"] == pytest.approx(s["window_s"])
+        for key, value in s.items():
+            if key not in ("role", "window_s"):
+                assert stored[key] == pytest.approx(value, rel=1e-6), (name, key)
+    # The file's noise and residual are the fitted records' (calibrate.fit, calibrate.run).
+    fitted = [scores[Path(t).stem] for t in fit["fitted_on"]]
+    for i in range(3):
+        assert noise["q_l_lpm"][i] == pytest.approx(np.median([s["q_l_noise_lpm"][i] for s in fitted]), rel=1e-6)
+        assert noise["p_rh_mbar"][i] == pytest.approx(np.median([s["p_rh_noise_mbar"][i] for s in fitted]), rel=1e-6)
+        res = parsed["model_residual"]
+        assert res["q_l_lpm"][i] == pytest.approx(calibrate._rms([s["q_l_rmse_lpm_calibrated"][i] for s in fitted]))
+        assert res["p_rh_mbar"][i] == pytest.approx(calibrate._rms([s["p_rh_rmse_mbar_calibrated"][i] for s in fitted]))
+
+
+def test_shipped_calibrated_parameters_refit_from_the_records(
+    shipped: tuple[str, dict], rig_records: dict[str, calibrate.Record]
+) -> None:
+    """The fit itself rerun on the fitted records' windows (about 30 model runs, seconds) lands
+    on the shipped parameters, well inside their intervals."""
+    parsed = shipped[1]
+    fit = parsed["fit"]
+    segs = [
+        calibrate.segment(r, calibrate.window(r, *fit["window_s"]))
+        for r in (rig_records[Path(t).stem] for t in fit["fitted_on"])
+    ]
+    f = calibrate.fit(segs)
+    theta = np.array([w["theta_top_m2"] for w in parsed["plant"]["wells"]])
+    assert (np.abs(f.v_ref - parsed["reference_v_o"]) <= 0.1 * np.array(fit["reference_v_o_ci95"])).all()
+    assert (np.abs(f.theta_top - theta) <= 0.1 * np.array(fit["theta_top_m2_ci95"])).all()
+    assert f.reduced_chi2 == pytest.approx(fit["reduced_chi2"], rel=1e-3)

@@ -373,6 +373,78 @@ def rmse(seg: Segment, v_ref: np.ndarray, physics: str) -> tuple[np.ndarray, np.
     return eq, ep
 
 
+def score(
+    rec: Record,
+    window_s: tuple[float, float],
+    v_ref: np.ndarray,
+    fitted: str,
+    nominal: str,
+    role: str,
+    whole_record: bool = True,
+) -> dict[str, Any]:
+    """One record's scores: Q_l and P_rh RMSE on its window with the published (``nominal``) and
+    the fitted physics, against its sensors' noise there; with ``whole_record``, and where the
+    record has its valve openings (ground truth, scoring only), over the whole record too.
+
+    The physics files' sensor noise does not enter (the model runs noise-free), so a shipped
+    physics file's own text scores as ``fitted``: its stored scores can be recomputed from the
+    records (py/offline_train/tests/test_calibrate.py)."""
+    seg = segment(rec, window(rec, *window_s))
+    before_q, before_p = rmse(seg, NOMINAL_V_O, nominal)
+    after_q, after_p = rmse(seg, v_ref, fitted)
+    noise_q = np.array([noise_std(seg.q_l[:, i]) for i in range(N_WELLS)])
+    noise_p = np.array([noise_std(seg.p_rh[:, i]) for i in range(N_WELLS)]) * 1e3
+    entry: dict[str, Any] = {
+        "role": role,
+        "window_s": list(window_s),
+        "q_l_rmse_lpm_nominal": before_q.tolist(),
+        "q_l_rmse_lpm_calibrated": after_q.tolist(),
+        "q_l_noise_lpm": noise_q.tolist(),
+        "p_rh_rmse_mbar_nominal": before_p.tolist(),
+        "p_rh_rmse_mbar_calibrated": after_p.tolist(),
+        "p_rh_noise_mbar": noise_p.tolist(),
+    }
+    full = segment(rec, np.arange(len(rec.t_s)), with_truth=True) if whole_record else None
+    if full is not None and full.v_scale is not None:
+        # Scoring only: the record's applied openings (ground truth) drive the model over
+        # the whole record, valve moves included, relative to the reference.
+        bq, bp = rmse(full, NOMINAL_V_O, nominal)
+        aq, ap = rmse(full, v_ref, fitted)
+        entry["whole_record_with_truth_openings"] = {
+            "q_l_rmse_lpm_nominal": bq.tolist(),
+            "q_l_rmse_lpm_calibrated": aq.tolist(),
+            "p_rh_rmse_mbar_nominal": bp.tolist(),
+            "p_rh_rmse_mbar_calibrated": ap.tolist(),
+        }
+    return entry
+
+
+def nominal_physics(noise_q_l: list[float], noise_p_rh_mbar: list[float]) -> str:
+    """The published parameters at the published openings (what ``nominal`` scores use)."""
+    return physics_text(list(NOMINAL_V_O), None, list(noise_q_l), list(noise_p_rh_mbar), "nominal")
+
+
+def seen(table: Path, rec: Record, window_s: tuple[float, float], role: str) -> dict[str, Any]:
+    """Provenance of one record: its file, its role, and the seconds of it that were read, as
+    [start, end) from the record's first row and in the record's own clock."""
+    idx = window(rec, *window_s)
+    rel = rec.t_s - rec.t_s[0]
+    dt = float(np.median(np.diff(rec.t_s))) if len(rec.t_s) > 1 else 1.0
+    entry: dict[str, Any] = {
+        "file": table.name,
+        "role": role,
+        "used_for": "the fit, its scores and the model residual" if role == "fitted" else "scores only",
+        "window_s": [round(float(rel[idx[0]]), 3), round(float(rel[idx[-1]] + dt), 3)],
+        "record_time_s": [round(float(rec.t_s[idx[0]]), 3), round(float(rec.t_s[idx[-1]] + dt), 3)],
+        "rows": len(idx),
+    }
+    if all(f"well{i}.v_o" in rec.truth for i in (1, 2, 3)):
+        # The report's whole-record score (not in this file) reads every row with the record's
+        # valve openings, ground truth, for scoring only.
+        entry["whole_record_scored_s"] = [0.0, round(float(rel[-1] + dt), 3)]
+    return entry
+
+
 def run(
     tables: list[Path],
     hold_out: list[Path],
@@ -393,43 +465,22 @@ def run(
     segs = [segment(r, window(r, *window_s)) for r in fit_recs]
     with tqdm(desc="calibrate (model runs)", unit="run") as bar:
         f = fit(segs, bar)
-    nominal = physics_text(list(NOMINAL_V_O), None, list(f.noise_q_l), list(f.noise_p_rh_mbar), "nominal")
+    nominal = nominal_physics(list(f.noise_q_l), list(f.noise_p_rh_mbar))
     fitted = _physics_for(f.theta_top, f.v_ref, f.noise_q_l, f.noise_p_rh_mbar)
-    scores: dict[str, Any] = {}
-    for r in fit_recs + held:
-        seg = segment(r, window(r, *window_s))
-        before_q, before_p = rmse(seg, NOMINAL_V_O, nominal)
-        after_q, after_p = rmse(seg, f.v_ref, fitted)
-        noise_q = np.array([noise_std(seg.q_l[:, i]) for i in range(N_WELLS)])
-        noise_p = np.array([noise_std(seg.p_rh[:, i]) for i in range(N_WELLS)]) * 1e3
-        entry: dict[str, Any] = {
-            "role": "held_out" if r in held else "fitted",
-            "window_s": list(window_s),
-            "q_l_rmse_lpm_nominal": before_q.tolist(),
-            "q_l_rmse_lpm_calibrated": after_q.tolist(),
-            "q_l_noise_lpm": noise_q.tolist(),
-            "p_rh_rmse_mbar_nominal": before_p.tolist(),
-            "p_rh_rmse_mbar_calibrated": after_p.tolist(),
-            "p_rh_noise_mbar": noise_p.tolist(),
-        }
-        full = segment(r, np.arange(len(r.t_s)), with_truth=True)
-        if full.v_scale is not None:
-            # Scoring only: the record's applied openings (ground truth) drive the model over
-            # the whole record, valve moves included, relative to the reference.
-            bq, bp = rmse(full, NOMINAL_V_O, nominal)
-            aq, ap = rmse(full, f.v_ref, fitted)
-            entry["whole_record_with_truth_openings"] = {
-                "q_l_rmse_lpm_nominal": bq.tolist(),
-                "q_l_rmse_lpm_calibrated": aq.tolist(),
-                "p_rh_rmse_mbar_nominal": bp.tolist(),
-                "p_rh_rmse_mbar_calibrated": ap.tolist(),
-            }
-        scores[r.name] = entry
+    scores = {
+        r.name: score(r, window_s, f.v_ref, fitted, nominal, "held_out" if r in held else "fitted")
+        for r in fit_recs + held
+    }
     fit_table = {
         "method": "weighted least squares (scipy.optimize.least_squares), per-sample residuals scaled by sensor noise",
         "fitted_on": [t.name for t in tables],
         "held_out": [h.name for h in hold_out],
         "window_s": list(window_s),
+        # Which records, and which seconds of each, this file saw (issue 28), per record.
+        "seen": {
+            r.name: seen(t, r, window_s, "held_out" if r in held else "fitted")
+            for t, r in zip(tables + hold_out, fit_recs + held, strict=True)
+        },
         "parameters": "reference_v_o[i] (theta_res at its published value), plant.wells[i].theta_top_m2",
         "reference_v_o_ci95": f.ci95_v_ref.tolist(),
         "theta_top_m2_ci95": f.ci95_theta_top.tolist(),
