@@ -7,9 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import require
 from offline_train import doe, export, freerun, msgs, narx, serve
 
-pytest.importorskip("offline_train._native")
+require("offline_train._native")
 
 ROOT = Path(__file__).resolve().parents[3]
 MODEL = ROOT / "models" / "default.safetensors"

@@ -6,14 +6,15 @@ import time
 
 import numpy as np
 import pytest
+from conftest import require
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from offline_train import band as bandmod
 from offline_train import bus, export, narx, signing
 from offline_train.bus import PushRejected, parse_reply, push_posterior
 
-zenoh = pytest.importorskip("zenoh")
-native = pytest.importorskip("offline_train._native")
+zenoh = require("zenoh")
+native = require("offline_train._native")
 
 
 def test_parse_reply_understands_the_bus_message() -> None:

@@ -1,25 +1,19 @@
 """The quick pipeline end to end (in CI), and torch vs twin_core on the exported posterior."""
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require
 from offline_train import config, export
 from offline_train.band import ensemble_predict
 from offline_train.pipeline import STAGES, run_pipeline, run_stage
 
-native = pytest.importorskip("offline_train._native")
+native = require("offline_train._native")
 
-# The quick pipeline takes about 2.5 minutes on 2 cores and runs in CI. Only the
-# convergence bar is opt-in (GASLIFT_SLOW=1): it fails on the m_l networks (prediction ESS
-# ~5 at the quick config's 2000 steps; longer pcsgld runs hit float32 overflow far out in
-# the sloppy directions, issue 5).
-slow = pytest.mark.skipif(
-    os.environ.get("GASLIFT_SLOW") != "1",
-    reason="known to fail at the quick config's length: set GASLIFT_SLOW=1 to run",
-)
+# The quick pipeline takes about 2.5 minutes on 2 cores and runs in CI, every test below with
+# it (the convergence bar too: it only reads the run's diagnostics).
 
 
 @pytest.fixture(scope="module")
@@ -91,10 +85,10 @@ def test_posterior_moves_and_band_covers_test_data(quick_run: Path) -> None:
     assert draws.reshape(-1, draws.shape[-1]).std(axis=0).max() > 0
 
 
-@slow
 def test_predictions_have_converged(quick_run: Path) -> None:
     # The predictions on validation rows have converged (the band is what the twin uses; the
-    # weights are not identified and are only reported).
+    # weights are not identified and are only reported). Once opt-in as "known to fail" (the
+    # holdup twin's m_l networks, issue 5); on the sensor-only quick config it passes.
     diag = json.loads((quick_run / "mcmc.json").read_text())["diagnostics"]
     for net, d in diag.items():
         assert d["f_rhat_median"] < 1.1 and d["f_ess_bulk_median"] > 10, (net, d)
