@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import in_ci
+from conftest import ROOT, rig_record
 from offline_train import _native, calibrate, rig
 
 TAGS = """schema_version = 1
@@ -105,21 +105,7 @@ def test_bad_input_names_the_file_and_field(tmp_path: Path) -> None:
         _native.normalize_physics("schema_version = 1\nreference_v_o = [0.8, 1.5, 0.6]\n")
 
 
-ROOT = Path(__file__).resolve().parents[3]
 SHIPPED = ROOT / "models" / "physics" / "rig_calibrated.toml"
-# Where the rig's records are: the copies in the repository first (a clean clone has them),
-# then the developers' full set beside the checkout (docs/CALIBRATION.md).
-RIG_DIRS = [ROOT / "tests" / "data" / "rig", ROOT.parent / "shared" / "data" / "rig"]
-
-
-def _rig_mat(name: str) -> Path:
-    for d in RIG_DIRS:
-        if (d / f"{name}.mat").exists():
-            return d / f"{name}.mat"
-    where = " or ".join(str(d) for d in RIG_DIRS)
-    if in_ci():
-        pytest.fail(f"CI=true: the rig record {name}.mat is in neither {where}; the shipped fit cannot be checked")
-    pytest.skip(f"the rig record {name}.mat is in neither {where}")
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +122,7 @@ def rig_records(shipped: tuple[str, dict], tmp_path_factory: pytest.TempPathFact
     recs = {}
     for table in fit["fitted_on"] + fit["held_out"]:
         name = Path(table).stem
-        parquet, _ = rig.import_rig(_rig_mat(name), out / table)
+        parquet, _ = rig.import_rig(rig_record(name), out / table)
         recs[name] = calibrate.read_record(parquet)
     return recs
 
