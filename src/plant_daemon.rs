@@ -222,7 +222,9 @@ fn check_config(c: &PlantConfig) -> anyhow::Result<Speed> {
     Ok(speed)
 }
 
-/// Lockstep: block until the twin has answered sample `seq` of this run.
+/// Lockstep: block until the twin has answered sample `seq` of this run. A twin that holds
+/// the clock while its trainer works says so every few seconds (`clock_held`), and each such
+/// word restarts the wait: a long training is waited for, a silent twin is not.
 pub(crate) fn wait_for_twin(
     acks: &bus::Subscription<Cognitive>,
     run_id: &str,
@@ -237,8 +239,21 @@ pub(crate) fn wait_for_twin(
         seq,
         timeout_s,
         shutdown,
-        |c| c.run_id == run_id && c.seq >= seq && !c.clock_held,
+        |c| match (c.run_id == run_id && c.seq >= seq, c.clock_held) {
+            (true, false) => Heard::Done,
+            (true, true) => Heard::Alive,
+            (false, _) => Heard::Other,
+        },
     )
+}
+
+/// What a message tells [`wait_for`].
+enum Heard {
+    /// The answer waited for.
+    Done,
+    /// Not the answer, but its sender is alive and working on it: the wait starts over.
+    Alive,
+    Other,
 }
 
 /// Lockstep with the optimiser: block until it has decided at sample `seq` of this run (its
@@ -257,12 +272,19 @@ fn wait_for_decision(
         seq,
         timeout_s,
         shutdown,
-        |d| d.run_id == run_id && d.seq >= seq,
+        |d| {
+            if d.run_id == run_id && d.seq >= seq {
+                Heard::Done
+            } else {
+                Heard::Other
+            }
+        },
     )
 }
 
-/// Block until `sub` delivers a message that `done` accepts, saying every 10 s who it is
-/// waiting for; an error after `timeout_s`, nothing on shutdown.
+/// Block until `sub` delivers a message that `heard` calls done, saying every 10 s who it is
+/// waiting for; an error after `timeout_s` without the answer or a sign of life, nothing on
+/// shutdown.
 fn wait_for<T: bus::msg::BusMessage>(
     sub: &bus::Subscription<T>,
     who: &str,
@@ -270,24 +292,26 @@ fn wait_for<T: bus::msg::BusMessage>(
     seq: u64,
     timeout_s: f64,
     shutdown: &AtomicBool,
-    done: impl Fn(&T) -> bool,
+    heard: impl Fn(&T) -> Heard,
 ) -> anyhow::Result<()> {
-    let start = Instant::now();
+    let mut start = Instant::now();
     let mut warned = Instant::now();
     loop {
         if shutdown.load(Ordering::SeqCst) {
             return Ok(());
         }
-        if sub
+        match sub
             .recv_timeout(Duration::from_millis(50))
-            .is_some_and(|m| done(&m))
+            .map(|m| heard(&m))
         {
-            return Ok(());
+            Some(Heard::Done) => return Ok(()),
+            Some(Heard::Alive) => start = Instant::now(),
+            Some(Heard::Other) | None => {}
         }
         let waited = start.elapsed().as_secs_f64();
         anyhow::ensure!(
             waited < timeout_s,
-            "lockstep: {who} has not {verb} sample {seq} within {timeout_s} s"
+            "lockstep: {who} has not {verb} sample {seq}, nor said it is at work on it, within {timeout_s} s"
         );
         if warned.elapsed() >= Duration::from_secs(10) {
             warned = Instant::now();

@@ -307,6 +307,10 @@ impl Cognition {
         };
         let input = match st.state {
             TrainerState::Accepted => Input::RetrainAccepted { id },
+            TrainerState::Progress => Input::RetrainProgress {
+                id,
+                steps: st.steps.unwrap_or(0),
+            },
             TrainerState::Failed => Input::RetrainFailed {
                 id,
                 reason: if st.detail.is_empty() {
@@ -410,7 +414,8 @@ impl Cognition {
                                     p_pump_bar: d.p_pump_bar,
                                     v_o_end: (end != *v_o).then_some(end),
                                     v_o: Some(v_o.clone()),
-                                    seed: d.seed.wrapping_add(plan.id),
+                                    // A retry asks for the data its first request did.
+                                    seed: d.seed.wrapping_add(plan.retry_of.unwrap_or(plan.id)),
                                     noise: d.noise,
                                     chunk_samples: None,
                                     physics: Some(self.physics_toml.clone()),

@@ -6,7 +6,7 @@
 //!     │                    └──► source_unidentified ──► collecting_data ──────┘   swap ──────┘  │
 //!     │                                                                                          ▼  │ failed,
 //!     └──────────── refractory ◄──────────────────────────────────────── swapped                  │ rejected,
-//!     └──────────────────────────────────────────────────────────────────────────────────────────┘ timed out
+//!     └──────────────────────────────────────────────────────────────────────────────────────────┘ given up
 //! ```
 //!
 //! A well named by the estimator while the node collects process data ends the wait: a slow
@@ -20,8 +20,11 @@
 //! that a swap, a failure or a plant restart restarts their windows in one place.
 //!
 //! Two clocks: plant time `t_s` comes with the samples and stamps the events; the caller's
-//! monotonic `clock_s` (wall seconds in a live run) comes with every input and times the
-//! training, because a lockstep run pauses plant time while the trainer works.
+//! monotonic `clock_s` (wall seconds in a live run) comes with every input and tells a silent
+//! trainer from a slow one: a training is given up on only when the trainer shows no progress
+//! for `trainer_silence_s` (its heartbeats' step count stops growing), never for being slow,
+//! because a lockstep run pauses plant time while the trainer works and its result must not
+//! depend on the host's load. A request given up for silence is sent again at once.
 
 use serde::{Deserialize, Serialize};
 
@@ -62,6 +65,17 @@ impl NodeState {
     }
 }
 
+/// What the reason of an event that gives up on a retraining for silence says, and ...
+pub const GAVE_UP_SILENT: &str = "no progress from the trainer";
+/// ... for the plant-time limit: a run's summary lists these events (`is_given_up`).
+pub const GAVE_UP_PLANT_TIME: &str = "of plant time (training_limit_plant_s";
+
+/// Whether an event's reason gives up on a retraining (a limit reached), not just a failure
+/// the trainer or the twin reported.
+pub fn is_given_up(reason: &str) -> bool {
+    reason.contains(GAVE_UP_SILENT) || reason.contains(GAVE_UP_PLANT_TIME)
+}
+
 /// How many times the failure hold-off doubles for failures in a row (at most 16 times the
 /// configured hold-off).
 pub const MAX_HOLDOFF_DOUBLINGS: u32 = 4;
@@ -79,12 +93,20 @@ pub struct NodeConfig {
     pub data_wait_samples: usize,
     /// Samples after a swap during which the trackers do not trigger.
     pub refractory_samples: usize,
-    /// Longest time from a retrain request to the swap, on the caller's clock [s].
-    pub training_timeout_s: f64,
-    /// The same for a retraining at the settled state (a request with an `init_version`): the
-    /// trainer's free run gets more evaluations there (`[freerun] iters_settled`), and nothing
-    /// waits on it: the posterior trained along the degradation keeps following the plant.
-    pub settled_training_timeout_s: f64,
+    /// Longest time the trainer may go without progress on the request in flight, on the
+    /// caller's clock [s]: from the request to the trainer's acceptance, and between two of its
+    /// progress heartbeats whose step count grew. A slow trainer that keeps working is waited
+    /// for however long it takes (in lockstep, plant time waits with it, so the host's load
+    /// cannot change the result); a dead, stuck or absent one is given up on after this.
+    pub trainer_silence_s: f64,
+    /// A request given up for silence is sent again at once, as a new request for the same
+    /// plan (to whichever trainer takes it), up to this many times in a row; after that it
+    /// fails as any training does (the hold-off and its backoff).
+    pub silence_retries: u32,
+    /// Longest a retraining may take in plant time [s]. In lockstep plant time stands still
+    /// while the trainer works, so this never fires there; in real time it bounds how far the
+    /// plant may run on under a posterior that is being replaced.
+    pub training_limit_plant_s: f64,
     /// Samples after a failed training during which the trackers do not trigger, so that
     /// the drift that is still there does not re-request at once. It doubles with each failure
     /// in a row (a trainer that is down is asked again less and less often), up to
@@ -131,8 +153,9 @@ impl Default for NodeConfig {
             identification_wait_samples: 60,
             data_wait_samples: 5000,
             refractory_samples: 300,
-            training_timeout_s: 120.0,
-            settled_training_timeout_s: 360.0,
+            trainer_silence_s: 60.0,
+            silence_retries: 2,
+            training_limit_plant_s: 3600.0,
             failure_holdoff_samples: 300,
             doe_horizon_s: 1800.0,
             doe_verify_samples: 900,
@@ -153,11 +176,8 @@ impl NodeConfig {
                 "must be at least 1 sample (got 0)",
             ));
         }
-        crate::identify::positive(
-            "settled_training_timeout_s",
-            self.settled_training_timeout_s,
-        )?;
-        crate::identify::positive("training_timeout_s", self.training_timeout_s)?;
+        crate::identify::positive("trainer_silence_s", self.trainer_silence_s)?;
+        crate::identify::positive("training_limit_plant_s", self.training_limit_plant_s)?;
         if !(self.doe_horizon_s.is_finite() && self.doe_horizon_s >= 0.0) {
             return Err(ConfigError::new(
                 "doe_horizon_s",
@@ -241,6 +261,10 @@ pub struct RetrainPlan {
     /// spanned, a bias a fine-tune from them keeps).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_version: Option<u64>,
+    /// The request this one sends again after its trainer went silent: the same plan, so the
+    /// daemon seeds its data as it did the first time.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retry_of: Option<u64>,
 }
 
 /// What the daemon should do.
@@ -249,7 +273,7 @@ pub struct RetrainPlan {
 pub enum Action {
     /// Publish this request on `twin/retrain`.
     RequestRetrain(RetrainPlan),
-    /// Tell the trainer to drop request `id` (it timed out or was overtaken).
+    /// Tell the trainer to drop request `id` (given up on, or overtaken).
     CancelRetrain { id: u64, reason: String },
     /// The serving posterior now describes `well` at opening `v_o`: call
     /// `Identifier::set_reference`.
@@ -323,6 +347,12 @@ pub enum Input {
     RetrainAccepted {
         id: u64,
     },
+    /// The trainer's heartbeat on request `id`: `steps` counts the work it has done on it
+    /// (stages, epochs, sampler iterations), so a count that grows is progress.
+    RetrainProgress {
+        id: u64,
+        steps: u64,
+    },
     /// The trainer gave up on request `id`.
     RetrainFailed {
         id: u64,
@@ -339,7 +369,8 @@ pub enum Input {
         version: u64,
         id: Option<u64>,
     },
-    /// Time passes without a sample (a paused lockstep clock): lets a training time out.
+    /// Time passes without a sample (a paused lockstep clock): lets a silent trainer be given
+    /// up on.
     Tick,
 }
 
@@ -397,7 +428,12 @@ pub struct CognitiveNode {
     /// collecting_data: first sample of the collection (None until the next sample).
     collect_from: Option<u64>,
     in_flight: Option<RetrainPlan>,
-    requested_clock_s: f64,
+    /// The caller's clock at the request in flight, or at the trainer's last progress on it.
+    progress_clock_s: f64,
+    /// The trainer's step count on the request in flight (its last progress heartbeat).
+    progress_steps: Option<u64>,
+    /// Requests given up for silence in a row (sent again while below `silence_retries`).
+    silent_in_a_row: u32,
     quiet_left: usize,
     /// Failed trainings since the last swap (the hold-off's backoff).
     failures_in_a_row: u32,
@@ -442,7 +478,9 @@ impl CognitiveNode {
             drift: Vec::new(),
             collect_from: None,
             in_flight: None,
-            requested_clock_s: 0.0,
+            progress_clock_s: 0.0,
+            progress_steps: None,
+            silent_in_a_row: 0,
             quiet_left: 0,
             failures_in_a_row: 0,
             doe_swap: None,
@@ -517,12 +555,13 @@ impl CognitiveNode {
             self.latest = (s.seq, s.t_s);
         }
         self.last_clock_s = Some(clock_s);
-        self.check_timeout(clock_s, &mut step);
+        self.check_in_flight(clock_s, &mut step);
         match input {
             Input::Sample(s) => self.on_sample(clock_s, s, &mut step),
             Input::Gap { reason } => self.on_gap(clock_s, reason, &mut step),
             Input::RetrainAccepted { id } => {
                 if self.is_in_flight(*id) {
+                    self.progress_clock_s = clock_s;
                     self.note(clock_s, format!("trainer accepted request {id}"), &mut step);
                 } else {
                     self.note(
@@ -530,6 +569,14 @@ impl CognitiveNode {
                         format!("ignored: acceptance of request {id}, which is not in flight"),
                         &mut step,
                     );
+                }
+            }
+            // Heartbeats are not events: how many a training takes depends on the host's load,
+            // and the event trace must not.
+            Input::RetrainProgress { id, steps } => {
+                if self.is_in_flight(*id) && self.progress_steps.is_none_or(|s| *steps > s) {
+                    self.progress_steps = Some(*steps);
+                    self.progress_clock_s = clock_s;
                 }
             }
             Input::RetrainFailed { id, reason } => self.on_failure(
@@ -582,42 +629,60 @@ impl CognitiveNode {
         self.go(clock_s, self.state, reason, None, step);
     }
 
-    fn check_timeout(&mut self, clock_s: f64, step: &mut Step) {
+    /// Gives up on the request in flight when its trainer has gone silent (and sends it again,
+    /// `silence_retries` times in a row) or when it has taken longer than the plant-time limit.
+    fn check_in_flight(&mut self, clock_s: f64, step: &mut Step) {
         if self.state != NodeState::Training {
             return;
         }
-        let waited = clock_s - self.requested_clock_s;
-        let Some(limit) = self.in_flight.as_ref().map(|p| self.timeout_s(p)) else {
+        let Some(plan) = self.in_flight.as_ref() else {
             return;
         };
-        if waited <= limit {
+        let silent_s = clock_s - self.progress_clock_s;
+        let plant_s = self.latest.1 - plan.t_s;
+        let c = &self.config;
+        let reason = if silent_s > c.trainer_silence_s {
+            format!(
+                "{GAVE_UP_SILENT} on request {} for {silent_s:.1} s (trainer_silence_s {} s)",
+                plan.id, c.trainer_silence_s
+            )
+        } else if plant_s > c.training_limit_plant_s {
+            format!(
+                "training of request {} has run {plant_s:.0} s {GAVE_UP_PLANT_TIME} {} s)",
+                plan.id, c.training_limit_plant_s
+            )
+        } else {
             return;
-        }
+        };
+        let silent = silent_s > c.trainer_silence_s;
         let Some(plan) = self.in_flight.take() else {
             return;
         };
-        let reason = format!(
-            "training of request {} timed out after {waited:.1} s (limit {limit} s); old posterior keeps serving",
-            plan.id
-        );
         step.actions.push(Action::CancelRetrain {
             id: plan.id,
             reason: reason.clone(),
         });
-        self.fail_to_tracking(clock_s, plan.id, reason, step);
-    }
-
-    /// How long the trainer may take over `plan`.
-    fn timeout_s(&self, plan: &RetrainPlan) -> f64 {
-        if plan.init_version.is_some() {
-            self.config.settled_training_timeout_s
-        } else {
-            self.config.training_timeout_s
+        if silent && self.silent_in_a_row < self.config.silence_retries {
+            self.silent_in_a_row += 1;
+            let again = RetrainPlan {
+                id: self.next_id,
+                retry_of: Some(plan.retry_of.unwrap_or(plan.id)),
+                ..plan
+            };
+            self.send(clock_s, again, format!("{reason}; sent again"), step);
+            return;
         }
+        self.fail_to_tracking(
+            clock_s,
+            plan.id,
+            format!("{reason}; old posterior keeps serving"),
+            step,
+        );
     }
 
     fn fail_to_tracking(&mut self, clock_s: f64, id: u64, reason: String, step: &mut Step) {
         self.in_flight = None;
+        self.silent_in_a_row = 0;
         self.trackers.reset();
         // Backoff: 1, 2, 4, ... times the configured hold-off for failures in a row.
         let doublings = self.failures_in_a_row.min(MAX_HOLDOFF_DOUBLINGS);
@@ -730,6 +795,7 @@ impl CognitiveNode {
         );
         self.trackers.reset();
         self.failures_in_a_row = 0;
+        self.silent_in_a_row = 0;
         self.quiet_left = self.config.refractory_samples;
         self.go(
             clock_s,
@@ -1152,19 +1218,31 @@ impl CognitiveNode {
             parent_version: self.posterior_version,
             mode,
             init_version: self.next_init.take(),
+            retry_of: None,
         };
-        self.next_id += 1;
-        self.requested_clock_s = clock_s;
+        self.send(clock_s, plan, String::new(), step);
+    }
+
+    /// Puts `plan` in flight and asks for it; `why` opens the event's reason (a retry's cause).
+    fn send(&mut self, clock_s: f64, plan: RetrainPlan, why: String, step: &mut Step) {
+        self.next_id = plan.id + 1;
+        self.progress_clock_s = clock_s;
+        self.progress_steps = None;
         self.in_flight = Some(plan.clone());
         step.actions.push(Action::RequestRetrain(plan.clone()));
+        let c = &self.config;
+        let sent = format!(
+            "retrain request {} sent; given up after {} s without progress from the trainer, or {} s of plant time",
+            plan.id, c.trainer_silence_s, c.training_limit_plant_s
+        );
         self.go(
             clock_s,
             NodeState::Training,
-            format!(
-                "retrain request {} sent; times out after {} s",
-                plan.id,
-                self.timeout_s(&plan)
-            ),
+            if why.is_empty() {
+                sent
+            } else {
+                format!("{why}: {sent}")
+            },
             Some(EventDetail::RetrainRequested { plan }),
             step,
         );
@@ -1207,10 +1285,15 @@ mod tests {
         let err = c.validate().unwrap_err();
         assert_eq!(err.field, "tracker.horizon_samples");
         let c = NodeConfig {
-            training_timeout_s: f64::NAN,
+            trainer_silence_s: f64::NAN,
             ..NodeConfig::default()
         };
-        assert_eq!(c.validate().unwrap_err().field, "training_timeout_s");
+        assert_eq!(c.validate().unwrap_err().field, "trainer_silence_s");
+        let c = NodeConfig {
+            training_limit_plant_s: 0.0,
+            ..NodeConfig::default()
+        };
+        assert_eq!(c.validate().unwrap_err().field, "training_limit_plant_s");
         let parsed: Result<NodeConfig, _> = serde_json::from_str(r#"{"refractory": 10}"#);
         assert!(parsed.unwrap_err().to_string().contains("refractory"));
     }

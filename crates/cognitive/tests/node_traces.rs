@@ -415,14 +415,6 @@ fn a_retraining_along_a_slope_is_repeated_at_the_settled_state() {
     d.samples(1, &[], Some(settled));
     assert_eq!(d.node.state(), Training);
     assert_eq!(d.last_request_id(), 2);
-    // A settled retraining has its own, longer timeout (its free run is longer, and the
-    // posterior trained along the slope keeps serving meanwhile).
-    d.wait(on.training_timeout_s + 60.0);
-    assert_eq!(d.node.state(), Training);
-    d.wait(on.settled_training_timeout_s - on.training_timeout_s);
-    assert_eq!(d.node.state(), Tracking);
-    let limit = format!("(limit {} s)", on.settled_training_timeout_s);
-    assert!(d.events.iter().any(|e| e.reason.contains(&limit)));
     // ... but not against a slower one, nor with the tail test off.
     for (rate, fraction) in [(-1e-5, 0.25), (-1e-3, 0.0)] {
         let slow = Verdict {
@@ -511,7 +503,11 @@ fn unidentified_drift_waits_for_5000_samples_of_process_data() {
 
 #[test]
 fn failed_and_timed_out_trainings_return_to_tracking() {
-    let mut d = Driver::new(paper_node());
+    // Silence fails at once here; the retries have their own test below.
+    let mut d = Driver::new(NodeConfig {
+        silence_retries: 0,
+        ..paper_node()
+    });
     let ramp = Verdict {
         well: 3,
         estimate: 0.55,
@@ -530,10 +526,11 @@ fn failed_and_timed_out_trainings_return_to_tracking() {
     d.samples(302, &["well3.m_l_kg"], Some(ramp));
     let second = d.last_request_id();
     assert_eq!(second, first + 1);
-    // Trainer silent; wall time passes with the plant paused, then the timeout fires.
-    d.wait(60.0);
+    // Trainer silent; wall time passes with the plant paused, then the node gives up (the
+    // request came a sample or two before: 1 s each).
+    d.wait(55.0);
     assert_eq!(d.node.state(), Training);
-    d.wait(61.0);
+    d.wait(10.0);
     assert_eq!(d.node.state(), Tracking);
     assert!(
         d.actions.contains(&Action::CancelRetrain {
@@ -542,8 +539,8 @@ fn failed_and_timed_out_trainings_return_to_tracking() {
                 .events
                 .iter()
                 .rev()
-                .find(|e| e.reason.contains("timed out"))
-                .map(|e| e.reason.split("; trackers").next().unwrap().to_owned())
+                .find(|e| e.reason.contains("no progress"))
+                .map(|e| e.reason.split("; old posterior").next().unwrap().to_owned())
                 .unwrap(),
         })
     );
@@ -568,7 +565,7 @@ fn failed_and_timed_out_trainings_return_to_tracking() {
         .events
         .iter()
         .rev()
-        .find(|e| e.reason.contains("timed out"))
+        .find(|e| e.reason.contains("no progress"))
         .unwrap();
     assert!(
         timed_out.reason.contains("hold off for 600 samples"),
@@ -588,6 +585,133 @@ fn failed_and_timed_out_trainings_return_to_tracking() {
         "no retry after the doubled hold-off"
     );
     d.snapshot("failure_and_timeout");
+}
+
+/// Issue #30: a training is judged by its trainer's progress, not by how long it takes. A slow
+/// trainer whose heartbeats' step count grows is waited for, in lockstep (plant time paused)
+/// and in real time alike; a silent one (dead, stuck, or never there) is given up on after
+/// `trainer_silence_s` and the same plan is sent again at once, `silence_retries` times in a
+/// row, before the node falls back to tracking with its hold-off.
+#[test]
+fn a_slow_trainer_is_waited_for_and_a_silent_one_is_asked_again_at_once() {
+    let cfg = paper_node();
+    let silence = cfg.trainer_silence_s;
+    let mut d = Driver::new(cfg.clone());
+    let step = Verdict {
+        well: 1,
+        estimate: 0.45,
+        slope: None,
+    };
+    d.samples(100, &[], None);
+    d.samples(2, &["well1.m_l_kg"], Some(step));
+    assert_eq!(d.node.state(), Training);
+    let first = d.last_request_id();
+    d.wait(silence - 1.0);
+    d.feed(Input::RetrainAccepted { id: first });
+    // An hour of wall time with the plant paused, in heartbeats of 2 s whose count grows: a
+    // slow trainer, waited for. No heartbeat is an event (their number depends on the load).
+    let events_before = d.events.len();
+    for k in 1..=1800 {
+        d.wait(2.0);
+        d.feed(Input::RetrainProgress {
+            id: first,
+            steps: 10 * k,
+        });
+    }
+    assert_eq!(d.node.state(), Training);
+    assert_eq!(d.last_request_id(), first);
+    assert_eq!(d.events.len(), events_before);
+    // A heartbeat of another request, or one whose count no longer grows, is no progress.
+    d.wait(silence / 2.0);
+    d.feed(Input::RetrainProgress {
+        id: first + 7,
+        steps: 1 << 40,
+    });
+    d.wait(silence / 2.0 - 0.5);
+    d.feed(Input::RetrainProgress {
+        id: first,
+        steps: 18_000,
+    });
+    assert_eq!(d.node.state(), Training);
+    // Then the trainer dies: given up on once it has been silent for trainer_silence_s, and the
+    // same plan sent again at once under a new id.
+    d.wait(1.0);
+    assert_eq!(d.node.state(), Training);
+    let second = d.last_request_id();
+    assert_eq!(second, first + 1);
+    let plans: Vec<_> = d
+        .actions
+        .iter()
+        .filter_map(|a| match a {
+            Action::RequestRetrain(p) => Some(p.clone()),
+            _ => None,
+        })
+        .collect();
+    let (a, b) = (&plans[0], &plans[1]);
+    assert_eq!(b.retry_of, Some(first));
+    assert_eq!(
+        (&b.mode, &b.wells, b.seq, b.parent_version),
+        (&a.mode, &a.wells, a.seq, a.parent_version)
+    );
+    assert!(
+        d.actions
+            .iter()
+            .any(|x| matches!(x, Action::CancelRetrain { id, reason }
+        if *id == first && reason.contains("no progress")))
+    );
+    // A late push for the request given up on is a swap from outside: it serves, and ends the
+    // retry. Here instead the trainer stays away: silence_retries (2) retries, then tracking.
+    d.wait(silence + 0.5);
+    assert_eq!(d.last_request_id(), first + 2);
+    assert_eq!(d.node.state(), Training);
+    d.wait(silence + 0.5);
+    assert_eq!(d.node.state(), Tracking);
+    assert_eq!(d.last_request_id(), first + 2);
+    let last = d.events.last().unwrap();
+    assert!(
+        last.reason.contains("old posterior keeps serving"),
+        "{}",
+        last.reason
+    );
+    assert!(
+        last.reason.contains("hold off for 300 samples"),
+        "{}",
+        last.reason
+    );
+    // Every retry asked for the first request's plan.
+    let retry_of: Vec<_> = d
+        .actions
+        .iter()
+        .filter_map(|a| match a {
+            Action::RequestRetrain(p) => Some(p.retry_of),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(retry_of, [None, Some(first), Some(first)]);
+
+    // In real time the plant runs on while the trainer works: progress keeps the request
+    // alive until the plant-time limit.
+    let mut d = Driver::new(NodeConfig {
+        training_limit_plant_s: 600.0,
+        ..cfg
+    });
+    d.samples(100, &[], None);
+    d.samples(2, &["well1.m_l_kg"], Some(step));
+    let id = d.last_request_id();
+    d.feed(Input::RetrainAccepted { id });
+    for k in 0..600 {
+        if k % 2 == 0 {
+            d.feed(Input::RetrainProgress { id, steps: k });
+        }
+        d.samples(1, &[], Some(step));
+    }
+    assert_eq!(d.node.state(), Training);
+    d.samples(2, &[], Some(step));
+    assert_eq!(d.node.state(), Tracking);
+    assert!(d.events.iter().any(|e| {
+        e.reason
+            .contains("s of plant time (training_limit_plant_s 600 s)")
+    }));
 }
 
 #[test]

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from . import narx
+from .progress import tick
 
 
 @dataclass
@@ -242,6 +243,7 @@ def refine(
         def closure() -> torch.Tensor:
             nonlocal steps
             steps += 1
+            tick()
             lb.zero_grad(set_to_none=True)
             # Scaled to O(1) so that L-BFGS's tolerances mean something.
             loss = tr.loss(params) / u0
@@ -256,6 +258,7 @@ def refine(
             best = v
             best_state = [p.detach().clone() for p in params]
     for it in range(cfg.iters if cfg.method == "adam" else 0):
+        tick()
         sel = None
         if e_tr > cfg.max_experiments:
             sel = torch.randperm(e_tr, generator=gen)[: cfg.max_experiments]

@@ -53,6 +53,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .progress import tick
+
 Forward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``forward(theta [C, P], x [n, I]) -> [C, n]``: C parameter sets on the same rows."""
 
@@ -447,6 +449,7 @@ def sample(
         # snapshot (SNAP to 2 SNAP steps back) predates it.
         snap = snap_old = theta.clone()
         for step in range(cfg.n_samples):
+            tick()
             idx = torch.randint(0, n, (b,), generator=gen)
             # The chains and the control variate's mode in one pass (one backward, not two).
             g_all = post.lik_grad(torch.cat([theta, theta_hat.unsqueeze(0)]), idx)
@@ -483,6 +486,7 @@ def sample(
         log_s = torch.full((c,), math.log(cfg.step_size * 2.38 / math.sqrt(p)), dtype=torch.float64)
         energy = post.energy(theta)
         for step in range(cfg.n_samples):
+            tick()
             prop = theta + torch.exp(log_s).to(dtype).unsqueeze(1) * noise()
             e_prop = post.energy(prop)
             log_u = torch.log(torch.rand(c, generator=gen, dtype=torch.float64))
@@ -590,6 +594,7 @@ def _run_phmc(
     da = _DualAveraging(cfg.step_size, cfg.target_accept)
     nonfinite = 0
     for step in range(cfg.n_samples):
+        tick()
         # A step jittered by +-20% per trajectory, so that no trajectory length resonates with
         # a period of the target.
         jit = 0.8 + 0.4 * float(torch.rand((), generator=gen, dtype=torch.float64))
@@ -678,6 +683,7 @@ def _run_pcn(
     da = _DualAveraging(min(cfg.step_size, 1.5), cfg.target_accept, cap=math.pi / 2)
     nonfinite = 0
     for step in range(cfg.n_samples):
+        tick()
         t = min(math.pi / 2, da.step * (0.8 + 0.4 * float(torch.rand((), generator=gen, dtype=torch.float64))))
         xi = torch.randn(c, p, generator=gen, dtype=dtype)
         z1 = z * math.cos(t) + xi * math.sin(t)

@@ -442,7 +442,9 @@ def request_id_of(payload: bytes | str) -> str | None:
     return rid if isinstance(rid, str) else None
 
 
-TRAINER_STATES = ("ready", "accepted", "pushed", "failed")
+TRAINER_STATES = ("ready", "accepted", "progress", "pushed", "failed")
+TRAINER_STATUS_SCHEMA_VERSION = 2
+"""``gaslift.TrainerStatus`` 2: the ``progress`` heartbeat with its ``steps`` count."""
 
 
 @dataclass
@@ -455,7 +457,8 @@ class TrainerStatus:
     detail: str = ""
     version: int | None = None
     wall_s: float | None = None
-    schema_version: int = SCHEMA_VERSION
+    steps: int | None = None
+    schema_version: int = TRAINER_STATUS_SCHEMA_VERSION
 
     def __post_init__(self) -> None:
         if self.state not in TRAINER_STATES:
@@ -472,6 +475,7 @@ class TrainerStatus:
             "detail": self.detail,
             "version": self.version,
             "wall_s": self.wall_s,
+            "steps": self.steps,
         }
 
     def to_bytes(self) -> bytes:
@@ -480,9 +484,12 @@ class TrainerStatus:
     @classmethod
     def from_json(cls, d: Any) -> TrainerStatus:
         d = _obj(
-            d, "", {"schema_version", "trainer_id", "state"}, frozenset({"request_id", "detail", "version", "wall_s"})
+            d,
+            "",
+            {"schema_version", "trainer_id", "state"},
+            frozenset({"request_id", "detail", "version", "wall_s", "steps"}),
         )
-        _version(d, "")
+        _version(d, "", TRAINER_STATUS_SCHEMA_VERSION)
         rid = d.get("request_id")
         return cls(
             trainer_id=_str(d["trainer_id"], "trainer_id"),
@@ -491,6 +498,7 @@ class TrainerStatus:
             detail=_str(d.get("detail", ""), "detail"),
             version=None if d.get("version") is None else _int(d["version"], "version"),
             wall_s=None if d.get("wall_s") is None else _float(d["wall_s"], "wall_s"),
+            steps=None if d.get("steps") is None else _int(d["steps"], "steps"),
         )
 
     @classmethod

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from .narx import MisoMLP
+from .progress import tick
 
 
 @dataclass
@@ -51,6 +52,7 @@ class Trainer:
         self._best = float("inf")
 
     def epoch(self) -> float:
+        tick()
         self.model.train()
         n = self.x_tr.shape[0]
         perm = torch.randperm(n, generator=self.gen)
