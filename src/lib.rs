@@ -19,5 +19,6 @@ pub mod secure;
 pub mod sensitivity;
 pub mod simulate;
 pub mod table;
+pub mod trust;
 pub mod twin_cognition;
 pub mod twin_daemon;

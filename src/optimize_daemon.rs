@@ -48,6 +48,8 @@ pub struct OptimizeArgs {
           action = clap::ArgAction::Set)]
     pub send: Option<bool>,
     #[command(flatten)]
+    pub trust: crate::trust::TrustArgs,
+    #[command(flatten)]
     pub common: CommonArgs,
 }
 
@@ -61,6 +63,12 @@ pub struct OptimizeConfig {
     /// Decide with a frozen posterior: ignore the twin's announcements and node state (the
     /// baseline that a model without self-awareness gives).
     pub frozen: bool,
+    /// The keys the model file and every announced posterior must be signed by: an
+    /// announcement that does not verify is refused, and the optimiser holds on the version
+    /// mismatch rather than decide on it.
+    pub trusted_keys: bus::signing::TrustedKeys,
+    /// Let the model file in without a trusted signature (`--unsigned-model`).
+    pub unsigned_model: bool,
 }
 
 /// Read an optimiser settings file; errors name the field.
@@ -93,6 +101,8 @@ impl OptimizeConfig {
             model: args.model.clone(),
             settings,
             frozen: false,
+            trusted_keys: args.trust.keys()?,
+            unsigned_model: args.trust.unsigned_model,
         })
     }
 }
@@ -104,6 +114,8 @@ pub struct OptimizeSummary {
     pub moves: u64,
     pub commands_sent: u64,
     pub posteriors_loaded: u64,
+    /// Announcements refused: unsigned, signed by an untrusted key, or unreadable.
+    pub posteriors_refused: u64,
 }
 
 fn to_band(b: Band) -> ObjectiveBand {
@@ -231,15 +243,18 @@ pub fn run_optimize(
     settings
         .validate()
         .map_err(|(f, p)| anyhow::anyhow!("optimizer setting {f}: {p}"))?;
-    let initial = Posterior::<f64>::from_file(&cfg.model)
+    let start = crate::trust::start_model(&cfg.model, &cfg.trusted_keys, cfg.unsigned_model)?;
+    let initial = Posterior::<f64>::from_bytes(&start.bytes)
         .with_context(|| format!("reading the posterior {}", cfg.model.display()))?;
     let bus = Bus::open(&cfg.session, Role::Spoke, &cfg.site).context("opening the bus")?;
     let meas_sub = bus.subscribe::<Meas>(1 << 16)?;
     let cog_sub = bus.subscribe::<Cognitive>(1 << 16)?;
     let decision_pub = bus.publisher::<Decision>()?;
     let cmd_pub = bus.publisher::<PlantCmd>()?;
-    // The posterior in force, as the twin announces it (safetensors bytes on twin/posterior).
-    let announced: Arc<Mutex<Option<Vec<u8>>>> = Arc::new(Mutex::new(None));
+    // The posterior in force, as the twin announces it (safetensors bytes on twin/posterior,
+    // the signature as the attachment).
+    type Announced = (Vec<u8>, Option<Vec<u8>>);
+    let announced: Arc<Mutex<Option<Announced>>> = Arc::new(Mutex::new(None));
     let _posterior_sub = if cfg.frozen {
         None
     } else {
@@ -249,7 +264,8 @@ pub fn run_optimize(
                 .declare_subscriber(bus.keys().twin_posterior())
                 .callback(move |s| {
                     let bytes = s.payload().to_bytes().to_vec();
-                    *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(bytes);
+                    let sig = s.attachment().map(|a| a.to_bytes().to_vec());
+                    *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some((bytes, sig));
                 })
                 .wait()
                 .map_err(|e| anyhow::anyhow!("subscribing to the posterior announcements: {e}"))?,
@@ -279,17 +295,28 @@ pub fn run_optimize(
                 twin_version = Some(c.posterior_version);
             }
         }
-        if let Some(bytes) = announced.lock().unwrap_or_else(|e| e.into_inner()).take() {
-            match Posterior::<f64>::from_bytes(&bytes) {
-                Ok(p) => {
+        let next = announced.lock().unwrap_or_else(|e| e.into_inner()).take();
+        if let Some((bytes, sig)) = next {
+            let checked =
+                crate::trust::check_announcement(&cfg.trusted_keys, &bytes, sig.as_deref())
+                    .and_then(|signer| {
+                        Posterior::<f64>::from_bytes(&bytes)
+                            .map(|p| (p, signer))
+                            .map_err(|e| format!("an announced posterior does not read: {e}"))
+                    });
+            match checked {
+                Ok((p, signer)) => {
                     tracing::info!(
                         version = p.spec.version,
-                        "optimiser: posterior in force loaded"
+                        "optimiser: posterior in force loaded ({signer})"
                     );
                     post = p;
                     summary.posteriors_loaded += 1;
                 }
-                Err(e) => tracing::warn!("optimiser: an announced posterior does not read: {e}"),
+                Err(e) => {
+                    summary.posteriors_refused += 1;
+                    tracing::warn!("optimiser: {e}");
+                }
             }
         }
         let Some(m) = meas_sub.recv_timeout(Duration::from_millis(50)) else {

@@ -20,6 +20,11 @@ pub struct RecordArgs {
     /// Close a chunk and flush at least this often [s]; a killed recorder loses at most this.
     #[arg(long, default_value_t = 1.0, value_name = "S")]
     pub flush_s: f64,
+    /// PEM ed25519 public key an announced posterior should be signed by; repeat for several
+    /// [default: state/keys/trainer.pub.pem when it exists]. Every posterior is recorded; the
+    /// file's metadata (`gaslift.recorder`, `posteriors`) says which verified.
+    #[arg(long = "trusted-key", value_name = "FILE")]
+    pub trusted_keys: Vec<PathBuf>,
     /// Bus flags.
     #[command(flatten)]
     pub common: CommonArgs,
@@ -41,6 +46,12 @@ pub fn run_record(
     let session = bus::session::open(&args.common.session(), Role::Spoke)?;
     let mut opts = RecorderOptions::new(&args.out);
     opts.flush_every = Duration::from_secs_f64(args.flush_s);
+    let trusted = crate::trust::load_trusted(&args.trusted_keys)?;
+    if trusted.is_empty() {
+        tracing::warn!("no trusted key: announced posteriors are recorded unchecked");
+    } else {
+        opts.trusted = Some(trusted);
+    }
     tracing::info!(out = %args.out.display(), key = %keys.all(), "recording");
     let summary = bus::mcap_io::record(&session, &keys, &opts, shutdown, ready)
         .with_context(|| format!("recording to {}", args.out.display()))?;
@@ -55,6 +66,17 @@ pub fn run_record(
             runs = summary.misses.len(),
             "samples never arrived (each run of them is listed above and in the file's \
              gaslift.recorder metadata, missed_samples)"
+        );
+    }
+    for p in summary
+        .posteriors
+        .iter()
+        .filter(|p| p.verdict.starts_with("REFUSED"))
+    {
+        tracing::warn!(
+            bytes = p.bytes,
+            "a recorded posterior announcement: {}",
+            p.verdict
         );
     }
     for (run_id, last_seq) in &summary.unfinished {

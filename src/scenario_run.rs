@@ -22,6 +22,7 @@
 //! the Python package), `trainer.log`, and the same tables printed at the end.
 
 use std::collections::BTreeMap;
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -30,7 +31,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use bus::msg::{
-    Cognitive, Decision, DecisionAction, Meas, Pred, RetrainRequest, TrainerState, TrainerStatus,
+    Cognitive, CognitiveEvent, Decision, DecisionAction, Meas, Pred, RetrainRequest, TrainerState,
+    TrainerStatus,
 };
 use bus::{Bus, Role, SessionConfig};
 use plant_sim::Scenario;
@@ -65,8 +67,8 @@ impl Clock {
     }
 }
 
-/// Schema version of `summary.json`.
-pub const SUMMARY_SCHEMA_VERSION: u32 = 1;
+/// Schema version of `summary.json` (2: `trainings` and `limits_reached`).
+pub const SUMMARY_SCHEMA_VERSION: u32 = 2;
 
 /// Flags of `scenario`.
 #[derive(Debug, Clone, clap::Parser)]
@@ -119,6 +121,10 @@ pub struct ScenarioArgs {
     /// Trainer settings (a TOML file or a packaged name) passed to `serve --config`.
     #[arg(long, value_name = "FILE|NAME")]
     pub trainer_config: Option<String>,
+    /// A test aid: the trainer works this many seconds more at every stage of a retraining,
+    /// as on a loaded host (`serve --stage-delay-s`). A lockstep run's results do not change.
+    #[arg(long, value_name = "S")]
+    pub trainer_stage_delay_s: Option<f64>,
     /// Do not draw scenario.png.
     #[arg(long)]
     pub no_figure: bool,
@@ -168,6 +174,7 @@ impl ScenarioArgs {
             no_trainer: false,
             python: None,
             trainer_config: None,
+            trainer_stage_delay_s: None,
             no_figure: false,
             sensors_only: false,
             record: None,
@@ -259,6 +266,64 @@ pub struct RunSummary {
     pub recording: String,
     pub recorded_messages: u64,
     pub targets: BTreeMap<String, TargetSummary>,
+    /// Every retraining the trainer reported on, in the order they were requested: how long
+    /// it took on the wall clock (a lockstep run's plant time stood still meanwhile).
+    pub trainings: Vec<TrainingRecord>,
+    /// Each time the twin gave up on a retraining (its trainer silent for
+    /// `trainer_silence_s`, or the plant-time limit), in the node's words; empty when no limit
+    /// was reached.
+    pub limits_reached: Vec<String>,
+}
+
+/// One retraining as the run saw it on `twin/retrain` and `trainer/status`.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct TrainingRecord {
+    pub request_id: String,
+    pub wells: Vec<u32>,
+    /// The trainer that took it, if one did.
+    pub trainer: Option<String>,
+    /// requested (no trainer answered), accepted (no end seen), pushed or failed.
+    pub outcome: String,
+    /// The trainer's wall time from taking the request to its push or failure [s].
+    pub wall_s: Option<f64>,
+    /// Progress heartbeats received while it trained.
+    pub heartbeats: u64,
+    /// The stage of its last heartbeat, or the failure's reason.
+    pub last_stage: String,
+}
+
+impl TrainingRecord {
+    fn requested(r: &RetrainRequest) -> Self {
+        Self {
+            request_id: r.request_id.clone(),
+            wells: r.wells.clone(),
+            trainer: None,
+            outcome: "requested".into(),
+            wall_s: None,
+            heartbeats: 0,
+            last_stage: String::new(),
+        }
+    }
+
+    fn update(&mut self, st: &TrainerStatus) {
+        self.trainer = Some(st.trainer_id.clone());
+        match st.state {
+            TrainerState::Ready => return,
+            TrainerState::Accepted => self.outcome = "accepted".into(),
+            TrainerState::Progress => {
+                self.heartbeats += 1;
+                st.detail.clone_into(&mut self.last_stage);
+            }
+            TrainerState::Pushed => self.outcome = "pushed".into(),
+            TrainerState::Failed => {
+                self.outcome = "failed".into();
+                st.detail.clone_into(&mut self.last_stage);
+            }
+        }
+        if matches!(st.state, TrainerState::Pushed | TrainerState::Failed) {
+            self.wall_s = st.wall_s;
+        }
+    }
 }
 
 #[derive(Default)]
@@ -432,6 +497,22 @@ pub fn run_scenario(
     let retrains = hub.subscribe::<RetrainRequest>(64)?;
     let decisions_sub = hub.subscribe::<Decision>(1 << 14)?;
 
+    // A key pair for this run only: the trainer signs its pushes with it and the twin trusts
+    // nothing else, the same check a deployment makes with `secure init`'s keys.
+    let run_key = bus::signing::generate_key();
+    let keys_dir = args.out.join("keys");
+    std::fs::create_dir_all(&keys_dir)
+        .with_context(|| format!("creating {}", keys_dir.display()))?;
+    let trainer_key = keys_dir.join("trainer.key.pem");
+    bus::signing::write_key_pair(&run_key, &trainer_key, &keys_dir.join("trainer.pub.pem"))?;
+    // The run's operator trusts the model it was started with: a copy signed with the run's
+    // key starts the chain of trust that every consumer checks (twin, trainer, optimiser).
+    let run_model = keys_dir.join("model.safetensors");
+    std::fs::copy(&args.model, &run_model)
+        .with_context(|| format!("copying {} for the run", args.model.display()))?;
+    bus::signing::sign_file(&run_model, &run_key)?;
+    let run_trust = bus::signing::TrustedKeys::from_keys([run_key.verifying_key()]);
+
     let stop_daemons = Arc::new(AtomicBool::new(false));
     let mcap_path = args.out.join("run.mcap");
     let rec_ready = Arc::new(AtomicBool::new(false));
@@ -439,6 +520,7 @@ pub fn run_scenario(
         let rec_args = RecordArgs {
             out: mcap_path.clone(),
             flush_s: 1.0,
+            trusted_keys: vec![keys_dir.join("trainer.pub.pem")],
             common: client.clone(),
         };
         let (stop, ready) = (Arc::clone(&stop_daemons), Arc::clone(&rec_ready));
@@ -449,15 +531,6 @@ pub fn run_scenario(
     wait_flag(&rec_ready, "the recorder", Duration::from_secs(20), &|| {
         recorder.is_finished()
     })?;
-
-    // A key pair for this run only: the trainer signs its pushes with it and the twin trusts
-    // nothing else, the same check a deployment makes with `secure init`'s keys.
-    let run_key = bus::signing::generate_key();
-    let keys_dir = args.out.join("keys");
-    std::fs::create_dir_all(&keys_dir)
-        .with_context(|| format!("creating {}", keys_dir.display()))?;
-    let trainer_key = keys_dir.join("trainer.key.pem");
-    bus::signing::write_key_pair(&run_key, &trainer_key, &keys_dir.join("trainer.pub.pem"))?;
 
     let twin_ready = Arc::new(AtomicBool::new(false));
     let twin = {
@@ -478,10 +551,11 @@ pub fn run_scenario(
         let cfg = TwinConfig {
             session: client.session(),
             site: args.site.clone(),
-            model: args.model.clone(),
+            model: run_model.clone(),
             state_dir: None,
             settings,
-            trusted_keys: bus::signing::TrustedKeys::from_keys([run_key.verifying_key()]),
+            trusted_keys: run_trust.clone(),
+            unsigned_model: false,
         };
         let (stop, ready) = (Arc::clone(&stop_daemons), Arc::clone(&twin_ready));
         std::thread::Builder::new()
@@ -496,9 +570,11 @@ pub fn run_scenario(
             let cfg = OptimizeConfig {
                 session: client.session(),
                 site: args.site.clone(),
-                model: args.model.clone(),
+                model: run_model.clone(),
                 settings: settings.clone(),
                 frozen: false,
+                trusted_keys: run_trust.clone(),
+                unsigned_model: false,
             };
             let ready = Arc::new(AtomicBool::new(false));
             let (stop, r) = (Arc::clone(&stop_daemons), Arc::clone(&ready));
@@ -518,6 +594,7 @@ pub fn run_scenario(
         Some(start_trainer(
             args,
             port,
+            &run_model,
             &trainer_key,
             &trainer_status,
             &shutdown,
@@ -576,16 +653,47 @@ pub fn run_scenario(
             .expect("static template"),
     );
     let mut state = String::from("-");
+    let mut trainings: Vec<TrainingRecord> = Vec::new();
+    let mut limits_reached: Vec<String> = Vec::new();
     let mut drain = |seen: &mut Collected, trace: &mut Trace, state: &mut String| {
         while let Some(m) = meas.try_recv() {
             seen.meas += 1;
             trace.add_meas(&m);
         }
+        // Requests before the statuses that answer them.
+        while let Some(r) = retrains.try_recv() {
+            tracing::info!(request = %r.request_id, wells = ?r.wells, seq = r.seq, "retrain requested");
+            trainings.push(TrainingRecord::requested(&r));
+        }
         while let Some(c) = cogs.try_recv() {
             c.state.clone_into(state);
+            for e in &c.events {
+                if let CognitiveEvent::Transition { reason, .. } = e
+                    && cognitive::node::is_given_up(reason)
+                {
+                    tracing::warn!("{reason}");
+                    limits_reached.push(reason.clone());
+                }
+            }
             trace.add_cognitive(&c, t0.elapsed().as_secs_f64());
         }
         while let Some(st) = trainer_status.try_recv() {
+            if let Some(t) = st
+                .request_id
+                .as_deref()
+                .and_then(|id| trainings.iter_mut().rev().find(|t| t.request_id == id))
+            {
+                t.update(&st);
+                if st.state == TrainerState::Progress {
+                    state.clear();
+                    let _ = write!(
+                        state,
+                        "training ({:.0} s: {})",
+                        st.wall_s.unwrap_or(0.0),
+                        st.detail.chars().take(60).collect::<String>()
+                    );
+                }
+            }
             match st.state {
                 TrainerState::Failed => tracing::warn!(
                     request = ?st.request_id,
@@ -610,9 +718,6 @@ pub fn run_scenario(
                 solve_ms: d.solve_ms,
                 curves_ms: d.curves_ms,
             });
-        }
-        while let Some(r) = retrains.try_recv() {
-            tracing::info!(request = %r.request_id, wells = ?r.wells, seq = r.seq, "retrain requested");
         }
         while let Some(p) = preds.recv_timeout(Duration::from_millis(20)) {
             seen.add(&p);
@@ -687,6 +792,8 @@ pub fn run_scenario(
         recording: mcap_path.display().to_string(),
         recorded_messages: rec.total,
         targets: seen.targets(),
+        trainings,
+        limits_reached,
     };
     let path = args.out.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
@@ -888,6 +995,7 @@ fn attach_truth(trace: &mut Trace, truth: &[[f64; 3]]) {
 fn start_trainer(
     args: &ScenarioArgs,
     port: u16,
+    model: &Path,
     signing_key: &Path,
     status: &bus::Subscription<TrainerStatus>,
     shutdown: &AtomicBool,
@@ -900,13 +1008,16 @@ fn start_trainer(
     cmd.args(["-m", "offline_train", "serve", "--connect"])
         .arg(format!("tcp/127.0.0.1:{port}"))
         .args(["--site", &args.site, "--model"])
-        .arg(&args.model)
+        .arg(model)
         .arg("--workdir")
         .arg(args.out.join("trainer"))
         .arg("--signing-key")
         .arg(signing_key);
     if let Some(c) = &args.trainer_config {
         cmd.args(["--config", c]);
+    }
+    if let Some(d) = args.trainer_stage_delay_s {
+        cmd.arg("--stage-delay-s").arg(d.to_string());
     }
     let child = cmd
         .stdout(file.try_clone()?)
@@ -966,7 +1077,6 @@ fn draw_figure(args: &ScenarioArgs) -> Option<PathBuf> {
 
 /// The summary as a table, for the terminal.
 pub fn format_summary(s: &RunSummary) -> String {
-    use std::fmt::Write;
     let mut out = String::new();
     let _ = writeln!(
         out,
@@ -996,6 +1106,25 @@ pub fn format_summary(s: &RunSummary) -> String {
             frozen,
             t.mean_band_width
         );
+    }
+    for t in &s.trainings {
+        let _ = writeln!(
+            out,
+            "training {} (wells {:?}): {}{} by {}, {} progress heartbeats",
+            t.request_id,
+            t.wells,
+            t.outcome,
+            t.wall_s
+                .map_or_else(String::new, |w| format!(" after {w:.1} s wall")),
+            t.trainer.as_deref().unwrap_or("no trainer"),
+            t.heartbeats
+        );
+    }
+    if s.limits_reached.is_empty() {
+        let _ = writeln!(out, "no retraining reached a limit");
+    }
+    for l in &s.limits_reached {
+        let _ = writeln!(out, "limit reached: {l}");
     }
     let _ = writeln!(
         out,

@@ -69,6 +69,10 @@ pub struct InitArgs {
     /// Replace existing credentials (the old ones stop working).
     #[arg(long)]
     pub force: bool,
+    /// Posterior files to sign with the new trainer key (`FILE.sig` beside each): the models
+    /// the daemons start from, which they refuse unsigned. A missing file is skipped.
+    #[arg(long = "sign-model", value_name = "FILE", default_values = ["models/default.safetensors"])]
+    pub sign_models: Vec<PathBuf>,
 }
 
 /// What `init` wrote.
@@ -82,6 +86,8 @@ pub struct Written {
     /// The trainer's posterior-signing key and the public key the twin trusts.
     pub signing_key: PathBuf,
     pub trusted_key: PathBuf,
+    /// The signature files written for `--sign-model`.
+    pub signed_models: Vec<PathBuf>,
 }
 
 /// The router's zenoh config path under `dir`.
@@ -186,13 +192,20 @@ pub fn init(args: &InitArgs) -> anyhow::Result<Written> {
 
     let signing_key = args.dir.join("trainer.key.pem");
     let trusted_key = args.dir.join("trainer.pub.pem");
-    bus::signing::write_key_pair(&bus::signing::generate_key(), &signing_key, &trusted_key)?;
+    let key = bus::signing::generate_key();
+    bus::signing::write_key_pair(&key, &signing_key, &trusted_key)?;
+    // The operator who makes the trainer's key vouches for the models the daemons start from.
+    let mut signed_models = Vec::new();
+    for m in args.sign_models.iter().filter(|m| m.exists()) {
+        signed_models.push(bus::signing::sign_file(m, &key)?);
+    }
     Ok(Written {
         dir: args.dir.clone(),
         router_config,
         role_configs,
         signing_key,
         trusted_key,
+        signed_models,
     })
 }
 
@@ -422,6 +435,7 @@ mod tests {
     fn init_writes_configs_zenoh_accepts_and_refuses_to_overwrite() {
         let dir = tempfile::tempdir().unwrap();
         let args = InitArgs {
+            sign_models: vec![],
             dir: dir.path().join("keys"),
             endpoint: "tls/127.0.0.1:17448".into(),
             force: false,
@@ -445,6 +459,7 @@ mod tests {
         let e = init(&args).unwrap_err().to_string();
         assert!(e.contains("--force"), "{e}");
         init(&InitArgs {
+            sign_models: vec![],
             force: true,
             ..args
         })
@@ -461,6 +476,7 @@ mod tests {
         assert_eq!(client.get_json("mode").unwrap(), r#""client""#);
         let dir = tempfile::tempdir().unwrap();
         let w = init(&InitArgs {
+            sign_models: vec![],
             dir: dir.path().to_path_buf(),
             endpoint: DEFAULT_SECURE_ENDPOINT.into(),
             force: false,

@@ -38,6 +38,10 @@ use crate::twin_cognition::{CogOutput, Cognition, CognitionSettings};
 /// The pointer file in the state directory naming the accepted posterior in force.
 pub const CURRENT_FILE: &str = "current";
 
+/// How often a twin that holds the lockstep clock says so again (`clock_held`): well inside
+/// the plant's `lockstep_timeout_s`, so a training of any length is waited for.
+const HELD_CLOCK_BEAT: Duration = Duration::from_secs(5);
+
 /// Command-line flags of `twin`.
 #[derive(Debug, Clone, clap::Parser)]
 #[command(
@@ -65,6 +69,11 @@ pub struct TwinArgs {
     /// several (replaces the config file's `signing.trusted_keys`).
     #[arg(long = "trusted-key", value_name = "FILE")]
     pub trusted_keys: Vec<PathBuf>,
+    /// Start from a model file that carries no `.sig` from a trusted key (otherwise an error):
+    /// the twin then serves it, says so in every `twin/status`, and announces it unsigned,
+    /// which every other consumer (trainer, optimiser, dashboard) refuses.
+    #[arg(long)]
+    pub unsigned_model: bool,
     /// Evaluate in f32 or f64 (overrides the config file).
     #[arg(long, value_name = "f32|f64")]
     pub precision: Option<Precision>,
@@ -134,8 +143,7 @@ pub struct SigningSettings {
     pub trusted_keys: Vec<PathBuf>,
 }
 
-/// Where `secure init` writes the trainer's public key, and where the twin looks by default.
-pub const DEFAULT_TRUSTED_KEY: &str = "state/keys/trainer.pub.pem";
+pub use crate::trust::DEFAULT_TRUSTED_KEY;
 
 impl Default for SigningSettings {
     fn default() -> Self {
@@ -223,8 +231,10 @@ pub struct TwinConfig {
     /// None: do not persist.
     pub state_dir: Option<PathBuf>,
     pub settings: TwinFileConfig,
-    /// The keys a pushed (or persisted) posterior must be signed by.
+    /// The keys a pushed (or persisted) posterior, and the model file, must be signed by.
     pub trusted_keys: TrustedKeys,
+    /// Let the model file in without a trusted signature (`--unsigned-model`).
+    pub unsigned_model: bool,
 }
 
 impl TwinConfig {
@@ -261,6 +271,7 @@ impl TwinConfig {
             model: args.model.clone(),
             state_dir,
             trusted_keys: settings.signing.load()?,
+            unsigned_model: args.unsigned_model,
             settings,
         })
     }
@@ -354,13 +365,21 @@ fn read_persisted(dir: &Path) -> Option<Result<Persisted, String>> {
     })())
 }
 
+/// A posterior as served: its bytes, its signature document (what the announcement carries)
+/// and how it was trusted.
+struct Served {
+    bytes: Vec<u8>,
+    sig: Option<Vec<u8>>,
+    trust: String,
+}
+
 /// The posterior to serve at start: the persisted one when it is whole, signed by a trusted
 /// key, compatible with the model file and not older; else the model file's.
 fn initial_posterior<T: Real>(
     config: &TwinConfig,
     model: &Posterior<T>,
-    model_bytes: &[u8],
-) -> (Posterior<T>, Vec<u8>) {
+    start: &bus::signing::StartModel,
+) -> (Posterior<T>, Served) {
     if let Some(dir) = &config.state_dir
         && let Some(read) = read_persisted(dir)
     {
@@ -381,19 +400,34 @@ fn initial_posterior<T: Real>(
                     p.spec.version, model.spec.version
                 ));
             }
-            Ok((p, b))
+            Ok((p, b, sig))
         });
         match loaded {
-            Ok((p, b)) => {
+            Ok((p, bytes, sig)) => {
                 tracing::info!(dir = %dir.display(), version = p.spec.version, "resuming the persisted posterior");
-                return (p, b);
+                let trust = format!("signed by {}", config.trusted_keys.signer(&sig));
+                return (
+                    p,
+                    Served {
+                        bytes,
+                        sig: Some(sig),
+                        trust,
+                    },
+                );
             }
             Err(e) => {
                 tracing::warn!(dir = %dir.display(), "ignoring the persisted posterior: {e}")
             }
         }
     }
-    (model.clone(), model_bytes.to_vec())
+    (
+        model.clone(),
+        Served {
+            bytes: start.bytes.clone(),
+            sig: start.sig.clone(),
+            trust: start.trust.clone(),
+        },
+    )
 }
 
 /// The twin runs from sensors alone: every regressor and target of the posterior must be a
@@ -451,14 +485,15 @@ fn run_typed<T: Real>(
     ready: Option<&AtomicBool>,
 ) -> anyhow::Result<()> {
     let s = &config.settings;
-    let model_bytes = std::fs::read(&config.model)
-        .with_context(|| format!("reading the model {}", config.model.display()))?;
-    let model = Posterior::<T>::from_bytes(&model_bytes)
+    // The model file is held to the rule a push is: signed by a trusted key, or let in by name.
+    let start =
+        crate::trust::start_model(&config.model, &config.trusted_keys, config.unsigned_model)?;
+    let model = Posterior::<T>::from_bytes(&start.bytes)
         .with_context(|| format!("loading the model {}", config.model.display()))?;
     sensors_only(&model.spec).with_context(|| format!("the model {}", config.model.display()))?;
     // The paper's "traditional AI model": the initial posterior's mean network, frozen.
     let frozen = model.mean_network();
-    let (initial, initial_bytes) = initial_posterior(config, &model, &model_bytes);
+    let (initial, initial_served) = initial_posterior(config, &model, &start);
     if let Some(dir) = &config.state_dir {
         // Fail at start, not at the first push, when the state directory is not writable.
         std::fs::create_dir_all(dir)
@@ -500,24 +535,32 @@ fn run_typed<T: Real>(
     // Announce the serving posterior on the key so that recordings hold it.
     // The summary of the posterior in force, repeated in every twin/status.
     let summary: Arc<Mutex<Option<PosteriorSummary>>> = Arc::new(Mutex::new(None));
+    // The announcement carries the posterior's signature as its attachment, as a push does:
+    // every consumer (trainer, optimiser, dashboard, recorder) verifies it before use.
     let announce = {
         let session = ctl.session().clone();
         let key = posterior_key.clone();
         let summary = Arc::clone(&summary);
-        move |bytes: Vec<u8>| {
-            if let Ok(h) = crate::dash::window::read_posterior_header(&bytes) {
+        move |served: Served| {
+            if let Ok(h) = crate::dash::window::read_posterior_header(&served.bytes) {
                 *summary.lock().unwrap_or_else(|e| e.into_inner()) = Some(PosteriorSummary {
                     dtype: h.dtype,
                     targets: h.targets,
                     provenance: h.provenance,
+                    signature: served.trust.clone(),
                 });
             }
-            if let Err(e) = session.put(key.clone(), bytes).wait() {
+            let put = session.put(key.clone(), served.bytes);
+            let put = match served.sig {
+                Some(sig) => put.attachment(sig),
+                None => put,
+            };
+            if let Err(e) = put.wait() {
                 tracing::warn!("announcing the serving posterior on {key}: {e}");
             }
         }
     };
-    announce(initial_bytes);
+    announce(initial_served);
 
     // Pushes are handled one at a time (validate, persist, store); the step loop never
     // touches this lock.
@@ -554,7 +597,10 @@ fn run_typed<T: Real>(
                         counters.pushes_accepted.fetch_add(1, Ordering::Relaxed);
                         tracing::info!(version, bytes = bytes.len(), "posterior accepted");
                         let request_id = request_id_of(&swap.load().spec);
-                        announce(bytes);
+                        let trust = sig.as_deref().map_or_else(String::new, |s| {
+                            format!("signed by {}", trusted.signer(s))
+                        });
+                        announce(Served { bytes, sig, trust });
                         PushNote::Accepted {
                             version: *version,
                             request_id,
@@ -719,9 +765,12 @@ fn run_typed<T: Real>(
             let mut o = c.on_meas(clock(), &meas, out.pred.as_ref());
             let mut go_ahead = o.cognitive.take();
             publish(o)?;
-            // Lockstep: plant time stands still while the trainer works; the node still
-            // hears the trainer and the pushes, and its clock times the training out. This
-            // sample's events go out now, marked as not the go-ahead; the go-ahead follows.
+            // Lockstep: plant time stands still while the trainer works, however long it
+            // takes; the node still hears the trainer and the pushes, and gives up only on a
+            // trainer that shows no progress. This sample's events go out now, marked as not
+            // the go-ahead; the go-ahead follows. The held mark goes out again every few
+            // seconds, so that the plant knows the twin is alive (and waits) while it holds.
+            let mut still_held = None;
             if c.holds_clock()
                 && let Some(g) = go_ahead.as_mut()
             {
@@ -731,8 +780,11 @@ fn run_typed<T: Real>(
                     .put(&now)
                     .context("publishing twin/cognitive")?;
                 g.events.clear();
+                now.events.clear();
+                still_held = Some(now);
             }
             let mut held = false;
+            let mut beat = Instant::now();
             while cog.as_ref().is_some_and(Cognition::holds_clock)
                 && !shutdown.load(Ordering::SeqCst)
             {
@@ -740,6 +792,12 @@ fn run_typed<T: Real>(
                 drain_notes(&mut cog)?;
                 if let Some(c) = cog.as_mut().filter(|c| c.holds_clock()) {
                     publish(c.tick(clock()))?;
+                }
+                if beat.elapsed() >= HELD_CLOCK_BEAT
+                    && let Some(h) = &still_held
+                {
+                    beat = Instant::now();
+                    cognitive_pub.put(h).context("publishing twin/cognitive")?;
                 }
                 std::thread::sleep(Duration::from_millis(20));
             }

@@ -218,6 +218,7 @@ fn dashboard_in_a_real_browser() {
     let key = bus::signing::SigningKey::from_bytes(&[7; 32]);
     let trusted = dir.path().join("trainer.pub.pem");
     bus::signing::write_key_pair(&key, &dir.path().join("trainer.key.pem"), &trusted).unwrap();
+    bus::signing::sign_file(&model, &key).unwrap();
 
     let mut plant_proc = plant(zport);
     let _twin = spawn(

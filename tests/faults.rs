@@ -111,7 +111,9 @@ fn bad_posterior_at_start(dir: &Path) -> Row {
         let path = dir.join(name);
         std::fs::write(&path, bytes).unwrap();
         let start = Instant::now();
+        // Let in unsigned: this is about a file that does not parse.
         let out = Command::new(env!("CARGO_BIN_EXE_twin"))
+            .arg("--unsigned-model")
             .arg("--model")
             .arg(&path)
             .args(["--connect", "tcp/127.0.0.1:9", "--state-dir"])
@@ -155,6 +157,7 @@ fn kill_during_hot_swap(dir: &Path) -> Row {
     let state = dir.join("state");
     let trusted = dir.join("trainer.pub.pem");
     write_key_pair(&key(), &dir.join("trainer.key.pem"), &trusted).unwrap();
+    bus::signing::sign_file(&model, &key()).unwrap();
     let ep = format!("tcp/127.0.0.1:{port}");
     let _plant = plant(&[
         "--speed",
@@ -329,6 +332,7 @@ fn router_restart(dir: &Path) -> Row {
     let port = free_port().unwrap();
     let keys = dir.join("keys");
     let w = init(&InitArgs {
+        sign_models: vec![],
         dir: keys.clone(),
         endpoint: format!("tls/127.0.0.1:{port}"),
         force: false,
@@ -351,6 +355,11 @@ fn router_restart(dir: &Path) -> Row {
     ]);
     let model = dir.join("hub_model.safetensors");
     std::fs::write(&model, posterior_bytes(1)).unwrap();
+    bus::signing::sign_file(
+        &model,
+        &bus::signing::read_signing_key(&w.signing_key).unwrap(),
+    )
+    .unwrap();
     let cfg = TwinConfig {
         session: SessionConfig {
             config_file: Some(role_config_path(&keys, "twin")),
@@ -364,6 +373,7 @@ fn router_restart(dir: &Path) -> Row {
             ..TwinFileConfig::default()
         },
         trusted_keys: TrustedKeys::load(std::slice::from_ref(&w.trusted_key)).unwrap(),
+        unsigned_model: false,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let ready = Arc::new(AtomicBool::new(false));
@@ -414,8 +424,10 @@ fn router_restart(dir: &Path) -> Row {
     }
 }
 
-/// The trainer killed (SIGKILL) while it trains: the twin times out, says so on
-/// twin/cognitive, and keeps predicting throughout.
+/// The trainer killed (SIGKILL) while it trains: the twin keeps predicting, gives the request
+/// up once the trainer has shown no progress for `trainer_silence_s` (not after a fixed
+/// training time: issue #30), says so on twin/cognitive, and sends it again at once; a new
+/// trainer started meanwhile takes the retry.
 fn trainer_killed_during_training(dir: &Path) -> Row {
     use bus::msg::{Cognitive, CognitiveEvent, TrainerState, TrainerStatus};
     let port = free_port().unwrap();
@@ -438,17 +450,29 @@ fn trainer_killed_during_training(dir: &Path) -> Row {
     let cog = bus.subscribe::<Cognitive>(1 << 16).unwrap();
     let preds = bus.subscribe::<Pred>(1 << 20).unwrap();
     let trainer_status = bus.subscribe::<TrainerStatus>(1024).unwrap();
-    let timeout_s = 15.0;
+    // Room for a new trainer to import torch before the last retry (a loaded CI machine). The
+    // plant runs at 100 times real time, so plant time is no measure of the trainer here: its
+    // limit is out of the way.
+    let silence_s = 20.0;
+    // The model both start from, signed with the trainer's key (the operator trusts it).
+    let model = dir.join("model.safetensors");
+    std::fs::copy("models/default.safetensors", &model).unwrap();
+    bus::signing::sign_file(&model, &bus::signing::read_signing_key(&sk).unwrap()).unwrap();
     let twin_cfg = dir.join("twin.toml");
     std::fs::write(
         &twin_cfg,
-        format!("[cognitive.node]\ntraining_timeout_s = {timeout_s}\n"),
+        format!(
+            "[cognitive.node]\ntrainer_silence_s = {silence_s}\nsilence_retries = 2\n\
+             training_limit_plant_s = 1e9\n"
+        ),
     )
     .unwrap();
     let _twin = Daemon(
         Command::new(env!("CARGO_BIN_EXE_twin"))
             .arg("--twin-config")
             .arg(&twin_cfg)
+            .arg("--model")
+            .arg(&model)
             .arg("--trusted-key")
             .arg(&pk)
             .arg("--state-dir")
@@ -460,28 +484,33 @@ fn trainer_killed_during_training(dir: &Path) -> Row {
             .spawn()
             .unwrap(),
     );
-    let mut trainer = Daemon(
-        Command::new(gaslift_twin::common::python_interpreter(None))
-            .args([
-                "-m",
-                "offline_train",
-                "serve",
-                "--connect",
-                &ep,
-                "--site",
-                site,
-            ])
-            .args(["--config", "quick", "--signing-key"])
-            .arg(&sk)
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("starting the trainer (scripts/setup.sh makes .venv)"),
-    );
+    let trainer = || {
+        Daemon(
+            Command::new(gaslift_twin::common::python_interpreter(None))
+                .args([
+                    "-m",
+                    "offline_train",
+                    "serve",
+                    "--connect",
+                    &ep,
+                    "--site",
+                    site,
+                ])
+                .args(["--config", "quick", "--signing-key"])
+                .arg(&sk)
+                .arg("--model")
+                .arg(&model)
+                .current_dir(env!("CARGO_MANIFEST_DIR"))
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("starting the trainer (scripts/setup.sh makes .venv)"),
+        )
+    };
+    let mut first = trainer();
     let start = Instant::now();
-    loop {
+    let (first_id, first_request) = loop {
         assert!(
             start.elapsed() < Duration::from_secs(240),
             "the trainer never took a request"
@@ -489,35 +518,59 @@ fn trainer_killed_during_training(dir: &Path) -> Row {
         if let Some(st) = trainer_status.recv_timeout(Duration::from_millis(200))
             && st.state == TrainerState::Accepted
         {
-            break;
+            break (st.trainer_id, st.request_id.unwrap_or_default());
         }
-    }
-    let _ = trainer.0.kill();
-    let _ = trainer.0.wait();
+    };
+    let _ = first.0.kill();
+    let _ = first.0.wait();
     let killed = Instant::now();
+    let _second = trainer();
     while preds.try_recv().is_some() {}
     let mut during = 0u64;
-    let said = loop {
+    let mut said = None;
+    // The retry, taken by the new trainer: (its id, the request, seconds after the kill).
+    let mut retried = None;
+    while said.is_none() || retried.is_none() {
         assert!(
-            killed.elapsed() < Duration::from_secs_f64(timeout_s + 60.0),
-            "the twin never said the training timed out"
+            killed.elapsed() < Duration::from_secs_f64(4.0 * silence_s + 60.0),
+            "after the kill: gave up {said:?}, retry taken {retried:?}"
         );
         while preds.try_recv().is_some() {
             during += 1;
         }
+        while let Some(st) = trainer_status.try_recv() {
+            if st.state == TrainerState::Accepted && st.trainer_id != first_id {
+                retried = Some((
+                    st.trainer_id,
+                    st.request_id.unwrap_or_default(),
+                    killed.elapsed().as_secs_f64(),
+                ));
+            }
+        }
         let Some(c) = cog.recv_timeout(Duration::from_millis(100)) else {
             continue;
         };
-        if let Some(reason) = c.events.iter().find_map(|e| match e {
-            CognitiveEvent::Transition { reason, .. } if reason.contains("timed out") => {
-                Some(reason.clone())
-            }
-            _ => None,
-        }) {
-            break reason;
+        if said.is_none()
+            && let Some(reason) = c.events.iter().find_map(|e| match e {
+                CognitiveEvent::Transition { reason, .. } if reason.contains("no progress") => {
+                    Some(reason.clone())
+                }
+                _ => None,
+            })
+        {
+            said = Some((reason, killed.elapsed().as_secs_f64()));
         }
-    };
-    let waited = killed.elapsed().as_secs_f64();
+    }
+    let (said, waited) = said.unwrap();
+    let (second_id, retry, taken_s) = retried.unwrap();
+    // Given up on after the stated silence, not before, and not much after (the last progress
+    // heartbeat came at most a status interval before the kill).
+    assert!(
+        (silence_s - 3.0..silence_s + 10.0).contains(&waited),
+        "gave up {waited:.1} s after the kill: {said}"
+    );
+    assert!(said.contains("sent again"), "{said}");
+    assert_ne!(retry, first_request, "the new trainer took the old request");
     let mut after = 0u64;
     let t = Instant::now();
     while t.elapsed() < Duration::from_secs(3) {
@@ -530,10 +583,10 @@ fn trainer_killed_during_training(dir: &Path) -> Row {
         "predictions stopped ({during} during, {after} after)"
     );
     Row {
-        fault: "trainer killed (SIGKILL) while training",
-        expected: "the twin times out, says so on twin/cognitive, and keeps predicting",
+        fault: "trainer killed (SIGKILL) while training, a new one started",
+        expected: "the twin gives up after trainer_silence_s without progress, sends the request again at once, keeps predicting; the new trainer takes it",
         observed: format!(
-            "after {waited:.1} s: \"{}\"; {during} predictions while it waited, {after} in the next 3 s",
+            "gave up after {waited:.1} s: \"{}\"; {second_id} took {retry} {taken_s:.1} s after the kill; {during} predictions meanwhile, {after} in the next 3 s",
             said.chars().take(140).collect::<String>()
         ),
     }

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
+use gaslift_twin::scenario_report::Scorecard;
 use gaslift_twin::scenario_run::{ScenarioArgs, run_scenario};
 
 #[test]
@@ -164,7 +165,9 @@ fn without_twin_run_id(s: &str) -> String {
 /// rig. The twin must detect the drift, name well 1, have a new posterior swapped in, and
 /// cover the plant again, with the frozen model clearly worse after the fault. The same run
 /// with the plant's ground truth on the bus gives the same twin output, sample for sample:
-/// nothing in the loop reads it.
+/// nothing in the loop reads it. That second run's trainer is also slowed on purpose (issue
+/// #30: 20 s more at every stage, its retraining past the 120 s that once cut it off), and
+/// lockstep waits for it: the same triggers, names, swaps and coverage, to the digit.
 #[test]
 fn scenario1_detects_identifies_retrains_and_recovers() {
     let dir = tempfile::tempdir().unwrap();
@@ -227,9 +230,41 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         sensors_only: false,
         site: "scenario1truth".into(),
         out: dir.path().join("truth"),
+        trainer_stage_delay_s: Some(20.0),
         ..args.clone()
     };
-    run_scenario(&with_truth, Arc::new(AtomicBool::new(false))).unwrap();
+    let slow = run_scenario(&with_truth, Arc::new(AtomicBool::new(false))).unwrap();
+    let fast_training = out.summary.trainings.first().and_then(|t| t.wall_s);
+    let slow_training = slow.summary.trainings.first().and_then(|t| t.wall_s);
+    assert!(
+        slow_training.is_some_and(|w| w > 120.0) && fast_training.is_some_and(|w| w < 120.0),
+        "trainings: {:?} vs slowed {:?}",
+        out.summary.trainings,
+        slow.summary.trainings
+    );
+    assert!(slow.summary.trainings[0].heartbeats > 30);
+    assert_eq!(slow.summary.limits_reached, Vec::<String>::new());
+    let s = &slow.scorecard;
+    assert_eq!(
+        (
+            s.false_triggers,
+            s.retrain_requests,
+            &s.identified,
+            s.detection_delay_s,
+            s.recovery_time_s
+        ),
+        (
+            c.false_triggers,
+            c.retrain_requests,
+            &c.identified,
+            c.detection_delay_s,
+            c.recovery_time_s
+        )
+    );
+    let swaps =
+        |c: &Scorecard| -> Vec<(u64, f64)> { c.swaps.iter().map(|w| (w.version, w.t_s)).collect() };
+    assert_eq!(swaps(s), swaps(c));
+    assert_eq!(s.coverage_after_swap, c.coverage_after_swap);
     let (rows_a, events_a) = twin_output(&dir.path().join("run"));
     let (rows_b, events_b) = twin_output(&dir.path().join("truth"));
     assert_eq!(rows_a.len(), rows_b.len());

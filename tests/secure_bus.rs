@@ -110,6 +110,7 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
     let port = free_port().unwrap();
     let endpoint = format!("tls/127.0.0.1:{port}");
     let w = init(&InitArgs {
+        sign_models: vec![],
         dir: dir.clone(),
         endpoint: endpoint.clone(),
         force: false,
@@ -159,6 +160,7 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
     let model = tmp.path().join("v1.safetensors");
     std::fs::write(&model, posterior_bytes(1)).unwrap();
     let trusted = TrustedKeys::load(std::slice::from_ref(&w.trusted_key)).unwrap();
+    bus::signing::sign_file(&model, &read_signing_key(&w.signing_key).unwrap()).unwrap();
     let cfg = TwinConfig {
         session: SessionConfig {
             config_file: Some(role_config_path(&dir, "twin")),
@@ -172,6 +174,7 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
             ..TwinFileConfig::default()
         },
         trusted_keys: trusted,
+        unsigned_model: false,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let ready = Arc::new(AtomicBool::new(false));

@@ -151,6 +151,8 @@ fn dashboard_and_twin_before_the_plant_and_after_its_restart() {
             ep.clone(),
             "--site".into(),
             "order".into(),
+            // Not about trust: the shipped model, unsigned, let in by name.
+            "--unsigned-model".into(),
             "--state-dir".into(),
             dir.path().join("state").display().to_string(),
         ],
@@ -217,6 +219,8 @@ fn sigterm_stops_the_daemons_as_ctrl_c_does() {
             format!("tcp/127.0.0.1:{}", free_port().unwrap()),
             "--site".into(),
             "order".into(),
+            // Not about trust: the shipped model, unsigned, let in by name.
+            "--unsigned-model".into(),
             "--state-dir".into(),
             dir.path().join("waiting").display().to_string(),
         ],
@@ -234,6 +238,8 @@ fn sigterm_stops_the_daemons_as_ctrl_c_does() {
             ep,
             "--site".into(),
             "order".into(),
+            // Not about trust: the shipped model, unsigned, let in by name.
+            "--unsigned-model".into(),
             "--state-dir".into(),
             dir.path().join("state").display().to_string(),
         ],

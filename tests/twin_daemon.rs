@@ -100,7 +100,10 @@ fn posterior_bytes(v: u64) -> Vec<u8> {
     to_safetensors(&p, &spec).unwrap()
 }
 
+/// The twin's settings here; it signs `model` with the test key, as an operator who trusts
+/// the file would.
 fn twin_config(port: u16, site: &str, model: &Path, state: Option<&Path>) -> TwinConfig {
+    bus::signing::sign_file(model, &key()).unwrap();
     TwinConfig {
         session: SessionConfig::spoke_to_port(port),
         site: site.into(),
@@ -114,6 +117,7 @@ fn twin_config(port: u16, site: &str, model: &Path, state: Option<&Path>) -> Twi
             ..TwinFileConfig::default()
         },
         trusted_keys: TrustedKeys::from_keys([key().verifying_key()]),
+        unsigned_model: false,
     }
 }
 
@@ -493,6 +497,7 @@ fn killed_twin_resumes_the_last_accepted_version_and_a_plant_restart_is_a_gap() 
     let state = dir.path().join("state");
     std::fs::write(&model, posterior_bytes(1)).unwrap();
     let trusted = trusted_key_file(dir.path());
+    bus::signing::sign_file(&model, &key()).unwrap();
     let spawn_twin = || {
         Daemon(
             Command::new(env!("CARGO_BIN_EXE_twin"))

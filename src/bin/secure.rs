@@ -25,6 +25,9 @@ fn main() -> ExitCode {
                     w.signing_key.display(),
                     w.trusted_key.display()
                 );
+                for s in &w.signed_models {
+                    println!("  signed with the trainer key: {}", s.display());
+                }
                 ExitCode::SUCCESS
             }
             Err(e) => report_error(&e),

@@ -60,6 +60,11 @@ pub struct DashArgs {
     /// Window of plant time kept and shown [s] (overrides the config file).
     #[arg(long, value_name = "S")]
     pub window_s: Option<f64>,
+    /// PEM ed25519 public key a posterior announcement must be signed by to be shown as the
+    /// posterior in force; repeat for several [default: state/keys/trainer.pub.pem when it
+    /// exists].
+    #[arg(long = "trusted-key", value_name = "FILE")]
+    pub trusted_keys: Vec<PathBuf>,
 }
 
 /// The `config/dash.toml` settings; every field has a default.
@@ -137,6 +142,8 @@ pub struct DashConfig {
     pub session: SessionConfig,
     pub site: String,
     pub settings: DashFileConfig,
+    /// Whose signatures make an announced posterior the one the provenance panel shows.
+    pub trusted_keys: bus::signing::TrustedKeys,
 }
 
 impl DashConfig {
@@ -156,6 +163,7 @@ impl DashConfig {
             session: args.common.session(),
             site: args.common.site.clone(),
             settings,
+            trusted_keys: crate::trust::load_trusted(&args.trusted_keys)?,
         })
     }
 }
@@ -193,6 +201,7 @@ pub(crate) struct Shared {
     cmd_pub: OnceLock<bus::Publisher<PlantCmd>>,
     controls_enabled: bool,
     settings: DashFileConfig,
+    trusted: bus::signing::TrustedKeys,
 }
 
 fn unix_ms() -> u64 {
@@ -208,8 +217,8 @@ impl Shared {
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Handle one sample from `gaslift/<site>/**`.
-    fn on_sample(&self, key: &str, payload: &[u8]) {
+    /// Handle one sample from `gaslift/<site>/**` (`attachment`: a posterior's signature).
+    fn on_sample(&self, key: &str, payload: &[u8], attachment: Option<&[u8]>) {
         self.messages.fetch_add(1, Ordering::Relaxed);
         let Some(topic) = self.keys.topic_of(key) else {
             return;
@@ -253,21 +262,28 @@ impl Shared {
                 ),
                 None => (None, Vec::new()),
             },
-            "twin/posterior" => match read_posterior_header(payload) {
-                Ok(info) => {
-                    d.count(key, None);
-                    (None, inner.window.on_posterior(info, unix_ms()))
+            // Shown as the posterior in force only when its signature verifies: a forged
+            // announcement is counted as refused (the panel's counters) and shown nowhere.
+            "twin/posterior" => {
+                match crate::trust::check_announcement(&self.trusted, payload, attachment).and_then(
+                    |signer| {
+                        read_posterior_header(payload)
+                            .map(|info| (info, signer))
+                            .map_err(|e| e.to_string())
+                    },
+                ) {
+                    Ok((mut info, signer)) => {
+                        d.count(key, None);
+                        info.signature = format!("{signer}; verified by the dashboard");
+                        (None, inner.window.on_posterior(info, unix_ms()))
+                    }
+                    Err(e) => {
+                        tracing::warn!("dash: {e}");
+                        d.count(key, Some(&DecodeError::Malformed { detail: e }));
+                        (None, Vec::new())
+                    }
                 }
-                Err(e) => {
-                    d.count(
-                        key,
-                        Some(&DecodeError::Malformed {
-                            detail: e.to_string(),
-                        }),
-                    );
-                    (None, Vec::new())
-                }
-            },
+            }
             // Commands, forecasts and DoE traffic are not shown; the recorder keeps them.
             _ => (None, Vec::new()),
         };
@@ -359,7 +375,8 @@ fn connect_bus(
             .callback(move |sample| {
                 let key = sample.key_expr().as_str().to_string();
                 let bytes = sample.payload().to_bytes();
-                shared.on_sample(&key, &bytes);
+                let att = sample.attachment().map(|a| a.to_bytes());
+                shared.on_sample(&key, &bytes, att.as_deref());
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("subscribing to {all}: {e}"))?
@@ -404,6 +421,7 @@ pub fn run_dash(
         cmd_pub: OnceLock::new(),
         controls_enabled,
         settings: config.settings.clone(),
+        trusted: config.trusted_keys.clone(),
     });
     // The bus on a thread of its own: a spoke's open waits for the hub, and the page must be
     // served (saying "waiting for the bus") meanwhile. zenoh reconnects it after a hub restart.

@@ -73,6 +73,9 @@ pub struct PosteriorInfo {
     pub since_x: f64,
     /// Wall-clock time it was first seen serving [ms since the Unix epoch].
     pub since_unix_ms: u64,
+    /// Who signed it and who checked: the dashboard for an announcement it verified, the
+    /// twin's word for what only `twin/status` told; empty when unknown.
+    pub signature: String,
 }
 
 /// Why announced posterior bytes could not be read.
@@ -149,6 +152,7 @@ pub fn read_posterior_header(bytes: &[u8]) -> Result<PosteriorInfo, PosteriorHea
             .unwrap_or(serde_json::Value::Null),
         since_x: 0.0,
         since_unix_ms: 0,
+        signature: String::new(),
     })
 }
 
@@ -563,6 +567,7 @@ impl Window {
                 provenance: serde_json::Value::Null,
                 since_x: 0.0,
                 since_unix_ms: 0,
+                signature: String::new(),
             };
             out = self.on_posterior(info, now_unix_ms);
         }
@@ -581,6 +586,7 @@ impl Window {
                 provenance: sum.provenance.clone(),
                 since_x: p.since_x,
                 since_unix_ms: p.since_unix_ms,
+                signature: format!("{}, as the twin reports it", sum.signature),
             };
             out.extend(self.on_posterior(info, now_unix_ms));
         }
@@ -707,6 +713,7 @@ mod tests {
             dtype: "F32".into(),
             targets: vec!["well1.q_l_lpm".into()],
             provenance: serde_json::json!({"retrain_request_id": "rq-1"}),
+            signature: "signed by key 0707…".into(),
         };
         let out = w.on_twin_status(status(Some(sum)), 2);
         let p = w.posterior.as_ref().unwrap();
@@ -770,6 +777,7 @@ mod tests {
             provenance: serde_json::Value::Null,
             since_x: 0.0,
             since_unix_ms: 0,
+            signature: String::new(),
         };
         let out = w.on_posterior(info(1), 10);
         assert_eq!(out.len(), 1);

@@ -391,6 +391,7 @@ function redrawPanels() {
   text("post-k", po ? po.k : "–");
   text("post-dtype", po?.dtype || "–");
   text("post-since", po ? `x = ${fmtT(po.since_x)} s (${new Date(po.since_unix_ms).toISOString().slice(11, 19)} UTC)` : "–");
+  text("post-sig", po?.signature || "–");
   text("post-prov", po ? JSON.stringify(po.provenance, null, 1) : "–");
   text("node-state", st.nodeState ?? "–");
   text("node-source", st.source ? `${st.source.variable} = ${fmt(st.source.estimate, 4)} (well ${st.source.well}, x = ${fmtT(st.source.x)} s)` : "none");

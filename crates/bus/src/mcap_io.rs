@@ -55,6 +55,10 @@ pub struct RecorderOptions {
     pub chunk_size: u64,
     /// Queue between the zenoh callback and the writer thread [messages].
     pub queue: usize,
+    /// The keys a posterior announced on `twin/posterior` must be signed by: each one is
+    /// recorded whatever it is (the recording is the evidence), and the file's metadata says
+    /// which verified and which did not. `None`: not checked, and the metadata says so.
+    pub trusted: Option<crate::signing::TrustedKeys>,
 }
 
 impl RecorderOptions {
@@ -65,6 +69,7 @@ impl RecorderOptions {
             flush_every: Duration::from_secs(1),
             chunk_size: 1 << 20,
             queue: 65_536,
+            trusted: None,
         }
     }
 }
@@ -85,6 +90,21 @@ pub struct RecordSummary {
     /// `plant/meas` seq recorded: samples after it may be missing (or the recording stopped
     /// first, as a Ctrl-C does).
     pub unfinished: Vec<(String, u64)>,
+    /// Every posterior announced on `twin/posterior`, with its signature check.
+    pub posteriors: Vec<PosteriorCheck>,
+}
+
+/// One announced posterior as the recorder checked it (the file's `gaslift.recorder`
+/// metadata, `posteriors`).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct PosteriorCheck {
+    /// When it arrived [ns since the Unix epoch] (the message's log time).
+    pub log_time_ns: u64,
+    pub bytes: usize,
+    /// "signed by key …", "REFUSED: …", or "not checked".
+    pub verdict: String,
+    /// The signature document it carried (the announcement's attachment), if any.
+    pub signature: Option<String>,
 }
 
 impl RecordSummary {
@@ -193,6 +213,7 @@ struct Received {
     key: String,
     encoding: String,
     payload: Vec<u8>,
+    attachment: Option<Vec<u8>>,
     log_time_ns: u64,
 }
 
@@ -224,6 +245,7 @@ pub fn record(
                 key: sample.key_expr().as_str().to_string(),
                 encoding: sample.encoding().to_string(),
                 payload: sample.payload().to_bytes().into_owned(),
+                attachment: sample.attachment().map(|a| a.to_bytes().into_owned()),
                 log_time_ns: now_ns(),
             };
             // Blocking send: when the disk falls behind, back-pressure the bus rather than
@@ -263,6 +285,7 @@ pub struct McapRecorder {
     summary: RecordSummary,
     seqs: SeqTracker,
     dirty: bool,
+    trusted: Option<crate::signing::TrustedKeys>,
 }
 
 impl std::fmt::Debug for McapRecorder {
@@ -302,7 +325,48 @@ impl McapRecorder {
             summary: RecordSummary::default(),
             seqs: SeqTracker::default(),
             dirty: false,
+            trusted: None,
         })
+    }
+
+    /// Check every announced posterior's signature against `trusted` (see
+    /// [`RecorderOptions::trusted`]).
+    pub fn with_trusted(mut self, trusted: Option<crate::signing::TrustedKeys>) -> Self {
+        self.trusted = trusted;
+        self
+    }
+
+    /// [`McapRecorder::write`] of a sample that carried an attachment: a posterior's signature
+    /// is checked and listed in the metadata.
+    pub fn write_attached(
+        &mut self,
+        key: &str,
+        zenoh_encoding: &str,
+        payload: &[u8],
+        attachment: Option<&[u8]>,
+        log_time_ns: u64,
+    ) -> Result<(), BusError> {
+        if self.keys.topic_of(key) == Some("twin/posterior") {
+            let verdict = match &self.trusted {
+                None => "not checked (the recorder was given no trusted key)".to_string(),
+                Some(t) => match t.verify(payload, attachment) {
+                    Ok(()) => format!("signed by {}", t.signer(attachment.unwrap_or_default())),
+                    Err(e) => {
+                        tracing::warn!(
+                            "recording a posterior announcement that does not verify: {e}"
+                        );
+                        format!("REFUSED: {e}")
+                    }
+                },
+            };
+            self.summary.posteriors.push(PosteriorCheck {
+                log_time_ns,
+                bytes: payload.len(),
+                verdict,
+                signature: attachment.map(|a| String::from_utf8_lossy(a).into_owned()),
+            });
+        }
+        self.write(key, zenoh_encoding, payload, log_time_ns)
     }
 
     fn mcap_err(&self, source: mcap::McapError) -> BusError {
@@ -428,6 +492,10 @@ impl McapRecorder {
                         "missed_samples".to_string(),
                         serde_json::to_string(&self.summary.misses).unwrap_or_default(),
                     ),
+                    (
+                        "posteriors".to_string(),
+                        serde_json::to_string(&self.summary.posteriors).unwrap_or_default(),
+                    ),
                 ]),
             })
             .map_err(|e| self.mcap_err(e))?;
@@ -532,7 +600,8 @@ fn write_loop(
     shutdown: &AtomicBool,
     progress: &std::sync::Mutex<Option<RecorderProgress>>,
 ) -> Result<RecordSummary, BusError> {
-    let mut rec = McapRecorder::create(&opts.out, keys, opts.chunk_size)?;
+    let mut rec =
+        McapRecorder::create(&opts.out, keys, opts.chunk_size)?.with_trusted(opts.trusted.clone());
     let mut last_flush = Instant::now();
     let tick = opts.flush_every.min(Duration::from_millis(100));
     // Progress for the plant's end-of-run wait: written when idle and at each flush, not per
@@ -545,7 +614,13 @@ fn write_loop(
     };
     loop {
         match rx.recv_timeout(tick) {
-            Ok(m) => rec.write(&m.key, &m.encoding, &m.payload, m.log_time_ns)?,
+            Ok(m) => rec.write_attached(
+                &m.key,
+                &m.encoding,
+                &m.payload,
+                m.attachment.as_deref(),
+                m.log_time_ns,
+            )?,
             Err(RecvTimeoutError::Timeout) => tell(&rec),
             Err(RecvTimeoutError::Disconnected) => break,
         }
@@ -557,7 +632,13 @@ fn write_loop(
         if shutdown.load(Ordering::SeqCst) {
             // Drain what already arrived, then close.
             while let Ok(m) = rx.try_recv() {
-                rec.write(&m.key, &m.encoding, &m.payload, m.log_time_ns)?;
+                rec.write_attached(
+                    &m.key,
+                    &m.encoding,
+                    &m.payload,
+                    m.attachment.as_deref(),
+                    m.log_time_ns,
+                )?;
             }
             break;
         }

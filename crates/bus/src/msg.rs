@@ -931,6 +931,10 @@ pub struct TrainerStatus {
     /// Wall time from taking the request to this message [s].
     #[serde(default)]
     pub wall_s: Option<f64>,
+    /// Work done on the request so far (`progress`): stages, epochs and sampler iterations
+    /// counted together. A count that grows tells a slow trainer from a stuck one.
+    #[serde(default)]
+    pub steps: Option<u64>,
 }
 
 /// States of a [`TrainerStatus`].
@@ -941,6 +945,9 @@ pub enum TrainerState {
     Ready,
     /// Took the request and is training.
     Accepted,
+    /// Still training the request: a heartbeat every `[service] heartbeat_s`, with the stage in
+    /// `detail` and the work done so far in `steps`.
+    Progress,
     /// The twin accepted the new posterior.
     Pushed,
     /// Gave up on the request (`detail` says why, including a rejection by the twin).
@@ -950,7 +957,7 @@ pub enum TrainerState {
 bus_message!(
     TrainerStatus,
     "gaslift.TrainerStatus",
-    1,
+    2,
     "trainer/status",
     |s, c| {
         c.o(|| "wall_s".into(), s.wall_s);
@@ -1041,6 +1048,9 @@ pub struct PosteriorSummary {
     /// The spec's free-form `provenance` (training data, sampler, seed, diagnostics,
     /// `retrain_request_id`), untouched.
     pub provenance: serde_json::Value,
+    /// How the twin trusted it: "signed by key …", or "UNSIGNED: …" for a model file let in
+    /// with `--unsigned-model`.
+    pub signature: String,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1184,7 +1194,7 @@ impl LatencyStats {
 bus_message!(
     TwinStatus,
     "gaslift.TwinStatus",
-    1,
+    2,
     "twin/status",
     |s, c| {
         let l = &s.step_latency;

@@ -155,6 +155,93 @@ impl TrustedKeys {
     }
 }
 
+impl TrustedKeys {
+    /// Which trusted key made `sig` (a signature that [`TrustedKeys::verify`] accepted): the
+    /// start of its hex and the file it came from, for a status line.
+    pub fn signer(&self, sig: &[u8]) -> String {
+        let Ok(s) = PosteriorSignature::from_json(sig) else {
+            return "unreadable signature".into();
+        };
+        let short = &s.public_key[..16.min(s.public_key.len())];
+        match self
+            .keys
+            .iter()
+            .find(|(k, _)| hex(k.as_bytes()) == s.public_key)
+        {
+            Some((_, path)) if !path.as_os_str().is_empty() => {
+                format!("key {short}… ({})", path.display())
+            }
+            _ => format!("key {short}…"),
+        }
+    }
+}
+
+/// Write `<path>.sig`, the signature of the file's bytes by `key` (what
+/// `python -m offline_train sign` writes); returns its path.
+pub fn sign_file(path: &Path, key: &SigningKey) -> Result<PathBuf, BusError> {
+    let io = |p: &Path, e: std::io::Error| BusError::Config {
+        reason: format!("{}: {e}", p.display()),
+    };
+    let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
+    let out = sig_path(path);
+    std::fs::write(&out, PosteriorSignature::sign(&bytes, key).to_json())
+        .map_err(|e| io(&out, e))?;
+    Ok(out)
+}
+
+/// A posterior file a daemon starts from (`--model`), with its signature: the start of the
+/// chain of trust, held to the same rule as a push.
+#[derive(Debug, Clone)]
+pub struct StartModel {
+    pub bytes: Vec<u8>,
+    /// The `.sig` document beside the file; `None` only for a file let in unsigned.
+    pub sig: Option<Vec<u8>>,
+    /// How it was trusted, for the daemon's status: "signed by key …", or "UNSIGNED …".
+    pub trust: String,
+}
+
+/// Read `path` and its `<path>.sig`, which must verify under `trusted`; with `allow_unsigned`
+/// (a flag the operator names, `--unsigned-model`) a missing or failing signature is let in
+/// and the returned `trust` says so.
+pub fn read_start_model(
+    path: &Path,
+    trusted: &TrustedKeys,
+    allow_unsigned: bool,
+) -> Result<StartModel, BusError> {
+    let bytes = std::fs::read(path).map_err(|e| BusError::Config {
+        reason: format!("the model {}: {e}", path.display()),
+    })?;
+    let sp = sig_path(path);
+    let checked = std::fs::read(&sp)
+        .map_err(|e| format!("{}: {e}", sp.display()))
+        .and_then(|sig| {
+            trusted
+                .verify(&bytes, Some(&sig))
+                .map(|()| sig)
+                .map_err(|e| format!("{}: {e}", sp.display()))
+        });
+    match checked {
+        Ok(sig) => Ok(StartModel {
+            trust: format!("signed by {}", trusted.signer(&sig)),
+            sig: Some(sig),
+            bytes,
+        }),
+        Err(e) if allow_unsigned => Ok(StartModel {
+            bytes,
+            sig: None,
+            trust: format!("UNSIGNED: started with --unsigned-model ({e})"),
+        }),
+        Err(e) => Err(BusError::Config {
+            reason: format!(
+                "the model {} is not signed by a trusted key: {e}; sign it \
+                 (`secure init` signs the shipped models; `python -m offline_train sign FILE`) \
+                 or start with --unsigned-model",
+                path.display()
+            ),
+        }),
+    }
+}
+
 /// A fresh signing key from the OS's randomness.
 pub fn generate_key() -> SigningKey {
     let mut seed = [0u8; 32];
@@ -300,5 +387,44 @@ mod tests {
         );
         let e = read_signing_key(&pk).unwrap_err().to_string();
         assert!(e.contains("k.pub.pem"), "{e}");
+    }
+
+    #[test]
+    fn a_start_model_needs_its_signature_or_the_named_opt_out() {
+        let dir = tempfile::tempdir().unwrap();
+        let (k, other) = (generate_key(), generate_key());
+        let trusted = TrustedKeys::from_keys([k.verifying_key()]);
+        let model = dir.path().join("m.safetensors");
+        std::fs::write(&model, b"posterior").unwrap();
+        let refuse = |why: &str| {
+            let e = read_start_model(&model, &trusted, false)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("m.safetensors") && e.contains(why), "{e}");
+            let m = read_start_model(&model, &trusted, true).unwrap();
+            assert!(
+                m.sig.is_none() && m.trust.starts_with("UNSIGNED"),
+                "{}",
+                m.trust
+            );
+        };
+        refuse("m.safetensors.sig");
+        let sig = sig_path(&model);
+        std::fs::write(
+            &sig,
+            PosteriorSignature::sign(b"posterior", &other).to_json(),
+        )
+        .unwrap();
+        refuse("untrusted key");
+        std::fs::write(&sig, PosteriorSignature::sign(b"another", &k).to_json()).unwrap();
+        refuse("bad signature");
+        std::fs::write(&sig, PosteriorSignature::sign(b"posterior", &k).to_json()).unwrap();
+        let m = read_start_model(&model, &trusted, false).unwrap();
+        assert_eq!(m.bytes, b"posterior");
+        assert!(
+            m.sig.is_some() && m.trust.starts_with("signed by key"),
+            "{}",
+            m.trust
+        );
     }
 }

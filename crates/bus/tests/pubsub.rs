@@ -245,7 +245,7 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
         a,
         b,
         TwinStatus {
-            schema_version: 1,
+            schema_version: bus::msg::TwinStatus::SCHEMA_VERSION,
             twin_run_id: "t".into(),
             plant_run_id: "r".into(),
             seq: 9,
@@ -262,6 +262,7 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
                 dtype: "F64".into(),
                 targets: vec!["well1.q_l_lpm".into()],
                 provenance: serde_json::json!({"sampler": "test"}),
+                signature: "signed by key 0a1b…".into(),
             }),
         },
     );

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 import queue
+import shutil
 import signal
 import socket
 import subprocess
@@ -422,13 +423,48 @@ def key_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return d / "trainer.key.pem"
 
 
+@pytest.fixture(scope="module")
+def signed_model(key_path: Path) -> Path:
+    """The shipped model, copied and signed with the trainer's key (what `secure init` does)."""
+    out = key_path.parent / "model.safetensors"
+    shutil.copyfile(MODEL, out)
+    signing.sign_file(out, signing.load_key(key_path))
+    return out
+
+
+def test_the_start_model_needs_a_trusted_signature_or_the_named_opt_out(
+    quick: serve.OnlineConfig, key_path: Path, signed_model: Path, tmp_path: Path
+) -> None:
+    bare = tmp_path / "bare.safetensors"
+    shutil.copyfile(MODEL, bare)
+    with pytest.raises(ValueError, match=r"bare\.safetensors\.sig.*--unsigned-model"):
+        serve.Service("tcp/127.0.0.1:1", "lab", bare, quick, signing_key=key_path)
+    # Signed, but by a key the trainer does not trust.
+    other = signing.generate(tmp_path / "o.key.pem", tmp_path / "o.pub.pem")
+    signing.sign_file(bare, other)
+    with pytest.raises(ValueError, match="untrusted key"):
+        serve.Service("tcp/127.0.0.1:1", "lab", bare, quick, signing_key=key_path)
+    # ... unless that key is named, or the opt-out is.
+    svc = serve.Service(
+        "tcp/127.0.0.1:1", "lab", bare, quick, signing_key=key_path, trusted_keys=[tmp_path / "o.pub.pem"]
+    )
+    assert svc._current == bare.read_bytes()
+    bare.with_name(bare.name + ".sig").unlink()
+    svc = serve.Service("tcp/127.0.0.1:1", "lab", bare, quick, signing_key=key_path, unsigned_model=True)
+    assert "UNSIGNED" in svc._current_src
+    assert (
+        serve.Service("tcp/127.0.0.1:1", "lab", signed_model, quick, signing_key=key_path)._current
+        == MODEL.read_bytes()
+    )
+
+
 def test_service_needs_its_signing_key(quick: serve.OnlineConfig, tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=r"signing key .*nope\.pem.*secure -- init"):
         serve.Service("tcp/127.0.0.1:1", "lab", MODEL, quick, signing_key=tmp_path / "nope.pem")
 
 
-def test_queue_supersedes_and_reports_malformed(quick: serve.OnlineConfig, key_path: Path) -> None:
-    svc = serve.Service("tcp/127.0.0.1:1", "lab", MODEL, quick, progress=lambda _s: None, signing_key=key_path)
+def test_queue_supersedes_and_reports_malformed(quick: serve.OnlineConfig, key_path: Path, signed_model: Path) -> None:
+    svc = serve.Service("tcp/127.0.0.1:1", "lab", signed_model, quick, progress=lambda _s: None, signing_key=key_path)
 
     def sample(obj) -> SimpleNamespace:
         b = obj if isinstance(obj, bytes) else json.dumps(obj).encode()
@@ -498,8 +534,8 @@ class FakeTwin:
             out = {"status": "rejected", "reason": str(e) or type(e).__name__}
         query.reply(query.key_expr, json.dumps({"schema_version": 1, "outcome": out}))
 
-    def put(self, rel: str, payload: bytes) -> None:
-        self.session.put(f"gaslift/{self.site}/{rel}", payload)
+    def put(self, rel: str, payload: bytes, attachment: bytes | None = None) -> None:
+        self.session.put(f"gaslift/{self.site}/{rel}", payload, attachment=attachment)
 
     def wait(self, state: str, timeout: float = 120.0, request_id: str | None = None) -> msgs.TrainerStatus:
         end = time.monotonic() + timeout
@@ -519,25 +555,41 @@ class FakeTwin:
 
 
 def test_service_over_zenoh_reports_rejection_and_pushes(
-    quick: serve.OnlineConfig, parent: bytes, key_path: Path
+    quick: serve.OnlineConfig, parent: bytes, key_path: Path, signed_model: Path, tmp_path: Path
 ) -> None:
     site = f"svc{os.getpid()}"
     twin = FakeTwin(site, reject_first=True)
     lines: list[str] = []
-    svc = serve.Service(twin.endpoint, site, MODEL, quick, progress=lines.append, signing_key=key_path)
+    svc = serve.Service(twin.endpoint, site, signed_model, quick, progress=lines.append, signing_key=key_path)
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     try:
         ready = twin.wait("ready", 60)
         assert ready.trainer_id == f"trainer-{os.getpid()}" and ready.request_id is None
-        # The twin announces what it serves (here the same file, relabelled as version 3).
         hdr = json.loads(parent[8 : 8 + int.from_bytes(parent[:8], "little")])
-        spec = json.loads(hdr["__metadata__"]["spec"])
-        spec["version"] = 3
         tensors = st_load(parent)
         from safetensors.numpy import save
 
-        twin.put("twin/posterior", save(tensors, metadata={**hdr["__metadata__"], "spec": json.dumps(spec)}))
+        def relabelled(v: int) -> bytes:
+            spec = json.loads(hdr["__metadata__"]["spec"])
+            spec["version"] = v
+            return save(tensors, metadata={**hdr["__metadata__"], "spec": json.dumps(spec)})
+
+        # Announcements that must never become a parent (issue #28): unsigned, signed by a key
+        # the trainer does not trust, and a trusted signature over other bytes.
+        key = signing.load_key(key_path)
+        foreign = signing.generate(tmp_path / "f.key.pem", tmp_path / "f.pub.pem")
+        twin.put("twin/posterior", relabelled(7))
+        twin.put("twin/posterior", relabelled(8), signing.sign(relabelled(8), foreign))
+        v3 = relabelled(3)  # one serialisation: safetensors' header order is not deterministic
+        twin.put("twin/posterior", relabelled(9), signing.sign(v3, key))
+        refused = [twin.wait("failed", 30) for _ in range(3)]
+        assert all(r.request_id is None and "refused the posterior announced" in r.detail for r in refused)
+        reasons = " | ".join(r.detail for r in refused)
+        assert "unsigned" in reasons and "untrusted key" in reasons and "bad signature" in reasons, reasons
+        assert svc._current == MODEL.read_bytes()
+        # The twin announces what it serves, signed (here the same file, relabelled as version 3).
+        twin.put("twin/posterior", v3, signing.sign(v3, key))
         twin.put("twin/retrain", b'{"request_id": "bad/1", "wells": [1]}')
         failed = twin.wait("failed", 30, "bad/1")
         assert "malformed retrain request" in failed.detail and "missing field" in failed.detail
@@ -569,7 +621,17 @@ def test_cli_serve_exits_cleanly_on_sigterm(tmp_path: Path, key_path: Path) -> N
     proc = subprocess.Popen(
         [
             *(sys.executable, "-m", "offline_train", "serve"),
-            *("--connect", twin.endpoint, "--site", site, "--model", str(MODEL), "--config", "quick"),
+            *(
+                "--connect",
+                twin.endpoint,
+                "--site",
+                site,
+                "--model",
+                str(MODEL),
+                "--unsigned-model",
+                "--config",
+                "quick",
+            ),
             *("--signing-key", str(key_path)),
         ],
         cwd=tmp_path,
@@ -596,7 +658,9 @@ def test_turnaround_under_60_s(mode: str, tmp_path: Path, key_path: Path) -> Non
     site = f"ta{os.getpid()}"
     twin = FakeTwin(site)
     cfg = serve.load_config("online")
-    svc = serve.Service(twin.endpoint, site, MODEL, cfg, once=True, workdir=tmp_path, signing_key=key_path)
+    svc = serve.Service(
+        twin.endpoint, site, MODEL, cfg, once=True, workdir=tmp_path, signing_key=key_path, unsigned_model=True
+    )
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     try:

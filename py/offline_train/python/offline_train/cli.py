@@ -64,6 +64,24 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="zenoh JSON5 config (TLS, roles; docs/SECURITY.md) instead of --connect",
     )
+    q.add_argument(
+        "--trusted-key",
+        type=Path,
+        action="append",
+        default=[],
+        help="PEM public key whose posteriors the trainer may build on, besides its own; repeat for several",
+    )
+    q.add_argument(
+        "--unsigned-model",
+        action="store_true",
+        help="start from a --model without a .sig from a trusted key (otherwise an error)",
+    )
+    q.add_argument(
+        "--stage-delay-s",
+        type=float,
+        default=None,
+        help="test aid: work this many seconds more at every stage, as on a loaded host ([service] stage_delay_s)",
+    )
     q = sub.add_parser("scenario-figure", help="the paper's scenario figure from a scenario run folder")
     q.add_argument("--run", type=Path, required=True, help="folder with trace.csv, events.json, scorecard.json")
     q.add_argument("--out", type=Path, default=None, help="output PNG (default RUN/scenario.png)")
@@ -115,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
                 args.workdir,
                 signing_key=args.signing_key,
                 zenoh_config=args.zenoh_config,
+                stage_delay_s=args.stage_delay_s,
+                trusted_keys=args.trusted_key,
+                unsigned_model=args.unsigned_model,
             )
         if args.cmd == "scenario-figure":
             from .scenario_figure import scenario_figure

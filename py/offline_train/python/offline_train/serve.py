@@ -44,7 +44,7 @@ from safetensors.numpy import save as st_save
 from tqdm.auto import tqdm
 
 from . import band as bandmod
-from . import bus, doe, export, freerun, mcmc, narx
+from . import bus, doe, export, freerun, mcmc, narx, progress
 from .config import BandConfig, _fill
 from .msgs import (
     WELL_FIELDS,
@@ -89,7 +89,12 @@ class OnlineBandConfig:
 @dataclass
 class ServiceConfig:
     status_interval_s: float = 2.0
+    """Seconds between ``ready`` messages while idle, and between ``progress`` heartbeats while
+    a request trains (the twin gives a request up only when these stop showing progress)."""
     push_timeout_s: float = 30.0
+    stage_delay_s: float = 0.0
+    """A test aid: wait this long at every stage of a retraining, working as a trainer on a
+    loaded host does (the heartbeats go on, the step count grows). 0 in service."""
 
 
 def _online_mcmc_default() -> mcmc.MCMCConfig:
@@ -153,6 +158,10 @@ class OnlineConfig:
             raise ValueError(f"{where}: band.target_coverage must be in [0, 1), got {self.band.target_coverage}")
         if not self.service.status_interval_s > 0 or not self.service.push_timeout_s > 0:
             raise ValueError(f"{where}: service.status_interval_s and service.push_timeout_s must be positive")
+        if not (math.isfinite(self.service.stage_delay_s) and self.service.stage_delay_s >= 0):
+            raise ValueError(
+                f"{where}: service.stage_delay_s must be a finite number >= 0, got {self.service.stage_delay_s}"
+            )
         try:
             dataclasses.replace(self.mcmc, keep=min(4, self.mcmc.n_samples - self.mcmc.burn_in)).validate()
         except ValueError as e:
@@ -967,6 +976,42 @@ class _Job:
     superseded: bool = False
 
 
+class _Heartbeat:
+    """Says, every ``interval_s`` while a request trains, that this trainer is at work on it:
+    ``progress`` with the stage last logged and the work done (``progress.steps()``). A thread of
+    its own, so that a long stage still beats; the count it sends grows only while the training
+    loops run, so a trainer that hangs is told from one that is slow."""
+
+    def __init__(self, publish: Callable[..., None], request_id: str, interval_s: float) -> None:
+        self._publish, self.request_id, self.interval_s = publish, request_id, interval_s
+        self.stage = "accepted"
+        self._t0 = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="trainer-heartbeat", daemon=True)
+
+    def __enter__(self) -> _Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            try:
+                self._publish(
+                    "progress",
+                    self.request_id,
+                    detail=self.stage,
+                    wall_s=time.perf_counter() - self._t0,
+                    steps=progress.steps(),
+                )
+            except Exception as e:  # a closed session at shutdown: the training decides
+                say(f"[serve] heartbeat for {self.request_id}: {e}")
+                return
+
+
 class Service:
     """One zenoh session: subscribers queue requests and posteriors, ``run`` trains and pushes."""
 
@@ -981,6 +1026,8 @@ class Service:
         progress: Progress | None = None,
         signing_key: str | Path | None = None,
         zenoh_config: str | Path | None = None,
+        trusted_keys: list[str | Path] | None = None,
+        unsigned_model: bool = False,
     ) -> None:
         from . import signing
 
@@ -988,14 +1035,29 @@ class Service:
         # The twin takes only signed posteriors: a missing key fails here, naming the file,
         # rather than after the first training.
         self.signing_key = signing.load_key(signing_key or signing.DEFAULT_SIGNING_KEY)
+        # Whose posteriors this trainer builds on: its own (what the twin announces after a
+        # push) and the keys named. A parent that does not verify is refused, so a forged
+        # announcement is never laundered into a posterior signed by this trainer's key.
+        self.trusted = [signing.public_key(self.signing_key), *signing.load_public_keys(list(trusted_keys or []))]
         self.zenoh_config = None if zenoh_config is None else Path(zenoh_config)
         self.workdir = None if workdir is None else Path(workdir)
         self.say = progress or say
         p = Path(model)
         if not p.is_file():
             raise FileNotFoundError(f"--model {p}: no such file")
-        self._current = p.read_bytes()
-        self._current_src = str(p)
+        if unsigned_model:
+            self._current = p.read_bytes()
+            self._current_src = f"{p} (UNSIGNED: --unsigned-model)"
+        else:
+            try:
+                self._current = signing.verify_file(p, self.trusted)
+            except ValueError as e:
+                raise ValueError(
+                    f"--model {p} is not signed by a trusted key: {e}; sign it (`secure init` signs the shipped "
+                    "models; `python -m offline_train sign FILE`), name its key with --trusted-key, or pass "
+                    "--unsigned-model"
+                ) from None
+            self._current_src = str(p)
         # Every posterior version this service has held, for a request's init_version.
         self._versions: dict[int, bytes] = {}
         self._remember(self._current, export.read(self._current).spec)  # fail at start, not at the first request
@@ -1004,6 +1066,10 @@ class Service:
         self._queue: list[_Job] = []
         self._stop = threading.Event()
         self.last_status: TrainerStatus | None = None
+        # Announcements refused (the reason each), for the service loop to report.
+        self._refused: list[str] = []
+        # The heartbeat thread and the service loop both publish.
+        self._pub_lock = threading.Lock()
 
     def _remember(self, blob: bytes, spec: dict[str, Any]) -> None:
         v = int(spec.get("version", 0))
@@ -1040,7 +1106,21 @@ class Service:
             self._cv.notify_all()
 
     def _on_posterior(self, sample: Any) -> None:
+        from . import signing
+
         data = sample.payload.to_bytes()
+        att = sample.attachment
+        try:
+            signing.verify(data, None if att is None else att.to_bytes(), self.trusted)
+        except ValueError as e:
+            reason = (
+                f"refused the posterior announced on {self.key('twin/posterior')}: {e}; keeping {self._current_src}"
+            )
+            self.say(f"[serve] {reason}")
+            with self._cv:
+                self._refused.append(reason)
+                self._cv.notify_all()
+            return
         try:
             spec = export.read(data).spec
             v = spec["version"]
@@ -1054,8 +1134,25 @@ class Service:
 
     def _publish(self, pub: Any, state: str, request_id: str | None = None, **kw: Any) -> None:
         st = TrainerStatus(self.trainer_id, state, request_id, **kw)
-        self.last_status = st
-        pub.put(st.to_bytes())
+        with self._pub_lock:
+            self.last_status = st
+            pub.put(st.to_bytes())
+
+    def _stage_log(self, beat: _Heartbeat) -> Progress:
+        """The log a request's stages write to: each line is a stage done (one step of work, and
+        the stage the heartbeat names), then ``stage_delay_s`` of slow work where a test asks."""
+        delay = self.cfg.service.stage_delay_s
+
+        def log(msg: str) -> None:
+            self.say(msg)
+            beat.stage = msg[:200]
+            progress.tick()
+            end = time.monotonic() + delay
+            while time.monotonic() < end:
+                time.sleep(min(0.25, end - time.monotonic()))
+                progress.tick()
+
+        return log
 
     def run(self) -> int:
         """Serve until stopped (SIGTERM, Ctrl-C, ``stop()``) or, with ``once``, one request.
@@ -1089,13 +1186,16 @@ class Service:
                 last_ready = -math.inf
                 while not self._stop.is_set():
                     with self._cv:
-                        if not self._queue:
+                        if not self._queue and not self._refused:
                             wait = self.cfg.service.status_interval_s - (time.monotonic() - last_ready)
                             if wait > 0:
                                 self._cv.wait(timeout=wait)
                         job = self._queue.pop(0) if self._queue else None
+                        refused, self._refused = self._refused, []
                     if self._stop.is_set():
                         break
+                    for reason in refused:
+                        self._publish(pub, "failed", None, detail=reason)
                     if job is None:
                         self._publish(pub, "ready", detail=f"posterior {self._current_src}")
                         last_ready = time.monotonic()
@@ -1121,11 +1221,15 @@ class Service:
         t0 = time.perf_counter()
         mode = req.data.mode
         self._publish(pub, "accepted", req.request_id, detail=f"wells {req.wells} from {mode}")
+        beat = _Heartbeat(
+            lambda *a, **kw: self._publish(pub, *a, **kw), req.request_id, self.cfg.service.status_interval_s
+        )
         try:
             with self._cv:
                 parent = self._current
                 init = None if req.init_version is None else self._versions.get(req.init_version)
-            res = handle_request(req, parent, self.cfg, self.say, init)
+            with beat:
+                res = handle_request(req, parent, self.cfg, self._stage_log(beat), init)
             if self.workdir is not None:
                 self.workdir.mkdir(parents=True, exist_ok=True)
                 stem = f"posterior_v{res.version}"
@@ -1174,14 +1278,23 @@ def serve(
     workdir: str | Path | None = None,
     signing_key: str | Path | None = None,
     zenoh_config: str | Path | None = None,
+    stage_delay_s: float | None = None,
+    trusted_keys: list[str | Path] | None = None,
+    unsigned_model: bool = False,
 ) -> int:
+    cfg = load_config(config)
+    if stage_delay_s is not None:
+        cfg.service.stage_delay_s = stage_delay_s
+        cfg.validate(f"--stage-delay-s {stage_delay_s}")
     return Service(
         connect,
         site,
         model,
-        load_config(config),
+        cfg,
         once=once,
         workdir=workdir,
         signing_key=signing_key,
         zenoh_config=zenoh_config,
+        trusted_keys=trusted_keys,
+        unsigned_model=unsigned_model,
     ).run()

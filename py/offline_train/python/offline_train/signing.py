@@ -15,8 +15,9 @@ import json
 import os
 from pathlib import Path
 
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 #: Where ``secure init`` writes the trainer's key (relative to the repository root).
 DEFAULT_SIGNING_KEY = Path("state/keys/trainer.key.pem")
@@ -70,3 +71,65 @@ def sign_file(path: str | Path, key: Ed25519PrivateKey) -> Path:
     out = p.with_name(p.name + ".sig")
     out.write_bytes(sign(p.read_bytes(), key))
     return out
+
+
+def public_key(key: Ed25519PrivateKey) -> Ed25519PublicKey:
+    """The public half of a signing key (a trainer trusts what it signed itself)."""
+    return key.public_key()
+
+
+def load_public_keys(paths: list[str | Path]) -> list[Ed25519PublicKey]:
+    """Read PEM public keys (SubjectPublicKeyInfo, ed25519); errors name the file."""
+    out = []
+    for path in paths:
+        p = Path(path)
+        try:
+            k = serialization.load_pem_public_key(p.read_bytes())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"trusted key {p}: {e}") from None
+        if not isinstance(k, Ed25519PublicKey):
+            raise ValueError(f"trusted key {p}: not an ed25519 public key ({type(k).__name__})")
+        out.append(k)
+    return out
+
+
+def verify(data: bytes, sig: bytes | None, trusted: list[Ed25519PublicKey]) -> str:
+    """Check a signature document over ``data`` against ``trusted`` (``bus::signing``'s rule).
+
+    Returns the signer's key as hex; raises ``ValueError`` with the reason to report (unsigned,
+    unreadable, an untrusted key, a signature that does not match the bytes)."""
+    if sig is None:
+        raise ValueError("unsigned posterior: only posteriors signed by a trusted key are taken")
+    try:
+        doc = json.loads(sig)
+        if doc.get("schema_version") != SCHEMA_VERSION or doc.get("alg") != "ed25519":
+            raise ValueError(f"schema_version {doc.get('schema_version')!r}, alg {doc.get('alg')!r}")
+        pub = bytes.fromhex(doc["public_key"])
+        raw = bytes.fromhex(doc["signature"])
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"signature: unreadable ({e})") from None
+    raw_of = {k.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw): k for k in trusted}
+    key = raw_of.get(pub)
+    if key is None:
+        raise ValueError(f"signed by an untrusted key {pub.hex()[:16]}… ({len(trusted)} trusted key(s))")
+    try:
+        key.verify(raw, data)
+    except InvalidSignature:
+        raise ValueError("bad signature: it does not match the posterior's bytes") from None
+    return pub.hex()
+
+
+def verify_file(path: str | Path, trusted: list[Ed25519PublicKey]) -> bytes:
+    """A posterior file's bytes, once ``<path>.sig`` verifies under ``trusted``."""
+    p = Path(path)
+    data = p.read_bytes()
+    sp = p.with_name(p.name + ".sig")
+    try:
+        sig = sp.read_bytes()
+    except OSError as e:
+        raise ValueError(f"{sp}: {e}") from None
+    try:
+        verify(data, sig, trusted)
+    except ValueError as e:
+        raise ValueError(f"{sp}: {e}") from None
+    return data
