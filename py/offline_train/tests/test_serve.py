@@ -20,13 +20,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from conftest import require
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from offline_train import band as bandmod
 from offline_train import doe, export, msgs, narx, serve, signing
 from safetensors.numpy import load as st_load
 
-native = pytest.importorskip("offline_train._native")
+native = require("offline_train._native")
 
 ROOT = Path(__file__).resolve().parents[3]
 MODEL = ROOT / "models" / "default.safetensors"
@@ -484,7 +485,7 @@ def test_queue_supersedes_and_reports_malformed(quick: serve.OnlineConfig, key_p
 # ---------------------------------------------------------------------------------------
 # Over the bus: a Python peer plays the hub and the twin.
 
-zenoh = pytest.importorskip("zenoh")
+zenoh = require("zenoh")
 
 
 def _free_port() -> int:

@@ -57,7 +57,7 @@ class FreeRunConfig:
     DoE's 100-s steps show the steady state only as far as a step settles, through the noise,
     and the few that land near the ends of the gas range leave the ends loose; a network that
     starts on the steady state and has to stay there for a horizon is meant to pin the level
-    and slope the optimiser reads. Off by default: on the held-out rig variant's settled
+    and slope the optimiser reads. Off by default: on a development rig variant's settled
     well-3 retraining (replayed with trainer seeds 0, 1, 2) it did not beat the plain free run
     (mean gain of that state 68-80 % against 75 %), and the ends of the gas range stayed 0.05
     to 0.1 L/min off (docs/OPTIMIZER.md)."""
