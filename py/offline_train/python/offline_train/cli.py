@@ -82,6 +82,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="test aid: work this many seconds more at every stage, as on a loaded host ([service] stage_delay_s)",
     )
+    q = sub.add_parser("replay", help="train one recorded retrain request of a scenario run again (another seed)")
+    q.add_argument("--run", type=Path, required=True, help="the scenario run's folder (run.mcap, trainer/, keys/)")
+    q.add_argument("--request", required=True, help="the request id, or the node's number after its last '/'")
+    q.add_argument("--seed", type=int, default=None, help="the trainer's seed instead of the config's")
+    q.add_argument("--config", default="online", help="TOML file, or 'online' / 'quick' for the packaged ones")
+    q.add_argument("--out", type=Path, required=True, help="where to write the posterior (safetensors)")
     q = sub.add_parser("scenario-figure", help="the paper's scenario figure from a scenario run folder")
     q.add_argument("--run", type=Path, required=True, help="folder with trace.csv, events.json, scorecard.json")
     q.add_argument("--out", type=Path, default=None, help="output PNG (default RUN/scenario.png)")
@@ -137,6 +143,11 @@ def main(argv: list[str] | None = None) -> int:
                 trusted_keys=args.trusted_key,
                 unsigned_model=args.unsigned_model,
             )
+        if args.cmd == "replay":
+            from .replay import replay
+
+            print(f"wrote {replay(args.run, args.request, args.seed, args.config, args.out)}")
+            return 0
         if args.cmd == "scenario-figure":
             from .scenario_figure import scenario_figure
 
