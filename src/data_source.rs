@@ -5,8 +5,7 @@
 //! It stands in for the `plant` daemon on the bus (the hub role, `plant/status` with the same
 //! events), so a twin, a recorder or a dashboard cannot tell the difference, except that a
 //! recorded run takes no commands: each one on `plant/cmd` is answered `cmd_rejected` with the
-//! reason, and there is no `plant/doe` service (a physics model of the rig is the calibration
-//! issue's work, not the recording's).
+//! reason. Like the plant, it answers no queries.
 
 use std::path::PathBuf;
 use std::sync::Arc;

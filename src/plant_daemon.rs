@@ -2,30 +2,27 @@
 //!
 //! Every sample is published on `plant/meas` (seq without gaps, send time attached for latency
 //! measurements); commands on `plant/cmd` are validated by plant_sim and answered on
-//! `plant/status` (accepted, or rejected with the reason); the `plant/doe` queryable runs a
-//! DoE batch on a copy of the plant model at the current (or requested) disturbance state on a
-//! worker thread, so the sample loop keeps its pace, and replies in chunks. A heartbeat with
-//! the decoder counters goes out on `plant/status` about once a wall second.
+//! `plant/status` (accepted, or rejected with the reason). A heartbeat with the decoder
+//! counters goes out on `plant/status` about once a wall second. The plant answers no queries:
+//! nothing on the bus simulates the scenario's true plant on request (the trainer runs its DoEs
+//! on the physics file the twin sends with the request), so the only truth a virtual plant
+//! lets out is the optional, typed-apart part of `plant/meas`, which scoring alone reads.
 //!
 //! Tests and the scenario runner call [`run_plant`] in-process with their own shutdown flag.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, Sender, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use bus::mcap_io::Speed;
 use bus::msg::{
-    BusMessage, CmdAction, Cognitive, Column, Decision, DoeChunk, DoeRequest, GroundTruth, Meas,
-    PlantCmd, PlantEvent, PlantStatus, WellMeas, WellTruth,
+    BusMessage, CmdAction, Cognitive, Decision, GroundTruth, Meas, PlantCmd, PlantEvent,
+    PlantStatus, WellMeas, WellTruth,
 };
 use bus::{Bus, Role};
-use plant_sim::{
-    BatchOptions, Command, DoeBounds, Inputs, N_WELLS, RunOptions, Sample, Scenario, ScenarioRun,
-    doe_experiments, lhs_design, simulate_batch,
-};
+use plant_sim::{Command, RunOptions, Sample, Scenario, ScenarioRun};
 use serde::Deserialize;
 use zenoh::Wait;
 
@@ -45,8 +42,6 @@ pub struct PlantConfig {
     pub wait_subscriber_s: f64,
     /// Heartbeat period [wall s].
     pub heartbeat_s: f64,
-    /// DoE service limits.
-    pub doe: DoeConfig,
     /// Lockstep clock: publish sample k+1 only once the twin has answered sample k on
     /// `twin/cognitive`, so that a run is reproducible whatever the machine's speed.
     pub lockstep: bool,
@@ -62,25 +57,6 @@ pub struct PlantConfig {
     pub sensors_only: bool,
 }
 
-/// Limits of the `plant/doe` service.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DoeConfig {
-    /// Largest dataset served [samples].
-    pub max_samples: u64,
-    /// Samples per reply chunk unless the request says.
-    pub chunk_samples: u32,
-}
-
-impl Default for DoeConfig {
-    fn default() -> Self {
-        Self {
-            max_samples: 1_000_000,
-            chunk_samples: 20_000,
-        }
-    }
-}
-
 impl Default for PlantConfig {
     fn default() -> Self {
         Self {
@@ -89,7 +65,6 @@ impl Default for PlantConfig {
             duration_s: None,
             wait_subscriber_s: 0.0,
             heartbeat_s: 1.0,
-            doe: DoeConfig::default(),
             lockstep: false,
             lockstep_timeout_s: 600.0,
             lockstep_decision_period_s: 0.0,
@@ -147,8 +122,6 @@ pub struct PlantRunSummary {
     pub samples: u64,
     /// Commands accepted and rejected.
     pub commands: (u64, u64),
-    /// DoE queries served and rejected.
-    pub doe: (u64, u64),
     /// Wall time of the sample loop, from the first sample to the last [s].
     pub loop_wall_s: f64,
 }
@@ -214,10 +187,6 @@ fn check_config(c: &PlantConfig) -> anyhow::Result<Speed> {
         c.heartbeat_s.is_finite() && c.heartbeat_s > 0.0,
         "heartbeat_s {}: must be positive",
         c.heartbeat_s
-    );
-    anyhow::ensure!(
-        c.doe.chunk_samples > 0,
-        "doe.chunk_samples must be positive"
     );
     Ok(speed)
 }
@@ -415,25 +384,6 @@ fn to_command(a: &CmdAction) -> Command {
     }
 }
 
-/// What the DoE worker needs of the running plant: the scenario (model, limits, noise levels)
-/// and the inputs in force now.
-struct DoeContext {
-    scenario: Scenario,
-    inputs: Inputs,
-}
-
-enum WorkerEvent {
-    Served {
-        request_id: String,
-        n_samples: u64,
-        wall_s: f64,
-    },
-    Rejected {
-        request_id: String,
-        reason: String,
-    },
-}
-
 /// Run the plant until its duration is reached or `shutdown` is set.
 pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<PlantRunSummary> {
     let cfg = &run.config;
@@ -465,24 +415,6 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
     } else {
         None
     };
-
-    let doe_ctx = Arc::new(Mutex::new(DoeContext {
-        scenario: scenario.clone(),
-        inputs: sim.scheduled_inputs(0.0),
-    }));
-    let (ev_tx, ev_rx) = std::sync::mpsc::channel::<WorkerEvent>();
-    let (q_tx, q_rx) = std::sync::mpsc::sync_channel::<zenoh::query::Query>(16);
-    let worker = {
-        let ctx = Arc::clone(&doe_ctx);
-        let doe_cfg = cfg.doe.clone();
-        let decoder = Arc::clone(bus.decoder());
-        let key = bus.keys().plant_doe();
-        std::thread::Builder::new()
-            .name("plant-doe".into())
-            .spawn(move || doe_worker(&q_rx, &ctx, &doe_cfg, &decoder, &key, &ev_tx))
-            .context("starting the DoE worker thread")?
-    };
-    let queryable = declare_doe_queryable(&bus, q_tx)?;
 
     let status = |seq: u64, t_s: f64, event: PlantEvent| {
         put_status(&status_pub, &bus, &run_id, seq, t_s, event)
@@ -529,7 +461,6 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
         run_id: run_id.clone(),
         samples: 0,
         commands: (0, 0),
-        doe: (0, 0),
         loop_wall_s: 0.0,
     };
     let start = Instant::now();
@@ -605,36 +536,6 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
         }
         summary.samples += 1;
         (seq, t_s) = (sample.seq, sample.t_s);
-        if let Ok(mut c) = doe_ctx.try_lock() {
-            // The inputs in force over this sample's interval: the DoE's default disturbance
-            // state. try_lock: a DoE in progress must not stall the sample loop.
-            let mut u = sim.scheduled_inputs(sample.t_s);
-            for (i, w) in sample.wells.iter().enumerate() {
-                u.v_o[i] = w.v_o;
-            }
-            c.inputs = u;
-        }
-        while let Ok(ev) = ev_rx.try_recv() {
-            let event = match ev {
-                WorkerEvent::Served {
-                    request_id,
-                    n_samples,
-                    wall_s,
-                } => {
-                    summary.doe.0 += 1;
-                    PlantEvent::DoeServed {
-                        request_id,
-                        n_samples,
-                        wall_s,
-                    }
-                }
-                WorkerEvent::Rejected { request_id, reason } => {
-                    summary.doe.1 += 1;
-                    PlantEvent::DoeRejected { request_id, reason }
-                }
-            };
-            status(seq, t_s, event)?;
-        }
         if last_beat.0.elapsed() >= heartbeat {
             let dt = last_beat.0.elapsed().as_secs_f64();
             let sim_rate = (summary.samples - last_beat.1) as f64 * scenario.dt_s / dt;
@@ -677,9 +578,6 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
             );
         }
     }
-    drop(queryable);
-    // The queryable's sender is gone, so the worker ends after its current request.
-    let _ = worker.join();
     drop((meas_pub, status_pub, cmds));
     // Close the session so that the last samples leave the process before it exits.
     bus.session()
@@ -691,255 +589,6 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
 
 /// How long a plant waits at the end of a run for recorders to catch up.
 const RECORDER_WAIT: Duration = Duration::from_secs(120);
-
-fn declare_doe_queryable(
-    bus: &Bus,
-    q_tx: SyncSender<zenoh::query::Query>,
-) -> anyhow::Result<zenoh::query::Queryable<()>> {
-    let key = bus.keys().plant_doe();
-    let q = bus
-        .session()
-        .declare_queryable(key.clone())
-        .callback(move |query| match q_tx.try_send(query) {
-            Ok(()) => {}
-            Err(TrySendError::Full(query)) => {
-                let _ = query
-                    .reply_err("plant/doe is busy: too many requests queued, retry later")
-                    .wait();
-            }
-            Err(TrySendError::Disconnected(_)) => {}
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the queryable on {key}: {e}"))?;
-    Ok(q)
-}
-
-fn doe_worker(
-    rx: &Receiver<zenoh::query::Query>,
-    ctx: &Mutex<DoeContext>,
-    cfg: &DoeConfig,
-    decoder: &bus::codec::Decoder,
-    key: &str,
-    events: &Sender<WorkerEvent>,
-) {
-    while let Ok(query) = rx.recv() {
-        let payload = query
-            .payload()
-            .map(|p| p.to_bytes().into_owned())
-            .unwrap_or_default();
-        let req = match bus::codec::decode::<DoeRequest>(&payload) {
-            Ok(r) => {
-                decoder.count(key, None);
-                r
-            }
-            Err(e) => {
-                decoder.count(key, Some(&e));
-                let reason = e.to_string();
-                let _ = query.reply_err(reason.clone()).wait();
-                let _ = events.send(WorkerEvent::Rejected {
-                    request_id: String::new(),
-                    reason,
-                });
-                continue;
-            }
-        };
-        let t0 = Instant::now();
-        let (scenario, inputs) = match ctx.lock() {
-            Ok(c) => (c.scenario.clone(), c.inputs),
-            Err(p) => {
-                let c = p.into_inner();
-                (c.scenario.clone(), c.inputs)
-            }
-        };
-        match serve_doe(&req, &scenario, inputs, cfg) {
-            Ok(chunks) => {
-                let n_samples = chunks.first().map_or(0, |c| c.n_samples_total);
-                let mut failed = None;
-                for c in &chunks {
-                    let sent = bus::codec::encode(c)
-                        .map_err(|e| e.to_string())
-                        .and_then(|b| {
-                            query
-                                .reply(query.key_expr().clone(), b)
-                                .wait()
-                                .map_err(|e| e.to_string())
-                        });
-                    if let Err(e) = sent {
-                        failed = Some(e);
-                        break;
-                    }
-                }
-                let _ = events.send(match failed {
-                    None => WorkerEvent::Served {
-                        request_id: req.request_id,
-                        n_samples,
-                        wall_s: t0.elapsed().as_secs_f64(),
-                    },
-                    Some(e) => WorkerEvent::Rejected {
-                        request_id: req.request_id,
-                        reason: format!("sending the reply failed: {e}"),
-                    },
-                });
-            }
-            Err(reason) => {
-                let _ = query.reply_err(reason.clone()).wait();
-                let _ = events.send(WorkerEvent::Rejected {
-                    request_id: req.request_id,
-                    reason,
-                });
-            }
-        }
-    }
-}
-
-/// Validate a DoE request and simulate it; the error names the field.
-fn serve_doe(
-    req: &DoeRequest,
-    scenario: &Scenario,
-    current: Inputs,
-    cfg: &DoeConfig,
-) -> Result<Vec<DoeChunk>, String> {
-    let dt = scenario.dt_s;
-    if req.n_experiments == 0 {
-        return Err("n_experiments must be at least 1".into());
-    }
-    let hold = req.experiment_s / dt;
-    if !(hold >= 1.0 && (hold - hold.round()).abs() < 1e-9) {
-        return Err(format!(
-            "experiment_s {} must be a positive multiple of the sample period {dt} s",
-            req.experiment_s
-        ));
-    }
-    let hold = hold.round() as usize;
-    let total = req.n_experiments as u64 * hold as u64;
-    if total > cfg.max_samples {
-        return Err(format!(
-            "the design has {total} samples, more than this plant serves ({}; doe.max_samples)",
-            cfg.max_samples
-        ));
-    }
-    let lim = &scenario.limits;
-    for (name, (lo, hi)) in
-        [("q_g_slpm", req.q_g_slpm), ("p_pump_bar", req.p_pump_bar)].map(|(n, b)| (n, (b[0], b[1])))
-    {
-        if lo >= hi {
-            return Err(format!(
-                "{name} bounds [{lo}, {hi}]: low must be below high"
-            ));
-        }
-        for v in [lo, hi] {
-            lim.check(name, v)
-                .map_err(|e| format!("{name} bounds: {e}"))?;
-        }
-    }
-    // One opening per well, each within the limits; the field is named in errors.
-    let openings = |name: &str, v: &[f64]| -> Result<[f64; N_WELLS], String> {
-        let arr: [f64; N_WELLS] = v.try_into().map_err(|_| {
-            format!(
-                "{name} has {} entries, expected {N_WELLS} (one per well)",
-                v.len()
-            )
-        })?;
-        for (i, &x) in arr.iter().enumerate() {
-            lim.check(&format!("{name}[{i}]"), x)
-                .map_err(|e| e.to_string())?;
-        }
-        Ok(arr)
-    };
-    let mut start = current;
-    if let Some(v) = &req.v_o {
-        start.v_o = openings("v_o", v)?;
-    }
-    let bounds = DoeBounds {
-        q_g_slpm: (req.q_g_slpm[0], req.q_g_slpm[1]),
-        p_pump_bar: (req.p_pump_bar[0], req.p_pump_bar[1]),
-    };
-    let n = req.n_experiments as usize;
-    let mut design = match &req.focus {
-        None => lhs_design(n, &bounds, start.v_o, req.seed),
-        Some(f) => {
-            if !(0.0..=1.0).contains(&f.share) {
-                return Err(format!("focus.share must be in [0, 1], is {}", f.share));
-            }
-            let (lo, hi) = (f.p_pump_bar[0], f.p_pump_bar[1]);
-            if lo >= hi {
-                return Err(format!(
-                    "focus.p_pump_bar bounds [{lo}, {hi}]: low must be below high"
-                ));
-            }
-            for v in [lo, hi] {
-                lim.check("p_pump_bar", v)
-                    .map_err(|e| format!("focus.p_pump_bar bounds: {e}"))?;
-            }
-            // The focused experiments are a Latin hypercube of their own (as the trainer's
-            // DoE does), the rest spans the whole range.
-            let n_focus = (f.share * n as f64).round() as usize;
-            let focus = DoeBounds {
-                p_pump_bar: (lo, hi),
-                ..bounds
-            };
-            let mut d = lhs_design(n_focus, &focus, start.v_o, req.seed);
-            d.extend(lhs_design(
-                n - n_focus,
-                &bounds,
-                start.v_o,
-                req.seed.wrapping_add(2),
-            ));
-            d
-        }
-    };
-    if let Some(end) = &req.v_o_end {
-        let end = openings("v_o_end", end)?;
-        // A continuing degradation: openings stratified between now and the end of the
-        // horizon (one more Latin-hypercube dimension, shared by the wells so that a well
-        // that does not move keeps v_o_end = v_o).
-        let frac = plant_sim::batch::latin_hypercube(design.len(), 1, req.seed.wrapping_add(1));
-        for (u, f) in design.iter_mut().zip(&frac) {
-            for ((v, &v0), &v1) in u.v_o.iter_mut().zip(&start.v_o).zip(&end) {
-                *v = v0 + (v1 - v0) * f[0];
-            }
-        }
-    }
-    let experiments = doe_experiments(start, &design, hold);
-    let opts = BatchOptions {
-        dt_s: dt,
-        params: scenario.plant.clone(),
-        integrator: scenario.integrator,
-        noise: req.noise,
-        noise_levels: scenario.noise.levels,
-        seed: req.seed,
-        limits: scenario.limits,
-        threads: None,
-    };
-    let ds =
-        simulate_batch(&experiments, &opts, &|_| {}).map_err(|e| format!("simulation: {e}"))?;
-    let chunk = req.chunk_samples.unwrap_or(cfg.chunk_samples).max(1) as usize;
-    let n = ds.n_rows;
-    let n_chunks = n.div_ceil(chunk).max(1);
-    Ok((0..n_chunks)
-        .map(|c| {
-            let (a, b) = (c * chunk, ((c + 1) * chunk).min(n));
-            DoeChunk {
-                schema_version: DoeChunk::SCHEMA_VERSION,
-                request_id: req.request_id.clone(),
-                chunk: c as u32,
-                n_chunks: n_chunks as u32,
-                n_samples_total: n as u64,
-                first_sample: a as u64,
-                dt_s: dt,
-                columns: ds
-                    .columns
-                    .iter()
-                    .enumerate()
-                    .map(|(j, name)| Column {
-                        name: name.clone(),
-                        values: ds.data[j * n + a..j * n + b].to_vec(),
-                    })
-                    .collect(),
-            }
-        })
-        .collect())
-}
 
 #[cfg(test)]
 mod tests {
@@ -980,114 +629,5 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("sped"), "{e}");
-    }
-
-    #[test]
-    fn doe_requests_are_validated_and_chunked() {
-        let sc = Scenario::from_file(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/baseline.toml"),
-        )
-        .unwrap();
-        let mut req = DoeRequest {
-            schema_version: 1,
-            request_id: "r".into(),
-            n_experiments: 3,
-            experiment_s: 10.0,
-            q_g_slpm: [1.0, 5.0],
-            p_pump_bar: [1.3, 2.0],
-            v_o: Some(vec![0.5, 0.4, 0.3]),
-            v_o_end: None,
-            seed: 7,
-            noise: false,
-            chunk_samples: Some(12),
-            physics: None,
-            focus: None,
-        };
-        let u = Inputs::rig();
-        let chunks = serve_doe(&req, &sc, u, &DoeConfig::default()).unwrap();
-        assert_eq!(chunks.len(), 3);
-        assert_eq!(chunks[2].first_sample, 24);
-        assert_eq!(chunks[2].columns[0].values.len(), 6);
-        let v_o2: Vec<f64> = chunks
-            .iter()
-            .flat_map(|c| {
-                c.columns
-                    .iter()
-                    .find(|c| c.name == "well2.v_o")
-                    .unwrap()
-                    .values
-                    .clone()
-            })
-            .collect();
-        assert_eq!(v_o2.len(), 30);
-        assert!(v_o2.iter().all(|&v| v == 0.4));
-        req.experiment_s = 2.5;
-        assert!(
-            serve_doe(&req, &sc, u, &DoeConfig::default())
-                .unwrap_err()
-                .contains("experiment_s")
-        );
-        req.experiment_s = 10.0;
-        req.v_o = Some(vec![0.5]);
-        assert!(
-            serve_doe(&req, &sc, u, &DoeConfig::default())
-                .unwrap_err()
-                .contains("v_o")
-        );
-        // A focus: that share of the experiments at pump pressures within its bounds.
-        req.v_o = None;
-        req.n_experiments = 10;
-        req.focus = Some(bus::msg::DoeFocus {
-            p_pump_bar: [1.35, 1.45],
-            share: 0.6,
-            p_pump_now_bar: None,
-        });
-        let chunks = serve_doe(&req, &sc, u, &DoeConfig::default()).unwrap();
-        let p: Vec<f64> = chunks
-            .iter()
-            .flat_map(|c| {
-                c.columns
-                    .iter()
-                    .find(|c| c.name == "p_pump_bar")
-                    .unwrap()
-                    .values
-                    .clone()
-            })
-            .collect();
-        // One value per experiment (10 samples each), read mid-experiment.
-        let per_exp: Vec<f64> = (0..10).map(|e| p[e * 10 + 5]).collect();
-        let inside = per_exp
-            .iter()
-            .filter(|&&x| (1.35..=1.45).contains(&x))
-            .count();
-        assert!(inside >= 6, "{per_exp:?}");
-        req.focus = Some(bus::msg::DoeFocus {
-            p_pump_bar: [1.45, 1.35],
-            share: 0.6,
-            p_pump_now_bar: None,
-        });
-        assert!(
-            serve_doe(&req, &sc, u, &DoeConfig::default())
-                .unwrap_err()
-                .contains("focus.p_pump_bar")
-        );
-        req.focus = None;
-        req.n_experiments = 3;
-        req.q_g_slpm = [5.0, 1.0];
-        assert!(
-            serve_doe(&req, &sc, u, &DoeConfig::default())
-                .unwrap_err()
-                .contains("q_g_slpm")
-        );
-        req.q_g_slpm = [1.0, 5.0];
-        let small = DoeConfig {
-            max_samples: 10,
-            chunk_samples: 5,
-        };
-        assert!(
-            serve_doe(&req, &sc, u, &small)
-                .unwrap_err()
-                .contains("max_samples")
-        );
     }
 }

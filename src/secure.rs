@@ -10,7 +10,7 @@
 //!
 //! | role | may put | may also |
 //! |---|---|---|
-//! | `plant` (plant, replay, data source) | `plant/meas`, `plant/status`, `plant/doe` | |
+//! | `plant` (plant, replay, data source) | `plant/meas`, `plant/status` | |
 //! | `twin` | `twin/*` but `twin/decision` | declare the `twin/posterior` queryable and reply on it |
 //! | `trainer` | `trainer/status` | query `twin/posterior` (push a posterior) |
 //! | `operator` (operators, `optimize`) | `plant/cmd`, `twin/decision` | |
@@ -260,7 +260,7 @@ pub fn acl_json5() -> String {
             "plant_put",
             &["put"],
             "ingress",
-            &["plant/meas", "plant/status", "plant/doe"],
+            &["plant/meas", "plant/status"],
         ),
         rule("twin_put", &["put"], "ingress", &twin_topics),
         rule(

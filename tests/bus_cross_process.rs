@@ -1,6 +1,7 @@
 //! The real binaries on a free loopback port: `plant --speed max` received in order with no
 //! gap; `record` then read back; `replay` republishes the same payloads; malformed messages on
-//! every key leave the daemons running with the counters showing them.
+//! every key leave the daemons running with the counters showing them; no one answers a
+//! `plant/doe` query.
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -405,17 +406,36 @@ fn malformed_messages_on_every_key_leave_the_daemons_running() {
         unreachable!()
     };
     assert!(reason.contains("well"), "{reason}");
-    // A garbage DoE query is answered with an error, and the plant goes on.
-    let replies = s
-        .get(keys.plant_doe())
-        .payload(b"{ garbage".to_vec())
-        .timeout(T)
-        .wait()
-        .unwrap();
-    let r = replies.recv_timeout(T).unwrap().expect("no DoE reply");
-    let err = r.result().expect_err("garbage DoE request was accepted");
-    let text = err.payload().try_to_string().unwrap().into_owned();
-    assert!(text.contains("malformed"), "{text}");
+    // Nothing answers on plant/doe, the truth oracle that the plant once served: neither a
+    // DoE request at the plant's own openings (`v_o` left out) nor garbage gets a reply.
+    let oracle = DoeRequest {
+        schema_version: DoeRequest::SCHEMA_VERSION,
+        request_id: "oracle".into(),
+        n_experiments: 2,
+        experiment_s: 10.0,
+        q_g_slpm: [1.0, 5.0],
+        p_pump_bar: [1.3, 2.0],
+        v_o: None,
+        v_o_end: None,
+        seed: 1,
+        noise: false,
+        chunk_samples: None,
+        physics: None,
+        focus: None,
+    };
+    for payload in [encode(&oracle).unwrap(), b"{ garbage".to_vec()] {
+        let replies = s
+            .get(keys.key("plant/doe"))
+            .payload(payload)
+            .timeout(Duration::from_secs(3))
+            .wait()
+            .unwrap();
+        let r = replies.recv_timeout(Duration::from_secs(5));
+        assert!(
+            !matches!(r, Ok(Some(_))),
+            "something answered a plant/doe query"
+        );
+    }
     // The plant kept publishing every sample, in order, across all of it; and the gas-lift
     // command took effect.
     let mut next = m0.seq + 1;

@@ -2,7 +2,7 @@
 //! with mutual TLS and default-deny roles, the real plant and twin as clients. Checks that a
 //! client without a certificate gets no link, that each role may do exactly its actions (a
 //! posterior push, a plant command, a publication on `plant/meas`) and is refused the others,
-//! and that the twin serves throughout.
+//! that no role gets an answer on `plant/doe`, and that the twin serves throughout.
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -14,7 +14,7 @@ use bus::msg::{Pred, PushOutcome};
 use bus::session::free_port;
 use bus::signing::{TrustedKeys, read_signing_key};
 use bus::{Bus, BusError, Role, SessionConfig};
-use gaslift_twin::secure::{HubArgs, InitArgs, init, open_hub, role_config_path};
+use gaslift_twin::secure::{HubArgs, InitArgs, ROLES, init, open_hub, role_config_path};
 use gaslift_twin::twin_daemon::{TwinConfig, TwinFileConfig, push_posterior, run_twin};
 use twin_core::testing::{persistence_posterior, rig_spec};
 use twin_core::to_safetensors;
@@ -252,6 +252,22 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
         meas.seen.lock().unwrap().len() > 10,
         "the plant's own samples flow"
     );
+    // plant/doe: no role gets an answer, the plant's own included. Nothing on the bus serves
+    // a DoE of the scenario's true plant (and the router allows no query there either).
+    for r in ROLES {
+        let b = role(&dir, r);
+        let replies = b
+            .session()
+            .get(format!("gaslift/{SITE}/plant/doe"))
+            .payload(b"{}".to_vec())
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .unwrap();
+        assert!(
+            !matches!(replies.recv_timeout(Duration::from_secs(4)), Ok(Some(_))),
+            "{r}: a plant/doe query was answered"
+        );
+    }
     // The twin kept serving throughout, on the version the trainer pushed.
     assert_eq!(latest_version(&preds), 2);
 

@@ -58,10 +58,6 @@ impl Keys {
     pub fn plant_status(&self) -> String {
         self.key("plant/status")
     }
-    /// DoE queryable: [`crate::msg::DoeRequest`] -> [`crate::msg::DoeChunk`] replies.
-    pub fn plant_doe(&self) -> String {
-        self.key("plant/doe")
-    }
     /// Twin predictions, one [`crate::msg::Pred`] per sample.
     pub fn twin_pred(&self) -> String {
         self.key("twin/pred")

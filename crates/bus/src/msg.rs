@@ -411,22 +411,6 @@ pub enum PlantEvent {
         /// Why, naming the field.
         reason: String,
     },
-    /// A DoE query was served.
-    DoeServed {
-        /// The request's id.
-        request_id: String,
-        /// Samples in the dataset.
-        n_samples: u64,
-        /// Wall time to simulate it [s].
-        wall_s: f64,
-    },
-    /// A DoE query was refused.
-    DoeRejected {
-        /// The request's id (empty if undecodable).
-        request_id: String,
-        /// Why.
-        reason: String,
-    },
     /// The run ended (duration reached or shutdown requested).
     Stopped {
         /// Samples published in this run.
@@ -453,9 +437,6 @@ bus_message!(
             }
             PlantEvent::Heartbeat { sim_rate, .. } => {
                 c.f(|| "event.sim_rate".into(), *sim_rate);
-            }
-            PlantEvent::DoeServed { wall_s, .. } => {
-                c.f(|| "event.wall_s".into(), *wall_s);
             }
             _ => {}
         }
@@ -492,10 +473,11 @@ impl KeyCounters {
 }
 
 // ---------------------------------------------------------------------------------------------
-// plant/doe (queryable)
+// DoE requests (inside a twin/retrain request)
 
-/// A DoE request (`plant/doe` query payload): a Latin-hypercube design of piecewise-constant
-/// inputs simulated on a copy of the plant model at a given disturbance state.
+/// A DoE request (a [`RetrainRequest`]'s `data.doe`): a Latin-hypercube design of
+/// piecewise-constant inputs that the trainer simulates on the physics file the request names,
+/// at a given disturbance state. Nothing on the bus answers one with the scenario's true plant.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DoeRequest {
@@ -511,8 +493,9 @@ pub struct DoeRequest {
     pub q_g_slpm: [f64; 2],
     /// Pump pressure bounds [bar a], `[low, high]`.
     pub p_pump_bar: [f64; 2],
-    /// Valve openings per well [1] held during the design; `null` uses the plant's current
-    /// (true) openings, which is "the requested disturbance state" of an identified drift.
+    /// Valve openings per well [1] held during the design: the identified disturbance state
+    /// (the estimator's openings). `null` is refused by the trainer: it knows no plant's
+    /// openings but the ones a request names.
     pub v_o: Option<Vec<f64>>,
     /// Openings per well at the end of a continuing degradation: when given, each
     /// experiment's openings are drawn between `v_o` and `v_o_end` (a DoE "along the slope",
@@ -524,15 +507,13 @@ pub struct DoeRequest {
     /// Sensor noise on (the default) or off.
     #[serde(default = "default_true")]
     pub noise: bool,
-    /// Samples per reply chunk (default: the plant's `doe.chunk_samples`, 20,000) so that large
-    /// datasets arrive in pieces. The replies share the query's key: query with consolidation
-    /// `None` (`bus::Bus::doe_query` does) or zenoh keeps only the last one.
+    /// Unused: the chunk size of the plant's former `plant/doe` service, kept so that the
+    /// requests of older twins still parse. The trainer simulates the design in one piece.
     #[serde(default)]
     pub chunk_samples: Option<u32>,
     /// The physics file (`plant_sim::PhysicsFile` TOML text, docs/CALIBRATION.md) the design
-    /// runs on: the parameters and sensor noise the requester believes. `null`: the
-    /// answering side's nominal rig. The plant's own DoE service ignores it: it experiments on
-    /// itself.
+    /// runs on: the parameters and sensor noise the requester believes. `null`: the trainer's
+    /// nominal rig.
     #[serde(default)]
     pub physics: Option<String>,
     /// A share of the experiments drawn at pump pressures around the operating point (their
@@ -561,63 +542,29 @@ fn default_true() -> bool {
     true
 }
 
-bus_message!(DoeRequest, "gaslift.DoeRequest", 1, "plant/doe", |s, c| {
-    c.v("q_g_slpm", &s.q_g_slpm)
-        .v("p_pump_bar", &s.p_pump_bar)
-        .f(|| "experiment_s".into(), s.experiment_s);
-    if let Some(v) = &s.v_o {
-        c.v("v_o", v);
+// No key of its own: a DoE request travels in a RetrainRequest on twin/retrain.
+bus_message!(
+    DoeRequest,
+    "gaslift.DoeRequest",
+    1,
+    "twin/retrain",
+    |s, c| {
+        c.v("q_g_slpm", &s.q_g_slpm)
+            .v("p_pump_bar", &s.p_pump_bar)
+            .f(|| "experiment_s".into(), s.experiment_s);
+        if let Some(v) = &s.v_o {
+            c.v("v_o", v);
+        }
+        if let Some(v) = &s.v_o_end {
+            c.v("v_o_end", v);
+        }
+        if let Some(f) = &s.focus {
+            c.v("focus.p_pump_bar", &f.p_pump_bar)
+                .f(|| "focus.share".into(), f.share)
+                .o(|| "focus.p_pump_now_bar".into(), f.p_pump_now_bar);
+        }
     }
-    if let Some(v) = &s.v_o_end {
-        c.v("v_o_end", v);
-    }
-    if let Some(f) = &s.focus {
-        c.v("focus.p_pump_bar", &f.p_pump_bar)
-            .f(|| "focus.share".into(), f.share)
-            .o(|| "focus.p_pump_now_bar".into(), f.p_pump_now_bar);
-    }
-});
-
-/// One reply of a DoE query: a contiguous slice of the dataset, column-wise. Concatenating the
-/// chunks in `chunk` order gives the whole dataset.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct DoeChunk {
-    /// Wire format version, [`DoeChunk::SCHEMA_VERSION`].
-    pub schema_version: u32,
-    /// The request's id.
-    pub request_id: String,
-    /// This chunk's index, 0-based.
-    pub chunk: u32,
-    /// Number of chunks in the reply.
-    pub n_chunks: u32,
-    /// Samples in the whole dataset.
-    pub n_samples_total: u64,
-    /// Index of this chunk's first sample in the whole dataset.
-    pub first_sample: u64,
-    /// Sample period [s].
-    pub dt_s: f64,
-    /// Columns of equal length: `experiment` (index), `t_s` (time within the experiment),
-    /// then CONTRACTS.md variable names (`p_pump_bar`, `well1.q_g_slpm`, ...).
-    pub columns: Vec<Column>,
-}
-
-/// A named column of numbers.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct Column {
-    /// Variable name (CONTRACTS.md), unit in the name.
-    pub name: String,
-    /// Values, one per sample.
-    pub values: Vec<f64>,
-}
-
-bus_message!(DoeChunk, "gaslift.DoeChunk", 1, "plant/doe", |s, c| {
-    c.f(|| "dt_s".into(), s.dt_s);
-    for col in &s.columns {
-        c.v(&format!("columns[{}].values", col.name), &col.values);
-    }
-});
+);
 
 // ---------------------------------------------------------------------------------------------
 // twin/pred and twin/forecast
@@ -864,8 +811,8 @@ pub struct RetrainRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
 pub enum RetrainData {
-    /// Ask the plant model for DoE data at an identified state (scenarios 1 and 3): send this
-    /// request to `plant/doe`.
+    /// DoE data at an identified state (scenarios 1 and 3), which the trainer simulates on the
+    /// request's physics file.
     OfflineDoe {
         /// The DoE query to run.
         doe: DoeRequest,

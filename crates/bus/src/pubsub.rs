@@ -127,68 +127,6 @@ impl Bus {
         })
     }
 
-    /// Ask the plant's `plant/doe` queryable for a dataset and collect every reply chunk, in
-    /// chunk order. Errors name what went wrong: no reply within `timeout`, an error reply
-    /// (the plant's reason), an undecodable or missing chunk.
-    pub fn doe_query(
-        &self,
-        req: &crate::msg::DoeRequest,
-        timeout: Duration,
-    ) -> Result<Vec<crate::msg::DoeChunk>, BusError> {
-        use crate::msg::DoeChunk;
-        let key = self.keys.plant_doe();
-        let qerr = |reason: String| BusError::Query {
-            key: key.clone(),
-            reason,
-        };
-        let replies = self
-            .session
-            .get(key.clone())
-            .payload(encode(req)?)
-            .encoding(Encoding::APPLICATION_JSON)
-            // Every chunk is a reply on the same key: without this zenoh keeps only the last.
-            .consolidation(zenoh::query::ConsolidationMode::None)
-            .timeout(timeout)
-            .wait()
-            .map_err(|e| BusError::zenoh(format!("query {key}"), e))?;
-        let mut chunks: Vec<DoeChunk> = Vec::new();
-        while let Ok(reply) = replies.recv() {
-            match reply.result() {
-                Ok(sample) => {
-                    let bytes = sample.payload().to_bytes();
-                    let chunk = crate::codec::decode::<DoeChunk>(&bytes)
-                        .map_err(|e| qerr(format!("reply chunk: {e}")))?;
-                    if chunk.request_id == req.request_id {
-                        chunks.push(chunk);
-                    }
-                }
-                Err(e) => {
-                    let text = e.payload().try_to_string().map(|s| s.into_owned());
-                    return Err(qerr(text.unwrap_or_else(|_| "error reply".into())));
-                }
-            }
-            if chunks
-                .first()
-                .is_some_and(|c| chunks.len() == c.n_chunks as usize)
-            {
-                break;
-            }
-        }
-        let Some(n) = chunks.first().map(|c| c.n_chunks as usize) else {
-            return Err(qerr(format!("no reply within {timeout:?}")));
-        };
-        chunks.sort_by_key(|c| c.chunk);
-        if chunks.len() != n
-            || chunks
-                .iter()
-                .enumerate()
-                .any(|(i, c)| c.chunk as usize != i)
-        {
-            return Err(qerr(format!("got {} of {n} chunks", chunks.len())));
-        }
-        Ok(chunks)
-    }
-
     /// Subscribe to `T`'s topic: valid messages arrive on a bounded queue of `capacity`;
     /// invalid ones are counted by the bus's decoder and dropped. When the queue is full the
     /// zenoh receive path waits (back-pressure up to the `Block` publisher) instead of

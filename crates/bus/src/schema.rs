@@ -2,7 +2,7 @@
 //! checked-in `schemas/*.json` (a test keeps the two identical).
 
 use crate::msg::{
-    BusMessage, Cognitive, Decision, DoeChunk, DoeRequest, Forecast, Meas, PlantCmd, PlantStatus,
+    BusMessage, Cognitive, Decision, DoeRequest, Forecast, Meas, PlantCmd, PlantStatus,
     PosteriorReply, Pred, RetrainRequest, TrainerStatus, TwinStatus,
 };
 
@@ -41,7 +41,6 @@ pub fn all() -> Vec<SchemaEntry> {
         entry::<PlantCmd>(),
         entry::<PlantStatus>(),
         entry::<DoeRequest>(),
-        entry::<DoeChunk>(),
         entry::<Pred>(),
         entry::<Forecast>(),
         entry::<Cognitive>(),
@@ -54,8 +53,8 @@ pub fn all() -> Vec<SchemaEntry> {
 }
 
 /// The schema of what is *published* (put) on a topic, if the topic carries JSON puts. The
-/// two queryables carry no JSON puts: `plant/doe` only queries, and a put on `twin/posterior`
-/// is safetensors bytes.
+/// one queryable carries no JSON puts: a put on `twin/posterior` is safetensors bytes. (A
+/// DoE request has no key of its own: it travels in a retrain request.)
 pub fn for_put_topic(topic: &str) -> Option<SchemaEntry> {
     Some(match topic {
         "plant/meas" => entry::<Meas>(),
