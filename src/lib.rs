@@ -2,6 +2,7 @@
 //! `run_*` function here, so tests drive the same code the users run.
 
 pub mod allocation;
+pub mod band_score;
 pub mod common;
 pub mod dash;
 pub mod data_source;

@@ -81,6 +81,9 @@ pub struct RecordScorecard {
     pub wrong_names: Option<Vec<(f64, u32)>>,
     pub swaps_t_s: Vec<f64>,
     pub targets: Vec<TargetCoverage>,
+    /// Every target's band as a prediction interval, the first valve move as the fault
+    /// ([`crate::band_score`]).
+    pub band: std::collections::BTreeMap<String, crate::band_score::BandScore>,
     /// The lowest quiet coverage over the targets.
     pub min_quiet_coverage: Option<f64>,
 }
@@ -251,6 +254,18 @@ pub fn record_scorecard(
         .iter()
         .filter_map(|t| t.quiet)
         .fold(None, |a: Option<f64>, q| Some(a.map_or(q, |a| a.min(q))));
+    let swaps_t_s: Vec<f64> = trace
+        .events
+        .iter()
+        .filter(|e| e.kind == "swapped")
+        .map(|e| e.t_s)
+        .collect();
+    let band = crate::band_score::band_scores(
+        trace,
+        moves.first().map(|m| m.start_t_s),
+        &swaps_t_s,
+        crate::band_score::DEFAULT_ALPHA,
+    );
     RecordScorecard {
         schema_version: SCORECARD_SCHEMA_VERSION,
         scenario: record.to_string(),
@@ -268,12 +283,8 @@ pub fn record_scorecard(
         moves_detected: moves.iter().filter(|m| m.detected_t_s.is_some()).count(),
         moves,
         wrong_names: ground_truth.then_some(wrong_names),
-        swaps_t_s: trace
-            .events
-            .iter()
-            .filter(|e| e.kind == "swapped")
-            .map(|e| e.t_s)
-            .collect(),
+        band,
+        swaps_t_s,
         targets,
         min_quiet_coverage,
     }
@@ -347,6 +358,7 @@ pub fn format_record_scorecard(s: &RecordScorecard) -> String {
             pct(t.all)
         );
     }
+    out.push_str(&crate::band_score::format_band(&s.band));
     out
 }
 

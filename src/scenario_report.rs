@@ -11,7 +11,8 @@ use bus::msg::{Cognitive, CognitiveEvent, Meas, Pred};
 use serde::Serialize;
 
 /// Schema version of `scorecard.json` and `events.json`.
-pub const SCORECARD_SCHEMA_VERSION: u32 = 1;
+/// Schema version of `scorecard.json` (2: `band`, the band as a prediction interval).
+pub const SCORECARD_SCHEMA_VERSION: u32 = 2;
 
 /// Coverage over the last MH samples that counts as recovered (issue #6: 95 %).
 pub const RECOVERED_COVERAGE: f64 = 0.95;
@@ -332,6 +333,9 @@ pub struct Scorecard {
     /// [`crate::optimizer_score`]).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub optimizer: Option<crate::optimizer_score::OptimizerScore>,
+    /// Every target's band as a prediction interval: width against the noise and the band
+    /// before the fault, the interval score ([`crate::band_score`]).
+    pub band: BTreeMap<String, crate::band_score::BandScore>,
 }
 
 fn coverage_of<'a>(rows: impl Iterator<Item = &'a Row>, name: &str) -> Option<f64> {
@@ -398,6 +402,9 @@ pub fn scorecard(
         }
     }
     let names = &trace.target_names;
+    let swaps_t: Vec<f64> = swaps.iter().map(|s| s.t_s).collect();
+    let band =
+        crate::band_score::band_scores(trace, fault_t, &swaps_t, crate::band_score::DEFAULT_ALPHA);
     let rows: Vec<&Row> = trace.rows.values().collect();
     let before = |r: &&Row| fault_t.is_none_or(|ft| r.t_s < ft);
     let coverage_before_fault = names
@@ -473,6 +480,7 @@ pub fn scorecard(
         samples: rows.len(),
         wall_s,
         optimizer: None,
+        band,
     }
 }
 
@@ -608,6 +616,7 @@ pub fn format_scorecard(s: &Scorecard) -> String {
             );
         }
     }
+    out.push_str(&crate::band_score::format_band(&s.band));
     out
 }
 

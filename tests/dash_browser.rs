@@ -247,6 +247,9 @@ fn dashboard_in_a_real_browser() {
             format!("127.0.0.1:{hport}"),
             "--window-s".into(),
             "3600".into(),
+            // It shows a posterior as the one in force only when this key signed it.
+            "--trusted-key".into(),
+            trusted.display().to_string(),
         ],
     );
 

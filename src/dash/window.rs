@@ -10,7 +10,7 @@
 //! same axis, so a page that joins late gets the window's decisions in its snapshot. Pure
 //! logic: no IO, tested below.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 
 use bus::msg::{
@@ -233,6 +233,49 @@ pub struct StatusView {
     /// Why there is no bus yet ("waiting for the bus (tcp/127.0.0.1:7447)"); `null` once
     /// connected.
     pub bus_waiting: Option<String>,
+    /// The band as a prediction interval over the last [`BAND_SAMPLES`] measured samples of
+    /// each target (the posterior panel shows it beside the coverage).
+    pub band: Vec<BandView>,
+}
+
+/// Samples the posterior panel's band scores are taken over.
+pub const BAND_SAMPLES: usize = 600;
+
+/// One target's band over the last [`BAND_SAMPLES`] samples.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct BandView {
+    pub target: String,
+    pub n: usize,
+    pub coverage: f64,
+    pub mean_width: f64,
+    /// Mean interval score at `alpha` (lower is better; a wide band cannot improve it).
+    pub interval_score: f64,
+    pub alpha: f64,
+}
+
+/// Running sums over the last [`BAND_SAMPLES`] of one target: (width, score, inside) each.
+#[derive(Debug, Default)]
+struct BandRoll {
+    last: VecDeque<(f64, f64, bool)>,
+    width: f64,
+    score: f64,
+    inside: usize,
+}
+
+impl BandRoll {
+    fn add(&mut self, width: f64, score: f64, inside: bool) {
+        self.last.push_back((width, score, inside));
+        self.width += width;
+        self.score += score;
+        self.inside += usize::from(inside);
+        if self.last.len() > BAND_SAMPLES
+            && let Some((w, sc, i)) = self.last.pop_front()
+        {
+            self.width -= w;
+            self.score -= sc;
+            self.inside -= usize::from(i);
+        }
+    }
 }
 
 /// Age of the newest message per source [ms].
@@ -264,6 +307,7 @@ pub struct Window {
     marked_retrain: VecDeque<String>,
     /// Latest statuses (the counters and ages are filled in by the caller).
     pub status: StatusView,
+    bands: BTreeMap<String, BandRoll>,
 }
 
 impl Window {
@@ -278,6 +322,7 @@ impl Window {
             marked_swap: 0,
             marked_retrain: VecDeque::new(),
             status: StatusView::default(),
+            bands: BTreeMap::new(),
         }
     }
 
@@ -394,7 +439,42 @@ impl Window {
             targets: &p.targets,
         });
         self.push(x, json, &mut out);
+        self.score_band(p);
         out
+    }
+
+    /// Fold one prediction's measured targets into the panel's band scores.
+    fn score_band(&mut self, p: &Pred) {
+        let alpha = crate::band_score::DEFAULT_ALPHA;
+        for t in &p.targets {
+            let Some(y) = t.measured.filter(|y| y.is_finite()) else {
+                continue;
+            };
+            if !(t.lower.is_finite() && t.upper.is_finite()) {
+                continue;
+            }
+            let score = twin_core::band::interval_score(y, t.lower, t.upper, alpha);
+            let inside = y >= t.lower && y <= t.upper;
+            self.bands
+                .entry(t.name.clone())
+                .or_default()
+                .add(t.upper - t.lower, score, inside);
+        }
+        self.status.band = self
+            .bands
+            .iter()
+            .map(|(name, r)| {
+                let n = r.last.len().max(1) as f64;
+                BandView {
+                    target: name.clone(),
+                    n: r.last.len(),
+                    coverage: r.inside as f64 / n,
+                    mean_width: r.width / n,
+                    interval_score: r.score / n,
+                    alpha,
+                }
+            })
+            .collect();
     }
 
     /// Add a cognitive message; its events become markers.

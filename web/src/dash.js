@@ -372,6 +372,9 @@ function redrawPanels() {
       return `<tr><td>${c.key.split("/").slice(2).join("/")}</td><td>${c.received}</td><td>${c.decoded}</td><td>${c.malformed}</td><td>${d}</td></tr>`;
     }).join("");
     if (body.innerHTML !== rowsHtml) body.innerHTML = rowsHtml;
+    const bb = $("band-score").tBodies[0];
+    const bandHtml = (s.band || []).map((b) => `<tr><td>${b.target}</td><td>${fmt(100 * b.coverage, 3)} %</td><td>${fmt(b.mean_width, 3)}</td><td>${fmt(b.interval_score, 3)}</td></tr>`).join("");
+    if (bb.innerHTML !== bandHtml) bb.innerHTML = bandHtml;
     text("n-dropped", dropped);
     text("n-malformed", malformed);
     const p = s.plant;

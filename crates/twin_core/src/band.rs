@@ -30,6 +30,18 @@ impl Band {
     }
 }
 
+/// The interval (Winkler) score of a central `1 - alpha` prediction interval `[lower, upper]`
+/// for the observation `y` (Gneiting and Raftery 2007, eq. 43): its width, plus `2 / alpha`
+/// times how far `y` falls outside. A proper score: lower is better, and a band cannot improve
+/// it by being wide, as it can its coverage. The same formula as scoringrules'
+/// `interval_score` (py/offline_train/tests/test_band_score.py checks the two agree); here
+/// because the scorecards are written in Rust, per sample.
+pub fn interval_score(y: f64, lower: f64, upper: f64, alpha: f64) -> f64 {
+    let below = (lower - y).max(0.0);
+    let above = (y - upper).max(0.0);
+    (upper - lower) + 2.0 / alpha * (below + above)
+}
+
 /// Quantile `q` of `sorted` by linear interpolation between order statistics.
 fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
     let n = sorted.len();

@@ -20,7 +20,7 @@
 use std::path::PathBuf;
 
 use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
 use plant_sim::batch::{BatchOptions, doe_experiments};
 use plant_sim::model::PA_PER_BAR;
 use plant_sim::{Inputs, IntegratorOptions, N_WELLS, PhysicsFile};
@@ -229,6 +229,36 @@ fn simulate_inputs<'py>(
 
 /// A physics file's text parsed and validated by plant_sim and written back with every field
 /// (defaults filled in); raises NativeError naming the field at fault.
+/// `twin_core::band::interval_score` over arrays (the scorecards' interval score, for the
+/// cross-check against scoringrules).
+#[pyfunction]
+fn interval_score<'py>(
+    py: Python<'py>,
+    y: PyReadonlyArray1<'py, f64>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    alpha: f64,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let (y, l, u) = (y.as_slice()?, lower.as_slice()?, upper.as_slice()?);
+    if l.len() != y.len() || u.len() != y.len() {
+        return Err(NativeError::new_err(format!(
+            "interval_score: y, lower and upper have {}, {} and {} values",
+            y.len(),
+            l.len(),
+            u.len()
+        )));
+    }
+    if !(alpha > 0.0 && alpha < 1.0) {
+        return Err(NativeError::new_err(format!(
+            "interval_score: alpha {alpha} is not in (0, 1)"
+        )));
+    }
+    let out: Vec<f64> = (0..y.len())
+        .map(|i| twin_core::band::interval_score(y[i], l[i], u[i], alpha))
+        .collect();
+    Ok(out.into_pyarray(py))
+}
+
 #[pyfunction]
 fn normalize_physics(text: &str) -> PyResult<String> {
     Ok(physics_of(Some(text))?.to_toml_string())
@@ -381,6 +411,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(simulate_batch, m)?)?;
     m.add_function(wrap_pyfunction!(simulate_inputs, m)?)?;
     m.add_function(wrap_pyfunction!(normalize_physics, m)?)?;
+    m.add_function(wrap_pyfunction!(interval_score, m)?)?;
     m.add_class::<PyPosterior>()?;
     Ok(())
 }
