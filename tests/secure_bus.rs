@@ -268,6 +268,78 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
             "{r}: a plant/doe query was answered"
         );
     }
+    // Every (role, key) pair (issue #28): a put on each key of the bus from each role reaches
+    // a subscriber exactly when this table, written here and not read from the ACL, says that
+    // role may publish there. Forged posteriors, retrain requests, cognitive events and
+    // decisions from every other role included.
+    let may: [(&str, &[&str]); 5] = [
+        ("plant", &["plant/meas", "plant/status"]),
+        (
+            "twin",
+            &[
+                "twin/pred",
+                "twin/forecast",
+                "twin/status",
+                "twin/cognitive",
+                "twin/retrain",
+                "twin/posterior",
+            ],
+        ),
+        ("trainer", &["trainer/status"]),
+        ("operator", &["plant/cmd", "twin/decision"]),
+        ("observer", &[]),
+    ];
+    let keys = [
+        "plant/meas",
+        "plant/status",
+        "plant/cmd",
+        "twin/pred",
+        "twin/forecast",
+        "twin/status",
+        "twin/cognitive",
+        "twin/retrain",
+        "twin/posterior",
+        "twin/decision",
+        "trainer/status",
+    ];
+    let everything = Collect::new(&watcher, "**");
+    std::thread::sleep(Duration::from_millis(300));
+    let senders: Vec<(&str, Bus)> = ROLES.iter().map(|r| (*r, role(&dir, r))).collect();
+    std::thread::sleep(Duration::from_millis(500));
+    for (r, b) in &senders {
+        for k in keys {
+            put(b, k, format!("forged {r} {k}").as_bytes());
+        }
+    }
+    // The allowed ones arrive; then the refused ones have had as long.
+    for (r, allowed) in may {
+        for k in allowed {
+            let payload = format!("forged {r} {k}");
+            assert!(
+                everything.wait_for(payload.as_bytes()),
+                "{r} may put {k}: lost"
+            );
+        }
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let mut checked = 0;
+    for (r, allowed) in may {
+        for k in keys {
+            let got = everything.has(format!("forged {r} {k}").as_bytes());
+            assert_eq!(got, allowed.contains(&k), "{r} on {k}: delivered {got}");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, ROLES.len() * keys.len());
+    // Pushes (queries on twin/posterior): only the trainer's are routed; the plant's and the
+    // twin's own are refused as the operator's and the observer's were above.
+    for r in ["plant", "twin"] {
+        let e = push(&role(&dir, r), 4).unwrap_err();
+        assert!(
+            matches!(e.downcast_ref::<BusError>(), Some(BusError::Query { .. })),
+            "{r}: {e}"
+        );
+    }
     // The twin kept serving throughout, on the version the trainer pushed.
     assert_eq!(latest_version(&preds), 2);
 
