@@ -234,6 +234,11 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         ..args.clone()
     };
     let slow = run_scenario(&with_truth, Arc::new(AtomicBool::new(false))).unwrap();
+    // The figures the closing notes quote (cargo test --test scenario_run scenario1 -- --nocapture).
+    println!(
+        "trainings: {:?}\nslowed: {:?}\nband: {:?}",
+        out.summary.trainings, slow.summary.trainings, c.band
+    );
     let fast_training = out.summary.trainings.first().and_then(|t| t.wall_s);
     let slow_training = slow.summary.trainings.first().and_then(|t| t.wall_s);
     assert!(
