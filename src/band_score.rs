@@ -4,7 +4,8 @@
 //! (Winkler) score, a proper score that a wide band cannot improve
 //! ([`twin_core::band::interval_score`]).
 //!
-//! Scoring code, on the trace of predictions and measurements only (no ground truth).
+//! Scoring code, on the trace of predictions and measurements only: it needs nothing a real
+//! rig does not publish.
 
 use std::collections::BTreeMap;
 

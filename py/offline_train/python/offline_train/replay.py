@@ -7,7 +7,7 @@ trainer's ``trainer/posterior_v<N>.safetensors``, or the run's signed start mode
 ``keys/model.safetensors``), and trains it again as the service did, with ``--seed`` in place of
 the config's. The result is a posterior file the optimiser's ``curve_check`` example can decide
 on (docs/OPTIMIZER.md has the replays this made). It reads only what the run recorded and wrote:
-the request as the trainer got it, no plant truth.
+the request as the trainer got it, nothing the plant alone knows.
 """
 
 from __future__ import annotations
