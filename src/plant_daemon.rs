@@ -23,6 +23,8 @@ use bus::msg::{
 };
 use bus::{Bus, Role};
 use plant_sim::{Command, RunOptions, Sample, Scenario, ScenarioRun};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
 use zenoh::Wait;
 
@@ -55,6 +57,11 @@ pub struct PlantConfig {
     /// Publish the sensors only, as a real rig's data acquisition does: no ground-truth part
     /// (holdups, valve openings) on `plant/meas`.
     pub sensors_only: bool,
+    /// A test aid: fill the ground-truth part of `plant/meas` with seeded random holdups and
+    /// openings instead of the plant's own. A run that gives the same twin, node, optimiser
+    /// and trainer outputs with it as without shows that nothing in the loop reads the truth
+    /// (tests/scenario_run.rs); only the scoring changes. No effect with `sensors_only`.
+    pub poison_truth: bool,
 }
 
 impl Default for PlantConfig {
@@ -69,6 +76,7 @@ impl Default for PlantConfig {
             lockstep_timeout_s: 600.0,
             lockstep_decision_period_s: 0.0,
             sensors_only: false,
+            poison_truth: false,
         }
     }
 }
@@ -353,6 +361,20 @@ pub fn sample_to_meas(run_id: &str, s: &Sample, truth: bool) -> Meas {
     }
 }
 
+/// Seed of [`PlantConfig::poison_truth`]'s values.
+const POISON_SEED: u64 = 0x5EED_7247;
+
+/// Overwrite every well's ground truth with random values in the plant's own ranges (holdups
+/// about the rig's, openings in (0.05, 1]), so that nothing could tell them from real ones by
+/// their size: a reader of the truth then sees noise, and its outputs change.
+fn poison_truth(truth: &mut GroundTruth, rng: &mut ChaCha8Rng) {
+    for w in &mut truth.wells {
+        w.m_g_kg = rng.random_range(1e-4..1e-3);
+        w.m_l_kg = rng.random_range(0.2..1.5);
+        w.v_o = rng.random_range(0.05..=1.0);
+    }
+}
+
 /// The plant_sim command for a bus command.
 fn to_command(a: &CmdAction) -> Command {
     let well = |w: u32| w as usize;
@@ -463,6 +485,10 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
         commands: (0, 0),
         loop_wall_s: 0.0,
     };
+    // One seeded stream per run: a poisoned run is as reproducible as a real one.
+    let mut poison = cfg
+        .poison_truth
+        .then(|| ChaCha8Rng::seed_from_u64(POISON_SEED));
     let start = Instant::now();
     let heartbeat = Duration::from_secs_f64(cfg.heartbeat_s);
     let mut last_beat = (Instant::now(), 0u64);
@@ -516,7 +542,10 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
                 break Err(err);
             }
         };
-        let meas = sample_to_meas(&run_id, &sample, !cfg.sensors_only);
+        let mut meas = sample_to_meas(&run_id, &sample, !cfg.sensors_only);
+        if let (Some(rng), Some(truth)) = (poison.as_mut(), meas.truth.as_mut()) {
+            poison_truth(truth, rng);
+        }
         if let Err(e) = meas_pub.put_stamped(&meas) {
             break Err(anyhow::Error::new(e).context(format!("publishing sample {}", sample.seq)));
         }
@@ -629,5 +658,35 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("sped"), "{e}");
+    }
+
+    #[test]
+    fn poisoned_truth_is_random_reproducible_and_leaves_the_sensors_alone() {
+        let sc = Scenario::from_file(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/baseline.toml"),
+        )
+        .unwrap();
+        let mut sim = ScenarioRun::new(&sc, RunOptions::default()).unwrap();
+        let s = sim.next_sample().unwrap().unwrap();
+        let real = sample_to_meas("r", &s, true);
+        let poisoned = |seed| {
+            let mut m = real.clone();
+            poison_truth(
+                m.truth.as_mut().unwrap(),
+                &mut ChaCha8Rng::seed_from_u64(seed),
+            );
+            m
+        };
+        let (a, b) = (poisoned(POISON_SEED), poisoned(POISON_SEED));
+        assert_eq!(a, b, "the same seed gives the same poison");
+        assert_ne!(a, poisoned(POISON_SEED + 1));
+        assert_eq!(a.clone().into_sensors(), real.clone().into_sensors());
+        let (t, r) = (a.truth.unwrap(), real.truth.unwrap());
+        assert_eq!(t.wells.len(), r.wells.len());
+        for (p, w) in t.wells.iter().zip(&r.wells) {
+            assert_eq!(p.well, w.well);
+            assert!(p.m_g_kg != w.m_g_kg && p.m_l_kg != w.m_l_kg && p.v_o != w.v_o);
+            assert!((0.05..=1.0).contains(&p.v_o), "{p:?}");
+        }
     }
 }

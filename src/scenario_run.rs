@@ -133,6 +133,11 @@ pub struct ScenarioArgs {
     /// come from the scenario file either way).
     #[arg(long)]
     pub sensors_only: bool,
+    /// A test aid: the plant fills the ground-truth part of plant/meas with seeded random
+    /// holdups and openings. The twin's, the node's, the optimiser's and the trainer's outputs
+    /// must not change (nothing in the loop reads the truth); the scorecard's truth does.
+    #[arg(long)]
+    pub poison_truth: bool,
     /// Run a recorded table (CSV or Parquet, docs/DATA_SOURCE.md) through the data source in
     /// the plant's place instead of a scenario file (the positional scenario is then unused);
     /// scored per record against its ground-truth columns (docs/CALIBRATION.md).
@@ -177,6 +182,7 @@ impl ScenarioArgs {
             trainer_stage_delay_s: None,
             no_figure: false,
             sensors_only: false,
+            poison_truth: false,
             record: None,
             tags: None,
             physics: None,
@@ -630,6 +636,7 @@ pub fn run_scenario(
                 duration_s: args.duration,
                 lockstep: args.clock == Clock::Lockstep,
                 sensors_only: args.sensors_only,
+                poison_truth: args.poison_truth,
                 lockstep_decision_period_s: optimizer.as_ref().map_or(0.0, |o| o.period_s),
                 ..PlantConfig::default()
             },

@@ -386,3 +386,102 @@ fn a_bad_optimizer_table_names_the_field() {
         "{msg}"
     );
 }
+
+/// Issue #28's behavioural ground-truth check, optimiser on: the same short rig run twice, once
+/// with the plant's real ground truth on `plant/meas` and once with it replaced by seeded
+/// random holdups and openings (`--poison-truth`). Whatever reads the truth would see noise;
+/// nothing in the loop does, so the twin's trace and events, the optimiser's decisions and
+/// the trainer's outcomes are the same, to the digit. (Only the scoring reads the truth.)
+#[test]
+fn poisoned_ground_truth_changes_nothing_the_loop_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let real = ScenarioArgs {
+        duration: Some(600.0),
+        site: "poisontest".into(),
+        drain_timeout: 20.0,
+        no_trainer: true,
+        no_figure: true,
+        ..ScenarioArgs::new("scenarios/rig_ramps.toml", dir.path().join("real"))
+    };
+    let poisoned = ScenarioArgs {
+        poison_truth: true,
+        site: "poisontest2".into(),
+        out: dir.path().join("poisoned"),
+        ..real.clone()
+    };
+    let a = run_scenario(&real, Arc::new(AtomicBool::new(false))).unwrap();
+    let b = run_scenario(&poisoned, Arc::new(AtomicBool::new(false))).unwrap();
+    assert!(
+        a.scorecard.optimizer.is_some() && b.scorecard.optimizer.is_some(),
+        "the optimiser ran"
+    );
+
+    // The poison reached the bus: the recorded truth differs, the sensors do not.
+    let truth_cols = |run: &str| -> Vec<String> {
+        let csv = std::fs::read_to_string(dir.path().join(run).join("trace.csv")).unwrap();
+        let mut lines = csv.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let cols: Vec<usize> = (0..header.len())
+            .filter(|&i| header[i].starts_with("truth_"))
+            .collect();
+        lines
+            .map(|l| {
+                let cells: Vec<&str> = l.split(',').collect();
+                cols.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
+            })
+            .collect()
+    };
+    let (ta, tb) = (truth_cols("real"), truth_cols("poisoned"));
+    let differ = ta
+        .iter()
+        .zip(&tb)
+        .filter(|(x, y)| x != y && !x.replace(',', "").is_empty())
+        .count();
+    assert!(
+        differ > ta.len() / 2,
+        "the poisoned truth differs on {differ} of {} rows only",
+        ta.len()
+    );
+
+    let (rows_a, events_a) = twin_output(&dir.path().join("real"));
+    let (rows_b, events_b) = twin_output(&dir.path().join("poisoned"));
+    assert_eq!(rows_a.len(), rows_b.len());
+    for (k, (x, y)) in rows_a.iter().zip(&rows_b).enumerate() {
+        assert_eq!(x, y, "trace row {k} differs with the truth poisoned");
+    }
+    assert_eq!(events_a, events_b);
+
+    // Every decision: its sample, setpoints, moved or held, and why (not its solve time).
+    let decisions = |run: &str| -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(dir.path().join(run).join("decisions.json")).unwrap();
+        let rows: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
+        rows.iter()
+            .map(|r| {
+                serde_json::json!({
+                    "seq": r["seq"], "moved": r["moved"], "reason": r["reason"],
+                    "q_g_slpm": r["q_g_slpm"],
+                })
+            })
+            .collect()
+    };
+    let (da, db) = (decisions("real"), decisions("poisoned"));
+    assert_eq!(da.len(), 59, "one decision per 10 s");
+    for (k, (x, y)) in da.iter().zip(&db).enumerate() {
+        assert_eq!(x, y, "decision {k} differs with the truth poisoned");
+    }
+    assert_eq!(da.len(), db.len());
+
+    // The trainer's work, had there been any: the same requests, outcomes and stages.
+    let trainings =
+        |o: &gaslift_twin::scenario_run::ScenarioOutcome| -> Vec<(Vec<u32>, String, String)> {
+            o.summary
+                .trainings
+                .iter()
+                .map(|t| (t.wells.clone(), t.outcome.clone(), t.last_stage.clone()))
+                .collect()
+        };
+    assert_eq!(trainings(&a), trainings(&b));
+    assert_eq!(a.summary.samples_published, b.summary.samples_published);
+    assert_eq!(a.summary.missed_predictions, 0);
+    assert_eq!(b.summary.missed_predictions, 0);
+}
