@@ -233,7 +233,8 @@ pub enum RetrainMode {
         states: Vec<DoeState>,
         /// Openings of every well (1, 2, 3 in order) to hold in the DoE: the estimate for
         /// the identified wells, the reference (what the serving posterior was trained
-        /// at) for the others, which the estimator found unchanged. `plant/doe` takes this.
+        /// at) for the others, which the estimator found unchanged. The DoE request
+        /// (`v_o`) takes this.
         v_o: Vec<f64>,
     },
     /// Unidentified source: the recorded process data of samples `from_seq..=to_seq`.
