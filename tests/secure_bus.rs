@@ -289,25 +289,15 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
         ("operator", &["plant/cmd", "twin/decision"]),
         ("observer", &[]),
     ];
-    let keys = [
-        "plant/meas",
-        "plant/status",
-        "plant/cmd",
-        "twin/pred",
-        "twin/forecast",
-        "twin/status",
-        "twin/cognitive",
-        "twin/retrain",
-        "twin/posterior",
-        "twin/decision",
-        "trainer/status",
-    ];
+    // Every key of the bus is some role's to publish on: the union is the whole bus.
+    let keys: Vec<&str> = may.iter().flat_map(|(_, k)| k.iter().copied()).collect();
+    assert_eq!(keys.len(), 11);
     let everything = Collect::new(&watcher, "**");
     std::thread::sleep(Duration::from_millis(300));
     let senders: Vec<(&str, Bus)> = ROLES.iter().map(|r| (*r, role(&dir, r))).collect();
     std::thread::sleep(Duration::from_millis(500));
     for (r, b) in &senders {
-        for k in keys {
+        for &k in &keys {
             put(b, k, format!("forged {r} {k}").as_bytes());
         }
     }
@@ -324,7 +314,7 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
     std::thread::sleep(Duration::from_millis(500));
     let mut checked = 0;
     for (r, allowed) in may {
-        for k in keys {
+        for &k in &keys {
             let got = everything.has(format!("forged {r} {k}").as_bytes());
             assert_eq!(got, allowed.contains(&k), "{r} on {k}: delivered {got}");
             checked += 1;
