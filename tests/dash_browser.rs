@@ -257,6 +257,14 @@ fn dashboard_in_a_real_browser() {
     let opened = page.step(&format!("open http://127.0.0.1:{hport}/"));
     assert_eq!(opened["posterior"]["version"], 1, "{opened}");
     assert_eq!(opened["posterior"]["k"], 8, "{opened}");
+    // Of v1 it shows the signer: verified itself when it heard the twin's first announcement,
+    // or, when it joined after it, as the twin's status reports it.
+    assert!(
+        opened["posterior"]["signature"]
+            .as_str()
+            .is_some_and(|s| s.contains("signed by key")),
+        "{opened}"
+    );
     page.step("cmd_forbidden");
 
     // The test's own bus client: cognitive events (the tracker lives in the twin's cognitive
@@ -328,6 +336,13 @@ fn dashboard_in_a_real_browser() {
     assert_eq!(swap["posterior"]["version"], 2, "{swap}");
     assert_eq!(swap["posterior"]["k"], 12, "{swap}");
     assert_eq!(swap["posterior"]["provenance"]["seed"], 2, "{swap}");
+    // v2's announcement it saw, and verified with the key it holds (issue #28).
+    assert!(
+        swap["posterior"]["signature"]
+            .as_str()
+            .is_some_and(|s| s.contains("verified by the dashboard")),
+        "{swap}"
+    );
 
     // Plant restart: the indicator shows the data stopping, then the new run continues the
     // time axis, marked, with nothing of the window lost.

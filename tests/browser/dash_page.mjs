@@ -170,9 +170,10 @@ async function readable() {
     if (po && po.dtype && shown("post-dtype") !== po.dtype) problems.push("dtype shows " + shown("post-dtype") + ", snapshot " + po.dtype);
     if (shown("plant-scenario") === "–") problems.push("scenario shows –");
     if (!po || !po.dtype) problems.push("no dtype in the posterior " + JSON.stringify(po));
-    // Issue #28: the panel says who signed it, as the dashboard verified; issue #31: the band's
-    // interval score beside its coverage, one row per target.
-    if (!shown("post-sig").includes("verified by the dashboard")) problems.push("signature shows " + shown("post-sig"));
+    // Issue #28: the panel says who signed it (as the dashboard verified it, or, for a
+    // dashboard without the run's key, as the twin reports it); issue #31: the band's interval
+    // score beside its coverage, one row per target.
+    if (!shown("post-sig").includes("signed by key")) problems.push("signature shows " + shown("post-sig"));
     const bandRows = document.getElementById("band-score").tBodies[0].rows;
     if (bandRows.length < 6) problems.push("band score rows: " + bandRows.length);
     return { ok: problems.length === 0, problems, dtype: shown("post-dtype"), scenario: shown("plant-scenario"), since: shown("post-since"), signature: shown("post-sig"), bandRows: bandRows.length };
