@@ -46,7 +46,10 @@ fn baseline_with_the_default_posterior_covers_every_sample() {
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("run/summary.json")).unwrap())
             .unwrap();
-    assert_eq!(summary["schema_version"], 1);
+    assert_eq!(
+        summary["schema_version"],
+        gaslift_twin::scenario_run::SUMMARY_SCHEMA_VERSION
+    );
     assert_eq!(summary["missed_predictions"], 0);
 }
 
