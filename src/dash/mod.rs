@@ -312,6 +312,7 @@ impl Shared {
             decision: age(Source::Decision as usize),
         };
         g.window.status.counters = counters;
+        g.window.status.band = g.window.band_view();
         g.window.status.messages = messages;
         g.window.status.age_ms = ages;
         g.window.status_json()

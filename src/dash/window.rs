@@ -460,8 +460,12 @@ impl Window {
                 .or_default()
                 .add(t.upper - t.lower, score, inside);
         }
-        self.status.band = self
-            .bands
+    }
+
+    /// The panel's band scores now (built when a status goes out, not per prediction).
+    pub fn band_view(&self) -> Vec<BandView> {
+        let alpha = crate::band_score::DEFAULT_ALPHA;
+        self.bands
             .iter()
             .map(|(name, r)| {
                 let n = r.last.len().max(1) as f64;
@@ -474,7 +478,7 @@ impl Window {
                     alpha,
                 }
             })
-            .collect();
+            .collect()
     }
 
     /// Add a cognitive message; its events become markers.
