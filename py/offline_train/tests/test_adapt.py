@@ -57,3 +57,27 @@ def test_the_shipped_adapted_band_on_a_record_it_never_saw(tmp_path: Path) -> No
     for net, c in cov["one_step_coverage"].items():
         assert c["rows"] > 200, (net, c)
         assert c["coverage"] >= 0.95, (net, c)
+
+
+TRAINED_ON = (
+    "DRTO_results_trial_2",
+    "HRTO_results_trial_1",
+    "SSRTO_results_trial_1",
+    "SSRTO_results_trial_2",
+    "no_RTO",
+)
+
+
+def test_the_shipped_adapted_posterior_says_what_it_saw(tmp_path: Path) -> None:
+    """Its ``provenance.adapt`` (written by ``--annotate``) is the split recomputed from the five
+    records, and the held-out record is none of them; a wrong list of records is refused."""
+    prov = export.read(ADAPTED.read_bytes()).spec["provenance"]["adapt"]
+    assert set(prov["records"]) == set(TRAINED_ON) and HELD_OUT not in prov["records"]
+    assert prov["held_out"]["records"] == [f"{HELD_OUT}.parquet"]
+    tables = [_table(tmp_path, n) for n in TRAINED_ON]
+    again = adapt.annotate(ADAPTED, MODEL, tables, tmp_path / "again.safetensors", (0.0, 240.0))
+    assert again["records"] == prov["records"]
+    val_blocks = sum(len(r["validation_and_calibration_s"]) for r in again["records"].values())
+    assert val_blocks == 4, again["records"]
+    with pytest.raises(ValueError, match="says it trained on"):
+        adapt.annotate(ADAPTED, MODEL, tables[:4], tmp_path / "wrong.safetensors", (0.0, 240.0))

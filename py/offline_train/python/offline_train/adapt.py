@@ -15,7 +15,8 @@ calibration). The coverage the retraining reports (``val_coverage``) is on those
 blocks, the rows the noise term was calibrated on, so it meets its target by construction;
 ``hold_out`` records, never trained or calibrated on, give the band's coverage on data it never
 saw (``provenance.adapt.held_out``). ``python -m offline_train.adapt`` takes ``--hold-out``
-(and ``--score``: a posterior's held-out coverage without retraining it).
+(and ``--score``: a posterior's held-out coverage without retraining it; ``--annotate``: the
+provenance written into a posterior adapted before it was recorded, its tensors untouched).
 """
 
 from __future__ import annotations
@@ -216,6 +217,56 @@ def adapt(
     }
 
 
+def annotate(
+    model: Path,
+    parent: Path,
+    tables: list[Path],
+    out: Path,
+    window_s: tuple[float, float] = (0.0, 240.0),
+    config: str = "online",
+    block_samples: int = 60,
+    hold_out: list[Path] | None = None,
+) -> dict[str, Any]:
+    """Write ``provenance.adapt`` into a posterior that ``adapt`` made before it recorded one.
+
+    The records' split is recomputed by the same functions with the same seed as the training
+    made it (``seen``); it is written only if it matches what the posterior says it trained on
+    (its sample and block counts), so a wrong list of records is an error, not a record. The
+    tensors are not touched; ``recorded`` says the entry was added afterwards."""
+    from . import export, serve
+
+    hold_out = list(hold_out or [])
+    if {t.resolve() for t in tables} & {h.resolve() for h in hold_out}:
+        raise ValueError("annotate: a record both trained on and held out")
+    blob = model.read_bytes()
+    post = export.read(blob)
+    detail = (post.spec.get("provenance") or {}).get("data_detail") or {}
+    if detail.get("mode") != "process_data":
+        raise ValueError(f"annotate: {model} was not retrained on process data (provenance.data_detail.mode)")
+    parent_version = int(export.read(parent.read_bytes()).spec["version"])
+    if (post.spec.get("provenance") or {}).get("parent_version") != parent_version:
+        raise ValueError(f"annotate: {model}'s provenance.parent_version is not {parent}'s version {parent_version}")
+    samples = samples_of(tables, window_s)
+    cfg = serve.load_config(config)
+    cfg.process.block_samples = block_samples
+    got = {"samples": len(samples), "blocks": len(samples) // block_samples, "block_samples": block_samples}
+    want = {k: detail.get(k) for k in got}
+    if got != want:
+        raise ValueError(f"annotate: these records give {got}, {model} says it trained on {want}")
+    prov: dict[str, Any] = {
+        "model": parent.name,
+        "window_s": list(window_s),
+        "block_samples": block_samples,
+        "records": seen(tables, samples, window_s, cfg, block_samples),
+        "recorded": "after the training, by offline_train.adapt --annotate (the split recomputed)",
+    }
+    if hold_out:
+        prov["held_out"] = held_out_coverage(blob, hold_out, window_s)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(_with_provenance(blob, prov))
+    return prov
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m offline_train.adapt``: ``adapt`` with held-out records, or ``--score``."""
     ap = argparse.ArgumentParser(prog="python -m offline_train.adapt", description=__doc__.split("\n\n")[0])
@@ -226,6 +277,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="online", help="the online service's config (file or packaged name)")
     ap.add_argument("--hold-out", type=Path, action="append", default=[], help="a record scored, never trained on")
     ap.add_argument("--score", action="store_true", help="only score --model on the --hold-out records")
+    ap.add_argument(
+        "--annotate",
+        action="store_true",
+        help="write provenance.adapt into --model (adapted on TABLES before it was recorded) as --out",
+    )
+    ap.add_argument("--parent", type=Path, default=Path("models/default.safetensors"), help="--annotate: the parent")
     args = ap.parse_args(argv)
     try:
         window_s = calibrate.window_arg(args.window_s)
@@ -233,6 +290,12 @@ def main(argv: list[str] | None = None) -> int:
             if not args.hold_out:
                 raise ValueError("--score needs at least one --hold-out record")
             res = held_out_coverage(args.model.read_bytes(), args.hold_out, window_s)
+        elif args.annotate:
+            if args.out is None:
+                raise ValueError("--annotate needs --out (it may be --model itself)")
+            res = annotate(
+                args.model, args.parent, args.tables, args.out, window_s, args.config, hold_out=args.hold_out
+            )
         else:
             if args.out is None:
                 raise ValueError("--out is required (or --score)")

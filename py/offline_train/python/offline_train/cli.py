@@ -109,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--out", type=Path, required=True, help="the adapted posterior (.safetensors)")
     q.add_argument("--window-s", default="0:240", help="window START:END [s] of each record")
     q.add_argument("--config", default="online", help="the online service's config (file or packaged name)")
+    q.add_argument("--hold-out", type=Path, action="append", default=[], help="a record scored, never trained on")
     args = ap.parse_args(argv)
     try:
         if args.cmd == "adapt":
@@ -118,7 +119,17 @@ def main(argv: list[str] | None = None) -> int:
             from .calibrate import window_arg
 
             print(
-                json.dumps(adapt(args.model, args.tables, args.out, window_arg(args.window_s), args.config), indent=1)
+                json.dumps(
+                    adapt(
+                        args.model,
+                        args.tables,
+                        args.out,
+                        window_arg(args.window_s),
+                        args.config,
+                        hold_out=args.hold_out,
+                    ),
+                    indent=1,
+                )
             )
             return 0
         if args.cmd == "calibrate":
