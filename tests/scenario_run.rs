@@ -164,13 +164,15 @@ fn without_twin_run_id(s: &str) -> String {
 }
 
 /// Issue #6's CI check, on the sensor-only twin (issue #12): scenario 1 (step degradation of
-/// CV101) in lockstep with the real trainer, the plant publishing its sensors only, as a real
-/// rig. The twin must detect the drift, name well 1, have a new posterior swapped in, and
-/// cover the plant again, with the frozen model clearly worse after the fault. The same run
-/// with the plant's ground truth on the bus gives the same twin output, sample for sample:
-/// nothing in the loop reads it. That second run's trainer is also slowed on purpose (issue
-/// #30: 20 s more at every stage, its retraining past the 120 s that once cut it off), and
-/// lockstep waits for it: the same triggers, names, swaps and coverage, to the digit.
+/// CV101) in lockstep with the real trainer and the optimiser on, the plant publishing its
+/// sensors only, as a real rig. The twin must detect the drift, name well 1, have a new
+/// posterior swapped in, and cover the plant again, with the frozen model clearly worse after
+/// the fault. The same run with a poisoned ground truth on the bus (issue #28: seeded random
+/// holdups and openings, `--poison-truth`) gives the same twin output, sample for sample, the
+/// same decisions and the same trainings: nothing in the whole loop reads it. That second
+/// run's trainer is also slowed on purpose (issue #30: 20 s more at every stage, its
+/// retraining past the 120 s that once cut it off), and lockstep waits for it: the same
+/// triggers, names, swaps and coverage, to the digit.
 #[test]
 fn scenario1_detects_identifies_retrains_and_recovers() {
     let dir = tempfile::tempdir().unwrap();
@@ -181,6 +183,7 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         drain_timeout: 30.0,
         trainer_config: Some("quick".into()),
         sensors_only: true,
+        optimizer: Some(true),
         no_figure: true,
         ..ScenarioArgs::new("scenarios/scenario1.toml", dir.path().join("run"))
     };
@@ -231,6 +234,7 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
 
     let with_truth = ScenarioArgs {
         sensors_only: false,
+        poison_truth: true,
         site: "scenario1truth".into(),
         out: dir.path().join("truth"),
         trainer_stage_delay_s: Some(20.0),
@@ -283,16 +287,58 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         );
     }
     assert_eq!(events_a, events_b);
-    // The ground-truth run did carry the truth (the check above is not vacuous).
-    let csv = std::fs::read_to_string(dir.path().join("truth/trace.csv")).unwrap();
-    assert!(
-        csv.lines()
-            .nth(10)
-            .unwrap()
-            .split(',')
-            .nth(5)
-            .is_some_and(|c| !c.is_empty())
+    let (da, db) = (
+        decisions(&dir.path().join("run")),
+        decisions(&dir.path().join("truth")),
     );
+    assert!(da.len() > 300, "{} decisions", da.len());
+    assert!(
+        da.iter().any(|d| d["moved"] == true),
+        "the optimiser never moved"
+    );
+    assert_eq!(da, db, "the decisions differ with the truth poisoned");
+    let trainings = |o: &gaslift_twin::scenario_run::ScenarioOutcome| -> Vec<(Vec<u32>, String)> {
+        o.summary
+            .trainings
+            .iter()
+            .map(|t| (t.wells.clone(), t.outcome.clone()))
+            .collect()
+    };
+    assert_eq!(trainings(&out), trainings(&slow));
+    // The second run did carry a truth, and a poisoned one (the checks above are not vacuous):
+    // the holdup columns differ from the plant's, which the sensor-only run does not publish,
+    // so compare them with the noise-free steady start the plant begins at.
+    let csv = std::fs::read_to_string(dir.path().join("truth/trace.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| h.starts_with("truth_"))
+        .expect("a truth column");
+    let firsts: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .take(50)
+        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect();
+    assert!(
+        firsts.windows(2).filter(|w| w[0] != w[1]).count() > 40,
+        "the truth column {} is not poisoned: {firsts:?}",
+        header[col]
+    );
+}
+
+/// Every decision of a run: its sample, setpoints, moved or held, and why (not its solve time).
+fn decisions(run: &std::path::Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(run.join("decisions.json")).unwrap();
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
+    rows.iter()
+        .map(|r| {
+            serde_json::json!({
+                "seq": r["seq"], "moved": r["moved"], "reason": r["reason"],
+                "q_g_slpm": r["q_g_slpm"],
+            })
+        })
+        .collect()
 }
 
 #[test]
@@ -454,20 +500,10 @@ fn poisoned_ground_truth_changes_nothing_the_loop_outputs() {
     }
     assert_eq!(events_a, events_b);
 
-    // Every decision: its sample, setpoints, moved or held, and why (not its solve time).
-    let decisions = |run: &str| -> Vec<serde_json::Value> {
-        let text = std::fs::read_to_string(dir.path().join(run).join("decisions.json")).unwrap();
-        let rows: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
-        rows.iter()
-            .map(|r| {
-                serde_json::json!({
-                    "seq": r["seq"], "moved": r["moved"], "reason": r["reason"],
-                    "q_g_slpm": r["q_g_slpm"],
-                })
-            })
-            .collect()
-    };
-    let (da, db) = (decisions("real"), decisions("poisoned"));
+    let (da, db) = (
+        decisions(&dir.path().join("real")),
+        decisions(&dir.path().join("poisoned")),
+    );
     assert_eq!(da.len(), 59, "one decision per 10 s");
     for (k, (x, y)) in da.iter().zip(&db).enumerate() {
         assert_eq!(x, y, "decision {k} differs with the truth poisoned");
