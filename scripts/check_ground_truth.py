@@ -45,10 +45,15 @@ SCANNED = [
 # - `m_g_kg`, `m_l_kg`: the holdups by their CONTRACTS.md names, in the plant's output
 #   (`well1.m_g_kg`, a simulate CSV's `well1_m_g_kg`), which no sensor measures;
 # - `dist_well`: the rig records' applied-opening columns (rig.py's import names them so);
-# - `OptimumOracle`, `TrueOptimum`, `true_q_l`: the true optimum, from the true plant.
+# - `OptimumOracle`, `TrueOptimum`, `true_q_l`: the true optimum, from the true plant;
+# - the scenario's schedule (issue #25's faults are in it): `first_fault`, `Fault::of`,
+#   `plant_params()` (the drawn plant of `[mismatch]`), `scheduled_inputs`, and a
+#   scenario's `.faults` or `.mismatch`.
 # (The bare states m_g, m_l and the opening v_o are not flagged: the estimator has its own.)
 FORBIDDEN = re.compile(
-    r"truth|m_[gl]_kg|dist_well|OptimumOracle|TrueOptimum|true_q_l", re.IGNORECASE
+    r"truth|m_[gl]_kg|dist_well|OptimumOracle|TrueOptimum|true_q_l"
+    r"|first_fault|Fault::of|plant_params\(|scheduled_inputs|\.faults\b|\.mismatch\b",
+    re.IGNORECASE,
 )
 
 # Files (or folders, ending in /) that may read the truth. Each was read to check that it is
@@ -129,7 +134,23 @@ EXCEPTIONS: dict[str, list[tuple[str, list[str]]]] = {
             ["//! outputs as the members' starting point): no ground truth."],
         ),
     ],
+    "src/false_alarm.rs": [
+        (
+            "scoring: the batch's fault scenarios (`--faults FILE`), and each one's first fault "
+            "time, which scores the detection delay; the twins of the batch run without it",
+            [
+                "for f in &args.faults {",
+                "let fault = Fault::of(&s);",
+                "faults: args.faults.clone(),",
+                "r.model, r.posterior_version, r.nofault_days, r.seeds, r.faults, r.wall_s_per_simulated_day",
+            ],
+        ),
+    ],
     "src/sensitivity.rs": [
+        (
+            "scoring: the fault's time scores the grid's detection delays (recorded predictions)",
+            ["Some(p) => Fault::of(&Scenario::from_file(p)?).map(|f| f.t_s),"],
+        ),
         (
             "a test's prediction, named after a holdup target",
             ['name: "well1.m_l_kg".into(),'],

@@ -728,7 +728,7 @@ pub fn plan(args: &BatchArgs) -> anyhow::Result<(Vec<RunSpec>, Option<MoveConfig
         for f in &args.faults {
             let mut s = Scenario::from_file(f)?;
             let fault = Fault::of(&s);
-            anyhow::ensure!(fault.is_some(), "{f}: no valve event, not a fault scenario");
+            anyhow::ensure!(fault.is_some(), "{f}: no fault event, not a fault scenario");
             s.noise.seed = s.noise.seed.wrapping_add(1000 * (seed - 1));
             runs.push(RunSpec {
                 label: format!("{}/seed{seed}", s.name),
@@ -1068,7 +1068,7 @@ mod tests {
                 "nofault/seed1"
             }
             .into(),
-            fault: fault.map(|t_s| Fault { t_s, well: 1 }),
+            fault: fault.map(|t_s| Fault { t_s, well: Some(1) }),
             targets: (0..k_need.len()).map(|i| format!("t{i}")).collect(),
             t_s: (0..n).map(|i| i as f64).collect(),
             k_need,
@@ -1143,7 +1143,7 @@ mod tests {
             match e.target {
                 Target::QGSlpm => assert!((1.0..=5.0).contains(&v) && e.well.is_some()),
                 Target::PPumpBar => assert!((1.3..=2.0).contains(&v) && e.well.is_none()),
-                Target::VO => panic!("an operator does not move a valve"),
+                t => panic!("an operator does not move {t:?}: a fault"),
             }
         }
         assert!(ev.iter().any(|e| e.kind == EventKind::Ramp));

@@ -19,7 +19,7 @@ use anyhow::Context;
 use bus::mcap_io::Speed;
 use bus::msg::{
     BusMessage, CmdAction, Cognitive, Decision, GroundTruth, Meas, PlantCmd, PlantEvent,
-    PlantStatus, WellMeas, WellTruth,
+    PlantStatus, Quality, QualityFlag, QualityKind, WellMeas, WellTruth,
 };
 use bus::{Bus, Role};
 use plant_sim::{Command, RunOptions, Sample, Scenario, ScenarioRun};
@@ -357,7 +357,17 @@ pub fn sample_to_meas(run_id: &str, s: &Sample, truth: bool) -> Meas {
                 })
                 .collect(),
         }),
-        quality: None,
+        // A dropout fault's readings: the last good value held, flagged as a data source
+        // flags an empty cell.
+        quality: (s.missing != 0).then(|| Quality {
+            flags: (0..plant_sim::faults::N_SENSORS)
+                .filter(|k| s.missing & (1 << k) != 0)
+                .map(|k| QualityFlag {
+                    signal: plant_sim::Sensor::of_index(k).name(),
+                    kind: QualityKind::Missing,
+                })
+                .collect(),
+        }),
     }
 }
 

@@ -252,23 +252,17 @@ impl Trace {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Fault {
     pub t_s: f64,
-    /// 1-based.
-    pub well: usize,
+    /// 1-based; none for a fault common to all wells (density, friction, temperature).
+    pub well: Option<usize>,
 }
 
 impl Fault {
-    /// The fault of a scenario file: its first valve event (none for a no-fault run).
+    /// The fault of a scenario file: its first event on a fault target or its first
+    /// `[[faults]]` entry (none for a no-fault run; operator moves are not faults).
     pub fn of(scenario: &plant_sim::Scenario) -> Option<Self> {
         scenario
-            .events
-            .iter()
-            .filter(|e| e.target == plant_sim::scenario::Target::VO)
-            .find_map(|e| {
-                Some(Fault {
-                    t_s: e.t_s,
-                    well: e.well?,
-                })
-            })
+            .first_fault()
+            .map(|(t_s, well)| Fault { t_s, well })
     }
 }
 
@@ -380,7 +374,7 @@ pub fn scorecard(
                 parameter: format!("well{well}.v_o"),
                 estimate: e.value.unwrap_or(f64::NAN),
                 t_s: e.t_s,
-                correct: fault.is_some_and(|f| f.well == well as usize),
+                correct: fault.is_some_and(|f| f.well == Some(well as usize)),
             }
         });
     // Swaps, each paired with the latest request before it.
@@ -430,7 +424,7 @@ pub fn scorecard(
     let well_targets: Vec<&String> = match fault {
         Some(f) => names
             .iter()
-            .filter(|n| n.starts_with(&format!("well{}.", f.well)))
+            .filter(|n| f.well.is_none_or(|w| n.starts_with(&format!("well{w}."))))
             .collect(),
         None => Vec::new(),
     };
@@ -465,7 +459,7 @@ pub fn scorecard(
         scenario: scenario.to_string(),
         clock: clock.to_string(),
         identification,
-        well: fault.map(|f| f.well),
+        well: fault.and_then(|f| f.well),
         fault_t_s: fault_t,
         detection_delay_s: detection,
         identified,
@@ -695,7 +689,7 @@ mod tests {
             "s",
             Some(Fault {
                 t_s: 100.0,
-                well: 1,
+                well: Some(1),
             }),
             10,
             "lockstep",

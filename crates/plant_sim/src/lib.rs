@@ -38,6 +38,8 @@
 //! ```
 pub mod batch;
 pub mod error;
+pub mod faults;
+pub mod mismatch;
 pub mod model;
 pub mod params;
 pub mod physics;
@@ -51,6 +53,8 @@ pub use batch::{
     lhs_design, simulate_batch,
 };
 pub use error::{InputError, ScenarioError, SimError};
+pub use faults::{FaultKind, FaultSpec, Sensor};
+pub use mismatch::Mismatch;
 pub use model::{Algebraic, HoldupOde, Inputs, Limits, N_WELLS, WellInputs};
 pub use params::{GasConversion, PlantParams, WellParams};
 pub use physics::{ModelResidual, PhysicsFile};

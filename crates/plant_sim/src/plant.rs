@@ -96,6 +96,8 @@ pub struct Plant {
     t_s: f64,
     inputs: Inputs,
     wells: [WellSim; N_WELLS],
+    /// The parameters changed since the last step.
+    params_changed: bool,
 }
 
 /// A snapshot of one well: the holdups and the algebraic variables (SI).
@@ -189,7 +191,15 @@ impl Plant {
             t_s: 0.0,
             inputs,
             wells,
+            params_changed: false,
         })
+    }
+
+    /// Change the plant's parameters from the next step on (a parameter fault). The next
+    /// step restarts every well from values consistent with them, as after an input jump.
+    pub fn set_params(&mut self, params: PlantParams) {
+        self.params = params;
+        self.params_changed = true;
     }
 
     /// Advance one sample interval `dt` with `inputs` held constant over it.
@@ -205,7 +215,7 @@ impl Plant {
                 w: &self.params.wells[i],
                 u,
             };
-            let changed = u != self.inputs.well(i);
+            let changed = u != self.inputs.well(i) || self.params_changed;
             if changed {
                 // The algebraic variables jump with the inputs. Start the step from the
                 // values consistent with the new inputs (the explicit chain gives them) so
@@ -253,6 +263,7 @@ impl Plant {
             }
         }
         self.inputs = *inputs;
+        self.params_changed = false;
         self.t_s += self.dt_s;
         Ok(())
     }

@@ -6,6 +6,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{InputError, ScenarioError, SimError};
+use crate::faults::{FaultSpec, Faults};
+use crate::mismatch::Mismatch;
 use crate::model::{Inputs, Limits, N_WELLS, PA_PER_BAR};
 use crate::params::PlantParams;
 use crate::plant::{IntegratorOptions, Plant};
@@ -83,7 +85,9 @@ impl Default for TrackerConfig {
     }
 }
 
-/// Which input an event acts on.
+/// Which input or plant parameter an event acts on. The parameters are faults of the plant
+/// (docs/SCENARIOS.md names the class of real wells each stands for); the twin never sees
+/// them, only what they do to the sensors.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Target {
@@ -93,6 +97,40 @@ pub enum Target {
     QGSlpm,
     /// Pump pressure [bar a] (no `well`).
     PPumpBar,
+    /// Riser top-valve constant theta_top,i [m^2] (needs `well`): a restriction or scaling
+    /// in the production choke.
+    ThetaTopM2,
+    /// Reservoir-valve constant theta_res,i [m^2] (needs `well`): a loss of productivity.
+    ThetaResM2,
+    /// Liquid density [kg/m^3] (no `well`): the water cut changing.
+    RhoLKgM3,
+    /// Viscosity of the friction term [Pa s] (no `well`): deposits raising the friction.
+    MuPaS,
+    /// Temperature [K] (no `well`).
+    TemperatureK,
+    /// Share of a well's gas-lift setpoint that reaches it [0..1] (needs `well`; 1 before any
+    /// event): a lift-gas supply drop or a restricted service line.
+    GasSupply,
+}
+
+impl Target {
+    /// Whether the target is one well's (`well` required) rather than common to all.
+    pub fn per_well(self) -> bool {
+        matches!(
+            self,
+            Target::VO
+                | Target::QGSlpm
+                | Target::ThetaTopM2
+                | Target::ThetaResM2
+                | Target::GasSupply
+        )
+    }
+
+    /// Whether it is a fault of the plant rather than an input an operator sets (the valve
+    /// openings count as faults: the rig's disturbance).
+    pub fn is_fault(self) -> bool {
+        !matches!(self, Target::QGSlpm | Target::PPumpBar)
+    }
 }
 
 /// The shape of an event.
@@ -177,6 +215,12 @@ pub struct Scenario {
     /// Scheduled input changes and disturbances.
     #[serde(default)]
     pub events: Vec<Event>,
+    /// Faults that are not an input profile: sensors and the gas loop.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub faults: Vec<FaultSpec>,
+    /// The plant that runs differs from `[plant]` (the twin's model) by a seeded draw.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mismatch: Option<Mismatch>,
     /// Settings of the gas-allocation optimiser for the scenario runner (its presence
     /// switches it on; docs/OPTIMIZER.md). Kept as TOML here: the plant does not optimise,
     /// and the runner checks the table, naming its fields.
@@ -330,23 +374,63 @@ impl Scenario {
             }
             check_event_shape(ev).map_err(|(name, p)| invalid(f(&name), p))?;
         }
-        Schedule::new(self.operating_point.inputs(), &self.events, l)
+        Schedule::new(self.operating_point.inputs(), &self.plant, &self.events, l)
             .map_err(|(j, e)| invalid(format!("events[{j}]"), e.to_string()))?;
+        for (j, f) in self.faults.iter().enumerate() {
+            crate::faults::validate(f, self.duration_s)
+                .map_err(|(name, p)| invalid(format!("faults[{j}].{name}"), p))?;
+        }
+        if let Some(m) = &self.mismatch {
+            m.validate()
+                .map_err(|(name, p)| invalid(format!("mismatch.{name}"), p))?;
+        }
         Ok(())
+    }
+
+    /// The parameters of the plant that runs: `[plant]`, or its `[mismatch]` draw.
+    pub fn plant_params(&self) -> PlantParams {
+        match &self.mismatch {
+            Some(m) => m.draw(&self.plant),
+            None => self.plant.clone(),
+        }
+    }
+
+    /// The first fault of the run: its start and its well (none for a global one), from the
+    /// events on fault targets and the `[[faults]]` list. Scoring only.
+    pub fn first_fault(&self) -> Option<(f64, Option<usize>)> {
+        let events = self
+            .events
+            .iter()
+            .filter(|e| e.target.is_fault())
+            .map(|e| (e.t_s, e.well));
+        let faults = self.faults.iter().map(|f| {
+            (
+                f.t_s,
+                f.well
+                    .or(f.sensor.and_then(|s| (s.well > 0).then_some(s.well))),
+            )
+        });
+        events.chain(faults).min_by(|a, b| a.0.total_cmp(&b.0))
     }
 }
 
 /// Shape checks common to scenario events and operator commands; returns the field name.
 fn check_event_shape(ev: &Event) -> Result<(), Invalid> {
-    match (ev.target, ev.well) {
-        (Target::PPumpBar, Some(_)) => {
+    match (ev.target.per_well(), ev.well) {
+        (false, Some(_)) => {
             return Err(invalid(
                 "well",
-                "p_pump_bar is common to all wells: leave `well` out",
+                format!(
+                    "{} is common to all wells: leave `well` out",
+                    target_name(ev.target)
+                ),
             ));
         }
-        (Target::VO | Target::QGSlpm, None) => {
-            return Err(invalid("well", "required for v_o and q_g_slpm (1, 2 or 3)"));
+        (true, None) => {
+            return Err(invalid(
+                "well",
+                format!("required for {} (1, 2 or 3)", target_name(ev.target)),
+            ));
         }
         (_, Some(w)) if !(1..=N_WELLS).contains(&w) => {
             return Err(invalid("well", format!("must be 1, 2 or 3, got {w}")));
@@ -391,24 +475,85 @@ fn check_event_shape(ev: &Event) -> Result<(), Invalid> {
     Ok(())
 }
 
-/// One input channel: v_o,i (0..3), Q_g,i (3..6), P_pump (6).
-const N_CHANNELS: usize = 2 * N_WELLS + 1;
+fn target_name(t: Target) -> &'static str {
+    match t {
+        Target::VO => "v_o",
+        Target::QGSlpm => "q_g_slpm",
+        Target::PPumpBar => "p_pump_bar",
+        Target::ThetaTopM2 => "theta_top_m2",
+        Target::ThetaResM2 => "theta_res_m2",
+        Target::RhoLKgM3 => "rho_l_kg_m3",
+        Target::MuPaS => "mu_pa_s",
+        Target::TemperatureK => "temperature_k",
+        Target::GasSupply => "gas_supply",
+    }
+}
+
+/// Channels: the inputs v_o,i (0..3), Q_g,i (3..6), P_pump (6); then the plant's parameters
+/// theta_top,i (7..10), theta_res,i (10..13), rho_l (13), mu (14), T (15), and the gas
+/// supply shares (16..19).
+const C_INPUTS: usize = 2 * N_WELLS + 1;
+const C_TOP: usize = C_INPUTS;
+const C_RES: usize = C_TOP + N_WELLS;
+const C_RHO: usize = C_RES + N_WELLS;
+const C_MU: usize = C_RHO + 1;
+const C_TEMP: usize = C_RHO + 2;
+const C_SUPPLY: usize = C_RHO + 3;
+const N_CHANNELS: usize = C_SUPPLY + N_WELLS;
 
 fn channel(target: Target, well: Option<usize>) -> usize {
+    let w = well.unwrap_or(1) - 1;
     match target {
-        Target::VO => well.unwrap_or(1) - 1,
-        Target::QGSlpm => N_WELLS + well.unwrap_or(1) - 1,
+        Target::VO => w,
+        Target::QGSlpm => N_WELLS + w,
         Target::PPumpBar => 2 * N_WELLS,
+        Target::ThetaTopM2 => C_TOP + w,
+        Target::ThetaResM2 => C_RES + w,
+        Target::RhoLKgM3 => C_RHO,
+        Target::MuPaS => C_MU,
+        Target::TemperatureK => C_TEMP,
+        Target::GasSupply => C_SUPPLY + w,
     }
 }
 
 fn channel_name(c: usize) -> String {
-    if c < N_WELLS {
-        format!("well{}.v_o", c + 1)
-    } else if c < 2 * N_WELLS {
-        format!("well{}.q_g_slpm", c - N_WELLS + 1)
+    let well = |base: usize, v: &str| format!("well{}.{v}", c - base + 1);
+    match c {
+        _ if c < N_WELLS => well(0, "v_o"),
+        _ if c < 2 * N_WELLS => well(N_WELLS, "q_g_slpm"),
+        _ if c == 2 * N_WELLS => "p_pump_bar".into(),
+        _ if c < C_RES => well(C_TOP, "theta_top_m2"),
+        _ if c < C_RHO => well(C_RES, "theta_res_m2"),
+        C_RHO => "rho_l_kg_m3".into(),
+        C_MU => "mu_pa_s".into(),
+        C_TEMP => "temperature_k".into(),
+        _ => well(C_SUPPLY, "gas_supply"),
+    }
+}
+
+/// Check an end value: the inputs against the limits, a parameter > 0, a supply share in
+/// [0, 1].
+fn check_channel(c: usize, x: f64, limits: &Limits) -> Result<(), InputError> {
+    let name = channel_name(c);
+    let bad = |problem: &str| {
+        Err(InputError {
+            field: name.clone(),
+            value: x,
+            problem: problem.into(),
+        })
+    };
+    if c < C_INPUTS {
+        limits.check(&name, x)
+    } else if c >= C_SUPPLY {
+        if x.is_finite() && (0.0..=1.0).contains(&x) {
+            Ok(())
+        } else {
+            bad("must lie in [0, 1]")
+        }
+    } else if x.is_finite() && x > 0.0 {
+        Ok(())
     } else {
-        "p_pump_bar".to_string()
+        bad("must be a finite number > 0")
     }
 }
 
@@ -445,6 +590,7 @@ struct Schedule {
 impl Schedule {
     fn new(
         initial: Inputs,
+        params: &PlantParams,
         events: &[Event],
         limits: &Limits,
     ) -> Result<Self, (usize, InputError)> {
@@ -452,6 +598,14 @@ impl Schedule {
         base[..N_WELLS].copy_from_slice(&initial.v_o);
         base[N_WELLS..2 * N_WELLS].copy_from_slice(&initial.q_g_slpm);
         base[2 * N_WELLS] = initial.p_pump_pa / PA_PER_BAR;
+        for (i, w) in params.wells.iter().enumerate() {
+            base[C_TOP + i] = w.theta_top_m2;
+            base[C_RES + i] = w.theta_res_m2;
+            base[C_SUPPLY + i] = 1.0;
+        }
+        base[C_RHO] = params.rho_l_kg_m3;
+        base[C_MU] = params.mu_pa_s;
+        base[C_TEMP] = params.temperature_k;
         let mut s = Schedule {
             base,
             segs: Default::default(),
@@ -482,8 +636,7 @@ impl Schedule {
             (None, Some(f)) => f * x0,
             (None, None) => x0,
         };
-        let name = channel_name(c);
-        limits.check(&name, x1).map_err(|mut e| {
+        check_channel(c, x1, limits).map_err(|mut e| {
             e.problem = format!("end value of the event at t = {} s {}", ev.t_s, e.problem);
             e
         })?;
@@ -508,6 +661,41 @@ impl Schedule {
             q_g_slpm: std::array::from_fn(|i| v(N_WELLS + i)),
             p_pump_pa: v(2 * N_WELLS) * PA_PER_BAR,
         }
+    }
+
+    /// Whether any event acts on a parameter channel (the plant's parameters then follow the
+    /// schedule; otherwise they are never touched, and a run is what it was before).
+    fn moves_params(&self) -> bool {
+        self.segs[C_TOP..C_SUPPLY].iter().any(|s| !s.is_empty())
+    }
+
+    /// The plant's parameters at `t`: `plant` with the scheduled ones.
+    fn params(&self, t: f64, plant: &PlantParams) -> PlantParams {
+        let mut p = plant.clone();
+        let changed = |c: usize| !self.segs[c].is_empty();
+        for (i, w) in p.wells.iter_mut().enumerate() {
+            if changed(C_TOP + i) {
+                w.theta_top_m2 = self.value(C_TOP + i, t);
+            }
+            if changed(C_RES + i) {
+                w.theta_res_m2 = self.value(C_RES + i, t);
+            }
+        }
+        if changed(C_RHO) {
+            p.rho_l_kg_m3 = self.value(C_RHO, t);
+        }
+        if changed(C_MU) {
+            p.mu_pa_s = self.value(C_MU, t);
+        }
+        if changed(C_TEMP) {
+            p.temperature_k = self.value(C_TEMP, t);
+        }
+        p
+    }
+
+    /// The share of each well's setpoint that reaches it at `t`.
+    fn gas_supply(&self, t: f64) -> [f64; N_WELLS] {
+        std::array::from_fn(|i| self.value(C_SUPPLY + i, t))
     }
 }
 
@@ -635,19 +823,20 @@ pub struct ScenarioRun {
     n: u64,
     /// Inputs applied over the last emitted sample's interval, to step the plant with.
     pending: Option<Inputs>,
+    /// The plant's parameters (the `[mismatch]` draw or `[plant]`) before any event.
+    params: PlantParams,
+    /// Sensor and gas-loop faults.
+    faults: Faults,
 }
 
 impl ScenarioRun {
     /// Start `scenario` at the steady state of its operating point.
     pub fn new(scenario: &Scenario, opts: RunOptions) -> Result<Self, SimError> {
         let initial = scenario.operating_point.inputs();
-        let plant = Plant::at_steady_state(
-            scenario.plant.clone(),
-            initial,
-            scenario.dt_s,
-            scenario.integrator,
-        )?;
-        let schedule = Schedule::new(initial, &scenario.events, &scenario.limits)
+        let params = scenario.plant_params();
+        let plant =
+            Plant::at_steady_state(params.clone(), initial, scenario.dt_s, scenario.integrator)?;
+        let schedule = Schedule::new(initial, &params, &scenario.events, &scenario.limits)
             .map_err(|(_, e)| SimError::InvalidInput(e))?;
         let noise_on = opts.noise.unwrap_or(scenario.noise.enabled);
         let duration = opts.duration_s.unwrap_or(scenario.duration_s);
@@ -668,6 +857,8 @@ impl ScenarioRun {
             k: 0,
             n,
             pending: None,
+            params,
+            faults: Faults::new(&scenario.faults, scenario.noise.levels),
         })
     }
 
@@ -679,6 +870,14 @@ impl ScenarioRun {
             return Ok(None);
         }
         if let Some(u) = self.pending.take() {
+            // The parameters in force over the interval, taken at its start like its inputs:
+            // a sensor shows a change at the sample after it, as it shows a valve's.
+            if self.schedule.moves_params() {
+                let p = self.schedule.params(self.plant.t_s(), &self.params);
+                if &p != self.plant.params() {
+                    self.plant.set_params(p);
+                }
+            }
             self.plant.step(&u)?;
         }
         let t = self.t_s();
@@ -687,9 +886,21 @@ impl ScenarioRun {
         if let Some(gl) = self.gas_loop.as_mut() {
             applied.q_g_slpm = gl.next(setpoints.q_g_slpm);
         }
+        let supply = self.schedule.gas_supply(t);
+        if supply != [1.0; N_WELLS] {
+            for (q, s) in applied.q_g_slpm.iter_mut().zip(supply) {
+                *q *= s;
+            }
+        }
+        if !self.faults.is_empty() {
+            applied.q_g_slpm = self.faults.gas(t, applied.q_g_slpm);
+        }
         let mut s = measure(&self.plant, self.k, &applied);
         if let Some(n) = self.noise.as_mut() {
             n.apply(&mut s);
+        }
+        if !self.faults.is_empty() {
+            self.faults.apply(t, &mut s);
         }
         self.pending = Some(applied);
         self.k += 1;
@@ -756,7 +967,8 @@ v_o = [0.8, 0.4, 0.6]
              [[events]]\nt_s = 10.0\ntarget = \"v_o\"\nwell = 2\nkind = \"step\"\nvalue = 0.1\n"
         );
         let s = Scenario::from_toml_str(&text).unwrap();
-        let sch = Schedule::new(s.operating_point.inputs(), &s.events, &s.limits).unwrap();
+        let sch =
+            Schedule::new(s.operating_point.inputs(), &s.plant, &s.events, &s.limits).unwrap();
         assert_eq!(sch.inputs(4.0).v_o[1], 0.4);
         assert!((sch.inputs(7.5).v_o[1] - 0.35).abs() < 1e-12);
         assert_eq!(sch.inputs(10.0).v_o[1], 0.1);
@@ -804,6 +1016,116 @@ v_o = [0.8, 0.4, 0.6]
             n += 1;
         }
         assert_eq!(n, 20);
+    }
+
+    fn quiet(text: &str) -> Vec<Sample> {
+        let s = Scenario::from_toml_str(text).unwrap();
+        let mut run = ScenarioRun::new(
+            &s,
+            RunOptions {
+                noise: Some(false),
+                duration_s: None,
+            },
+        )
+        .unwrap();
+        std::iter::from_fn(|| run.next_sample().unwrap()).collect()
+    }
+
+    #[test]
+    fn a_parameter_event_changes_the_plant_and_only_from_its_start() {
+        let base = quiet(MINIMAL);
+        // A production-choke restriction of well 2 at t = 5 s: its riser pressure rises, from
+        // the sample after the interval it started in, and the other wells barely move.
+        let choke = quiet(&format!(
+            "{MINIMAL}\n[[events]]\nt_s = 5.0\ntarget = \"theta_top_m2\"\nwell = 2\nkind = \"step\"\nfactor = 0.7\n"
+        ));
+        for k in 0..=5 {
+            assert_eq!(base[k], choke[k], "sample {k} moved before the fault acted");
+        }
+        let dp = choke[15].wells[1].p_rh_bar - base[15].wells[1].p_rh_bar;
+        assert!(dp > 0.01, "riser pressure rose by {dp} bar only");
+        // A density change is common to all wells, and a well is not allowed on it.
+        let dense = quiet(&format!(
+            "{MINIMAL}\n[[events]]\nt_s = 2.0\ntarget = \"rho_l_kg_m3\"\nkind = \"ramp\"\nfactor = 1.1\nduration_s = 10.0\n"
+        ));
+        assert!(
+            dense[19]
+                .wells
+                .iter()
+                .zip(&base[19].wells)
+                .all(|(a, b)| a.p_rh_bar != b.p_rh_bar)
+        );
+        let e = Scenario::from_toml_str(&format!(
+            "{MINIMAL}\n[[events]]\nt_s = 2.0\ntarget = \"rho_l_kg_m3\"\nwell = 1\nkind = \"step\"\nfactor = 1.1\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("events[0].well") && e.contains("rho_l_kg_m3"),
+            "{e}"
+        );
+        let e = Scenario::from_toml_str(&format!(
+            "{MINIMAL}\n[[events]]\nt_s = 2.0\ntarget = \"gas_supply\"\nwell = 1\nkind = \"step\"\nvalue = 1.5\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("gas_supply") && e.contains("[0, 1]"), "{e}");
+    }
+
+    #[test]
+    fn a_gas_supply_drop_reaches_the_gas_meter_and_a_sensor_fault_only_its_sensor() {
+        let base = quiet(MINIMAL);
+        let drop = quiet(&format!(
+            "{MINIMAL}\n[[events]]\nt_s = 5.0\ntarget = \"gas_supply\"\nwell = 3\nkind = \"step\"\nvalue = 0.5\n"
+        ));
+        assert_eq!(drop[4].wells[2].q_g_slpm, 2.5);
+        assert_eq!(drop[5].wells[2].q_g_slpm, 1.25);
+        assert!(drop[15].wells[2].p_rh_bar != base[15].wells[2].p_rh_bar);
+        let bias = quiet(&format!(
+            "{MINIMAL}\n[[faults]]\nt_s = 5.0\nkind = \"sensor_bias\"\nsensor = \"well1.p_rh_bar\"\nvalue = 0.01\n"
+        ));
+        for k in 0..20 {
+            let mut b = bias[k];
+            if k >= 5 {
+                b.wells[0].p_rh_bar -= 0.01;
+            }
+            // To rounding: (x + 0.01) - 0.01 is x within an ulp of 0.01.
+            assert!((b.wells[0].p_rh_bar - base[k].wells[0].p_rh_bar).abs() < 1e-15);
+            b.wells[0].p_rh_bar = base[k].wells[0].p_rh_bar;
+            assert_eq!(
+                b, base[k],
+                "sample {k}: the plant moved with a sensor fault"
+            );
+        }
+        let e = Scenario::from_toml_str(&format!(
+            "{MINIMAL}\n[[faults]]\nt_s = 5.0\nkind = \"sensor_bias\"\nsensor = \"well1.v_o\"\nvalue = 0.01\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("well1.v_o") && e.contains("not a sensor"), "{e}");
+    }
+
+    #[test]
+    fn a_mismatched_plant_is_drawn_and_the_model_stays_the_scenarios() {
+        let text = format!(
+            "{MINIMAL}\n[mismatch]\nseed = 3\ntheta_top_rel = 0.03\ntheta_res_rel = 0.02\n"
+        );
+        let s = Scenario::from_toml_str(&text).unwrap();
+        assert_eq!(s.plant, PlantParams::default());
+        let drawn = s.plant_params();
+        assert_ne!(drawn, s.plant);
+        let (base, off) = (quiet(MINIMAL), quiet(&text));
+        assert!(off[0].wells[0].q_l_lpm != base[0].wells[0].q_l_lpm);
+        assert_eq!(
+            s.first_fault(),
+            None,
+            "a mismatch is not a fault of the run"
+        );
+        let e =
+            Scenario::from_toml_str(&format!("{MINIMAL}\n[mismatch]\nseed = 3\nmu_rel = 2.0\n"))
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("mismatch.mu_rel"), "{e}");
     }
 
     #[test]

@@ -40,6 +40,10 @@ pub struct Sample {
     pub p_pump_bar: f64,
     /// Wells 1, 2, 3.
     pub wells: [WellSample; N_WELLS],
+    /// Readings missing from this sample, one bit per sensor (`faults::Sensor::index`): the
+    /// value in their place is the last good one, held. 0 but for a dropout fault.
+    #[serde(default)]
+    pub missing: u16,
 }
 
 /// Column names of a sample in the CONTRACTS.md namespace, in [`Sample::values`] order.
@@ -169,6 +173,7 @@ pub fn measure(plant: &Plant, seq: u64, applied: &Inputs) -> Sample {
         t_s: plant.t_s(),
         p_pump_bar: applied.p_pump_pa / PA_PER_BAR,
         wells,
+        missing: 0,
     }
 }
 
@@ -274,6 +279,7 @@ mod tests {
                 m_l_kg: 0.9,
                 v_o: 0.5,
             }; 3],
+            missing: 0,
         };
         let run = |seed| {
             let mut n = Noise::new(NoiseLevels::default(), seed);
