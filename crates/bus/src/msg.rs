@@ -109,8 +109,9 @@ pub struct Meas {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub truth: Option<GroundTruth>,
     /// Data-quality flags of a recorded or live data source (absent when every reading is
-    /// good, and always from the simulated plant). A flagged reading is not a measurement:
-    /// the twin does not score it against its band (see [`Meas::is_flagged`]).
+    /// good; from the simulated plant only under a dropout fault, `missing`). A flagged
+    /// reading is not a measurement: the twin does not score it against its band (see
+    /// [`Meas::is_flagged`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub quality: Option<Quality>,
 }
