@@ -66,6 +66,7 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod cusum;
 pub mod error;
 pub mod identify;
 pub mod model;

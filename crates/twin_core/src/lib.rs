@@ -30,6 +30,7 @@
 //! assert_eq!(preds[1].len(), 8); // K predictions of well1.p_rh_bar
 //! ```
 
+pub mod anchored;
 pub mod band;
 pub mod error;
 pub mod eval;
@@ -43,6 +44,7 @@ pub mod spec;
 pub mod steady;
 pub mod testing;
 
+pub use anchored::Anchored;
 pub use band::{Band, band};
 pub use error::{Result, TwinError};
 pub use eval::{Evaluator, predict_batch};
