@@ -33,17 +33,19 @@ use serde::{Deserialize, Serialize};
 use twin_core::spec::BandKind;
 use twin_core::{History, Posterior, predict_batch};
 
+use crate::false_alarm_seq::{SeqGrid, SeqRun, SeqSetting};
 use crate::plant_daemon::sample_to_meas;
 use crate::scenario_report::Fault;
+use cognitive::cusum::CusumConfig;
 
 /// Schema version of `false_alarm.json`.
 pub const REPORT_SCHEMA_VERSION: u32 = 1;
 
 /// One day of plant time [s].
-const DAY_S: f64 = 86_400.0;
+pub(crate) const DAY_S: f64 = 86_400.0;
 
 /// Label prefix of the stressed no-fault runs.
-const STRESS: &str = "stress/";
+pub(crate) const STRESS: &str = "stress/";
 
 /// An operator's normal moves: a seeded random schedule of steps and ramps of the gas-lift
 /// setpoints and the pump pressure, one input at a time or several together, inside a box.
@@ -190,6 +192,9 @@ pub struct RunResult {
     /// Simulated plant time [s].
     pub simulated_s: f64,
     pub wall_s: f64,
+    /// The sequential test's alarms, `[gain][h]`: (time, target index)
+    /// ([`crate::false_alarm_seq`]); empty without its grid.
+    pub seq_alarms: Vec<Vec<Vec<(f64, u8)>>>,
 }
 
 /// Samples per evaluation chunk: the K predictions of one chunk stay within a few MB.
@@ -199,6 +204,7 @@ const CHUNK: usize = 4096;
 pub fn run_once<T: twin_core::Real>(
     post: &Posterior<T>,
     run: &RunSpec,
+    seq: Option<&SeqGrid>,
     progress: &AtomicU64,
 ) -> anyhow::Result<RunResult> {
     let t0 = std::time::Instant::now();
@@ -218,7 +224,9 @@ pub fn run_once<T: twin_core::Real>(
         k_need: vec![Vec::new(); n_nets],
         simulated_s: 0.0,
         wall_s: 0.0,
+        seq_alarms: Vec::new(),
     };
+    let mut seq_run = seq.map(|g| SeqRun::new(post, g)).transpose()?;
     let mut reg = Vec::new();
     let mut scratch = Vec::new();
     let mut flush = |rows: &mut Vec<Vec<f64>>,
@@ -272,6 +280,10 @@ pub fn run_once<T: twin_core::Real>(
         }
         hist.push(|name| meas.value(name))
             .with_context(|| format!("{}: sample {}", run.label, meas.seq))?;
+        if let Some(s) = seq_run.as_mut() {
+            s.push(&meas)
+                .with_context(|| format!("{}: sample {} (sequential test)", run.label, meas.seq))?;
+        }
         out.simulated_s = meas.t_s + run.scenario.dt_s;
         if t_chunk.len() == CHUNK {
             flush(&mut rows, &mut ys, &mut t_chunk, &mut out)?;
@@ -281,6 +293,9 @@ pub fn run_once<T: twin_core::Real>(
     let rest = t_chunk.len() as u64;
     flush(&mut rows, &mut ys, &mut t_chunk, &mut out)?;
     progress.fetch_add(rest, Ordering::Relaxed);
+    if let Some(s) = seq_run {
+        out.seq_alarms = s.alarms;
+    }
     out.wall_s = t0.elapsed().as_secs_f64();
     Ok(out)
 }
@@ -611,6 +626,25 @@ pub struct BatchArgs {
     /// validation-calibrated ones in its provenance).
     #[arg(long, value_delimiter = ',', value_name = "K")]
     pub noise_k: Vec<f64>,
+    /// The sequential test's anchoring gains L, comma-separated (docs/DETECTION.md).
+    #[arg(long, value_delimiter = ',', default_values_t = [0.01, 0.03, 0.1])]
+    pub seq_gain: Vec<f64>,
+    /// The sequential test's CUSUM allowances kappa [sigma], comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = [0.5, 1.0])]
+    pub seq_kappa: Vec<f64>,
+    /// The sequential test's CUSUM thresholds h [sigma], comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = [8.0, 12.0, 16.0, 24.0, 32.0, 48.0])]
+    pub seq_h: Vec<f64>,
+    /// Leave the sequential test out (the band's analysis only).
+    #[arg(long)]
+    pub no_seq: bool,
+    /// The no-fault (and stressed) runs' plants differ from the twin's physics: each well's
+    /// theta_top drawn in +-REL (a `[mismatch]` per run, seeded by it).
+    #[arg(long, default_value_t = 0.0, value_name = "REL")]
+    pub mismatch_top: f64,
+    /// The same for each well's theta_res.
+    #[arg(long, default_value_t = 0.0, value_name = "REL")]
+    pub mismatch_res: f64,
     /// Smallest acceptable ARL to a false alarm [days] for the recommended setting.
     #[arg(long, default_value_t = 30.0, value_name = "DAYS")]
     pub min_arl_days: f64,
@@ -645,7 +679,15 @@ pub struct BatchReport {
     pub chosen: Option<SettingReport>,
     /// The paper's tracker (MH 100, sensitivity 1) at the file's band level.
     pub paper: Option<SettingReport>,
+    /// The shipped tracker (`plant_sim::TrackerConfig::default`) at the file's band level.
+    pub shipped: Option<SettingReport>,
     pub settings: Vec<SettingReport>,
+    /// The sequential test on the anchored residual, every setting of its grid, and the one
+    /// its rule chose (`null`: none met it, or `--no-seq`).
+    pub sequential: Vec<SeqSetting>,
+    pub sequential_chosen: Option<SeqSetting>,
+    /// The no-fault plants' `[mismatch]` spreads (theta_top, theta_res), if any.
+    pub mismatch: Option<[f64; 2]>,
     pub wall_s: f64,
     /// Wall time of the simulation and twin evaluation per simulated day [s].
     pub wall_s_per_simulated_day: f64,
@@ -658,6 +700,17 @@ pub struct RunInfo {
     pub simulated_days: f64,
     pub samples: usize,
     pub wall_s: f64,
+}
+
+/// The no-fault plant's draw for `seed`, when the batch asks for one.
+fn mismatch_of(args: &BatchArgs, seed: u64) -> Option<plant_sim::Mismatch> {
+    (args.mismatch_top > 0.0 || args.mismatch_res > 0.0).then_some(plant_sim::Mismatch {
+        seed: 77_000 + seed,
+        theta_top_rel: args.mismatch_top,
+        theta_res_rel: args.mismatch_res,
+        rho_l_rel: 0.0,
+        mu_rel: 0.0,
+    })
 }
 
 /// The runs of a batch analysis.
@@ -703,6 +756,7 @@ pub fn plan(args: &BatchArgs) -> anyhow::Result<(Vec<RunSpec>, Option<MoveConfig
             .as_ref()
             .map(|m| m.schedule(s.duration_s, 999))
             .unwrap_or_default();
+        s.mismatch = mismatch_of(args, 999);
         runs.push(RunSpec {
             label: format!("{STRESS}noise_x{f}"),
             scenario: s,
@@ -718,6 +772,7 @@ pub fn plan(args: &BatchArgs) -> anyhow::Result<(Vec<RunSpec>, Option<MoveConfig
             .as_ref()
             .map(|m| m.schedule(s.duration_s, seed))
             .unwrap_or_default();
+        s.mismatch = mismatch_of(args, seed);
         s.validate()
             .map_err(|e| anyhow::anyhow!("the no-fault run of seed {seed}: {e:?}"))?;
         runs.push(RunSpec {
@@ -744,6 +799,7 @@ pub fn plan(args: &BatchArgs) -> anyhow::Result<(Vec<RunSpec>, Option<MoveConfig
 pub fn run_all<T: twin_core::Real>(
     post: &Posterior<T>,
     runs: &[RunSpec],
+    seq: Option<&SeqGrid>,
 ) -> anyhow::Result<Vec<RunResult>> {
     let total: u64 = runs.iter().map(|r| r.scenario.n_samples()).sum();
     let bar = indicatif::ProgressBar::new(total);
@@ -770,7 +826,7 @@ pub fn run_all<T: twin_core::Real>(
                         if i >= runs.len() {
                             return Ok(mine);
                         }
-                        mine.push((i, run_once(post, &runs[i], &progress)?));
+                        mine.push((i, run_once(post, &runs[i], seq, &progress)?));
                     }
                 })
             })
@@ -802,13 +858,24 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
     let bytes = std::fs::read(&args.model)
         .with_context(|| format!("reading the model {}", args.model.display()))?;
     let (runs, moves) = plan(args)?;
+    let grid = (!args.no_seq).then(|| SeqGrid {
+        gains: args.seq_gain.clone(),
+        kappas: args.seq_kappa.clone(),
+        h: args.seq_h.clone(),
+        base: CusumConfig::default(),
+    });
     let (results, spec) = if args.f32 {
         let p = Posterior::<f32>::from_bytes(&bytes)?;
-        (run_all(&p, &runs)?, p.spec)
+        (run_all(&p, &runs, grid.as_ref())?, p.spec)
     } else {
         let p = Posterior::<f64>::from_bytes(&bytes)?;
-        (run_all(&p, &runs)?, p.spec)
+        (run_all(&p, &runs, grid.as_ref())?, p.spec)
     };
+    let sequential = grid
+        .as_ref()
+        .map(|g| crate::false_alarm_seq::sweep(&results, g))
+        .unwrap_or_default();
+    let sequential_chosen = crate::false_alarm_seq::choose(&sequential, args.min_arl_days).cloned();
     let mut levels = levels_of(&spec);
     for &k in &args.noise_k {
         anyhow::ensure!(k.is_finite() && k >= 0.0, "--noise-k {k}: must be >= 0");
@@ -834,6 +901,16 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
         .into_iter()
         .next();
     let chosen = choose(&settings, args.min_arl_days).cloned();
+    // The shipped tracker at the file's level: what the sequential test is compared with.
+    let shipped_tracker = plant_sim::TrackerConfig::default();
+    let shipped = sweep(
+        &results,
+        std::slice::from_ref(&file_level),
+        &[shipped_tracker.mh],
+        &[shipped_tracker.sensitivity],
+    )?
+    .into_iter()
+    .next();
     settings.sort_by(|a, b| {
         a.noise_k
             .total_cmp(&b.noise_k)
@@ -868,7 +945,12 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
         ),
         chosen,
         paper,
+        shipped,
         settings,
+        sequential,
+        sequential_chosen,
+        mismatch: (args.mismatch_top > 0.0 || args.mismatch_res > 0.0)
+            .then_some([args.mismatch_top, args.mismatch_res]),
         wall_s: t0.elapsed().as_secs_f64(),
         wall_s_per_simulated_day: eval_wall / sim_days.max(1e-12),
     };
@@ -1022,6 +1104,13 @@ pub fn format_report(r: &BatchReport) -> String {
             let _ = writeln!(out, "chosen: none of the settings meets the rule");
         }
     }
+    if !r.sequential.is_empty() {
+        out.push_str(&crate::false_alarm_seq::format(
+            &r.sequential,
+            r.sequential_chosen.as_ref(),
+            r.shipped.as_ref().map(|c| &c.delays_s),
+        ));
+    }
     out
 }
 
@@ -1074,6 +1163,7 @@ mod tests {
             k_need,
             simulated_s: n as f64,
             wall_s: 0.0,
+            seq_alarms: Vec::new(),
         }
     }
 

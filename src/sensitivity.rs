@@ -40,7 +40,7 @@ pub struct SensitivityCli {
 pub enum Mode {
     /// Long no-fault runs and the fault scenarios without a bus: false alarms per 24 h, ARL,
     /// detection delays, the recommended setting.
-    Batch(crate::false_alarm::BatchArgs),
+    Batch(Box<crate::false_alarm::BatchArgs>),
     /// A recording's predictions through the tracker over a grid of (MH, sensitivity).
     Replay(SensitivityArgs),
 }

@@ -79,6 +79,9 @@ pub struct CognitionSettings {
     /// Lockstep clock: while training, hold this sample's `twin/cognitive` message (the
     /// plant's go-ahead) until the swap or the failure, so that plant time stands still.
     pub lockstep_hold: bool,
+    /// The sequential test on the anchored residual (issue #25): a second drift detector
+    /// that a slow drift cannot hide from.
+    pub sequential: crate::sequential::SequentialSettings,
 }
 
 impl Default for CognitionSettings {
@@ -90,6 +93,7 @@ impl Default for CognitionSettings {
             physics: None,
             doe: RetrainDoe::default(),
             lockstep_hold: false,
+            sequential: crate::sequential::SequentialSettings::default(),
         }
     }
 }
@@ -115,6 +119,7 @@ impl CognitionSettings {
         self.identifier
             .validate()
             .map_err(|e| anyhow::anyhow!("cognitive.identifier: {e}"))?;
+        self.sequential.validate()?;
         let d = &self.doe;
         anyhow::ensure!(
             d.n_experiments >= 1,
@@ -240,7 +245,15 @@ impl Cognition {
 
     /// One measurement, with the twin's prediction for it when there is one. Always returns
     /// a `twin/cognitive` message: in lockstep mode it is the plant's go-ahead.
-    pub fn on_meas(&mut self, clock_s: f64, meas: &Meas, pred: Option<&Pred>) -> CogOutput {
+    /// One sample: its prediction (none before the history is full) and the targets whose
+    /// sequential test fired at it.
+    pub fn on_meas(
+        &mut self,
+        clock_s: f64,
+        meas: &Meas,
+        pred: Option<&Pred>,
+        sequential: &[String],
+    ) -> CogOutput {
         let mut out = CogOutput::default();
         let mut events = Vec::new();
         let restarted = !self.run_id.is_empty() && self.run_id != meas.run_id;
@@ -290,6 +303,7 @@ impl Cognition {
                 t_s: meas.t_s,
                 targets: target_samples(p),
                 identification: report,
+                sequential: sequential.to_vec(),
             });
             if let Some(trackers) = self.feed(clock_s, &input, &mut out, &mut events) {
                 self.trackers = trackers.iter().map(|s| self.tracker(s)).collect();

@@ -32,6 +32,7 @@ use twin_core::{
 use zenoh::Wait;
 
 use crate::common::CommonArgs;
+use crate::sequential::SequentialTest;
 use crate::twin_cognition::{CogOutput, Cognition, CognitionSettings};
 
 /// File name of the persisted posterior inside the state directory.
@@ -762,7 +763,7 @@ fn run_typed<T: Real>(
             pred_pub.put(pred).context("publishing twin/pred")?;
         }
         if let Some(c) = cog.as_mut() {
-            let mut o = c.on_meas(clock(), &meas, out.pred.as_ref());
+            let mut o = c.on_meas(clock(), &meas, out.pred.as_ref(), &out.sequential);
             let mut go_ahead = o.cognitive.take();
             publish(o)?;
             // Lockstep: plant time stands still while the trainer works, however long it
@@ -875,6 +876,8 @@ struct StepOutput<T: Real> {
     pred: Option<Pred>,
     forecast: Option<ForecastJob<T>>,
     window: Option<SmokeWindow>,
+    /// Targets whose sequential test fired at this sample.
+    sequential: Vec<String>,
 }
 
 /// A free-run forecast to compute off the step loop: the posterior that served the sample,
@@ -943,6 +946,8 @@ struct StepLoop<T: Real> {
     /// Forecasts not made because the forecast thread was still busy.
     forecasts_skipped: u64,
     warned_bad_sample: Instant,
+    /// The sequential test on the anchored residual (none: cognition or the test is off).
+    seq_test: Option<SequentialTest<T>>,
 }
 
 impl<T: Real> StepLoop<T> {
@@ -971,6 +976,16 @@ impl<T: Real> StepLoop<T> {
             members_for: (0, Vec::new()),
             forecasts_skipped: 0,
             warned_bad_sample: Instant::now() - Duration::from_secs(10),
+            seq_test: {
+                let c = &config.settings.cognitive;
+                (c.enabled && c.sequential.enabled)
+                    .then(|| SequentialTest::new(&p, c.sequential))
+                    .transpose()
+                    .unwrap_or_else(|e| {
+                        tracing::warn!("sequential test off: {e}");
+                        None
+                    })
+            },
         }
     }
 
@@ -979,6 +994,7 @@ impl<T: Real> StepLoop<T> {
             pred: None,
             forecast: None,
             window: None,
+            sequential: Vec::new(),
         };
         self.samples_in += 1;
         // A new run or a hole in seq: the history no longer describes the plant's past.
@@ -992,6 +1008,9 @@ impl<T: Real> StepLoop<T> {
             (_, None) if self.run_id.is_none() => {}
             _ => {
                 self.hist.clear();
+                if let Some(t) = self.seq_test.as_mut() {
+                    t.gap();
+                }
                 self.gap_pending = true;
                 self.gaps += 1;
             }
@@ -1011,6 +1030,15 @@ impl<T: Real> StepLoop<T> {
                     out.pred = Some(pred);
                 }
                 Err(e) => self.warn_bad_sample(&format!("prediction for seq {}: {e}", meas.seq)),
+            }
+        }
+        if let Some(t) = self.seq_test.as_mut() {
+            match t.push(&swap.load(), meas) {
+                Ok(fired) => out.sequential = fired,
+                Err(e) => {
+                    t.gap();
+                    self.warn_bad_sample(&format!("sequential test at seq {}: {e}", meas.seq));
+                }
             }
         }
         if let Err(e) = self.hist.push(|name| meas.value(name)) {

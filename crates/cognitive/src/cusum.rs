@@ -39,9 +39,12 @@ pub struct CusumConfig {
     pub warmup_samples: usize,
     /// Samples the test is held after the inputs stop moving.
     pub settle_samples: usize,
-    /// A measured input moved when its 30-s mean differs from the 30 s before by more than
-    /// this many of its `move_scale` units.
+    /// A measured input moved when its 30-s mean differs from its 30-s mean
+    /// `move_lookback_samples` earlier by more than this many of its `move_scale` units.
     pub move_threshold: f64,
+    /// How far back the move gate compares [samples]: long enough that a slow ramp of an
+    /// input (an operator's, up to 15 min) counts as a move.
+    pub move_lookback_samples: usize,
 }
 
 impl Default for CusumConfig {
@@ -53,6 +56,7 @@ impl Default for CusumConfig {
             warmup_samples: 600,
             settle_samples: 300,
             move_threshold: 1.0,
+            move_lookback_samples: 300,
         }
     }
 }
@@ -70,6 +74,12 @@ impl CusumConfig {
         }
         if self.baseline_samples < 2 {
             return Err(ConfigError::new("baseline_samples", "must be >= 2"));
+        }
+        if self.move_lookback_samples < MOVE_WINDOW {
+            return Err(ConfigError::new(
+                "move_lookback_samples",
+                format!("must be >= {MOVE_WINDOW}"),
+            ));
         }
         Ok(())
     }
@@ -94,7 +104,8 @@ struct Target {
 pub struct Cusum {
     cfg: CusumConfig,
     targets: Vec<Target>,
-    /// Per input, its scale (what counts as one unit of a move) and its last 2 x 30 readings.
+    /// Per input, its scale (what counts as one unit of a move) and its last
+    /// lookback + 30 readings.
     inputs: Vec<(f64, VecDeque<f64>)>,
     /// Samples left in the hold (0: testing).
     hold: usize,
@@ -120,7 +131,12 @@ impl Cusum {
                 .collect(),
             inputs: input_scales
                 .iter()
-                .map(|&s| (s, VecDeque::with_capacity(2 * MOVE_WINDOW + 1)))
+                .map(|&s| {
+                    (
+                        s,
+                        VecDeque::with_capacity(cfg.move_lookback_samples + MOVE_WINDOW + 1),
+                    )
+                })
                 .collect(),
             hold: 0,
         }
@@ -129,14 +145,16 @@ impl Cusum {
     /// Whether the inputs moved at this sample (the gate's view).
     fn moved(&mut self, inputs: &[f64]) -> bool {
         let mut moved = false;
+        let len = self.cfg.move_lookback_samples + MOVE_WINDOW;
         for ((scale, ring), &u) in self.inputs.iter_mut().zip(inputs) {
             ring.push_back(u);
-            if ring.len() > 2 * MOVE_WINDOW {
+            if ring.len() > len {
                 ring.pop_front();
             }
-            if ring.len() == 2 * MOVE_WINDOW {
-                let old: f64 = ring.iter().take(MOVE_WINDOW).sum::<f64>() / MOVE_WINDOW as f64;
-                let new: f64 = ring.iter().skip(MOVE_WINDOW).sum::<f64>() / MOVE_WINDOW as f64;
+            if ring.len() == len {
+                let w = MOVE_WINDOW as f64;
+                let old: f64 = ring.iter().take(MOVE_WINDOW).sum::<f64>() / w;
+                let new: f64 = ring.iter().skip(len - MOVE_WINDOW).sum::<f64>() / w;
                 moved |= (new - old).abs() > self.cfg.move_threshold * *scale;
             }
         }
@@ -179,9 +197,12 @@ impl Cusum {
                 t.neg = (t.neg - z - kappa).max(0.0);
             }
             if t.pos.max(t.neg) < 0.5 * h {
+                // A running mean over the first samples, then the slow exponential one: the
+                // scale is the residual's own from the start.
+                let a = slow.max(1.0 / t.seen as f64);
                 let d = r - t.mean;
-                t.mean += slow * d;
-                t.var += slow * (d * d - t.var);
+                t.mean += a * d;
+                t.var += a * (d * d - t.var);
             }
             if t.pos > h || t.neg > h {
                 fired.push(i);

@@ -48,7 +48,7 @@
 //! let clock_s = 0.0; // the daemon's monotonic clock
 //! let step = node.handle(
 //!     clock_s,
-//!     &Input::Sample(Sample { seq: 0, t_s: 0.0, targets: vec![band], identification: Some(report) }),
+//!     &Input::Sample(Sample { seq: 0, t_s: 0.0, targets: vec![band], identification: Some(report), sequential: vec![] }),
 //! )?;
 //! for event in &step.events {
 //!     let _json = serde_json::to_string(event)?; // publish on twin/cognitive

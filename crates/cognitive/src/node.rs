@@ -333,6 +333,10 @@ pub struct Sample {
     pub targets: Vec<TargetSample>,
     /// The estimator's report for this sample, if it runs.
     pub identification: Option<IdentificationReport>,
+    /// Targets whose sequential test on the anchored residual fired at this sample
+    /// (`cusum`; none when it is off).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sequential: Vec<String>,
 }
 
 /// Everything the node reacts to.
@@ -849,25 +853,60 @@ impl CognitiveNode {
                     self.quiet_left -= 1;
                     return;
                 }
-                let fired: Vec<TargetStatus> =
+                let mut fired: Vec<TargetStatus> =
                     step.trackers.iter().filter(|t| t.fired).cloned().collect();
+                let by_band = !fired.is_empty();
+                // A target the sequential test fired on that the band did not: a slow drift
+                // the band's count absorbed (its current count goes with it).
+                for name in &s.sequential {
+                    if fired.iter().any(|t| &t.target == name) {
+                        continue;
+                    }
+                    let mut t = step
+                        .trackers
+                        .iter()
+                        .find(|t| &t.target == name)
+                        .cloned()
+                        .unwrap_or(TargetStatus {
+                            target: name.clone(),
+                            z: 0,
+                            window: 0,
+                            outside: false,
+                            fired: false,
+                            sequential: false,
+                        });
+                    t.fired = true;
+                    t.sequential = true;
+                    fired.push(t);
+                }
                 if fired.is_empty() {
                     return self.watch_settling(clock_s, s, step);
                 }
                 let list = fired
                     .iter()
-                    .map(|t| format!("{} Z={}/{}", t.target, t.z, t.window))
+                    .map(|t| {
+                        if t.sequential {
+                            format!("{} (sequential test; Z={}/{})", t.target, t.z, t.window)
+                        } else {
+                            format!("{} Z={}/{}", t.target, t.z, t.window)
+                        }
+                    })
                     .collect::<Vec<_>>()
                     .join(", ");
                 self.drift_seq = s.seq;
                 self.drift = fired.clone();
-                self.go(
-                    clock_s,
-                    NodeState::DriftSuspected,
+                let why = if by_band {
                     format!(
                         "outside the band more than {} times in the horizon: {list}",
                         self.config.tracker.sensitivity
-                    ),
+                    )
+                } else {
+                    format!("the sequential test on the anchored residual fired: {list}")
+                };
+                self.go(
+                    clock_s,
+                    NodeState::DriftSuspected,
+                    why,
                     Some(EventDetail::Drift { fired }),
                     step,
                 );

@@ -79,8 +79,12 @@ pub struct TargetStatus {
     pub window: usize,
     /// This sample's measurement was outside the band.
     pub outside: bool,
-    /// Z_k > sensitivity.
+    /// Z_k > sensitivity, or (with `sequential`) the sequential test fired.
     pub fired: bool,
+    /// It was the sequential test on the anchored residual (`cusum`) that fired, not the
+    /// band's count.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub sequential: bool,
 }
 
 /// One target's band and measurement at one sample.
@@ -183,6 +187,7 @@ impl Tracker {
             window: self.filled,
             outside,
             fired,
+            sequential: false,
         }
     }
 

@@ -117,6 +117,7 @@ fn run_loop(t: &Trajectory, config: NodeConfig) -> Outcome {
                     t_s: s.t_s,
                     targets: twin.targets(t, k),
                     identification: report,
+                    sequential: Vec::new(),
                 }),
             )
             .unwrap();

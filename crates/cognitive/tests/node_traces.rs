@@ -88,6 +88,7 @@ impl Driver {
                 t_s: self.seq as f64,
                 targets,
                 identification,
+                sequential: Vec::new(),
             }));
             self.seq += 1;
             self.clock_s += 1.0;
@@ -797,6 +798,7 @@ fn bad_inputs_are_errors_that_leave_the_node_unchanged() {
         t_s: 1.0,
         targets: vec![],
         identification: None,
+        sequential: Vec::new(),
     });
     assert!(matches!(
         d.node.handle(10.0, &repeat),
@@ -812,6 +814,7 @@ fn bad_inputs_are_errors_that_leave_the_node_unchanged() {
             upper: 1.0,
         }],
         identification: None,
+        sequential: Vec::new(),
     });
     let err = d.node.handle(10.0, &nan).unwrap_err();
     assert!(err.to_string().contains("well1.m_g_kg") && err.to_string().contains("lower"));
@@ -820,4 +823,56 @@ fn bad_inputs_are_errors_that_leave_the_node_unchanged() {
         Err(NodeError::ClockBackwards { .. })
     ));
     assert_eq!(serde_json::to_value(&d.node).unwrap(), before);
+}
+
+/// A slow drift the band's count absorbed, found by the sequential test on the anchored
+/// residual (issue #25): the node suspects drift with the target marked, asks the estimator,
+/// and goes on as after a band alarm; the same sample without it changes nothing.
+#[test]
+fn the_sequential_test_alone_raises_a_drift_that_says_so() {
+    let mut d = Driver::new(NodeConfig::default());
+    d.samples(300, &[], None);
+    assert_eq!(d.node.state(), Tracking);
+    let fire = |d: &mut Driver, sequential: Vec<String>| {
+        let targets = TARGETS
+            .iter()
+            .map(|t| TargetSample {
+                target: (*t).into(),
+                measured: 0.5,
+                lower: 0.0,
+                upper: 1.0,
+            })
+            .collect();
+        d.feed(Input::Sample(Sample {
+            seq: d.seq,
+            t_s: d.seq as f64,
+            targets,
+            identification: Some(report(d.seq, None)),
+            sequential,
+        }));
+        d.seq += 1;
+        d.clock_s += 1.0;
+    };
+    fire(&mut d, vec![]);
+    assert_eq!(d.node.state(), Tracking);
+    fire(&mut d, vec!["well1.m_l_kg".into()]);
+    assert_eq!(d.node.state(), DriftSuspected);
+    let drift = d
+        .events
+        .iter()
+        .rev()
+        .find(|e| e.to == DriftSuspected)
+        .expect("a drift event");
+    assert!(
+        drift.reason.contains("sequential test") && drift.reason.contains("well1.m_l_kg"),
+        "{}",
+        drift.reason
+    );
+    match &drift.detail {
+        Some(cognitive::node::EventDetail::Drift { fired }) => {
+            assert_eq!(fired.len(), 1);
+            assert!(fired[0].fired && fired[0].sequential && fired[0].target == "well1.m_l_kg");
+        }
+        other => panic!("{other:?}"),
+    }
 }
