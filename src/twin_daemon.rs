@@ -1174,6 +1174,20 @@ pub fn push_posterior(
 
 #[cfg(test)]
 mod tests {
+
+    /// The shipped config file says what the built-in defaults are: every key of it parses,
+    /// and its cognition settings (the tracker, the node, the sequential test) are the
+    /// defaults, so that editing one without the other fails here.
+    #[test]
+    fn the_shipped_config_file_is_the_built_in_defaults() {
+        let text = std::fs::read_to_string("config/twin.toml").unwrap();
+        let file: TwinFileConfig = toml::from_str(&text).unwrap();
+        let d = TwinFileConfig::default();
+        assert_eq!(file.cognitive, d.cognitive);
+        assert_eq!(file.forecast_horizon, d.forecast_horizon);
+        assert_eq!(file.smoke_window, d.smoke_window);
+    }
+
     use super::*;
 
     #[test]

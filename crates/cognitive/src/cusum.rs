@@ -49,8 +49,10 @@ pub struct CusumConfig {
 
 impl Default for CusumConfig {
     fn default() -> Self {
+        // The false-alarm analysis's choice (docs/DETECTION.md): no alarm in 90 no-fault days
+        // of mismatched plants with noise and an operator's moves, nor in 30 stressed days.
         CusumConfig {
-            kappa: 0.5,
+            kappa: 1.0,
             h: 16.0,
             baseline_samples: 3600,
             warmup_samples: 600,
