@@ -635,6 +635,12 @@ pub struct BatchArgs {
     /// The sequential test's CUSUM thresholds h [sigma], comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = [8.0, 12.0, 16.0, 24.0, 32.0, 48.0])]
     pub seq_h: Vec<f64>,
+    /// The sequential test's move gate: threshold [units of the input's move scale] and
+    /// lookback [samples] (docs/DETECTION.md).
+    #[arg(long, default_value_t = CusumConfig::default().move_threshold)]
+    pub seq_move_threshold: f64,
+    #[arg(long, default_value_t = CusumConfig::default().move_lookback_samples)]
+    pub seq_move_lookback: usize,
     /// Leave the sequential test out (the band's analysis only).
     #[arg(long)]
     pub no_seq: bool,
@@ -862,7 +868,11 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
         gains: args.seq_gain.clone(),
         kappas: args.seq_kappa.clone(),
         h: args.seq_h.clone(),
-        base: CusumConfig::default(),
+        base: CusumConfig {
+            move_threshold: args.seq_move_threshold,
+            move_lookback_samples: args.seq_move_lookback,
+            ..CusumConfig::default()
+        },
     });
     let (results, spec) = if args.f32 {
         let p = Posterior::<f32>::from_bytes(&bytes)?;

@@ -1018,6 +1018,11 @@ v_o = [0.8, 0.4, 0.6]
         assert_eq!(n, 20);
     }
 
+    /// The error of a scenario text that must not parse.
+    fn refused(text: &str) -> String {
+        Scenario::from_toml_str(text).unwrap_err().to_string()
+    }
+
     fn quiet(text: &str) -> Vec<Sample> {
         let s = Scenario::from_toml_str(text).unwrap();
         let mut run = ScenarioRun::new(
@@ -1055,20 +1060,16 @@ v_o = [0.8, 0.4, 0.6]
                 .zip(&base[19].wells)
                 .all(|(a, b)| a.p_rh_bar != b.p_rh_bar)
         );
-        let e = Scenario::from_toml_str(&format!(
+        let e = refused(&format!(
             "{MINIMAL}\n[[events]]\nt_s = 2.0\ntarget = \"rho_l_kg_m3\"\nwell = 1\nkind = \"step\"\nfactor = 1.1\n"
-        ))
-        .unwrap_err()
-        .to_string();
+        ));
         assert!(
             e.contains("events[0].well") && e.contains("rho_l_kg_m3"),
             "{e}"
         );
-        let e = Scenario::from_toml_str(&format!(
+        let e = refused(&format!(
             "{MINIMAL}\n[[events]]\nt_s = 2.0\ntarget = \"gas_supply\"\nwell = 1\nkind = \"step\"\nvalue = 1.5\n"
-        ))
-        .unwrap_err()
-        .to_string();
+        ));
         assert!(e.contains("gas_supply") && e.contains("[0, 1]"), "{e}");
     }
 
@@ -1097,11 +1098,9 @@ v_o = [0.8, 0.4, 0.6]
                 "sample {k}: the plant moved with a sensor fault"
             );
         }
-        let e = Scenario::from_toml_str(&format!(
+        let e = refused(&format!(
             "{MINIMAL}\n[[faults]]\nt_s = 5.0\nkind = \"sensor_bias\"\nsensor = \"well1.v_o\"\nvalue = 0.01\n"
-        ))
-        .unwrap_err()
-        .to_string();
+        ));
         assert!(e.contains("well1.v_o") && e.contains("not a sensor"), "{e}");
     }
 
