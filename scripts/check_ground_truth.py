@@ -136,14 +136,25 @@ EXCEPTIONS: dict[str, list[tuple[str, list[str]]]] = {
     ],
     "src/false_alarm.rs": [
         (
-            "scoring: the batch's fault scenarios (`--faults FILE`), and each one's first fault "
-            "time, which scores the detection delay; the twins of the batch run without it",
+            (
+                "scoring and the plant: the batch's fault scenarios (`--faults FILE`), each one's "
+                "first fault time, which scores the detection delay, and the no-fault plants' "
+                "mismatch draw; the twins of the batch run without them"
+            ),
             [
                 "for f in &args.faults {",
+                "s.mismatch = mismatch_of(args, 999);",
+                "s.mismatch = mismatch_of(args, seed);",
                 "let fault = Fault::of(&s);",
                 "faults: args.faults.clone(),",
                 "r.model, r.posterior_version, r.nofault_days, r.seeds, r.faults, r.wall_s_per_simulated_day",
             ],
+        ),
+    ],
+    "src/sequential.rs": [
+        (
+            "a test's scoring: the fault's start, to assert the delay; the test under it runs without it",
+            ["let (t0, _) = s.first_fault().unwrap();"],
         ),
     ],
     "src/sensitivity.rs": [
