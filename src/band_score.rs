@@ -36,7 +36,9 @@ pub struct BandScore {
     pub interval_score: f64,
     pub alpha: f64,
     /// The sensor noise's standard deviation, estimated from the measurement alone: 1.4826
-    /// times the median absolute sample-to-sample difference over sqrt(2), before the fault.
+    /// times the median absolute sample-to-sample difference over sqrt(2), before the fault;
+    /// for a quantised signal whose median difference is 0 (the rig's P_rh: most consecutive
+    /// readings repeat), the mean absolute difference times sqrt(pi/2) over sqrt(2).
     pub noise_sd: f64,
     /// `mean_width / noise_sd`: a band that only spans the noise is about 2 z wide (6 at 99.5 %).
     pub width_over_noise: f64,
@@ -57,19 +59,6 @@ fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
         s += x;
     }
     (n > 0).then(|| s / n as f64)
-}
-
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let m = v.len() / 2;
-    Some(if v.len() % 2 == 1 {
-        v[m]
-    } else {
-        0.5 * (v[m - 1] + v[m])
-    })
 }
 
 /// Every target's [`BandScore`]: `fault_t` the fault's start (None: no fault), `swaps_t` the
@@ -103,7 +92,7 @@ pub fn band_scores(
             .filter(|w| w[1].0 == w[0].0 + 1 && before(w[1].1))
             .map(|w| (w[1].2 - w[0].2).abs())
             .collect();
-        let noise_sd = median(diffs).map_or(f64::NAN, |m| 1.4826 * m / std::f64::consts::SQRT_2);
+        let noise_sd = twin_core::band::noise_sd_of_diffs(diffs);
         let n = pts.len();
         let inside = pts.iter().filter(|p| p.2 >= p.3 && p.2 <= p.4).count();
         let mean_width = mean(pts.iter().map(|p| p.4 - p.3)).unwrap_or(f64::NAN);

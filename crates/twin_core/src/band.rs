@@ -30,6 +30,36 @@ impl Band {
     }
 }
 
+/// A sensor's noise standard deviation from its consecutive readings' absolute differences
+/// (each difference of two independent readings has sqrt 2 times the sd): 1.4826 times their
+/// median over sqrt 2, robust to the steps and ramps of the signal itself; for a quantised
+/// signal whose median difference is 0 (most consecutive readings repeat, as the rig's P_rh
+/// does), their mean times sqrt(pi/2) over sqrt 2 (E|d| = sd_d sqrt(2/pi)). NaN when there is
+/// none.
+pub fn noise_sd_of_diffs(mut abs_diffs: Vec<f64>) -> f64 {
+    if abs_diffs.is_empty() {
+        return f64::NAN;
+    }
+    let mean = abs_diffs.iter().sum::<f64>() / abs_diffs.len() as f64;
+    abs_diffs.sort_by(f64::total_cmp);
+    let m = abs_diffs.len() / 2;
+    let median = if abs_diffs.len() % 2 == 1 {
+        abs_diffs[m]
+    } else {
+        0.5 * (abs_diffs[m - 1] + abs_diffs[m])
+    };
+    if median > 0.0 {
+        1.4826 * median / std::f64::consts::SQRT_2
+    } else {
+        mean * (std::f64::consts::PI / 2.0).sqrt() / std::f64::consts::SQRT_2
+    }
+}
+
+/// [`noise_sd_of_diffs`] of a series of consecutive readings.
+pub fn noise_sd(readings: &[f64]) -> f64 {
+    noise_sd_of_diffs(readings.windows(2).map(|w| (w[1] - w[0]).abs()).collect())
+}
+
 /// The interval (Winkler) score of a central `1 - alpha` prediction interval `[lower, upper]`
 /// for the observation `y` (Gneiting and Raftery 2007, eq. 43): its width, plus `2 / alpha`
 /// times how far `y` falls outside. A proper score: lower is better, and a band cannot improve
@@ -98,6 +128,22 @@ pub fn band(values: &[f64], spec: &BandSpec, noise_std: f64, scratch: &mut Vec<f
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn noise_from_differences_plain_and_quantised() {
+        // Alternating +-0.01: every |difference| is 0.02.
+        let alt: Vec<f64> = (0..100)
+            .map(|i| if i % 2 == 0 { 0.01 } else { -0.01 })
+            .collect();
+        assert!((noise_sd(&alt) - 1.4826 * 0.02 / std::f64::consts::SQRT_2).abs() < 1e-15);
+        // Three repeats in four: median difference 0, mean |d| 0.25 x 0.004.
+        let q: Vec<f64> = (0..400)
+            .map(|i| if i % 4 == 3 { 0.004 } else { 0.0 })
+            .collect();
+        let want = 0.001 * (std::f64::consts::PI / 2.0).sqrt() / std::f64::consts::SQRT_2;
+        assert!((noise_sd_of_diffs(q) - want).abs() < 1e-15);
+        assert!(noise_sd(&[1.0]).is_nan());
+    }
 
     #[test]
     fn quantiles_match_numpy_linear() {
