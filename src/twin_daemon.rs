@@ -126,6 +126,10 @@ pub struct TwinFileConfig {
     pub status_period_s: f64,
     /// Rows of recent regressors the smoke prediction of a push runs on.
     pub smoke_window: usize,
+    /// A push whose mean band width on the smoke window is more than this many times its
+    /// target's sensor noise (measured from the last [`NOISE_WINDOW`] readings) and more than
+    /// twice the serving band is refused (issue #31); 0 turns the check off.
+    pub max_band_over_noise: f64,
     /// Physical bounds per variable name, `[low, high]` in the variable's unit: a pushed
     /// posterior whose mean prediction on the recent window leaves them is rejected.
     pub bounds: BTreeMap<String, [f64; 2]>,
@@ -188,6 +192,7 @@ impl Default for TwinFileConfig {
             forecast_members: 100,
             status_period_s: 1.0,
             smoke_window: 16,
+            max_band_over_noise: 40.0,
             bounds,
             cognitive: CognitionSettings::default(),
             signing: SigningSettings::default(),
@@ -216,6 +221,11 @@ impl TwinFileConfig {
             self.status_period_s
         );
         anyhow::ensure!(self.smoke_window >= 1, "smoke_window must be >= 1");
+        anyhow::ensure!(
+            self.max_band_over_noise.is_finite() && self.max_band_over_noise >= 0.0,
+            "max_band_over_noise must be a finite number >= 0 (0: off), is {}",
+            self.max_band_over_noise
+        );
         for (var, [lo, hi]) in &self.bounds {
             anyhow::ensure!(lo <= hi, "bounds.{var:?}: low {lo} above high {hi}");
         }
@@ -507,7 +517,7 @@ fn run_typed<T: Real>(
              `cargo run --bin secure -- init` writes a trainer key pair)"
         );
     }
-    let swap = Arc::new(HotSwap::new(initial));
+    let swap = Arc::new(HotSwap::new(initial).with_band_limit(s.max_band_over_noise));
     let window: Arc<ArcSwap<SmokeWindow>> = Arc::new(ArcSwap::from_pointee(SmokeWindow::default()));
     let bounds = PhysicalBounds(
         s.bounds
@@ -871,6 +881,10 @@ fn handle_push<T: Real>(
     }
 }
 
+/// Readings per target the sensor noise of the band limit is estimated from: five minutes at
+/// 1 Hz, long enough for a robust median of differences, short enough to be the plant of now.
+pub const NOISE_WINDOW: usize = 300;
+
 /// What one measurement produced.
 struct StepOutput<T: Real> {
     pred: Option<Pred>,
@@ -929,6 +943,9 @@ struct StepLoop<T: Real> {
     frozen_ev: Evaluator<T>,
     regs: Vec<Vec<f64>>,
     recent: Vec<std::collections::VecDeque<Vec<f64>>>,
+    /// Per network, its target's last [`NOISE_WINDOW`] unflagged readings: the sensor noise a
+    /// push's band is measured against.
+    measured: Vec<std::collections::VecDeque<f64>>,
     band_scratch: Vec<f64>,
     run_id: Option<String>,
     last_seq: Option<u64>,
@@ -961,6 +978,7 @@ impl<T: Real> StepLoop<T> {
             frozen,
             regs: vec![Vec::new(); n],
             recent: vec![Default::default(); n],
+            measured: vec![Default::default(); n],
             band_scratch: Vec::new(),
             run_id: None,
             last_seq: None,
@@ -1008,6 +1026,7 @@ impl<T: Real> StepLoop<T> {
             (_, None) if self.run_id.is_none() => {}
             _ => {
                 self.hist.clear();
+                self.measured.iter_mut().for_each(|m| m.clear());
                 if let Some(t) = self.seq_test.as_mut() {
                     t.gap();
                 }
@@ -1065,12 +1084,28 @@ impl<T: Real> StepLoop<T> {
                     }
                 }
             }
+            for (ns, m) in p.spec.networks.iter().zip(self.measured.iter_mut()) {
+                if let Some(v) = meas
+                    .value(&ns.target)
+                    .filter(|_| !meas.is_flagged(&ns.target))
+                {
+                    if m.len() >= NOISE_WINDOW {
+                        m.pop_front();
+                    }
+                    m.push_back(v);
+                }
+            }
             if meas.seq.is_multiple_of(4) {
                 out.window = Some(SmokeWindow {
                     rows: self
                         .recent
                         .iter()
                         .map(|r| r.iter().flatten().copied().collect())
+                        .collect(),
+                    measured: self
+                        .measured
+                        .iter()
+                        .map(|m| m.iter().copied().collect())
                         .collect(),
                 });
             }
@@ -1186,6 +1221,7 @@ mod tests {
         assert_eq!(file.cognitive, d.cognitive);
         assert_eq!(file.forecast_horizon, d.forecast_horizon);
         assert_eq!(file.smoke_window, d.smoke_window);
+        assert_eq!(file.max_band_over_noise, d.max_band_over_noise);
     }
 
     use super::*;

@@ -61,6 +61,9 @@ pub enum TwinError {
     /// The smoke prediction of a pushed posterior on the recent window failed.
     #[error("smoke prediction for {network} on the recent window: {problem}")]
     Smoke { network: String, problem: String },
+    /// A pushed posterior's band is far wider than the recent measurements justify.
+    #[error("band of {network} on the recent window: {problem}")]
+    BandTooWide { network: String, problem: String },
     /// A caller-side argument is out of range (K' larger than K, empty data, ...).
     #[error("invalid argument {name}: {problem}")]
     Argument { name: String, problem: String },

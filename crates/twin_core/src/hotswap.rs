@@ -1,6 +1,9 @@
 //! Hot swap: the serving posterior behind an `ArcSwap`. The step loop `load()`s (no lock);
 //! a push is parsed, checked against the running spec, smoke-tested on the recent window and
 //! only then stored. Versions only increase; a rejected push leaves the old one serving.
+//! With a band limit set ([`HotSwap::with_band_limit`]) a push whose band is far wider than
+//! the recent measurements' noise, and than the serving band, is refused too (issue #31: a
+//! trainer that calibrated its noise term on data unlike the plant's).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -21,7 +24,14 @@ pub struct PhysicalBounds(pub HashMap<String, (f64, f64)>);
 #[derive(Debug, Clone, Default)]
 pub struct SmokeWindow {
     pub rows: Vec<Vec<f64>>,
+    /// Per network, the recent measurements of its target, oldest first: the sensor noise the
+    /// band limit is measured in ([`crate::band::noise_sd`]). Empty: no width check.
+    pub measured: Vec<Vec<f64>>,
 }
+
+/// A pushed band must be at least this many times the serving one on the window to be refused
+/// as too wide: a push no wider than what serves now is never refused for its width.
+pub const WIDER_THAN_SERVING: f64 = 2.0;
 
 /// The serving posterior and its swap discipline.
 #[derive(Debug)]
@@ -30,6 +40,8 @@ pub struct HotSwap<T> {
     /// Serialises pushes so that the version check and the store are one step; the step loop
     /// never takes it.
     writer: Mutex<()>,
+    /// Most band width, in measured sensor-noise sds, a push may have on the window (0: off).
+    max_band_over_noise: f64,
 }
 
 impl<T: Real> HotSwap<T> {
@@ -37,7 +49,16 @@ impl<T: Real> HotSwap<T> {
         Self {
             current: ArcSwap::from_pointee(initial),
             writer: Mutex::new(()),
+            max_band_over_noise: 0.0,
         }
+    }
+
+    /// Refuse a push whose mean band width on the window is more than `max_band_over_noise`
+    /// times the measured sensor noise of its target and more than [`WIDER_THAN_SERVING`]
+    /// times the serving band's (0: no width check).
+    pub fn with_band_limit(mut self, max_band_over_noise: f64) -> Self {
+        self.max_band_over_noise = max_band_over_noise;
+        self
     }
 
     /// The posterior serving now (an atomic pointer load, no lock).
@@ -66,6 +87,9 @@ impl<T: Real> HotSwap<T> {
             });
         }
         smoke(&new, window, bounds)?;
+        if self.max_band_over_noise > 0.0 {
+            band_width_check(&running, &new, window, self.max_band_over_noise)?;
+        }
         Ok(new)
     }
 
@@ -138,6 +162,72 @@ pub fn smoke<T: Real>(
                     ),
                 });
             }
+        }
+    }
+    Ok(())
+}
+
+/// Mean band width of each network of `p` on the window's rows (None: no rows).
+fn window_widths<T: Real>(p: &Posterior<T>, window: &SmokeWindow) -> Result<Vec<Option<f64>>> {
+    let mut scratch = Vec::new();
+    let mut out = Vec::with_capacity(p.spec.networks.len());
+    for (net, spec) in p.spec.networks.iter().enumerate() {
+        let Some(rows) = window.rows.get(net).filter(|r| !r.is_empty()) else {
+            out.push(None);
+            continue;
+        };
+        let preds = predict_batch(p, net, rows)?;
+        let n_steps = preds.len() / p.k;
+        let total: f64 = (0..n_steps)
+            .map(|t| {
+                let b = crate::band::band(
+                    &preds[t * p.k..(t + 1) * p.k],
+                    &p.spec.band,
+                    spec.noise_std,
+                    &mut scratch,
+                );
+                b.upper - b.lower
+            })
+            .sum();
+        out.push((n_steps > 0).then(|| total / n_steps as f64));
+    }
+    Ok(out)
+}
+
+/// The band limit: a network of `new` whose mean width on the window is more than
+/// `max_over_noise` times its target's measured noise and more than [`WIDER_THAN_SERVING`]
+/// times `running`'s is refused, naming both ratios.
+pub fn band_width_check<T: Real>(
+    running: &Posterior<T>,
+    new: &Posterior<T>,
+    window: &SmokeWindow,
+    max_over_noise: f64,
+) -> Result<()> {
+    let w_new = window_widths(new, window)?;
+    let w_old = window_widths(running, window)?;
+    for (net, spec) in new.spec.networks.iter().enumerate() {
+        let (Some(wn), Some(Some(wo))) = (w_new[net], w_old.get(net)) else {
+            continue;
+        };
+        let noise = window
+            .measured
+            .get(net)
+            .map_or(f64::NAN, |m| crate::band::noise_sd(m));
+        // No usable noise estimate (too few readings, a constant signal): nothing to judge by.
+        if !(noise.is_finite() && noise > 0.0) {
+            continue;
+        }
+        if wn > max_over_noise * noise && wn > WIDER_THAN_SERVING * wo {
+            return Err(TwinError::BandTooWide {
+                network: spec.name.clone(),
+                problem: format!(
+                    "mean width {wn:.4} is {:.0} times the measured noise sd {noise:.3e} of {} (limit {max_over_noise}) \
+                     and {:.1} times the serving band's {wo:.4}: far wider than the data justify",
+                    wn / noise,
+                    spec.target,
+                    wn / wo
+                ),
+            });
         }
     }
     Ok(())

@@ -72,6 +72,7 @@ fn window(spec: &Spec, hist: &History) -> SmokeWindow {
                 r
             })
             .collect(),
+        measured: Vec::new(),
     }
 }
 
@@ -381,4 +382,66 @@ fn round_trip_through_safetensors_keeps_weights() {
             }
         }
     }
+}
+
+#[test]
+fn a_push_far_wider_than_the_measured_noise_and_the_serving_band_is_refused() {
+    // Issue #31: a trainer that calibrated its noise term on data unlike the plant's pushes a
+    // band tens of times the sensor noise; the twin refuses it and the old one keeps serving.
+    let bytes = |version: u64, scale: f64| {
+        let mut spec = rig_spec(version, 12);
+        for n in &mut spec.networks {
+            n.noise_std *= scale;
+        }
+        let p = persistence_posterior::<f64>(&spec, 8, 0, 0.05);
+        (spec.clone(), to_safetensors(&p, &spec).unwrap())
+    };
+    let (spec, v1) = bytes(1, 1.0);
+    let hs = HotSwap::new(Posterior::<f64>::from_bytes(&v1).unwrap()).with_band_limit(40.0);
+    let hist = filled_history(&spec, 10);
+    let mut w = window(&spec, &hist);
+    let serving = Posterior::<f64>::from_bytes(&v1).unwrap();
+    let width = |p: &Posterior<f64>, net: usize| {
+        let preds = predict_batch(p, net, &w.rows[net]).unwrap();
+        let b = twin_core::band(
+            &preds,
+            &p.spec.band,
+            p.spec.networks[net].noise_std,
+            &mut vec![],
+        );
+        b.upper - b.lower
+    };
+    // Measured readings whose noise sd is a 30th of the serving band's width.
+    let w0 = width(&serving, 0);
+    let sd = w0 / 30.0;
+    // Alternating +-a: every |difference| is 2a, so the estimate is 1.4826 x 2a / sqrt 2.
+    let a = sd * std::f64::consts::SQRT_2 / (2.0 * 1.4826);
+    w.measured = (0..spec.networks.len())
+        .map(|_| (0..200).map(|i| if i % 2 == 0 { a } else { -a }).collect())
+        .collect();
+    assert!((twin_core::band::noise_sd(&w.measured[0]) - sd).abs() / sd < 1e-9);
+    let bounds = rig_bounds();
+    // Ten times the serving noise term: about 300 sds wide and far wider than the serving band.
+    let (_, wide) = bytes(2, 10.0);
+    let e = hs.try_swap(&wide, &w, &bounds).unwrap_err();
+    assert!(
+        matches!(e, TwinError::BandTooWide { ref network, ref problem } if network == "well1.q_l" && problem.contains("far wider than the data justify")),
+        "{e}"
+    );
+    assert_eq!(hs.version(), 1, "the old posterior keeps serving");
+    // Without measurements, or with the limit off, nothing is judged by width.
+    let no_meas = SmokeWindow {
+        measured: Vec::new(),
+        ..w.clone()
+    };
+    let off = HotSwap::new(Posterior::<f64>::from_bytes(&v1).unwrap());
+    assert_eq!(off.try_swap(&wide, &w, &bounds).unwrap(), 2);
+    // The same band as serving passes however many noise sds it spans; so does one a little
+    // wider.
+    let (_, same) = bytes(2, 1.0);
+    assert_eq!(hs.try_swap(&same, &w, &bounds).unwrap(), 2);
+    let (_, a_bit) = bytes(3, 1.5);
+    assert_eq!(hs.try_swap(&a_bit, &w, &bounds).unwrap(), 3);
+    let (_, wide4) = bytes(4, 10.0);
+    assert_eq!(hs.try_swap(&wide4, &no_meas, &bounds).unwrap(), 4);
 }
