@@ -412,6 +412,10 @@ def test_config_errors_name_the_field(tmp_path: Path) -> None:
         p.write_text(f"[freerun]\n{bad}\n")
         with pytest.raises(ValueError, match=match):
             serve.load_config(p)
+    for bad in ("0.5", "inf"):
+        p.write_text(f"[band]\nmax_noise_over_typical = {bad}\n")
+        with pytest.raises(ValueError, match=r"band.max_noise_over_typical must be 0 \(off\) or a finite number >= 1"):
+            serve.load_config(p)
     with pytest.raises(FileNotFoundError, match=r"online_nope\.toml"):
         serve.load_config("nope")
 
@@ -692,3 +696,40 @@ def test_noise_std_is_recalibrated_at_a_level_the_validation_rows_can_estimate()
     # No recorded levels, or none usable: the target (the old behaviour).
     assert serve.calibration_level(0.999, 2.6, {}, 1000) == (0.999, 2.6)
     assert serve.calibration_level(0.999, 2.6, levels, 100) == (0.999, 2.6)
+
+
+def test_a_band_far_wider_than_its_data_is_refused_and_the_focus_calibrates_where_the_plant_runs(
+    parent: bytes, quick: serve.OnlineConfig
+) -> None:
+    # Issue #31: a few experiments of a design whose one-step error is many times the rest's
+    # set the band's one width for everywhere. One validation experiment's riser pressure is
+    # given 20 times the sensor noise; calibrated on every validation experiment the band is
+    # refused, on the others (as on a focused design's) it is the sensor noise's again.
+    p = export.read(parent)
+    i = [n.name for n in p.nets].index("well1.p_rh")
+    spec, theta = p.nets[i], p.thetas[i].astype(np.float64)
+    # 11 clean validation experiments of 200 s: enough rows for a 99 % level (20 outside).
+    data = doe.simulate(doe.lhs_design(60, [1.0, 5.0], [1.3, 4.0], 11), [0.8, 0.4, 0.6], 200.0, 1.0, True, 11)
+    exp = data["experiment"]
+    train_ids, val_ids = serve.split_train_val(exp, 0.2, 0)
+    bad = int(val_ids[0])
+    rng = np.random.default_rng(5)
+    data["well1.p_rh_bar"] = data["well1.p_rh_bar"] + np.where(exp == bad, rng.normal(0, 0.04, len(exp)), 0.0)
+    ft = serve.finetune_net(spec, theta, data, train_ids, val_ids, quick, 1)
+    band_spec = bandmod.BandSpec(**{k: p.spec["band"][k] for k in ("kind", "lower_q", "upper_q", "noise_k")})
+    levels = (p.spec.get("provenance") or {}).get("band", {}).get("levels") or {}
+    with pytest.raises(serve.BandRefused, match=r"well1\.p_rh: band refused, noise_std .* times the typical") as e:
+        serve.sample_net(spec, ft, band_spec, 0.995, quick, 2, levels)
+    assert f"{bad} (" in str(e.value), "the worst experiment is named"
+    clean = np.setdiff1d(val_ids, [bad])
+    r = serve.sample_net(spec, ft, band_spec, 0.995, quick, 2, levels, calibrate_on=clean)
+    assert r.info["calibrated_on"] == f"the {len(clean)} focused validation experiments"
+    assert r.info["noise_over_typical"] <= quick.band.max_noise_over_typical
+    # The sensor's 2 mbar again, not the corrupted experiment's 40.
+    assert r.noise_std < 0.006, r.noise_std
+    assert r.info["val_coverage_calibrated_on"] >= 0.98
+    # The check off: the wide band passes, as it did before the check.
+    off = dataclasses.replace(quick, band=dataclasses.replace(quick.band, max_noise_over_typical=0.0))
+    wide = serve.sample_net(spec, ft, band_spec, 0.995, off, 2, levels)
+    assert wide.noise_std > 4 * r.noise_std, (wide.noise_std, r.noise_std)
+    assert wide.info["noise_over_typical"] > quick.band.max_noise_over_typical

@@ -84,6 +84,16 @@ class ProcessConfig:
 class OnlineBandConfig:
     target_coverage: float = 0.0
     """0: the serving posterior's own calibration target (provenance), else the band stage's."""
+    calibrate_on_focus: bool = True
+    """Calibrate noise_std on the focused DoE's validation experiments (those at the pump
+    pressure the plant runs at) rather than on all of them: the band is a statement about the
+    plant where it runs, and a design's far corner (a well at full opening and 3.9 bar, whose
+    one-step error is 20-70 times the rest) otherwise sets one width for everywhere (issue #31)."""
+    max_noise_over_typical: float = 4.0
+    """The acceptance check: a network whose calibrated noise_std is more than this many times
+    the typical one-step error of its calibration data (the median over experiments of each
+    one's RMS error) is refused, the request fails and the serving posterior stays. A Gaussian
+    residual gives about 1; 0 turns the check off."""
 
 
 @dataclass
@@ -156,6 +166,9 @@ class OnlineConfig:
             raise ValueError(f"{where}: process.block_samples must be >= 20, got {self.process.block_samples}")
         if not 0 <= self.band.target_coverage < 1:
             raise ValueError(f"{where}: band.target_coverage must be in [0, 1), got {self.band.target_coverage}")
+        m = self.band.max_noise_over_typical
+        if not (math.isfinite(m) and (m == 0 or m >= 1)):
+            raise ValueError(f"{where}: band.max_noise_over_typical must be 0 (off) or a finite number >= 1, got {m}")
         if not self.service.status_interval_s > 0 or not self.service.push_timeout_s > 0:
             raise ValueError(f"{where}: service.status_interval_s and service.push_timeout_s must be positive")
         if not (math.isfinite(self.service.stage_delay_s) and self.service.stage_delay_s >= 0):
@@ -502,6 +515,20 @@ class Finetuned:
     xy: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
     info: dict[str, object]
     times: dict[str, float]
+    val_experiment: np.ndarray
+    """The experiment of each validation row (``xy["val"]``'s rows)."""
+
+
+class BandRefused(RuntimeError):
+    """A network's band is far wider than its calibration data justify (the acceptance check)."""
+
+
+def typical_error(resid: np.ndarray, experiment: np.ndarray) -> float:
+    """The median over experiments of each one's RMS one-step error: what the model typically
+    misses by, untouched by the few experiments a coverage level is set by."""
+    ids, inv = np.unique(experiment, return_inverse=True)
+    rms = np.sqrt(np.bincount(inv, weights=resid**2) / np.bincount(inv))
+    return float(np.median(rms)) if len(ids) else float("nan")
 
 
 def finetune_net(
@@ -519,9 +546,12 @@ def finetune_net(
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     xy = {}
+    val_exp = np.zeros(0)
     for name, ids in (("train", train_ids), ("val", val_ids)):
-        x, y, _ = narx.build_xy(data, exp, spec.regressors, spec.target, np.flatnonzero(np.isin(exp, ids)))
+        x, y, rows = narx.build_xy(data, exp, spec.regressors, spec.target, np.flatnonzero(np.isin(exp, ids)))
         xy[name] = ((x - spec.x_mean) / spec.x_std, (y - spec.y_mean) / spec.y_std, x, y)
+        if name == "val":
+            val_exp = np.asarray(exp)[rows]
     x_tr, y_tr, _, _ = xy["train"]
     x_va, y_va, _, _ = xy["val"]
     if len(y_tr) < 50 or len(y_va) < 20:
@@ -558,7 +588,7 @@ def finetune_net(
         "val_mse_after": mse_after,
     }
     xy["train"] = (x_tr, y_tr, xy["train"][2], xy["train"][3])
-    return Finetuned(theta_ft.numpy().astype(np.float64).reshape(1, -1), k, xy, info, times)
+    return Finetuned(theta_ft.numpy().astype(np.float64).reshape(1, -1), k, xy, info, times, val_exp)
 
 
 def sample_net(
@@ -570,11 +600,15 @@ def sample_net(
     seed: int,
     levels: dict[str, float] | None = None,
     pick: Callable[[np.ndarray], np.ndarray] | None = None,
+    calibrate_on: np.ndarray | None = None,
 ) -> NetResult:
     """Stages 2 and 3: K draws around the (refined) fine-tuned weights, noise_std recalibrated.
 
     ``pick``: given the screened pooled draws ``[N, P]``, the rows of the K members (else K
-    evenly spaced ones); the sampler then keeps ``pool_factor`` times more draws per chain."""
+    evenly spaced ones); the sampler then keeps ``pool_factor`` times more draws per chain.
+    ``calibrate_on``: the validation experiments noise_std is calibrated on (all when None or
+    when they hold too few rows). Raises :class:`BandRefused` when the acceptance check
+    (``band.max_noise_over_typical``) fails."""
     k, times = ft.k, dict(ft.times)
     x_tr, y_tr, _, _ = ft.xy["train"]
     _, y_va, x_va_raw, y_va_raw = ft.xy["val"]
@@ -644,10 +678,22 @@ def sample_net(
     t0 = time.perf_counter()
     preds = bandmod.ensemble_predict(spec, draws, x_va_raw)
     sigma_phys = sigma_s * spec.y_std
-    level, level_k = calibration_level(target_coverage, band_spec.noise_k, levels or {}, len(y_va_raw))
+    cal = np.ones(len(y_va_raw), dtype=bool)
+    cal_note = f"all {len(np.unique(ft.val_experiment))} validation experiments"
+    if calibrate_on is not None:
+        sub = np.isin(ft.val_experiment, calibrate_on)
+        n_sub = len(np.unique(ft.val_experiment[sub]))
+        # Enough rows for the lowest recorded level, or the target itself, to be estimated.
+        lowest = min([float(lv) for lv in (levels or {})] + [target_coverage])
+        if sub.sum() * (1 - lowest) >= MIN_EXCEEDANCES:
+            cal, cal_note = sub, f"the {n_sub} focused validation experiments"
+        else:
+            cal_note += f" (only {int(sub.sum())} rows in the {n_sub} focused ones)"
+    p_cal, y_cal = preds[:, cal], y_va_raw[cal]
+    level, level_k = calibration_level(target_coverage, band_spec.noise_k, levels or {}, len(y_cal))
     if level_k > 0:
         try:
-            k_rel = bandmod.calibrate_noise_k([preds], [y_va_raw], [sigma_phys], level, band_spec.kind)
+            k_rel = bandmod.calibrate_noise_k([p_cal], [y_cal], [sigma_phys], level, band_spec.kind)
         except RuntimeError as e:
             raise RuntimeError(f"{spec.name}: noise_std calibration: {e}") from e
         noise_std = max(k_rel * sigma_phys / level_k, 1e-3 * sigma_phys)
@@ -655,7 +701,19 @@ def sample_net(
         noise_std = sigma_phys
     _, lo, hi = bandmod.band(preds, noise_std, band_spec)
     mean_pred = preds.mean(axis=0)
+    typical = typical_error(y_cal - mean_pred[cal], ft.val_experiment[cal])
+    ratio = noise_std / typical if typical > 0 else float("inf")
     times["calibrate"] = time.perf_counter() - t0
+    limit = cfg.band.max_noise_over_typical
+    if limit > 0 and not ratio <= limit:
+        ids, inv = np.unique(ft.val_experiment[cal], return_inverse=True)
+        rms = np.sqrt(np.bincount(inv, weights=(y_cal - mean_pred[cal]) ** 2) / np.bincount(inv))
+        worst = ", ".join(f"{int(ids[i])} ({rms[i]:.3g})" for i in np.argsort(rms)[::-1][:3])
+        raise BandRefused(
+            f"{spec.name}: band refused, noise_std {noise_std:.3g} is {ratio:.1f} times the typical one-step "
+            f"error {typical:.3g} of its calibration data ({cal_note}; band.max_noise_over_typical = {limit:g}): "
+            f"a band far wider than the data justify, set by a few experiments (RMS error of the worst: {worst})"
+        )
     ys2 = spec.y_std**2
     info = {
         **ft.info,
@@ -663,7 +721,11 @@ def sample_net(
         "val_mse_after": float(ft.info["val_mse_after"]) * ys2,
         "val_mse_ensemble_mean": float(np.mean((mean_pred - y_va_raw) ** 2)),
         "val_coverage": bandmod.coverage(y_va_raw, lo, hi),
+        "val_coverage_calibrated_on": bandmod.coverage(y_cal, lo[cal], hi[cal]),
         "calibration_level": level,
+        "calibrated_on": cal_note,
+        "typical_error": typical,
+        "noise_over_typical": ratio,
         "noise_std_parent": spec.noise_std,
         "noise_std": noise_std,
         "mcmc": {
@@ -859,6 +921,9 @@ def handle_request(
                     f"{inf['val_sim_mse_before']:.3g} -> {inf['val_sim_mse_after']:.3g}"
                     f"{'' if fr.kept else ' (not kept)'} ({inf['wall_s']:.1f} s)"
                 )
+    cal_exps = None
+    if cfg.band.calibrate_on_focus and focus is not None and focus.share > 0:
+        cal_exps = freerun.focus_experiments(td.columns, focus.p_pump_bar)
     results: dict[str, NetResult] = {}
     for j, name in enumerate(todo):
         well = spec_of[name].target.split(".")[0]
@@ -868,7 +933,9 @@ def handle_request(
             pick = freerun.member_picker(
                 group, {n.name: tuned[n.name].theta for n in group}, name, fr_data, holds, parent.k
             )
-        r = sample_net(spec_of[name], tuned[name], band_spec, target, cfg, cfg.seed + 1000 * j + 1, levels, pick)
+        r = sample_net(
+            spec_of[name], tuned[name], band_spec, target, cfg, cfg.seed + 1000 * j + 1, levels, pick, cal_exps
+        )
         if pick is not None:
             r.info["member_selection"] = pick.info
         results[name] = r
