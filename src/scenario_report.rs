@@ -10,9 +10,12 @@ use anyhow::Context;
 use bus::msg::{Cognitive, CognitiveEvent, Meas, Pred};
 use serde::Serialize;
 
-/// Schema version of `scorecard.json` and `events.json`.
 /// Schema version of `scorecard.json` (2: `band`, the band as a prediction interval).
 pub const SCORECARD_SCHEMA_VERSION: u32 = 2;
+
+/// Schema version of `events.json`, whose form has not changed since 1 (it once followed the
+/// scorecard's version, and `scenario-figure` then refused every run's events).
+pub const EVENTS_SCHEMA_VERSION: u32 = 1;
 
 /// Coverage over the last MH samples that counts as recovered (issue #6: 95 %).
 pub const RECOVERED_COVERAGE: f64 = 0.95;
@@ -240,7 +243,7 @@ impl Trace {
     /// Write `events.json`.
     pub fn write_events(&self, path: &Path) -> anyhow::Result<()> {
         let doc = serde_json::json!({
-            "schema_version": SCORECARD_SCHEMA_VERSION,
+            "schema_version": EVENTS_SCHEMA_VERSION,
             "events": self.events,
         });
         std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")

@@ -184,10 +184,18 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         trainer_config: Some("quick".into()),
         sensors_only: true,
         optimizer: Some(true),
-        no_figure: true,
+        // The figure is drawn from the files the run wrote: a schema the Python reader does
+        // not accept shows here, not only as a warning.
+        no_figure: false,
         ..ScenarioArgs::new("scenarios/scenario1.toml", dir.path().join("run"))
     };
     let out = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let png = out.figure.as_ref().expect("scenario.png drawn");
+    assert!(
+        std::fs::read(png)
+            .unwrap()
+            .starts_with(b"\x89PNG\r\n\x1a\n")
+    );
     let c = &out.scorecard;
     let log = std::fs::read_to_string(dir.path().join("run/trainer.log")).unwrap_or_default();
     assert_eq!(c.false_triggers, 0, "{c:#?}");
@@ -238,6 +246,7 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         site: "scenario1truth".into(),
         out: dir.path().join("truth"),
         trainer_stage_delay_s: Some(20.0),
+        no_figure: true,
         ..args.clone()
     };
     let slow = run_scenario(&with_truth, Arc::new(AtomicBool::new(false))).unwrap();
