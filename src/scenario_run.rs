@@ -125,6 +125,11 @@ pub struct ScenarioArgs {
     /// as on a loaded host (`serve --stage-delay-s`). A lockstep run's results do not change.
     #[arg(long, value_name = "S")]
     pub trainer_stage_delay_s: Option<f64>,
+    /// The twin's band limit, `max_band_over_noise` of config/twin.toml (0: off) [default:
+    /// the twin's, 40]: a push whose band is this many noise sds wide and twice the serving
+    /// band's is refused.
+    #[arg(long, value_name = "X")]
+    pub max_band_over_noise: Option<f64>,
     /// Do not draw scenario.png.
     #[arg(long)]
     pub no_figure: bool,
@@ -180,6 +185,7 @@ impl ScenarioArgs {
             python: None,
             trainer_config: None,
             trainer_stage_delay_s: None,
+            max_band_over_noise: None,
             no_figure: false,
             sensors_only: false,
             poison_truth: false,
@@ -554,6 +560,10 @@ pub fn run_scenario(
         node.identification = args.identification;
         settings.cognitive.physics.clone_from(&physics);
         settings.cognitive.lockstep_hold = args.clock == Clock::Lockstep;
+        if let Some(x) = args.max_band_over_noise {
+            settings.max_band_over_noise = x;
+            settings.validate().context("--max-band-over-noise")?;
+        }
         let cfg = TwinConfig {
             session: client.session(),
             site: args.site.clone(),

@@ -212,7 +212,8 @@ impl TwinFileConfig {
         Ok(cfg)
     }
 
-    fn validate(&self) -> anyhow::Result<()> {
+    /// Every setting in range, else an error naming it.
+    pub fn validate(&self) -> anyhow::Result<()> {
         anyhow::ensure!(self.forecast_horizon >= 1, "forecast_horizon must be >= 1");
         anyhow::ensure!(self.forecast_members >= 1, "forecast_members must be >= 1");
         anyhow::ensure!(
