@@ -964,8 +964,10 @@ fn optimizer_settings(args: &ScenarioArgs) -> anyhow::Result<Option<OptimizerCon
     Ok(cfg.enabled.then_some(cfg))
 }
 
-/// Process data a record run's node collects when the source is unidentified.
-pub const RECORD_DATA_WAIT_SAMPLES: usize = 240;
+/// Process data a record run's node collects when the source is unidentified: the least the
+/// trainer takes (two blocks of `[process] block_samples` = 200 in the shipped online.toml, so
+/// that one block validates). It was 240, and every such request on a record failed.
+pub const RECORD_DATA_WAIT_SAMPLES: usize = 400;
 
 /// Whether the physics file says it was fitted with `record` held out.
 fn held_out_of(p: &plant_sim::PhysicsFile, record: &str) -> bool {
