@@ -138,6 +138,12 @@ def check_result(res: serve.RetrainResult, parent: bytes, rid: str) -> None:
     for info in prov["retrained"].values():
         assert info["val_mse_after"] < info["val_mse_before"]
         assert info["val_coverage"] >= 0.98
+        # How much of the band is the ensemble's and whether its chains agree (issue #25 item 5):
+        # the band without its noise term is inside the band, so it covers no more.
+        assert 0.0 <= info["epistemic_share"] < 1.0
+        assert info["coverage_epistemic_only"] <= info["val_coverage_calibrated_on"]
+        f_rhat = info["mcmc"]["f_rhat_median"]
+        assert f_rhat is None or 0.9 < f_rhat < 10.0, f_rhat
     assert {"data", "finetune", "mcmc", "calibrate"} <= set(prov["wall_s"])
     assert new.k == old.k
     t_new, t_old = st_load(res.blob), st_load(parent)

@@ -611,7 +611,7 @@ def sample_net(
     (``band.max_noise_over_typical``) fails."""
     k, times = ft.k, dict(ft.times)
     x_tr, y_tr, _, _ = ft.xy["train"]
-    _, y_va, x_va_raw, y_va_raw = ft.xy["val"]
+    x_va, y_va, x_va_raw, y_va_raw = ft.xy["val"]
     theta_ft = torch.as_tensor(ft.theta[0], dtype=torch.float32)
     with torch.no_grad():
         r = narx.mlp_forward(
@@ -649,7 +649,10 @@ def sample_net(
     retries = 0
     while True:
         try:
-            mres = mcmc.sample(post, theta_ft, mc)
+            # Predictions on (up to) 200 validation rows get their own R-hat and ESS: whether the
+            # chains agree on the band, which the weights' diagnostics cannot say.
+            x_check = torch.as_tensor(x_va[:200], dtype=torch.float32)
+            mres = mcmc.sample(post, theta_ft, mc, x_check=x_check)
             break
         except FloatingPointError:
             if retries == 2:
@@ -700,6 +703,11 @@ def sample_net(
     else:
         noise_std = sigma_phys
     _, lo, hi = bandmod.band(preds, noise_std, band_spec)
+    # The ensemble's own spread (the band without its noise term): the share of the width that
+    # is the retraining's uncertainty about the plant rather than the sensors' noise.
+    _, lo0, hi0 = bandmod.band(preds, 0.0, band_spec)
+    width = float(np.mean(hi[cal] - lo[cal]))
+    epistemic_share = float(np.mean(hi0[cal] - lo0[cal])) / width if width > 0 else 0.0
     mean_pred = preds.mean(axis=0)
     typical = typical_error(y_cal - mean_pred[cal], ft.val_experiment[cal])
     ratio = noise_std / typical if typical > 0 else float("inf")
@@ -726,12 +734,20 @@ def sample_net(
         "calibrated_on": cal_note,
         "typical_error": typical,
         "noise_over_typical": ratio,
+        "epistemic_share": epistemic_share,
+        "coverage_epistemic_only": bandmod.coverage(y_cal, lo0[cal], hi0[cal]),
         "noise_std_parent": spec.noise_std,
         "noise_std": noise_std,
         "mcmc": {
             **{
                 kk: mres.diagnostics[kk]
                 for kk in ("rhat_max", "ess_bulk_min", "ess_bulk_median", "step_size", "wall_s")
+            },
+            # Prediction diagnostics on validation rows (arviz); None where arviz gives none (a
+            # constant chain): the provenance is JSON, which has no NaN.
+            **{
+                kk: (v if math.isfinite(v := float(mres.diagnostics.get(kk, math.nan))) else None)
+                for kk in ("f_rhat_max", "f_rhat_median", "f_ess_bulk_median")
             },
             "diverged_retries": retries,
             "draws_screened_out": screened,
@@ -945,8 +961,11 @@ def handle_request(
         log(
             f"{tag} {name}: fine-tune {inf['epochs']} epochs, val MSE {inf['val_mse_before']:.3g} -> "
             f"{inf['val_mse_after']:.3g} ({r.times['finetune']:.1f} s); mcmc {mcmc_label(cfg)}, "
-            f"R-hat max {inf['mcmc']['rhat_max']:.2f} ({r.times['mcmc']:.1f} s); noise_std "
-            f"{inf['noise_std_parent']:.3g} -> {r.noise_std:.3g}, val coverage {inf['val_coverage']:.3f}"
+            f"R-hat max {inf['mcmc']['rhat_max']:.2f}, "
+            f"prediction R-hat median {inf['mcmc']['f_rhat_median'] or math.nan:.2f} "
+            f"({r.times['mcmc']:.1f} s); noise_std {inf['noise_std_parent']:.3g} -> {r.noise_std:.3g}, "
+            f"val coverage {inf['val_coverage']:.3f}, epistemic share {inf['epistemic_share']:.1%} "
+            f"({inf['rows_train']} training rows)"
         )
 
     t0 = time.perf_counter()
