@@ -538,9 +538,8 @@ fn poisoned_ground_truth_changes_nothing_the_loop_outputs() {
 fn a_record_run_collects_enough_process_data_for_the_trainer() {
     // The node's collection on a record and the trainer's minimum are set in two languages'
     // files; a collection shorter than two blocks is refused by the trainer every time.
-    let text =
-        std::fs::read_to_string("py/offline_train/python/offline_train/configs/online.toml")
-            .unwrap();
+    let text = std::fs::read_to_string("py/offline_train/python/offline_train/configs/online.toml")
+        .unwrap();
     let cfg: toml::Table = toml::from_str(&text).unwrap();
     let block = cfg["process"]["block_samples"].as_integer().unwrap() as usize;
     assert!(
