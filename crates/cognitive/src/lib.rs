@@ -71,6 +71,7 @@ pub mod error;
 pub mod identify;
 pub mod model;
 pub mod node;
+pub mod sensor_check;
 pub mod tracker;
 
 pub use error::{ConfigError, IdentifyError, ModelError, NodeError, TrackerError};
