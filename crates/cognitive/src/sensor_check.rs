@@ -10,6 +10,8 @@
 //! - the scale of its second differences `e_k = x_k - 2 x_{k-1} + x_{k-2}` (mean of `|e|`,
 //!   winsorised): second, not first, differences, so that a process transient's slope does
 //!   not read as noise;
+//! - the share of samples whose `e` is zero to rounding: a noise-free signal (the simulator's
+//!   pump pressure: steps and ramps) has it above `scale_max_share` and is not judged at all;
 //! - the share of its consecutive readings that are exactly equal, and the longest such run
 //!   seen while healthy (a quantised or slowly updated sensor repeats itself legitimately).
 //!
@@ -18,8 +20,8 @@
 //! - **frozen**: a run of identical readings longer than `frozen_min_run`, longer than the run
 //!   whose chance under the baseline's share of repeats is below `frozen_p`, and longer than
 //!   `frozen_run_factor` times the longest healthy run. A reading of exactly zero is a stopped
-//!   flow, not a frozen sensor; a sensor that repeats itself almost always (share above
-//!   `frozen_max_share`) cannot be judged and is not.
+//!   flow, not a frozen sensor; a sensor that repeats itself most of the time (share above
+//!   `frozen_max_share`: a noise-free, setpoint-like signal) cannot be judged and is not.
 //! - **noise**: the mean of `|e|` (each clipped at `noise_clip` baselines, so one operator step
 //!   is not noise) over `noise_window` samples above `noise_ratio` baselines.
 //! - **spikes**: `spike_count` out-and-back jumps within `spike_window` samples, a jump being
@@ -51,8 +53,14 @@ pub struct SensorCheckConfig {
     pub frozen_p: f64,
     /// ... and when it is this many times the longest run seen while healthy.
     pub frozen_run_factor: f64,
-    /// A sensor whose readings repeat more often than this share is not judged frozen.
+    /// A sensor whose readings repeat more often than this share is not judged frozen: a
+    /// reading that stands still most of the time (a noise-free setpoint-like signal) may
+    /// stand still for as long as it likes.
     pub frozen_max_share: f64,
+    /// A sensor whose second differences are exactly zero (to rounding) more often than this
+    /// share has no noise to judge (a noise-free signal: steps, ramps, a quantised reading
+    /// that flickers now and then): no noise, spike or frozen check.
+    pub scale_max_share: f64,
     /// Window of the noise check [samples].
     pub noise_window: usize,
     /// Noise trips at this ratio of the window's mean `|e|` to the baseline's.
@@ -61,8 +69,12 @@ pub struct SensorCheckConfig {
     pub noise_clip: f64,
     /// A spike departs from its neighbours' mean by this many deviations.
     pub spike_sigma: f64,
-    /// Spikes within `spike_window` that trip the check.
+    /// Spikes within `spike_window` that trip the check, at least; more where the sensor's
+    /// own tails give jumps that large now and then (see `spike_p`).
     pub spike_count: usize,
+    /// The count that trips is the smallest whose chance, under the sensor's baseline rate of
+    /// such jumps (Poisson over the window), is below this.
+    pub spike_p: f64,
     /// Window of the spike count [samples].
     pub spike_window: usize,
     /// Window of the dropout check [samples].
@@ -83,7 +95,8 @@ impl Default for SensorCheckConfig {
             // where repeats are independent; the run factor covers sensors whose are not.
             frozen_p: 1e-9,
             frozen_run_factor: 3.0,
-            frozen_max_share: 0.999,
+            frozen_max_share: 0.9,
+            scale_max_share: 0.5,
             noise_window: 120,
             // The window's mean of 120 |e| has a relative sd of ~7 % under white noise:
             // a ratio of 2 is ~14 sd away.
@@ -92,6 +105,7 @@ impl Default for SensorCheckConfig {
             // Gaussian: ~6e-7 per sample, and two within 600 samples ~1e-7 per sample.
             spike_sigma: 5.0,
             spike_count: 2,
+            spike_p: 1e-7,
             spike_window: 600,
             dropout_window: 120,
             dropout_share: 0.1,
@@ -114,7 +128,9 @@ impl SensorCheckConfig {
         }
         for (name, v) in [
             ("frozen_p", self.frozen_p),
+            ("spike_p", self.spike_p),
             ("frozen_max_share", self.frozen_max_share),
+            ("scale_max_share", self.scale_max_share),
             ("dropout_share", self.dropout_share),
         ] {
             if !(v.is_finite() && v > 0.0 && v < 1.0) {
@@ -188,6 +204,9 @@ struct Sensor {
     e_abs: f64,
     /// Baseline share of consecutive equal readings.
     repeat: f64,
+    /// Baseline share of samples without curvature (`e` zero to rounding): a noise-free
+    /// signal's, which has no noise to judge and may stand still as long as it likes.
+    flat: f64,
     longest_healthy_run: usize,
     run: usize,
     noise: VecDeque<f64>,
@@ -195,6 +214,8 @@ struct Sensor {
     /// The last `LOCAL` |e|, unclipped: the local scale a spike must stand out of.
     local: VecDeque<f64>,
     spikes: VecDeque<u64>,
+    /// Baseline share of samples with a jump (heavy-tailed sensors have some).
+    spike_rate: f64,
     flagged: VecDeque<bool>,
     flagged_n: usize,
     fault: Option<Check>,
@@ -305,6 +326,20 @@ fn rank(c: Check) -> u8 {
     }
 }
 
+/// The smallest count n with P(N >= n) < p for N Poisson with mean `lambda`.
+fn poisson_limit(lambda: f64, p: f64) -> usize {
+    let mut term = (-lambda).exp();
+    let mut below = 0.0;
+    let mut n = 0usize;
+    // P(N >= n) = 1 - P(N <= n - 1).
+    while 1.0 - below >= p && n < 100_000 {
+        below += term;
+        n += 1;
+        term *= lambda / n as f64;
+    }
+    n
+}
+
 /// Samples of the local scale around a spike.
 const LOCAL: usize = 21;
 
@@ -356,7 +391,11 @@ impl Sensor {
         if learning && !armed {
             self.longest_healthy_run = self.longest_healthy_run.max(self.run);
         }
-        if armed && trip.is_none() && self.repeat < cfg.frozen_max_share {
+        if armed
+            && trip.is_none()
+            && self.repeat < cfg.frozen_max_share
+            && self.flat <= cfg.scale_max_share
+        {
             // The run whose chance is frozen_p when each repeat has the baseline's share.
             let p = self.repeat.max(1e-6);
             let by_chance = (cfg.frozen_p.ln() / p.ln()).ceil() as usize;
@@ -389,9 +428,12 @@ impl Sensor {
                 e
             };
             self.e_abs += alpha * (e_w - self.e_abs);
+            // No curvature at all: a constant or a ramp of a noise-free signal.
+            let none = e <= 1e-9 * c.abs().max(1.0);
+            self.flat += alpha * (none as u8 as f64 - self.flat);
             self.learned += 1;
         }
-        if !armed || self.e_abs <= 0.0 {
+        if self.e_abs <= 0.0 || self.flat > cfg.scale_max_share {
             return trip;
         }
 
@@ -402,7 +444,7 @@ impl Sensor {
         if self.noise.len() > cfg.noise_window {
             self.noise_sum -= self.noise.pop_front().unwrap_or(0.0);
         }
-        if self.noise.len() == cfg.noise_window {
+        if armed && self.noise.len() == cfg.noise_window {
             let ratio = self.noise_sum / cfg.noise_window as f64 / scale;
             if trip.is_none() && ratio > cfg.noise_ratio {
                 trip = Some((
@@ -425,6 +467,7 @@ impl Sensor {
         }
         let dev_sd = 1.2247 / 1.9544 * scale;
         let dev = b - 0.5 * (a + c);
+        let mut jump = false;
         if dev.abs() > cfg.spike_sigma * dev_sd
             && (c - a).abs() < 0.5 * dev.abs()
             && self.local.len() == LOCAL
@@ -432,26 +475,43 @@ impl Sensor {
             let mut sorted: Vec<f64> = self.local.iter().copied().collect();
             sorted.sort_by(f64::total_cmp);
             // Under white noise the median |e| is 0.845 of its mean.
-            if sorted[LOCAL / 2] < 1.5 * 0.845 * scale {
-                self.spikes.push_back(k);
-            }
+            jump = sorted[LOCAL / 2] < 1.5 * 0.845 * scale;
         }
+        // The baseline rate of jumps: during the warm-up from every sample, after it from the
+        // jumps leaving the window (so that a fault's own jumps are not learnt before it
+        // trips).
+        if jump {
+            self.spikes.push_back(k);
+        }
+        let mut expired = 0usize;
         while self
             .spikes
             .front()
             .is_some_and(|&s| k - s >= cfg.spike_window as u64)
         {
             self.spikes.pop_front();
+            expired += 1;
+        }
+        if learning {
+            let seen = if armed { expired } else { jump as usize };
+            self.spike_rate += alpha * (seen as f64 - self.spike_rate);
+        }
+        if !armed {
+            return trip;
         }
         if trip.is_none() && self.spikes.len() >= cfg.spike_count {
-            trip = Some((
-                Check::Spikes,
-                format!(
-                    "{} spikes in {} readings",
-                    self.spikes.len(),
-                    cfg.spike_window
-                ),
-            ));
+            let limit = poisson_limit(self.spike_rate * cfg.spike_window as f64, cfg.spike_p)
+                .max(cfg.spike_count);
+            if self.spikes.len() >= limit {
+                trip = Some((
+                    Check::Spikes,
+                    format!(
+                        "{} spikes in {} readings; limit {limit}",
+                        self.spikes.len(),
+                        cfg.spike_window
+                    ),
+                ));
+            }
         }
         trip
     }
@@ -489,13 +549,28 @@ mod tests {
     #[test]
     fn quiet_on_a_healthy_sensor_with_moves_and_quantisation() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let mut c = check(2);
+        let mut c = check(4);
         let mut all = Vec::new();
         for k in 0..200_000 {
             let x = signal(k, &mut rng);
             // The second sensor is quantised at its noise (a repeat in ~40 % of samples).
             let q = (x / 0.01).round() * 0.01;
-            all.extend(c.update(k as f64, &[Some(x), Some(q)]));
+            // The third reads a noise-free setpoint: steps and 100-s ramps, hours apart (the
+            // simulator's pump pressure).
+            let phase = k % 7919;
+            let level = 1.3 + 0.1 * ((k / 7919) % 4) as f64;
+            let sp = if phase < 100 {
+                level - 0.1 + 0.001 * phase as f64
+            } else {
+                level
+            };
+            // The fourth ramps through its whole warm-up, then steps now and then.
+            let r = if k < 550 {
+                1.3 + 0.0005 * k as f64
+            } else {
+                1.6 + 0.05 * ((k / 3001) % 3) as f64
+            };
+            all.extend(c.update(k as f64, &[Some(x), Some(q), Some(sp), Some(r)]));
         }
         assert!(all.is_empty(), "false alarms: {all:?}");
     }
@@ -588,6 +663,33 @@ mod tests {
                 _ => 2.1 - 0.6 * (-((k - 3300) as f64) / 20.0).exp(),
             };
             ev.extend(c.update(k as f64, &[Some(level + n.sample(&mut rng))]));
+        }
+        assert!(ev.is_empty(), "{ev:?}");
+    }
+
+    #[test]
+    fn poisson_limit_is_the_tail_quantile() {
+        assert_eq!(poisson_limit(0.0, 1e-7), 1);
+        assert_eq!(poisson_limit(1e-4, 1e-7), 2);
+        // lambda 4.6: P(N >= 18) ~ 1.1e-6, P(N >= 20) ~ 6e-8 (a heavy-tailed sensor).
+        let n = poisson_limit(4.6, 1e-7);
+        assert!((19..=21).contains(&n), "{n}");
+    }
+
+    #[test]
+    fn a_heavy_tailed_held_sensor_is_not_spiky() {
+        // Student-t(3) noise, each value held for two samples at random (as the rig's gas
+        // meters are logged): 5-sigma jumps now and then are the sensor's, not a fault.
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let t = rand_distr::StudentT::new(3.0).unwrap();
+        let mut c = check(1);
+        let mut ev = Vec::new();
+        let mut x = 0.0;
+        for k in 0..100_000 {
+            if rand::Rng::random_bool(&mut rng, 0.6) {
+                x = 2.5 + 0.03 * t.sample(&mut rng);
+            }
+            ev.extend(c.update(k as f64, &[Some(x)]));
         }
         assert!(ev.is_empty(), "{ev:?}");
     }
