@@ -307,6 +307,7 @@ fn dashboard_in_a_real_browser() {
             },
         ],
         clock_held: false,
+        isolated_sensors: Vec::new(),
     })
     .unwrap();
     page.step("marker drift well1.q_l_lpm");

@@ -42,6 +42,8 @@ pub enum MarkerKind {
     Restart,
     /// The twin flagged a gap in the measurements.
     Gap,
+    /// The sensor check isolated a sensor, or trusts it again.
+    Sensor,
 }
 
 /// A moment marked on the time axis of every chart.
@@ -511,6 +513,18 @@ impl Window {
                     format!("rejected v{version}: {reason}"),
                     &mut out,
                 ),
+                CognitiveEvent::SensorFault { sensor, check, .. } => self.mark(
+                    x,
+                    MarkerKind::Sensor,
+                    format!("sensor {sensor} isolated: {check}"),
+                    &mut out,
+                ),
+                CognitiveEvent::SensorCleared { sensor } => self.mark(
+                    x,
+                    MarkerKind::Sensor,
+                    format!("sensor {sensor} trusted again"),
+                    &mut out,
+                ),
                 CognitiveEvent::Note { .. } | CognitiveEvent::Transition { .. } => {}
             }
         }
@@ -893,6 +907,7 @@ mod tests {
                 },
             ],
             clock_held: false,
+            isolated_sensors: Vec::new(),
         };
         let out = w.on_cognitive(&c);
         assert_eq!(out.len(), 2, "{out:?}");

@@ -15,7 +15,7 @@ const WELL_VARS = [
 ];
 const MARKER_COLORS = {
   drift: "#e65100", source: "#6a1b9a", retrain: "#1565c0", swap: "#2e7d32",
-  rejected: "#c62828", restart: "#455a64", gap: "#9e9e9e",
+  rejected: "#c62828", restart: "#455a64", gap: "#9e9e9e", sensor: "#f9a825",
 };
 const STALE_MS = 3000;
 const WELL_COLORS = ["#1565c0", "#2e7d32", "#ef6c00"];

@@ -695,6 +695,11 @@ pub struct Cognitive {
     /// is not the go-ahead for the next sample (which follows, without it, after the swap).
     #[serde(default)]
     pub clock_held: bool,
+    /// Sensors the twin's model-free sensor check holds faulty (CONTRACTS.md names): not
+    /// scored, not learnt from, their readings replaced by the twin's estimate until they
+    /// clear. A consumer that decides on readings (the optimiser) leaves them out too.
+    #[serde(default)]
+    pub isolated_sensors: Vec<String>,
 }
 
 /// The Heaviside count of one target over the moving horizon.
@@ -757,6 +762,22 @@ pub enum CognitiveEvent {
         /// Why.
         reason: String,
     },
+    /// A sensor failed the model-free sensor check (frozen, noise, spikes, dropout): it is
+    /// a fault of the instrument, not of the process; the sensor is isolated and no process
+    /// model is retrained for it.
+    SensorFault {
+        /// The sensor (CONTRACTS.md name, e.g. `well2.q_l_lpm`).
+        sensor: String,
+        /// Which check: `frozen`, `noise`, `spikes` or `dropout`.
+        check: String,
+        /// The figure that tripped it, in words.
+        detail: String,
+    },
+    /// An isolated sensor has read healthily long enough to be trusted again.
+    SensorCleared {
+        /// The sensor.
+        sensor: String,
+    },
     /// Anything else, as text.
     Note {
         /// Free text.
@@ -767,7 +788,7 @@ pub enum CognitiveEvent {
 bus_message!(
     Cognitive,
     "gaslift.Cognitive",
-    2,
+    3,
     "twin/cognitive",
     |s, c| {
         c.f(|| "t_s".into(), s.t_s);

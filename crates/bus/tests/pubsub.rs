@@ -219,6 +219,7 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
             trackers: vec![],
             events: vec![CognitiveEvent::Swapped { version: 2 }],
             clock_held: false,
+            isolated_sensors: Vec::new(),
         },
     );
     check_key(
