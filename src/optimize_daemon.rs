@@ -144,6 +144,11 @@ pub(crate) struct Seen {
     pub(crate) dt_s: Option<f64>,
     /// The last [`HISTORY`] samples, for [`stood_still`].
     pub(crate) history: std::collections::VecDeque<MeasuredSample>,
+    /// Sensors the twin isolates (`twin/cognitive`'s `isolated_sensors`): their readings are
+    /// held at the last one read before, so that no decision rests on a broken instrument.
+    pub(crate) isolated: Vec<String>,
+    /// Each sensor's last reading while it was not isolated.
+    held: std::collections::HashMap<String, f64>,
 }
 
 /// Samples kept for the settle test (10 min at the rig's 1 Hz; a longer
@@ -153,12 +158,30 @@ const HISTORY: usize = 600;
 impl Seen {
     pub(crate) fn add(&mut self, m: &Meas) {
         if m.run_id != self.run_id {
-            // A new plant run: what was seen belongs to the old one.
+            // A new plant run: what was seen belongs to the old one (not which sensors the
+            // twin isolates: that is the twin's to lift).
             *self = Self {
                 run_id: m.run_id.clone(),
+                isolated: std::mem::take(&mut self.isolated),
                 ..Self::default()
             };
         }
+        let names = crate::sensor_health::sensor_names(m.wells.len());
+        let mut held_m = None;
+        for name in &names {
+            if self.isolated.contains(name) {
+                if let Some(&v) = self.held.get(name) {
+                    crate::sensor_health::set_value(
+                        held_m.get_or_insert_with(|| m.clone()),
+                        name,
+                        v,
+                    );
+                }
+            } else if let Some(v) = m.value(name) {
+                self.held.insert(name.clone(), v);
+            }
+        }
+        let m = held_m.as_ref().unwrap_or(m);
         if let Some((seq, t)) = self.last
             && m.seq > seq
         {
@@ -293,6 +316,7 @@ pub fn run_optimize(
             if !cfg.frozen {
                 node_state = c.state;
                 twin_version = Some(c.posterior_version);
+                seen.isolated = c.isolated_sensors;
             }
         }
         let next = announced.lock().unwrap_or_else(|e| e.into_inner()).take();
@@ -335,6 +359,7 @@ pub fn run_optimize(
             if !cfg.frozen {
                 node_state = c.state;
                 twin_version = Some(c.posterior_version);
+                seen.isolated = c.isolated_sensors;
             }
         }
         let alloc = allocator.get_or_insert_with(|| {

@@ -82,6 +82,9 @@ pub struct CognitionSettings {
     /// The sequential test on the anchored residual (issue #25): a second drift detector
     /// that a slow drift cannot hide from.
     pub sequential: crate::sequential::SequentialSettings,
+    /// The model-free check of each sensor (issue #25 item 3): a sensor that froze, got
+    /// noisy, spikes or drops out is isolated, and no process model is retrained for it.
+    pub sensor_check: crate::sensor_health::SensorCheckSettings,
 }
 
 impl Default for CognitionSettings {
@@ -94,6 +97,7 @@ impl Default for CognitionSettings {
             doe: RetrainDoe::default(),
             lockstep_hold: false,
             sequential: crate::sequential::SequentialSettings::default(),
+            sensor_check: crate::sensor_health::SensorCheckSettings::default(),
         }
     }
 }
@@ -120,6 +124,7 @@ impl CognitionSettings {
             .validate()
             .map_err(|e| anyhow::anyhow!("cognitive.identifier: {e}"))?;
         self.sequential.validate()?;
+        self.sensor_check.validate()?;
         let d = &self.doe;
         anyhow::ensure!(
             d.n_experiments >= 1,
@@ -539,6 +544,7 @@ impl Cognition {
             trackers: self.trackers.clone(),
             events,
             clock_held: false,
+            isolated_sensors: Vec::new(),
         }
     }
 }

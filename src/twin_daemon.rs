@@ -691,6 +691,14 @@ fn run_typed<T: Real>(
     let mut last_status = Instant::now() - status_period;
     let started = Instant::now();
     let clock = || started.elapsed().as_secs_f64();
+    let mut guard = if s.cognitive.enabled && s.cognitive.sensor_check.enabled {
+        Some(crate::sensor_health::SensorGuard::new(
+            s.cognitive.sensor_check.check,
+            plant_sim::N_WELLS,
+        )?)
+    } else {
+        None
+    };
     let mut cog = if s.cognitive.enabled {
         Some(Cognition::new(
             s.cognitive.clone(),
@@ -769,12 +777,30 @@ fn run_typed<T: Real>(
         // A virtual plant's ground-truth part is dropped on arrival: from here on the twin
         // sees exactly what a real rig's data acquisition publishes.
         let meas = meas.into_sensors();
-        let out = lp.on_meas(&meas, &swap);
+        // The sensor check sees the readings as they came; the twin works on the sample with
+        // its isolated sensors flagged and held.
+        let (meas, sensor_events, isolated) = match guard.as_mut() {
+            Some(g) => {
+                let (m, ev) = g.apply(&meas);
+                for e in &ev {
+                    tracing::warn!("sensor check: {e:?}");
+                }
+                (m, ev, g.isolated())
+            }
+            None => (meas, Vec::new(), Vec::new()),
+        };
+        let mut out = lp.on_meas(&meas, &swap, &isolated);
+        let meas = out.used.take().unwrap_or(meas);
         if let Some(pred) = &out.pred {
             pred_pub.put(pred).context("publishing twin/pred")?;
         }
         if let Some(c) = cog.as_mut() {
             let mut o = c.on_meas(clock(), &meas, out.pred.as_ref(), &out.sequential);
+            if let Some(g) = o.cognitive.as_mut() {
+                g.events
+                    .extend(sensor_events.iter().map(crate::sensor_health::to_bus));
+                g.isolated_sensors = isolated;
+            }
             let mut go_ahead = o.cognitive.take();
             publish(o)?;
             // Lockstep: plant time stands still while the trainer works, however long it
@@ -893,6 +919,8 @@ struct StepOutput<T: Real> {
     window: Option<SmokeWindow>,
     /// Targets whose sequential test fired at this sample.
     sequential: Vec<String>,
+    /// The sample as the twin used it, where an isolated target's reading was replaced.
+    used: Option<Meas>,
 }
 
 /// A free-run forecast to compute off the step loop: the posterior that served the sample,
@@ -1008,12 +1036,15 @@ impl<T: Real> StepLoop<T> {
         }
     }
 
-    fn on_meas(&mut self, meas: &Meas, swap: &HotSwap<T>) -> StepOutput<T> {
+    /// One sample as the sensor guard left it (`isolated`: the sensors it holds faulty, whose
+    /// readings it flagged and held).
+    fn on_meas(&mut self, meas: &Meas, swap: &HotSwap<T>, isolated: &[String]) -> StepOutput<T> {
         let mut out = StepOutput {
             pred: None,
             forecast: None,
             window: None,
             sequential: Vec::new(),
+            used: None,
         };
         self.samples_in += 1;
         // A new run or a hole in seq: the history no longer describes the plant's past.
@@ -1052,6 +1083,20 @@ impl<T: Real> StepLoop<T> {
                 Err(e) => self.warn_bad_sample(&format!("prediction for seq {}: {e}", meas.seq)),
             }
         }
+        // An isolated target's held reading gives way to the twin's prediction of it: the
+        // next regressors, the estimator and the process data follow the model, not the
+        // broken instrument (crate::sensor_health).
+        let replaced = match &out.pred {
+            Some(pred) if !isolated.is_empty() => {
+                let mut m = meas.clone();
+                for t in pred.targets.iter().filter(|t| isolated.contains(&t.name)) {
+                    crate::sensor_health::set_value(&mut m, &t.name, t.mean);
+                }
+                Some(m)
+            }
+            _ => None,
+        };
+        let meas = replaced.as_ref().unwrap_or(meas);
         if let Some(t) = self.seq_test.as_mut() {
             match t.push(&swap.load(), meas) {
                 Ok(fired) => out.sequential = fired,
@@ -1117,6 +1162,7 @@ impl<T: Real> StepLoop<T> {
                 }
             }
         }
+        out.used = replaced;
         out
     }
 

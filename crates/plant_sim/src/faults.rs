@@ -41,7 +41,7 @@ pub enum FaultKind {
 }
 
 impl FaultKind {
-    fn is_sensor(self) -> bool {
+    pub fn is_sensor(self) -> bool {
         !matches!(self, FaultKind::GasStuck)
     }
 }
