@@ -84,6 +84,9 @@ pub struct RecordScorecard {
     /// Every target's band as a prediction interval, the first valve move as the fault
     /// ([`crate::band_score`]).
     pub band: std::collections::BTreeMap<String, crate::band_score::BandScore>,
+    /// The sensors the twin's sensor check isolated (on the rig's records, whose sensors did
+    /// not fail, each is a false alarm).
+    pub sensor_isolations: Vec<crate::scenario_report::SensorIsolation>,
     /// The lowest quiet coverage over the targets.
     pub min_quiet_coverage: Option<f64>,
 }
@@ -287,6 +290,7 @@ pub fn record_scorecard(
         swaps_t_s,
         targets,
         min_quiet_coverage,
+        sensor_isolations: crate::scenario_report::sensor_isolations(trace, None),
     }
 }
 

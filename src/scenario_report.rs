@@ -11,7 +11,7 @@ use bus::msg::{Cognitive, CognitiveEvent, Meas, Pred};
 use serde::Serialize;
 
 /// Schema version of `scorecard.json` (2: `band`, the band as a prediction interval).
-pub const SCORECARD_SCHEMA_VERSION: u32 = 2;
+pub const SCORECARD_SCHEMA_VERSION: u32 = 3;
 
 /// Schema version of `events.json`, whose form has not changed since 1 (it once followed the
 /// scorecard's version, and `scenario-figure` then refused every run's events).
@@ -51,7 +51,7 @@ pub struct TraceEvent {
     /// Wall time since the run started when the collector saw it [s].
     pub wall_s: f64,
     /// drift, source_identified, retrain_requested, swapped, rejected, failed, note,
-    /// transition.
+    /// transition, sensor_fault, sensor_cleared.
     pub kind: String,
     pub text: String,
     /// The well, for source_identified.
@@ -63,6 +63,10 @@ pub struct TraceEvent {
     /// The request id, for retrain_requested.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub request_id: Option<String>,
+    /// The sensor and the check that tripped, for sensor_fault (the sensor, for
+    /// sensor_cleared).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<(String, String)>,
 }
 
 /// The run as collected, in seq order.
@@ -122,6 +126,7 @@ impl Trace {
                 well: None,
                 value: None,
                 request_id: None,
+                sensor: None,
             };
             match e {
                 CognitiveEvent::Drift { targets } => {
@@ -159,6 +164,20 @@ impl Trace {
                         "transition".into()
                     };
                     ev.text = format!("{from} -> {to}: {reason}");
+                }
+                CognitiveEvent::SensorFault {
+                    sensor,
+                    check,
+                    detail,
+                } => {
+                    ev.kind = "sensor_fault".into();
+                    ev.text = format!("{sensor} isolated ({check}): {detail}");
+                    ev.sensor = Some((sensor.clone(), check.clone()));
+                }
+                CognitiveEvent::SensorCleared { sensor } => {
+                    ev.kind = "sensor_cleared".into();
+                    ev.text = format!("{sensor} trusted again");
+                    ev.sensor = Some((sensor.clone(), String::new()));
                 }
                 CognitiveEvent::Note { text } => {
                     ev.kind = "note".into();
@@ -333,6 +352,36 @@ pub struct Scorecard {
     /// Every target's band as a prediction interval: width against the noise and the band
     /// before the fault, the interval score ([`crate::band_score`]).
     pub band: BTreeMap<String, crate::band_score::BandScore>,
+    /// The sensors the twin's sensor check isolated, in order.
+    pub sensor_isolations: Vec<SensorIsolation>,
+}
+
+/// The run's sensor isolations (its `sensor_fault` events).
+pub fn sensor_isolations(trace: &Trace, fault_t: Option<f64>) -> Vec<SensorIsolation> {
+    trace
+        .events
+        .iter()
+        .filter(|e| e.kind == "sensor_fault")
+        .filter_map(|e| {
+            let (sensor, check) = e.sensor.clone()?;
+            Some(SensorIsolation {
+                t_s: e.t_s,
+                sensor,
+                check,
+                after_fault_s: fault_t.map(|f| e.t_s - f),
+            })
+        })
+        .collect()
+}
+
+/// One isolation of a sensor by the twin's sensor check.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct SensorIsolation {
+    pub t_s: f64,
+    pub sensor: String,
+    pub check: String,
+    /// Plant time from the fault [s] (negative: before it; null: no fault).
+    pub after_fault_s: Option<f64>,
 }
 
 fn coverage_of<'a>(rows: impl Iterator<Item = &'a Row>, name: &str) -> Option<f64> {
@@ -478,6 +527,7 @@ pub fn scorecard(
         wall_s,
         optimizer: None,
         band,
+        sensor_isolations: sensor_isolations(trace, fault_t),
     }
 }
 
@@ -536,6 +586,17 @@ pub fn format_scorecard(s: &Scorecard) -> String {
         f(s.detection_delay_s, "s"),
         s.false_triggers
     );
+    if !s.sensor_isolations.is_empty() {
+        let list: Vec<String> = s
+            .sensor_isolations
+            .iter()
+            .map(|x| match x.after_fault_s {
+                Some(d) => format!("{} ({}) at {d:+.0} s", x.sensor, x.check),
+                None => format!("{} ({}) at {:.0} s", x.sensor, x.check, x.t_s),
+            })
+            .collect();
+        let _ = writeln!(out, "  sensors isolated: {}", list.join(", "));
+    }
     let _ = writeln!(
         out,
         "  identified: {}",
@@ -679,6 +740,7 @@ mod tests {
             well: (kind == "source_identified").then_some(1),
             value,
             request_id: None,
+            sensor: None,
         };
         t.events = vec![
             ev(50, "drift", 0.5, None),
