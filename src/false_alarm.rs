@@ -37,6 +37,7 @@ use crate::false_alarm_seq::{SeqGrid, SeqRun, SeqSetting};
 use crate::plant_daemon::sample_to_meas;
 use crate::scenario_report::Fault;
 use cognitive::cusum::CusumConfig;
+use cognitive::sensor_check::{SensorCheck, SensorCheckConfig, SensorEvent};
 
 /// Schema version of `false_alarm.json`.
 pub const REPORT_SCHEMA_VERSION: u32 = 1;
@@ -195,6 +196,8 @@ pub struct RunResult {
     /// The sequential test's alarms, `[gain][h]`: (time, target index)
     /// ([`crate::false_alarm_seq`]); empty without its grid.
     pub seq_alarms: Vec<Vec<Vec<(f64, u8)>>>,
+    /// The sensor check's alarms ([`crate::false_alarm_sensor`]).
+    pub sensor_alarms: Vec<crate::false_alarm_sensor::SensorAlarm>,
 }
 
 /// Samples per evaluation chunk: the K predictions of one chunk stay within a few MB.
@@ -225,7 +228,10 @@ pub fn run_once<T: twin_core::Real>(
         simulated_s: 0.0,
         wall_s: 0.0,
         seq_alarms: Vec::new(),
+        sensor_alarms: Vec::new(),
     };
+    let sensor_names = crate::sensor_health::sensor_names(plant_sim::N_WELLS);
+    let mut sensor_check = SensorCheck::new(SensorCheckConfig::default(), sensor_names.clone())?;
     let mut seq_run = seq.map(|g| SeqRun::new(post, g)).transpose()?;
     let mut reg = Vec::new();
     let mut scratch = Vec::new();
@@ -283,6 +289,13 @@ pub fn run_once<T: twin_core::Real>(
         if let Some(s) = seq_run.as_mut() {
             s.push(&meas)
                 .with_context(|| format!("{}: sample {} (sequential test)", run.label, meas.seq))?;
+        }
+        let readings = crate::sensor_health::readings(&meas, &sensor_names);
+        for ev in sensor_check.update(meas.t_s, &readings) {
+            if let SensorEvent::Fault { sensor, check, .. } = ev {
+                let i = sensor_names.iter().position(|n| *n == sensor).unwrap_or(0);
+                out.sensor_alarms.push((meas.t_s, i as u8, check));
+            }
         }
         out.simulated_s = meas.t_s + run.scenario.dt_s;
         if t_chunk.len() == CHUNK {
@@ -692,6 +705,8 @@ pub struct BatchReport {
     /// its rule chose (`null`: none met it, or `--no-seq`).
     pub sequential: Vec<SeqSetting>,
     pub sequential_chosen: Option<SeqSetting>,
+    /// The model-free sensor check (its shipped settings) on every run.
+    pub sensor_check: crate::false_alarm_sensor::SensorCheckReport,
     /// The no-fault plants' `[mismatch]` spreads (theta_top, theta_res), if any.
     pub mismatch: Option<[f64; 2]>,
     pub wall_s: f64,
@@ -959,6 +974,11 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
         settings,
         sequential,
         sequential_chosen,
+        sensor_check: crate::false_alarm_sensor::summarise(
+            &runs,
+            &results,
+            &crate::sensor_health::sensor_names(plant_sim::N_WELLS),
+        ),
         mismatch: (args.mismatch_top > 0.0 || args.mismatch_res > 0.0)
             .then_some([args.mismatch_top, args.mismatch_res]),
         wall_s: t0.elapsed().as_secs_f64(),
@@ -1121,6 +1141,7 @@ pub fn format_report(r: &BatchReport) -> String {
             r.shipped.as_ref().map(|c| &c.delays_s),
         ));
     }
+    out.push_str(&crate::false_alarm_sensor::format(&r.sensor_check));
     out
 }
 
@@ -1174,6 +1195,7 @@ mod tests {
             simulated_s: n as f64,
             wall_s: 0.0,
             seq_alarms: Vec::new(),
+            sensor_alarms: Vec::new(),
         }
     }
 

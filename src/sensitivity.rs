@@ -35,7 +35,7 @@ pub struct SensitivityCli {
     pub mode: Mode,
 }
 
-/// The two modes.
+/// The modes.
 #[derive(Debug, Clone, clap::Subcommand)]
 pub enum Mode {
     /// Long no-fault runs and the fault scenarios without a bus: false alarms per 24 h, ARL,
@@ -43,6 +43,8 @@ pub enum Mode {
     Batch(Box<crate::false_alarm::BatchArgs>),
     /// A recording's predictions through the tracker over a grid of (MH, sensitivity).
     Replay(SensitivityArgs),
+    /// The model-free sensor check on recorded tables (the rig's records): its alarms.
+    SensorCheck(crate::sensor_record::SensorRecordArgs),
 }
 
 /// Flags of `sensitivity replay`.

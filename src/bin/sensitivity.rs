@@ -1,5 +1,6 @@
-//! `sensitivity batch` and `sensitivity replay RUN.mcap --scenario FILE`: see
-//! `gaslift_twin::sensitivity` and `gaslift_twin::false_alarm`.
+//! `sensitivity batch`, `sensitivity replay RUN.mcap --scenario FILE` and `sensitivity
+//! sensor-check TABLE...`: see `gaslift_twin::sensitivity`, `gaslift_twin::false_alarm` and
+//! `gaslift_twin::sensor_record`.
 
 use std::process::ExitCode;
 
@@ -18,6 +19,9 @@ fn main() -> ExitCode {
             table
         }),
         Mode::Replay(args) => run_sensitivity(args).map(|(_, table)| table),
+        Mode::SensorCheck(args) => {
+            gaslift_twin::sensor_record::run_sensor_record(args).map(|(_, table)| table)
+        }
     };
     match table {
         Ok(t) => {
