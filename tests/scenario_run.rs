@@ -549,3 +549,55 @@ fn a_record_run_collects_enough_process_data_for_the_trainer() {
         2 * block
     );
 }
+
+/// A sensor fault is the instrument's, not the process's (issue #25 item 3): well 2's frozen
+/// liquid-flow meter (the fault library's sensor_stuck, on a mismatched plant) is isolated by
+/// the twin's sensor check within 120 s, with an event that names it, and no process model is
+/// retrained; the optimiser keeps deciding.
+#[test]
+fn a_frozen_meter_is_isolated_and_retrains_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ScenarioArgs {
+        duration: Some(1600.0),
+        site: "sensorcheck".into(),
+        drain_timeout: 20.0,
+        // A retraining would need the trainer: its absence would show as a request.
+        no_trainer: true,
+        no_figure: true,
+        optimizer: Some(true),
+        ..ScenarioArgs::new("scenarios/faults/sensor_stuck.toml", dir.path().join("run"))
+    };
+    let outcome = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let s = &outcome.scorecard;
+    assert_eq!(s.fault_t_s, Some(1200.0));
+    assert_eq!(s.sensor_isolations.len(), 1, "{:?}", s.sensor_isolations);
+    let iso = &s.sensor_isolations[0];
+    assert_eq!(iso.sensor, "well2.q_l_lpm");
+    assert_eq!(iso.check, "frozen");
+    let after = iso.after_fault_s.unwrap();
+    assert!(after > 0.0 && after <= 120.0, "isolated {after} s after the fault");
+    assert_eq!(s.retrain_requests, 0, "{s:?}");
+    assert_eq!(s.false_triggers, 0);
+    // After the isolation the frozen reading is not scored against the band.
+    let csv = std::fs::read_to_string(dir.path().join("run/trace.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let t_col = header.iter().position(|h| *h == "t_s").unwrap();
+    let in_col = header
+        .iter()
+        .position(|h| *h == "well2_q_l_lpm_measured")
+        .expect("a column for well 2's scored Q_l");
+    let (mut scored_after, mut rows_after) = (0, 0);
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        let t: f64 = f[t_col].parse().unwrap();
+        if t > iso.t_s {
+            rows_after += 1;
+            scored_after += usize::from(!f[in_col].is_empty());
+        }
+    }
+    assert!(rows_after > 300, "{rows_after} rows after the isolation");
+    assert_eq!(scored_after, 0, "the isolated meter was still scored");
+    let o = s.optimizer.as_ref().expect("the optimiser ran");
+    assert!(o.decisions >= 150, "{o:?}");
+}
