@@ -210,7 +210,7 @@ fn malformed_payloads_on_every_key_are_counted_and_dropped() {
         a,
         b,
         Cognitive {
-            schema_version: 2,
+            schema_version: 3,
             run_id: "r".into(),
             seq: 9,
             t_s: 9.0,
