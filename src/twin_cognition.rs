@@ -377,6 +377,19 @@ impl Cognition {
         out
     }
 
+    /// The sensor check isolated `sensors` (all of them, now): the node drops a drift on them
+    /// alone. The events go out with this sample's message (a message of their own would be
+    /// a lockstep plant's go-ahead).
+    pub fn on_sensor_isolated(&mut self, clock_s: f64, sensors: &[String]) -> Vec<CognitiveEvent> {
+        let mut out = CogOutput::default();
+        let mut events = Vec::new();
+        let input = Input::SensorIsolated {
+            sensors: sensors.to_vec(),
+        };
+        self.feed(clock_s, &input, &mut out, &mut events);
+        events
+    }
+
     /// Time passes without a sample (a held lockstep clock): a training may time out.
     pub fn tick(&mut self, clock_s: f64) -> CogOutput {
         let mut out = CogOutput::default();

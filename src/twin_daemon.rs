@@ -796,9 +796,21 @@ fn run_typed<T: Real>(
         }
         if let Some(c) = cog.as_mut() {
             let mut o = c.on_meas(clock(), &meas, out.pred.as_ref(), &out.sequential);
+            let isolated_now = sensor_events
+                .iter()
+                .any(|e| matches!(e, cognitive::sensor_check::SensorEvent::Fault { .. }));
+            let dropped = if isolated_now {
+                c.on_sensor_isolated(clock(), &isolated)
+            } else {
+                Vec::new()
+            };
             if let Some(g) = o.cognitive.as_mut() {
                 g.events
                     .extend(sensor_events.iter().map(crate::sensor_health::to_bus));
+                if !dropped.is_empty() {
+                    g.events.extend(dropped);
+                    c.restamp(g);
+                }
                 g.isolated_sensors = isolated;
             }
             let mut go_ahead = o.cognitive.take();

@@ -377,6 +377,11 @@ pub enum Input {
     /// Time passes without a sample (a paused lockstep clock): lets a silent trainer be given
     /// up on.
     Tick,
+    /// The twin's sensor check isolated these sensors (target names): a drift on them alone
+    /// was the instrument's, not the process's, and asks for no retraining.
+    SensorIsolated {
+        sensors: Vec<String>,
+    },
 }
 
 /// The node's answer to one input.
@@ -600,8 +605,49 @@ impl CognitiveNode {
                 self.on_swap(clock_s, *version, *id, &mut step)
             }
             Input::Tick => {}
+            Input::SensorIsolated { sensors } => {
+                self.on_sensor_isolated(clock_s, sensors, &mut step)
+            }
         }
         Ok(step)
+    }
+
+    /// A drift whose every target is an isolated sensor is dropped, and process data stops
+    /// being collected for it; a retraining already requested goes on (the trainer's result
+    /// is judged as any other).
+    fn on_sensor_isolated(&mut self, clock_s: f64, sensors: &[String], step: &mut Step) {
+        let waiting = matches!(
+            self.state,
+            NodeState::DriftSuspected
+                | NodeState::SourceUnidentified
+                | NodeState::CollectingData
+                | NodeState::DataReady
+        );
+        if !waiting
+            || self.drift.is_empty()
+            || !self.drift.iter().all(|t| sensors.contains(&t.target))
+        {
+            return;
+        }
+        let list = self
+            .drift
+            .iter()
+            .map(|t| t.target.as_str())
+            .collect::<Vec<_>>()
+            .join(", ");
+        self.collect_from = None;
+        self.drift.clear();
+        self.trackers.reset();
+        self.go(
+            clock_s,
+            NodeState::Tracking,
+            format!(
+                "the drift was on {list} only, which the sensor check isolated: a sensor fault, \
+                 not the process; no retraining"
+            ),
+            None,
+            step,
+        );
     }
 
     fn is_in_flight(&self, id: u64) -> bool {
@@ -1308,6 +1354,52 @@ mod tests {
             Refractory,
         ] {
             assert_eq!(serde_json::to_value(s).unwrap(), s.as_str());
+        }
+    }
+
+    #[test]
+    fn a_drift_on_an_isolated_sensor_alone_is_dropped() {
+        let sample = |seq: u64, sequential: Vec<String>| {
+            Input::Sample(Sample {
+                seq,
+                t_s: seq as f64,
+                targets: vec![crate::tracker::TargetSample {
+                    target: "well1.p_rh_bar".into(),
+                    measured: 1.0,
+                    lower: 0.9,
+                    upper: 1.1,
+                }],
+                identification: None,
+                sequential,
+            })
+        };
+        for (isolated, back) in [("well1.p_rh_bar", true), ("well2.p_rh_bar", false)] {
+            let mut n = CognitiveNode::new(NodeConfig::default()).unwrap();
+            n.handle(0.0, &sample(0, vec![])).unwrap();
+            n.handle(1.0, &sample(1, vec!["well1.p_rh_bar".into()]))
+                .unwrap();
+            assert_eq!(n.state(), NodeState::DriftSuspected);
+            let step = n
+                .handle(
+                    2.0,
+                    &Input::SensorIsolated {
+                        sensors: vec![isolated.into()],
+                    },
+                )
+                .unwrap();
+            if back {
+                assert_eq!(n.state(), NodeState::Tracking);
+                assert_eq!(step.events.len(), 1);
+                assert!(
+                    step.events[0].reason.contains("sensor fault"),
+                    "{:?}",
+                    step.events
+                );
+            } else {
+                // Another sensor's isolation says nothing of this drift.
+                assert_eq!(n.state(), NodeState::DriftSuspected);
+                assert!(step.events.is_empty());
+            }
         }
     }
 
