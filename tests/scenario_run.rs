@@ -575,7 +575,10 @@ fn a_frozen_meter_is_isolated_and_retrains_nothing() {
     assert_eq!(iso.sensor, "well2.q_l_lpm");
     assert_eq!(iso.check, "frozen");
     let after = iso.after_fault_s.unwrap();
-    assert!(after > 0.0 && after <= 120.0, "isolated {after} s after the fault");
+    assert!(
+        after > 0.0 && after <= 120.0,
+        "isolated {after} s after the fault"
+    );
     assert_eq!(s.retrain_requests, 0, "{s:?}");
     assert_eq!(s.false_triggers, 0);
     // After the isolation the frozen reading is not scored against the band.
@@ -600,4 +603,50 @@ fn a_frozen_meter_is_isolated_and_retrains_nothing() {
     assert_eq!(scored_after, 0, "the isolated meter was still scored");
     let o = s.optimizer.as_ref().expect("the optimiser ran");
     assert!(o.decisions >= 150, "{o:?}");
+}
+
+/// A sensor 4 x as noisy (the fault library's sensor_noise) can fire the drift tests before
+/// the sensor check isolates it; the isolation then drops that drift, and the node collects
+/// no process data for it.
+#[test]
+fn a_noisy_sensor_is_isolated_and_its_drift_dropped() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ScenarioArgs {
+        duration: Some(1600.0),
+        site: "sensornoise".into(),
+        drain_timeout: 20.0,
+        no_trainer: true,
+        no_figure: true,
+        ..ScenarioArgs::new("scenarios/faults/sensor_noise.toml", dir.path().join("run"))
+    };
+    let outcome = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let s = &outcome.scorecard;
+    let iso = s.sensor_isolations.first().expect("an isolation");
+    assert_eq!(iso.sensor, "well1.p_rh_bar");
+    let after = iso.after_fault_s.unwrap();
+    assert!(
+        after > 0.0 && after <= 120.0,
+        "isolated {after} s after the fault"
+    );
+    assert_eq!(s.retrain_requests, 0, "{s:?}");
+    let text = std::fs::read_to_string(dir.path().join("run/events.json")).unwrap();
+    let events: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let events = events["events"].as_array().unwrap();
+    assert!(
+        !events.iter().any(|e| e["text"]
+            .as_str()
+            .unwrap_or("")
+            .contains("-> collecting_data")),
+        "{events:#?}"
+    );
+    let last_state = events
+        .iter()
+        .filter(|e| e["kind"] == "transition")
+        .filter_map(|e| e["text"].as_str())
+        .next_back()
+        .unwrap_or("tracking");
+    assert!(
+        !last_state.contains("->") || last_state.contains("-> tracking"),
+        "{last_state}"
+    );
 }
