@@ -502,4 +502,40 @@ mod tests {
         let e = parse_optimizer_config("schema_version = 2").unwrap_err();
         assert!(format!("{e:#}").contains("schema_version"), "{e:#}");
     }
+
+    #[test]
+    fn isolated_sensors_are_held_at_their_last_healthy_reading() {
+        use bus::msg::{BusMessage, WellMeas};
+        let m = |seq: u64, q_l2: f64, q_g1: f64| Meas {
+            schema_version: Meas::SCHEMA_VERSION,
+            run_id: "r".into(),
+            seq,
+            t_s: seq as f64,
+            p_pump_bar: 1.3,
+            wells: (1..=N_WELLS as u32)
+                .map(|w| WellMeas {
+                    well: w,
+                    q_g_slpm: if w == 1 { q_g1 } else { 2.5 },
+                    q_l_lpm: if w == 2 { q_l2 } else { 7.0 },
+                    p_rh_bar: 1.02,
+                })
+                .collect(),
+            truth: None,
+            quality: None,
+        };
+        let mut seen = Seen::default();
+        seen.add(&m(0, 6.0, 2.0));
+        // From here the twin isolates well 2's Q_l meter: its readings (9.9) are not used.
+        seen.isolated = vec!["well2.q_l_lpm".into()];
+        for k in 1..=SMOOTH as u64 {
+            seen.add(&m(k, 9.9, 3.0));
+        }
+        assert_eq!(seen.mean_q_l().unwrap()[1], 6.0);
+        // A sensor that is not isolated is read as ever.
+        assert_eq!(seen.mean_q_g().unwrap()[0], 3.0);
+        // Lifted: read again.
+        seen.isolated.clear();
+        seen.add(&m(SMOOTH as u64 + 1, 9.9, 3.0));
+        assert_eq!(seen.q_l.unwrap()[1], 9.9);
+    }
 }
