@@ -130,6 +130,11 @@ pub struct ScenarioArgs {
     /// band's is refused.
     #[arg(long, value_name = "X")]
     pub max_band_over_noise: Option<f64>,
+    /// The twin's sensor check (`[cognitive.sensor_check]`, docs/DETECTION.md "Sensor
+    /// faults"): `off` runs the twin without it, to compare.
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off, default_value = "on",
+          action = clap::ArgAction::Set)]
+    pub sensor_check: bool,
     /// Do not draw scenario.png.
     #[arg(long)]
     pub no_figure: bool,
@@ -186,6 +191,7 @@ impl ScenarioArgs {
             trainer_config: None,
             trainer_stage_delay_s: None,
             max_band_over_noise: None,
+            sensor_check: true,
             no_figure: false,
             sensors_only: false,
             poison_truth: false,
@@ -560,6 +566,7 @@ pub fn run_scenario(
         node.identification = args.identification;
         settings.cognitive.physics.clone_from(&physics);
         settings.cognitive.lockstep_hold = args.clock == Clock::Lockstep;
+        settings.cognitive.sensor_check.enabled = args.sensor_check;
         if let Some(x) = args.max_band_over_noise {
             settings.max_band_over_noise = x;
             settings.validate().context("--max-band-over-noise")?;
