@@ -71,6 +71,8 @@ ALLOWED = {
     "src/record_report.rs": "scoring: a record's scorecard against its [truth] columns",
     "src/optimum.rs": "scoring: the true optimum, from the true plant; the optimiser never calls it",
     "src/optimizer_score.rs": "scoring: the optimiser's decisions against optimum.rs",
+    "src/false_alarm_sensor.rs": "scoring: the sensor check's alarms against the batch's fault "
+    "scenarios' [[faults]] (which sensor was faulty); the check itself reads the readings only",
     "src/table.rs": "the record reader: keeps the tag map's [truth] columns apart in "
     "RecordSample::truth for scoring; its to_meas publishes `truth: None` (data_source.rs, "
     "which publishes, is scanned)",
