@@ -147,8 +147,8 @@ pub(crate) struct Seen {
     /// Sensors the twin isolates (`twin/cognitive`'s `isolated_sensors`): their readings are
     /// held at the last one read before, so that no decision rests on a broken instrument.
     pub(crate) isolated: Vec<String>,
-    /// Each sensor's last reading while it was not isolated.
-    held: std::collections::HashMap<String, f64>,
+    /// The previous sample as used (isolated sensors held).
+    held: Option<Meas>,
 }
 
 /// Samples kept for the settle test (10 min at the rig's 1 Hz; a longer
@@ -166,22 +166,18 @@ impl Seen {
                 ..Self::default()
             };
         }
-        let names = crate::sensor_health::sensor_names(m.wells.len());
-        let mut held_m = None;
-        for name in &names {
-            if self.isolated.contains(name) {
-                if let Some(&v) = self.held.get(name) {
-                    crate::sensor_health::set_value(
-                        held_m.get_or_insert_with(|| m.clone()),
-                        name,
-                        v,
-                    );
+        // An isolated sensor keeps the value the previous sample (as used) had for it: its
+        // last healthy reading, held from then on.
+        let mut m = m.clone();
+        if let Some(prev) = &self.held {
+            for name in &self.isolated {
+                if let (Some(v), Some(r)) = (prev.value(name), m.sensor_mut(name)) {
+                    *r = v;
                 }
-            } else if let Some(v) = m.value(name) {
-                self.held.insert(name.clone(), v);
             }
         }
-        let m = held_m.as_ref().unwrap_or(m);
+        self.held = Some(m.clone());
+        let m = &m;
         if let Some((seq, t)) = self.last
             && m.seq > seq
         {

@@ -45,7 +45,7 @@ impl SensorCheckSettings {
 pub fn sensor_names(n_wells: usize) -> Vec<String> {
     let mut names = vec!["p_pump_bar".to_string()];
     for w in 1..=n_wells {
-        for v in ["q_g_slpm", "q_l_lpm", "p_rh_bar"] {
+        for v in Meas::WELL_VARS {
             names.push(format!("well{w}.{v}"));
         }
     }
@@ -58,30 +58,6 @@ pub fn readings(meas: &Meas, names: &[String]) -> Vec<Option<f64>> {
         .iter()
         .map(|n| meas.value(n).filter(|_| !meas.is_flagged(n)))
         .collect()
-}
-
-/// Set the reading `name` of a sample (a CONTRACTS.md sensor name); false if it has none.
-pub fn set_value(meas: &mut Meas, name: &str, v: f64) -> bool {
-    if name == "p_pump_bar" {
-        meas.p_pump_bar = v;
-        return true;
-    }
-    let Some((w, var)) = name.strip_prefix("well").and_then(|r| r.split_once('.')) else {
-        return false;
-    };
-    let Ok(w) = w.parse::<u32>() else {
-        return false;
-    };
-    let Some(well) = meas.wells.iter_mut().find(|x| x.well == w) else {
-        return false;
-    };
-    match var {
-        "q_g_slpm" => well.q_g_slpm = v,
-        "q_l_lpm" => well.q_l_lpm = v,
-        "p_rh_bar" => well.p_rh_bar = v,
-        _ => return false,
-    }
-    true
 }
 
 /// A change of a sensor's health as `twin/cognitive` reports it.
@@ -154,8 +130,8 @@ impl SensorGuard {
                 }
                 continue;
             }
-            if let Some(v) = self.last_good[i] {
-                set_value(&mut used, name, v);
+            if let (Some(v), Some(r)) = (self.last_good[i], used.sensor_mut(name)) {
+                *r = v;
             }
             let flags = &mut used
                 .quality
@@ -250,10 +226,5 @@ mod tests {
             }
             e => panic!("{e:?}"),
         }
-        let mut m = meas(0, 1.0);
-        assert!(set_value(&mut m, "well3.p_rh_bar", 2.0));
-        assert_eq!(m.value("well3.p_rh_bar"), Some(2.0));
-        assert!(!set_value(&mut m, "well4.p_rh_bar", 2.0));
-        assert!(!set_value(&mut m, "well1.v_o", 2.0));
     }
 }

@@ -1102,7 +1102,9 @@ impl<T: Real> StepLoop<T> {
             Some(pred) if !isolated.is_empty() => {
                 let mut m = meas.clone();
                 for t in pred.targets.iter().filter(|t| isolated.contains(&t.name)) {
-                    crate::sensor_health::set_value(&mut m, &t.name, t.mean);
+                    if let Some(r) = m.sensor_mut(&t.name) {
+                        *r = t.mean;
+                    }
                 }
                 Some(m)
             }

@@ -228,6 +228,23 @@ impl Meas {
         }
     }
 
+    /// The reading of a sensor by its CONTRACTS.md name (`p_pump_bar`,
+    /// `well{i}.{q_g_slpm|q_l_lpm|p_rh_bar}`), to overwrite; `None` as for [`Meas::value`]
+    /// (and for `t_s`, which is not a reading).
+    pub fn sensor_mut(&mut self, name: &str) -> Option<&mut f64> {
+        if name == "p_pump_bar" {
+            return Some(&mut self.p_pump_bar);
+        }
+        let (well, var) = well_name(name)?;
+        let w = self.wells.iter_mut().find(|w| w.well == well)?;
+        match var {
+            "q_g_slpm" => Some(&mut w.q_g_slpm),
+            "q_l_lpm" => Some(&mut w.q_l_lpm),
+            "p_rh_bar" => Some(&mut w.p_rh_bar),
+            _ => None,
+        }
+    }
+
     /// The per-well variable names [`Meas::value`] knows (the sensors), without the
     /// `well{i}.` prefix.
     pub const WELL_VARS: [&'static str; 3] = ["q_g_slpm", "q_l_lpm", "p_rh_bar"];
@@ -1243,6 +1260,14 @@ mod tests {
         assert_eq!(m.value("well4.q_l_lpm"), None);
         assert_eq!(m.value("well1.bogus"), None);
         assert_eq!(m.value("q_l_lpm"), None);
+        let mut w = m.clone();
+        *w.sensor_mut("well2.q_l_lpm").unwrap() = 4.0;
+        *w.sensor_mut("p_pump_bar").unwrap() = 2.0;
+        assert_eq!(w.value("well2.q_l_lpm"), Some(4.0));
+        assert_eq!(w.value("p_pump_bar"), Some(2.0));
+        assert!(w.sensor_mut("t_s").is_none());
+        assert!(w.sensor_mut("well4.q_l_lpm").is_none());
+        assert!(w.sensor_mut("well1.v_o").is_none());
         // Ground truth is not a measurement, even when the message carries it.
         assert_eq!(m.value("well3.v_o"), None);
         assert_eq!(m.value("well1.m_l_kg"), None);
