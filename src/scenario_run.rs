@@ -135,6 +135,15 @@ pub struct ScenarioArgs {
     #[arg(long, value_name = "on|off", value_parser = parse_on_off, default_value = "on",
           action = clap::ArgAction::Set)]
     pub sensor_check: bool,
+    /// Samples of process data before the first retraining on an unidentified drift
+    /// (`data_wait_samples`) [default: the twin's, 400; a record's 400]; 5000 with
+    /// `--refine-samples none` is the paper's wait.
+    #[arg(long, value_name = "N")]
+    pub data_wait_samples: Option<usize>,
+    /// The counts at which that retraining is refined on everything since the drift
+    /// (`refine_data_samples`), comma-separated, or `none` [default: the twin's, 1200,3600].
+    #[arg(long, value_name = "N,N|none", value_parser = parse_counts)]
+    pub refine_samples: Option<Counts>,
     /// Do not draw scenario.png.
     #[arg(long)]
     pub no_figure: bool,
@@ -192,6 +201,8 @@ impl ScenarioArgs {
             trainer_stage_delay_s: None,
             max_band_over_noise: None,
             sensor_check: true,
+            data_wait_samples: None,
+            refine_samples: None,
             no_figure: false,
             sensors_only: false,
             poison_truth: false,
@@ -567,6 +578,14 @@ pub fn run_scenario(
         settings.cognitive.physics.clone_from(&physics);
         settings.cognitive.lockstep_hold = args.clock == Clock::Lockstep;
         settings.cognitive.sensor_check.enabled = args.sensor_check;
+        if let Some(n) = args.data_wait_samples {
+            node.data_wait_samples = n;
+        }
+        if let Some(Counts(c)) = &args.refine_samples {
+            node.refine_data_samples.clone_from(c);
+        }
+        node.validate()
+            .context("--data-wait-samples / --refine-samples")?;
         if let Some(x) = args.max_band_over_noise {
             settings.max_band_over_noise = x;
             settings.validate().context("--max-band-over-noise")?;
@@ -974,6 +993,24 @@ fn optimizer_settings(args: &ScenarioArgs) -> anyhow::Result<Option<OptimizerCon
 /// Process data a record run's node collects when the source is unidentified: the least the
 /// trainer takes (two blocks of `[process] block_samples` = 200 in the shipped online.toml, so
 /// that one block validates). It was 240, and every such request on a record failed.
+/// A list of sample counts on the command line (`1200,3600`, or `none` for the empty list).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Counts(pub Vec<usize>);
+
+fn parse_counts(s: &str) -> Result<Counts, String> {
+    if s == "none" {
+        return Ok(Counts(Vec::new()));
+    }
+    s.split(',')
+        .map(|x| {
+            x.trim()
+                .parse::<usize>()
+                .map_err(|e| format!("{x:?} is not a sample count: {e}"))
+        })
+        .collect::<Result<_, _>>()
+        .map(Counts)
+}
+
 pub const RECORD_DATA_WAIT_SAMPLES: usize = 400;
 
 /// Whether the physics file says it was fitted with `record` held out.

@@ -91,7 +91,7 @@ impl Default for CognitionSettings {
     fn default() -> Self {
         Self {
             enabled: true,
-            node: NodeConfig::default(),
+            node: twin_node_default(),
             identifier: IdentifierConfig::default(),
             physics: None,
             doe: RetrainDoe::default(),
@@ -99,6 +99,20 @@ impl Default for CognitionSettings {
             sequential: crate::sequential::SequentialSettings::default(),
             sensor_check: crate::sensor_health::SensorCheckSettings::default(),
         }
+    }
+}
+
+/// The twin's node: the paper's, but with a fast answer to an unidentified drift (issue #25
+/// item 4): a first retraining on the 400 samples since the drift (two of the trainer's
+/// 200-sample blocks, its least), fine-tuned from the serving posterior, then refined on
+/// everything since the drift at 1200 and 3600 samples, instead of 5000 samples of waiting
+/// with decisions held. `data_wait_samples = 5000` and `refine_data_samples = []` are the
+/// paper's.
+pub fn twin_node_default() -> NodeConfig {
+    NodeConfig {
+        data_wait_samples: 400,
+        refine_data_samples: vec![1200, 3600],
+        ..NodeConfig::default()
     }
 }
 
@@ -287,7 +301,13 @@ impl Cognition {
         self.t_s = meas.t_s;
         // Process-data requests send the sensors only, whatever the caller handed in.
         self.history.push_back(meas.clone().into_sensors());
-        let keep = self.settings.node.data_wait_samples + 64;
+        let n = &self.settings.node;
+        let keep = n
+            .refine_data_samples
+            .iter()
+            .copied()
+            .fold(n.data_wait_samples, usize::max)
+            + 64;
         while self.history.len() > keep {
             self.history.pop_front();
         }

@@ -91,6 +91,12 @@ pub struct NodeConfig {
     pub identification_wait_samples: usize,
     /// Samples of process data to collect when the source is unidentified (paper: 5000 s).
     pub data_wait_samples: usize,
+    /// After the swap of a process-data retraining, the collection goes on from the same
+    /// first sample, and the node retrains again, on everything since the drift, once this
+    /// many samples have been collected, and then at each next count: a first posterior from
+    /// a few hundred samples serves at once, and is refined as the data comes. Strictly
+    /// increasing, each above `data_wait_samples`; empty (the paper) retrains once.
+    pub refine_data_samples: Vec<usize>,
     /// Samples after a swap during which the trackers do not trigger.
     pub refractory_samples: usize,
     /// Longest time the trainer may go without progress on the request in flight, on the
@@ -152,6 +158,7 @@ impl Default for NodeConfig {
             identification: true,
             identification_wait_samples: 60,
             data_wait_samples: 5000,
+            refine_data_samples: Vec::new(),
             refractory_samples: 300,
             trainer_silence_s: 60.0,
             silence_retries: 2,
@@ -175,6 +182,19 @@ impl NodeConfig {
                 "data_wait_samples",
                 "must be at least 1 sample (got 0)",
             ));
+        }
+        let mut last = self.data_wait_samples;
+        for (i, &n) in self.refine_data_samples.iter().enumerate() {
+            if n <= last {
+                return Err(ConfigError::new(
+                    format!("refine_data_samples[{i}]"),
+                    format!(
+                        "{n} must be above {last} (data_wait_samples and the counts before it, \
+                         strictly increasing)"
+                    ),
+                ));
+            }
+            last = n;
         }
         crate::identify::positive("trainer_silence_s", self.trainer_silence_s)?;
         crate::identify::positive("training_limit_plant_s", self.training_limit_plant_s)?;
@@ -464,6 +484,20 @@ pub struct CognitiveNode {
     slope_base: Option<u64>,
     /// `init_version` of the next request (set for a settled retraining).
     next_init: Option<u64>,
+    /// The process-data collection that goes on after a retraining on its first samples,
+    /// for the next refinement (`refine_data_samples`).
+    refine: Option<Refinement>,
+}
+
+/// A refinement to come: the node retrains again on the process data since `from_seq` once
+/// `at_samples` of it have been collected.
+#[derive(Debug, Clone, Serialize)]
+struct Refinement {
+    from_seq: u64,
+    at_samples: usize,
+    wells: Vec<usize>,
+    /// The drift the collection began with (the request's targets).
+    drift: Vec<TargetStatus>,
 }
 
 /// Parses the well number of a target named `well{i}.<var>`.
@@ -499,6 +533,7 @@ impl CognitiveNode {
             along_slope: Vec::new(),
             slope_base: None,
             next_init: None,
+            refine: None,
         })
     }
 
@@ -725,14 +760,32 @@ impl CognitiveNode {
         }
         self.fail_to_tracking(
             clock_s,
-            plan.id,
+            &plan,
             format!("{reason}; old posterior keeps serving"),
             step,
         );
     }
 
-    fn fail_to_tracking(&mut self, clock_s: f64, id: u64, reason: String, step: &mut Step) {
+    fn fail_to_tracking(
+        &mut self,
+        clock_s: f64,
+        plan: &RetrainPlan,
+        reason: String,
+        step: &mut Step,
+    ) {
+        let id = plan.id;
         self.in_flight = None;
+        // A process-data retraining that failed is tried again with more data, at the next
+        // refinement count: the old posterior serves meanwhile.
+        let next = self.next_refinement(plan);
+        let reason = match &next {
+            Some(r) => format!(
+                "{reason}; retrying on the process data since seq {} once {} samples of it are in",
+                r.from_seq, r.at_samples
+            ),
+            None => reason,
+        };
+        self.refine = next;
         self.silent_in_a_row = 0;
         self.trackers.reset();
         // Backoff: 1, 2, 4, ... times the configured hold-off for failures in a row.
@@ -759,8 +812,10 @@ impl CognitiveNode {
     }
 
     fn on_failure(&mut self, clock_s: f64, id: u64, reason: String, step: &mut Step) {
-        if self.is_in_flight(id) {
-            self.fail_to_tracking(clock_s, id, reason, step);
+        if self.is_in_flight(id)
+            && let Some(plan) = self.in_flight.clone()
+        {
+            self.fail_to_tracking(clock_s, &plan, reason, step);
         } else {
             self.note(
                 clock_s,
@@ -837,6 +892,35 @@ impl CognitiveNode {
         }
         self.posterior_version = Some(version);
         self.collect_from = None;
+        self.refine = match &plan {
+            Some(p) if answered => self.next_refinement(p),
+            _ => None,
+        };
+        let reason = match (&plan, &self.refine) {
+            (
+                Some(RetrainPlan {
+                    mode: RetrainMode::ProcessData { from_seq, to_seq },
+                    ..
+                }),
+                refine,
+            ) if answered => {
+                let had = to_seq + 1 - from_seq;
+                let next = refine.as_ref().map_or_else(
+                    || "; no refinement configured after it".to_string(),
+                    |r| {
+                        format!(
+                            "; refined on the process data since seq {from_seq} once {} samples \
+                             of it are in (seq {}, {} samples from now)",
+                            r.at_samples,
+                            from_seq + r.at_samples as u64 - 1,
+                            r.at_samples as u64 - had
+                        )
+                    },
+                );
+                format!("{reason}: trained on {had} samples of process data{next}")
+            }
+            _ => reason,
+        };
         self.go(
             clock_s,
             NodeState::Swapped,
@@ -872,6 +956,17 @@ impl CognitiveNode {
     fn on_gap(&mut self, clock_s: f64, reason: &str, step: &mut Step) {
         self.trackers.reset();
         self.last_seq = None;
+        if let Some(r) = self.refine.take() {
+            self.note(
+                clock_s,
+                format!(
+                    "gap ({reason}): the refinement on the process data since seq {} is dropped \
+                     (it must be contiguous)",
+                    r.from_seq
+                ),
+                step,
+            );
+        }
         match self.state {
             NodeState::DriftSuspected => self.go(
                 clock_s,
@@ -926,6 +1021,9 @@ impl CognitiveNode {
                     fired.push(t);
                 }
                 if fired.is_empty() {
+                    if self.refine_if_due(clock_s, s, step) {
+                        return;
+                    }
                     return self.watch_settling(clock_s, s, step);
                 }
                 let list = fired
@@ -941,6 +1039,13 @@ impl CognitiveNode {
                     .join(", ");
                 self.drift_seq = s.seq;
                 self.drift = fired.clone();
+                let dropped = self.refine.take().map_or_else(String::new, |r| {
+                    format!(
+                        " (the refinement on the process data since seq {} is dropped: a new \
+                         drift starts its own)",
+                        r.from_seq
+                    )
+                });
                 let why = if by_band {
                     format!(
                         "outside the band more than {} times in the horizon: {list}",
@@ -949,6 +1054,7 @@ impl CognitiveNode {
                 } else {
                     format!("the sequential test on the anchored residual fired: {list}")
                 };
+                let why = why + &dropped;
                 self.go(
                     clock_s,
                     NodeState::DriftSuspected,
@@ -1053,6 +1159,67 @@ impl CognitiveNode {
             // Training waits for notifications; the transient states are never at rest.
             _ => {}
         }
+    }
+
+    /// The refinement that follows `plan`, a process-data retraining: the first configured
+    /// count above the samples it had. None for any other plan.
+    fn next_refinement(&self, plan: &RetrainPlan) -> Option<Refinement> {
+        let RetrainMode::ProcessData { from_seq, to_seq } = plan.mode else {
+            return None;
+        };
+        let had = (to_seq + 1).saturating_sub(from_seq) as usize;
+        let at = self
+            .config
+            .refine_data_samples
+            .iter()
+            .copied()
+            .find(|&n| n > had)?;
+        Some(Refinement {
+            from_seq,
+            at_samples: at,
+            wells: plan.wells.clone(),
+            drift: self.drift.clone(),
+        })
+    }
+
+    /// Asks for the refinement once its samples are in: a retraining on every sample since
+    /// the collection began, from the serving posterior (the one trained on fewer).
+    fn refine_if_due(&mut self, clock_s: f64, s: &Sample, step: &mut Step) -> bool {
+        let due = self
+            .refine
+            .as_ref()
+            .is_some_and(|r| s.seq + 1 >= r.from_seq + r.at_samples as u64);
+        if !due {
+            return false;
+        }
+        let Some(r) = self.refine.take() else {
+            return false;
+        };
+        self.drift = r.drift;
+        self.go(
+            clock_s,
+            NodeState::DataReady,
+            format!(
+                "{} samples of process data collected (seq {}..={}): refining the posterior \
+                 trained on fewer",
+                s.seq + 1 - r.from_seq,
+                r.from_seq,
+                s.seq
+            ),
+            None,
+            step,
+        );
+        self.request(
+            clock_s,
+            s,
+            r.wells,
+            RetrainMode::ProcessData {
+                from_seq: r.from_seq,
+                to_seq: s.seq,
+            },
+            step,
+        );
+        true
     }
 
     /// Retrain at the settled state once a degradation the serving posterior was trained

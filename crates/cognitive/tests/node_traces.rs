@@ -7,7 +7,7 @@ mod snapshot;
 use cognitive::NodeError;
 use cognitive::identify::{IdentificationReport, Parameter, WellEstimate};
 use cognitive::node::{
-    Action, CognitiveNode, Event, Input, NodeConfig, NodeState, RetrainMode, Sample,
+    Action, CognitiveNode, Event, Input, NodeConfig, NodeState, RetrainMode, RetrainPlan, Sample,
 };
 use cognitive::tracker::TargetSample;
 use serde_json::json;
@@ -500,6 +500,159 @@ fn unidentified_drift_waits_for_5000_samples_of_process_data() {
             .any(|a| matches!(a, Action::SetIdentifierReference { .. }))
     );
     d.snapshot("unidentified_paper_scenario2");
+}
+
+/// The process-data span of a retrain request, if it is one.
+fn process_span(a: &Action) -> Option<(u64, u64)> {
+    match a {
+        Action::RequestRetrain(RetrainPlan {
+            mode: RetrainMode::ProcessData { from_seq, to_seq },
+            ..
+        }) => Some((*from_seq, *to_seq)),
+        _ => None,
+    }
+}
+
+#[test]
+fn an_unidentified_drift_is_answered_from_400_samples_and_refined_as_data_comes() {
+    // Issue #25 item 4: a first posterior from the few hundred samples since the drift, then
+    // retrained on everything since it at each refinement count.
+    let mut d = Driver::new(NodeConfig {
+        identification: false,
+        data_wait_samples: 400,
+        refine_data_samples: vec![1200, 3600],
+        ..paper_node()
+    });
+    d.samples(999, &[], None);
+    // The paper's tracker fires at the second sample outside, seq 1000; the 400th sample
+    // since it is seq 1399.
+    d.samples(400, &["well2.m_l_kg"], None);
+    assert_eq!(d.node.state(), CollectingData);
+    d.samples(1, &["well2.m_l_kg"], None);
+    let spans: Vec<_> = d.actions.iter().filter_map(process_span).collect();
+    assert_eq!(spans, [(1000, 1399)]);
+    let id = d.last_request_id();
+    d.wait(20.0);
+    d.feed(Input::PosteriorSwapped {
+        version: 2,
+        id: Some(id),
+    });
+    let swapped = d.events.iter().rfind(|e| e.to == Swapped).unwrap();
+    assert!(
+        swapped
+            .reason
+            .contains("trained on 400 samples of process data; refined on the process data since seq 1000 once 1200 samples of it are in (seq 2199, 800 samples from now)"),
+        "{}",
+        swapped.reason
+    );
+    // Refractory, then tracking in band; the refinement comes due at seq 2199 (the plant
+    // stays in the new band: the first posterior answered the drift).
+    d.samples(2199 - 1400, &[], None);
+    assert_eq!(d.node.state(), Tracking);
+    assert_eq!(d.actions.iter().filter_map(process_span).count(), 1);
+    d.samples(1, &[], None);
+    let spans: Vec<_> = d.actions.iter().filter_map(process_span).collect();
+    assert_eq!(spans, [(1000, 1399), (1000, 2199)]);
+    let plan = match d.actions.last().unwrap() {
+        Action::RequestRetrain(p) => p.clone(),
+        a => panic!("{a:?}"),
+    };
+    assert_eq!(plan.wells, vec![2]);
+    assert_eq!(plan.targets, vec!["well2.m_l_kg".to_string()]);
+    assert_eq!(plan.parent_version, Some(2));
+    // The second refinement fails (the trainer's acceptance check, say): the old posterior
+    // serves and the last count is still tried, on more data.
+    d.feed(Input::RetrainFailed {
+        id: plan.id,
+        reason: "band too wide".into(),
+    });
+    assert_eq!(d.node.state(), Tracking);
+    let failed = d.events.last().unwrap();
+    assert!(
+        failed.reason.contains("once 3600 samples of it are in"),
+        "{}",
+        failed.reason
+    );
+    d.samples(4599 - 2200, &[], None);
+    assert_eq!(d.actions.iter().filter_map(process_span).count(), 2);
+    d.samples(1, &[], None);
+    let spans: Vec<_> = d.actions.iter().filter_map(process_span).collect();
+    assert_eq!(spans.last(), Some(&(1000, 4599)));
+    let id = d.last_request_id();
+    d.feed(Input::PosteriorSwapped {
+        version: 3,
+        id: Some(id),
+    });
+    let swapped = d.events.iter().rfind(|e| e.to == Swapped).unwrap();
+    assert!(
+        swapped.reason.contains("no refinement configured after it"),
+        "{}",
+        swapped.reason
+    );
+    // Nothing more is asked.
+    d.samples(5000, &[], None);
+    assert_eq!(d.actions.iter().filter_map(process_span).count(), 3);
+}
+
+#[test]
+fn a_new_drift_or_a_gap_drops_a_pending_refinement() {
+    let cfg = NodeConfig {
+        identification: false,
+        data_wait_samples: 400,
+        refine_data_samples: vec![1200],
+        refractory_samples: 100,
+        ..paper_node()
+    };
+    for gap in [false, true] {
+        let mut d = Driver::new(cfg.clone());
+        d.samples(100, &[], None);
+        d.samples(401, &["well1.m_l_kg"], None);
+        let id = d.last_request_id();
+        d.feed(Input::PosteriorSwapped {
+            version: 2,
+            id: Some(id),
+        });
+        d.samples(200, &[], None);
+        assert_eq!(d.node.state(), Tracking);
+        if gap {
+            d.feed(Input::Gap {
+                reason: "plant restarted".into(),
+            });
+            d.seq = 0;
+            assert!(d.events.iter().any(|e| e.reason.contains("is dropped")));
+            d.samples(3000, &[], None);
+            assert_eq!(d.actions.iter().filter_map(process_span).count(), 1);
+        } else {
+            // A drift of another well: a collection of its own, from its own first sample.
+            d.samples(2, &["well3.m_l_kg"], None);
+            assert!(
+                d.events
+                    .iter()
+                    .any(|e| e.to == DriftSuspected && e.reason.contains("is dropped")),
+                "{:#?}",
+                d.events
+            );
+            let from = d.seq - 1;
+            d.samples(399, &["well3.m_l_kg"], None);
+            let spans: Vec<_> = d.actions.iter().filter_map(process_span).collect();
+            assert_eq!(spans, [(101, 500), (from, from + 399)]);
+        }
+    }
+}
+
+#[test]
+fn refinement_counts_must_grow_past_the_first_wait() {
+    for (bad, field) in [
+        (vec![400], "refine_data_samples[0]"),
+        (vec![1200, 1200], "refine_data_samples[1]"),
+    ] {
+        let c = NodeConfig {
+            data_wait_samples: 400,
+            refine_data_samples: bad,
+            ..NodeConfig::default()
+        };
+        assert_eq!(c.validate().unwrap_err().field, field);
+    }
 }
 
 #[test]
