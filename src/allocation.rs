@@ -137,6 +137,13 @@ pub struct OptimizerConfig {
     /// a convex curve is a network that has not identified the slopes the allocation rests
     /// on, and acting on it sends the gas where it pays least.
     pub max_convexity_lpm: f64,
+    /// A posterior retrained on process data (an unidentified drift's fast answer) knows a
+    /// retrained well only where that data was: a steady stretch identifies the level at
+    /// the gas it ran at, not the slope. Each such well's gas is kept within this of the
+    /// range of its measured injection in that data (provenance `data_detail.input_range`)
+    /// [sL/min]; each refinement's data takes in the moves made within it, so the range
+    /// grows a step at a time where the plant confirms the model.
+    pub process_data_margin_slpm: f64,
     /// Centre each well's members on the posterior's steady reference where it has one for
     /// that well's liquid flow at the pump pressure in force (`Spec::steady_reference`: the
     /// requester's plant model at the state a retraining identified, noise-free, the data
@@ -191,6 +198,7 @@ impl Default for OptimizerConfig {
             .to_vec(),
             hold_along_degradation: true,
             max_convexity_lpm: 0.03,
+            process_data_margin_slpm: 0.25,
         }
     }
 }
@@ -223,6 +231,7 @@ impl OptimizerConfig {
         pos("horizon_s", self.horizon_s)?;
         pos("max_level_error_lpm", self.max_level_error_lpm)?;
         pos("max_convexity_lpm", self.max_convexity_lpm)?;
+        pos("process_data_margin_slpm", self.process_data_margin_slpm)?;
         pos("settled_q_g_slpm", self.settled_q_g_slpm)?;
         pos("settled_q_l_lpm", self.settled_q_l_lpm)?;
         if !(self.settled_window_s.is_finite() && self.settled_window_s >= 0.0) {
@@ -675,6 +684,64 @@ pub fn trained_along_degradation<T: Real>(post: &Posterior<T>) -> Option<String>
     (!moved.is_empty()).then(|| moved.join(", "))
 }
 
+/// The measured-injection range [sL/min] of each well that a posterior's retraining on
+/// process data fine-tuned (provenance `wells` and `data_detail.input_range`); `None` for
+/// every other well, and for a posterior not retrained on process data.
+pub fn process_data_ranges<T: Real>(post: &Posterior<T>) -> [Option<[f64; 2]>; N_WELLS] {
+    let p = &post.spec.provenance;
+    let detail = p.get("data_detail");
+    let is_process = detail
+        .and_then(|d| d.get("mode"))
+        .and_then(serde_json::Value::as_str)
+        == Some("process_data");
+    let wells: Vec<u64> = p
+        .get("wells")
+        .and_then(serde_json::Value::as_array)
+        .map(|a| a.iter().filter_map(serde_json::Value::as_u64).collect())
+        .unwrap_or_default();
+    std::array::from_fn(|i| {
+        if !is_process || !wells.contains(&(i as u64 + 1)) {
+            return None;
+        }
+        let r = detail?
+            .get("input_range")?
+            .get(format!("well{}.q_g_slpm", i + 1))?
+            .as_array()?;
+        match (r.first()?.as_f64()?, r.get(1)?.as_f64()?) {
+            (lo, hi) if lo.is_finite() && hi.is_finite() && lo <= hi => Some([lo, hi]),
+            _ => None,
+        }
+    })
+}
+
+impl OptimizerConfig {
+    /// These bounds with each process-data-retrained well's kept within
+    /// `process_data_margin_slpm` of its data's range; `Err` names a well whose range lies
+    /// outside its bounds altogether.
+    pub fn within_process_data(
+        &self,
+        ranges: &[Option<[f64; 2]>; N_WELLS],
+    ) -> Result<Self, String> {
+        let mut c = self.clone();
+        let m = self.process_data_margin_slpm;
+        for (i, r) in ranges.iter().enumerate() {
+            let Some([lo, hi]) = *r else { continue };
+            let (a, b) = (c.q_g_min_slpm[i].max(lo - m), c.q_g_max_slpm[i].min(hi + m));
+            if a >= b {
+                return Err(format!(
+                    "well {}'s process data ran at {lo:.2}..{hi:.2} sL/min, outside its bounds \
+                     {:.2}..{:.2}",
+                    i + 1,
+                    c.q_g_min_slpm[i],
+                    c.q_g_max_slpm[i]
+                ));
+            }
+            (c.q_g_min_slpm[i], c.q_g_max_slpm[i]) = (a, b);
+        }
+        Ok(c)
+    }
+}
+
 /// Replace `y` by its least-squares quadratic in `x` (unchanged with fewer than 3 points or
 /// a singular fit). Solved in centred, scaled coordinates so the 3x3 normal equations stay
 /// well conditioned.
@@ -997,6 +1064,11 @@ impl Allocator {
         // The solver, the projection and the curves see the rig's bounds narrowed to the
         // range the posterior was trained on.
         let cfg = self.cfg.narrowed();
+        // ... and, for a well retrained on process data, to where that data was.
+        let (cfg, outside) = match cfg.within_process_data(&process_data_ranges(post)) {
+            Ok(c) => (c, None),
+            Err(e) => (cfg, Some(e)),
+        };
         let held = |me: &Self, reason: String, curves_ms: f64| -> Outcome {
             let expected = me.curves().map(|c| {
                 let mut js = Vec::new();
@@ -1016,6 +1088,16 @@ impl Allocator {
                 members: me.curves().map_or(0, |c| c.members),
             }
         };
+        if let Some(e) = outside {
+            return held(
+                self,
+                format!(
+                    "held: posterior version {} was retrained on process data: {e}",
+                    s.version
+                ),
+                0.0,
+            );
+        }
         let mut curves_ms = 0.0;
         // Rebuilt for a new posterior or pump pressure, and once they are a horizon old: the
         // members start from the measured present, so the check against the plant below
@@ -1540,6 +1622,50 @@ mod tests {
         // Unless told not to.
         a.cfg.hold_along_degradation = false;
         assert!(a.decide(&post, &s).moved);
+    }
+
+    #[test]
+    fn a_well_retrained_on_process_data_keeps_its_gas_near_that_data() {
+        let cfg = OptimizerConfig::default();
+        let mut post = toy_posterior();
+        let s = tracking_v1();
+        // Well 1 is the best well: unconstrained, the optimum takes gas from the others to it.
+        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
+        a.curves = Some((1, toy_curves([3.0, 1.0, 1.0], 5, 0.1)));
+        (a.built_at, a.verified) = (0.0, Some(1));
+        let free = a.decide(&post, &s);
+        assert!(free.moved && free.setpoints[0] > 2.5 + cfg.max_move_slpm * 0.5);
+        // Well 1 retrained on process data that ran at 2.45..2.55 sL/min: its gas stays
+        // within the margin of that, however much better the curves say it pays.
+        post.spec.provenance = serde_json::json!({
+            "wells": [1],
+            "data_detail": {"mode": "process_data", "input_range": {
+                "p_pump_bar": [1.4, 1.4], "well1.q_g_slpm": [2.45, 2.55],
+                "well2.q_g_slpm": [2.4, 2.6], "well3.q_g_slpm": [2.4, 2.6]}}
+        });
+        let ranges = process_data_ranges(&post);
+        assert_eq!(ranges, [Some([2.45, 2.55]), None, None]);
+        let mut a = Allocator::new(cfg.clone(), [2.5; 3]);
+        a.curves = Some((1, toy_curves([3.0, 1.0, 1.0], 5, 0.1)));
+        (a.built_at, a.verified) = (0.0, Some(1));
+        for _ in 0..20 {
+            let o = a.decide(&post, &s);
+            let m = cfg.process_data_margin_slpm;
+            assert!(o.setpoints[0] <= 2.55 + m + 1e-9, "{:?}", o.setpoints);
+        }
+        // A DoE retraining's posterior is not bounded so.
+        post.spec.provenance["data_detail"]["mode"] = serde_json::json!("offline_doe");
+        assert_eq!(process_data_ranges(&post), [None, None, None]);
+        // A range outside the well's bounds holds, and says why.
+        post.spec.provenance["data_detail"]["mode"] = serde_json::json!("process_data");
+        post.spec.provenance["data_detail"]["input_range"]["well1.q_g_slpm"] =
+            serde_json::json!([9.5, 9.6]);
+        let o = a.decide(&post, &s);
+        assert!(
+            !o.moved && o.reason.contains("outside its bounds"),
+            "{}",
+            o.reason
+        );
     }
 
     #[test]

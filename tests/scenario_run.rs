@@ -650,3 +650,90 @@ fn a_noisy_sensor_is_isolated_and_its_drift_dropped() {
         "{last_state}"
     );
 }
+
+/// A fault the estimator cannot name (the fault library's quick restriction in well 3's
+/// production choke, on a mismatched plant) is answered from the 400 samples since the drift
+/// instead of the paper's 5000 (issue #25 item 4): the band covers again within 600 s of the
+/// detection, and the optimiser keeps the retrained well's gas near where that data ran
+/// (a steady stretch identifies a level, not a slope).
+#[test]
+fn an_unnamed_fault_is_answered_from_400_samples_within_600_s() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ScenarioArgs {
+        // Fault at 1200 s; 1400 s after it take in the first retraining, the recovery and the
+        // optimiser's decisions on the new posterior (the refinement at 1200 samples is not
+        // reached: the node's own test covers it).
+        duration: Some(2600.0),
+        site: "fastanswer".into(),
+        drain_timeout: 30.0,
+        optimizer: Some(true),
+        no_figure: true,
+        ..ScenarioArgs::new(
+            "scenarios/faults/choke_restriction.toml",
+            dir.path().join("run"),
+        )
+    };
+    let out = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let c = &out.scorecard;
+    let delay = c.detection_delay_s.expect("detected");
+    assert!(delay <= 20.0, "detected {delay} s after the fault");
+    assert_eq!(c.false_triggers, 0);
+    assert!(c.identified.is_none(), "{:?}", c.identified);
+    let text = std::fs::read_to_string(dir.path().join("run/events.json")).unwrap();
+    let events: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let events = events["events"].as_array().unwrap();
+    let swapped = events
+        .iter()
+        .filter_map(|e| e["text"].as_str())
+        .find(|t| t.contains("-> swapped"))
+        .expect("a swap");
+    assert!(
+        swapped.contains("trained on 400 samples of process data")
+            && swapped.contains("once 1200 samples of it are in"),
+        "{swapped}"
+    );
+    let recovery = c.recovery_time_s.expect("the band covers again");
+    assert!(
+        recovery <= delay + 600.0,
+        "recovered {recovery} s after the fault, detected after {delay} s"
+    );
+    for t in ["well3.q_l_lpm", "well3.p_rh_bar"] {
+        let cov = c.coverage_after_swap[t];
+        assert!(cov >= 0.95, "{t}: coverage after the swap {cov}");
+    }
+    // The optimiser's setpoint for well 3 after the swap stays within the margin of the
+    // injection its process data ran at (recomputed here from the trace's measured gas).
+    let swap_t = c.swaps[0].t_s;
+    let csv = std::fs::read_to_string(dir.path().join("run/trace.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
+    let (t_col, q_col) = (col("t_s"), col("well3_q_g_slpm"));
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        let t: f64 = f[t_col].parse().unwrap();
+        // The request's data: from the drift to the swap (lockstep: the swap's sample).
+        if t >= 1200.0 && t <= swap_t {
+            let q: f64 = f[q_col].parse().unwrap();
+            (lo, hi) = (lo.min(q), hi.max(q));
+        }
+    }
+    let margin = gaslift_twin::allocation::OptimizerConfig::default().process_data_margin_slpm;
+    let after: Vec<f64> = decisions(&dir.path().join("run"))
+        .iter()
+        .filter(|d| d["seq"].as_f64().unwrap() > swap_t)
+        .map(|d| d["q_g_slpm"][2].as_f64().unwrap())
+        .collect();
+    assert!(
+        after.len() >= 50,
+        "{} decisions after the swap",
+        after.len()
+    );
+    for q in after {
+        assert!(
+            q >= lo - margin - 1e-6 && q <= hi + margin + 1e-6,
+            "well 3's setpoint {q} outside its data's {lo}..{hi} +- {margin}"
+        );
+    }
+}

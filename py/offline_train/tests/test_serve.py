@@ -330,6 +330,13 @@ def test_process_data_gaps_split_experiments() -> None:
     exp = td.columns["experiment"]
     # Blocks never straddle the gap: 3 blocks of 100 before it, 290 after it in 3 blocks.
     assert exp[299] != exp[300] and len(np.unique(exp)) == 6
+    # The inputs' range in the data, recomputed from the samples sent (the optimiser keeps a
+    # retrained well's gas near it).
+    rng = td.detail["input_range"]
+    for w in (1, 2, 3):
+        q = [m["wells"][w - 1]["q_g_slpm"] for m in s]
+        assert rng[f"well{w}.q_g_slpm"] == [min(q), max(q)] and min(q) < max(q)
+    assert rng["p_pump_bar"] == [min(m["p_pump_bar"] for m in s), max(m["p_pump_bar"] for m in s)]
 
 
 @pytest.mark.parametrize(

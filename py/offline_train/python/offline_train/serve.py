@@ -432,6 +432,13 @@ def process_data(p: ProcessData, block_samples: int) -> TrainingData:
         "segments": n_seg,
         "blocks": int(data["experiment"][-1]) + 1,
         "block_samples": block_samples,
+        # The inputs' range in this data: a network fine-tuned on process data knows the
+        # plant there and nowhere else (a steady stretch identifies a level, not a gain), and
+        # the optimiser keeps each retrained well's gas near it (docs/OPTIMIZER.md).
+        "input_range": {
+            k: [float(np.min(data[k])), float(np.max(data[k]))]
+            for k in ["p_pump_bar", *(f"well{w}.q_g_slpm" for w in wells)]
+        },
     }
     return TrainingData(data, desc, detail)
 
