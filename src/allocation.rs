@@ -715,6 +715,17 @@ pub fn process_data_ranges<T: Real>(post: &Posterior<T>) -> [Option<[f64; 2]>; N
 }
 
 impl OptimizerConfig {
+    /// These bounds with each well of `wells` held at its setpoint in `at` (a width of
+    /// 1e-6 sL/min: the solver's box stays a box).
+    pub fn pinned(&self, wells: &[usize], at: &[f64; N_WELLS]) -> Self {
+        let mut c = self.clone();
+        for &w in wells {
+            let x = at[w].clamp(c.q_g_min_slpm[w], c.q_g_max_slpm[w]);
+            (c.q_g_min_slpm[w], c.q_g_max_slpm[w]) = (x - 5e-7, x + 5e-7);
+        }
+        c
+    }
+
     /// These bounds with each process-data-retrained well's kept within
     /// `process_data_margin_slpm` of its data's range; `Err` names a well whose range lies
     /// outside its bounds altogether.
@@ -1065,7 +1076,8 @@ impl Allocator {
         // range the posterior was trained on.
         let cfg = self.cfg.narrowed();
         // ... and, for a well retrained on process data, to where that data was.
-        let (cfg, outside) = match cfg.within_process_data(&process_data_ranges(post)) {
+        let ranges = process_data_ranges(post);
+        let (cfg, outside) = match cfg.within_process_data(&ranges) {
             Ok(c) => (c, None),
             Err(e) => (cfg, Some(e)),
         };
@@ -1165,8 +1177,17 @@ impl Allocator {
         let Some((_, curves)) = &self.curves else {
             return held(self, "held: no response curves".into(), curves_ms);
         };
+        let mut pinned = Vec::new();
         for w in 0..N_WELLS {
             let (below, at) = curves.convexity(w);
+            // A well retrained on process data whose curve says nothing of its slope is kept
+            // where it is, and the others are allocated around it: holding every well for
+            // one well's unknown slope would stop the decisions for as long as the data
+            // takes to show it.
+            if below > cfg.max_convexity_lpm && ranges[w].is_some() {
+                pinned.push(w);
+                continue;
+            }
             if below > cfg.max_convexity_lpm {
                 return held(
                     self,
@@ -1180,6 +1201,18 @@ impl Allocator {
                 );
             }
         }
+        if pinned.len() == N_WELLS {
+            return held(
+                self,
+                format!(
+                    "held: posterior version {}'s response curves of every well are convex and \
+                     it was retrained on process data: no slope is identified",
+                    s.version
+                ),
+                curves_ms,
+            );
+        }
+        let cfg = cfg.pinned(&pinned, &self.setpoints);
         if let Some((v, why)) = &self.distrusted
             && *v == s.version
         {
@@ -1321,6 +1354,17 @@ impl Allocator {
             self.setpoints = next;
             self.steady_since = Some(s.t_s);
             self.moved_yet = true;
+        }
+        if !pinned.is_empty() {
+            let list = pinned
+                .iter()
+                .map(|w| (w + 1).to_string())
+                .collect::<Vec<_>>()
+                .join(", ");
+            out.reason += &format!(
+                "; well(s) {list} kept where they are: retrained on process data, their \
+                 response curves are convex (the slope is not identified yet)"
+            );
         }
         let mut j = Vec::new();
         curves.objectives(&cfg.weights, &out.setpoints, &mut j);

@@ -102,6 +102,22 @@ pub fn python_interpreter(explicit: Option<&std::path::Path>) -> std::path::Path
     }
 }
 
+/// Runs `python -m offline_train ARGS`, its output passed through; an error if it fails.
+pub fn run_python(python: &std::path::Path, args: &[&std::ffi::OsStr]) -> anyhow::Result<()> {
+    let status = std::process::Command::new(python)
+        .args(["-m", "offline_train"])
+        .args(args)
+        .status()
+        .map_err(|e| anyhow::anyhow!("running {}: {e}", python.display()))?;
+    anyhow::ensure!(
+        status.success(),
+        "{} -m offline_train {:?} failed ({status})",
+        python.display(),
+        args
+    );
+    Ok(())
+}
+
 /// Run `python -m offline_train <args>` to draw a figure; a failure is reported, not fatal
 /// (the data files are written already). The figure's path when it was drawn.
 pub fn draw_with_python(

@@ -196,6 +196,9 @@ pub struct RunResult {
     /// The sequential test's alarms, `[gain][h]`: (time, target index)
     /// ([`crate::false_alarm_seq`]); empty without its grid.
     pub seq_alarms: Vec<Vec<Vec<(f64, u8)>>>,
+    /// The first sequential setting's standardised residuals, per sample and target (only
+    /// with `--streams`).
+    pub seq_z: Vec<f32>,
     /// The sensor check's alarms ([`crate::false_alarm_sensor`]).
     pub sensor_alarms: Vec<crate::false_alarm_sensor::SensorAlarm>,
 }
@@ -228,6 +231,7 @@ pub fn run_once<T: twin_core::Real>(
         simulated_s: 0.0,
         wall_s: 0.0,
         seq_alarms: Vec::new(),
+        seq_z: Vec::new(),
         sensor_alarms: Vec::new(),
     };
     let sensor_names = crate::sensor_health::sensor_names(plant_sim::N_WELLS);
@@ -308,6 +312,7 @@ pub fn run_once<T: twin_core::Real>(
     progress.fetch_add(rest, Ordering::Relaxed);
     if let Some(s) = seq_run {
         out.seq_alarms = s.alarms;
+        out.seq_z = s.z;
     }
     out.wall_s = t0.elapsed().as_secs_f64();
     Ok(out)
@@ -657,6 +662,13 @@ pub struct BatchArgs {
     /// Leave the sequential test out (the band's analysis only).
     #[arg(long)]
     pub no_seq: bool,
+    /// Also write the sequential test's standardised residual streams (the first gain,
+    /// kappa and h of its grid: give it the one setting to compare) to OUT/streams/, and run
+    /// river's ADWIN and Page-Hinkley on the same samples (`python -m offline_train
+    /// detector-compare --run OUT`), which writes detectors.json and prints their table
+    /// beside the band's and the CUSUM's.
+    #[arg(long)]
+    pub streams: bool,
     /// The no-fault (and stressed) runs' plants differ from the twin's physics: each well's
     /// theta_top drawn in +-REL (a `[mismatch]` per run, seeded by it).
     #[arg(long, default_value_t = 0.0, value_name = "REL")]
@@ -888,6 +900,7 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
             move_lookback_samples: args.seq_move_lookback,
             ..CusumConfig::default()
         },
+        record_z: args.streams,
     });
     let (results, spec) = if args.f32 {
         let p = Posterior::<f32>::from_bytes(&bytes)?;
@@ -987,6 +1000,21 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     write_outputs(&report, &args.out)?;
+    if args.streams {
+        anyhow::ensure!(
+            !args.no_seq,
+            "--streams needs the sequential test (not --no-seq)"
+        );
+        crate::detector_streams::write(&args.out.join("streams"), &results, args, &spec)?;
+        crate::common::run_python(
+            &crate::common::python_interpreter(args.python.as_deref()),
+            &[
+                "detector-compare".as_ref(),
+                "--run".as_ref(),
+                args.out.as_os_str(),
+            ],
+        )?;
+    }
     if !args.no_figure {
         crate::common::draw_with_python(
             &crate::common::python_interpreter(args.python.as_deref()),

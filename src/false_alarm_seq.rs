@@ -25,6 +25,9 @@ pub struct SeqGrid {
     pub kappas: Vec<f64>,
     pub h: Vec<f64>,
     pub base: CusumConfig,
+    /// Keep the standardised residual stream of the first gain and setting (for other
+    /// detectors to run on the same samples: `sensitivity batch --streams`).
+    pub record_z: bool,
 }
 
 impl SeqGrid {
@@ -53,6 +56,10 @@ pub struct SeqRun<T> {
     inputs: Vec<String>,
     /// alarms[gain][j]: (time, target index).
     pub alarms: Vec<Vec<Vec<(f64, u8)>>>,
+    /// With `record_z`: per sample, each target's standardised residual (NaN: none taken),
+    /// target-major within a sample.
+    pub z: Vec<f32>,
+    record_z: bool,
     u: Vec<f64>,
 }
 
@@ -83,6 +90,8 @@ impl<T: twin_core::Real> SeqRun<T> {
             tests,
             inputs,
             alarms,
+            z: Vec::new(),
+            record_z: grid.record_z,
             u: Vec::new(),
         })
     }
@@ -102,6 +111,13 @@ impl<T: twin_core::Real> SeqRun<T> {
             for (h, test) in self.tests[g].iter_mut().enumerate() {
                 for i in test.update(&res, &self.u) {
                     self.alarms[g][h].push((meas.t_s, i as u8));
+                }
+                if self.record_z && g == 0 && h == 0 {
+                    self.z.extend(
+                        test.last_z()
+                            .iter()
+                            .map(|z| z.map_or(f32::NAN, |z| z as f32)),
+                    );
                 }
             }
         }

@@ -6,6 +6,7 @@ pub mod band_score;
 pub mod common;
 pub mod dash;
 pub mod data_source;
+pub mod detector_streams;
 pub mod false_alarm;
 pub mod false_alarm_sensor;
 pub mod false_alarm_seq;

@@ -111,6 +111,9 @@ pub struct Cusum {
     inputs: Vec<(f64, VecDeque<f64>)>,
     /// Samples left in the hold (0: testing).
     hold: usize,
+    /// Per target, the standardised residual the statistics took at the last update (None:
+    /// not scored, held or warming up): the stream other detectors are compared on.
+    last_z: Vec<Option<f64>>,
 }
 
 impl Cusum {
@@ -141,7 +144,14 @@ impl Cusum {
                 })
                 .collect(),
             hold: 0,
+            last_z: vec![None; floors.len()],
         }
+    }
+
+    /// Per target, the standardised residual `z` the test took at the last update; `None`
+    /// where it took none (no residual, the move gate holding, or the warm-up).
+    pub fn last_z(&self) -> &[Option<f64>] {
+        &self.last_z
     }
 
     /// Whether the inputs moved at this sample (the gate's view).
@@ -175,6 +185,7 @@ impl Cusum {
         let slow = 1.0 / self.cfg.baseline_samples as f64;
         let (kappa, h) = (self.cfg.kappa, self.cfg.h);
         let mut fired = Vec::new();
+        self.last_z.iter_mut().for_each(|z| *z = None);
         for (i, (t, r)) in self.targets.iter_mut().zip(residuals).enumerate() {
             let Some(r) = *r else { continue };
             t.seen += 1;
@@ -197,6 +208,7 @@ impl Cusum {
             if t.seen > self.cfg.warmup_samples {
                 t.pos = (t.pos + z - kappa).max(0.0);
                 t.neg = (t.neg - z - kappa).max(0.0);
+                self.last_z[i] = Some(z);
             }
             if t.pos.max(t.neg) < 0.5 * h {
                 // A running mean over the first samples, then the slow exponential one: the
@@ -243,6 +255,7 @@ impl Cusum {
             r.clear();
         }
         self.hold = 0;
+        self.last_z.iter_mut().for_each(|z| *z = None);
     }
 }
 

@@ -1,5 +1,6 @@
 """``python -m offline_train`` / ``offline-train``: one subcommand per stage, ``pipeline``, ``push``,
-``serve`` (the online-learning service), ``scenario-figure``, ``false-alarm-figure`` and
+``serve`` (the online-learning service), ``scenario-figure``, ``false-alarm-figure``,
+``detector-compare`` (river's drift detectors on the sequential test's residual streams) and
 ``import-rig`` (a real rig record as a table for the data source), ``calibrate`` (the physics model
 fitted to records: a physics file)."""
 
@@ -94,6 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     q = sub.add_parser("false-alarm-figure", help="the trade-off figure of `sensitivity batch` from its folder")
     q.add_argument("--run", type=Path, required=True, help="folder with false_alarm.json")
     q.add_argument("--out", type=Path, default=None, help="output PNG (default RUN/false_alarm.png)")
+    q = sub.add_parser(
+        "detector-compare",
+        help="river's ADWIN and Page-Hinkley on `sensitivity batch --streams`'s residual streams, beside the CUSUM",
+    )
+    q.add_argument("--run", type=Path, required=True, help="folder with streams/ and false_alarm.json")
+    q.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     q = sub.add_parser("import-rig", help="convert a rig record (.mat) to a table and its tag map")
     q.add_argument("file", type=Path, help="one of the rig's .mat records")
     q.add_argument("--out", type=Path, required=True, help="FILE.parquet or FILE.csv (tag map FILE.tags.toml beside)")
@@ -169,6 +176,10 @@ def main(argv: list[str] | None = None) -> int:
 
             print(f"wrote {false_alarm_figure(args.run, args.out)}")
             return 0
+        if args.cmd == "detector-compare":
+            from .detector_compare import main as detector_compare
+
+            return detector_compare(args.run, args.workers)
         if args.cmd == "import-rig":
             from .rig import import_rig
 
