@@ -1178,13 +1178,13 @@ impl Allocator {
             return held(self, "held: no response curves".into(), curves_ms);
         };
         let mut pinned = Vec::new();
-        for w in 0..N_WELLS {
+        for (w, range) in ranges.iter().enumerate() {
             let (below, at) = curves.convexity(w);
             // A well retrained on process data whose curve says nothing of its slope is kept
             // where it is, and the others are allocated around it: holding every well for
             // one well's unknown slope would stop the decisions for as long as the data
             // takes to show it.
-            if below > cfg.max_convexity_lpm && ranges[w].is_some() {
+            if below > cfg.max_convexity_lpm && range.is_some() {
                 pinned.push(w);
                 continue;
             }

@@ -1223,6 +1223,7 @@ mod tests {
             simulated_s: n as f64,
             wall_s: 0.0,
             seq_alarms: Vec::new(),
+            seq_z: Vec::new(),
             sensor_alarms: Vec::new(),
         }
     }

@@ -144,6 +144,10 @@ pub struct ScenarioArgs {
     /// (`refine_data_samples`), comma-separated, or `none` [default: the twin's, 1200,3600].
     #[arg(long, value_name = "N,N|none", value_parser = parse_counts)]
     pub refine_samples: Option<Counts>,
+    /// Wells named at once that make a drift "unknown" rather than that many valves
+    /// (`common_cause_wells`) [default: the twin's, 2]; 0 takes the estimator's answer.
+    #[arg(long, value_name = "N")]
+    pub common_cause_wells: Option<usize>,
     /// Do not draw scenario.png.
     #[arg(long)]
     pub no_figure: bool,
@@ -203,6 +207,7 @@ impl ScenarioArgs {
             sensor_check: true,
             data_wait_samples: None,
             refine_samples: None,
+            common_cause_wells: None,
             no_figure: false,
             sensors_only: false,
             poison_truth: false,
@@ -583,6 +588,9 @@ pub fn run_scenario(
         }
         if let Some(Counts(c)) = &args.refine_samples {
             node.refine_data_samples.clone_from(c);
+        }
+        if let Some(n) = args.common_cause_wells {
+            node.common_cause_wells = n;
         }
         node.validate()
             .context("--data-wait-samples / --refine-samples")?;

@@ -106,12 +106,14 @@ impl Default for CognitionSettings {
 /// item 4): a first retraining on the 400 samples since the drift (two of the trainer's
 /// 200-sample blocks, its least), fine-tuned from the serving posterior, then refined on
 /// everything since the drift at 1200 and 3600 samples, instead of 5000 samples of waiting
-/// with decisions held. `data_wait_samples = 5000` and `refine_data_samples = []` are the
-/// paper's.
+/// with decisions held; and several wells named at once are "unknown" (`common_cause_wells`),
+/// not as many valves. `data_wait_samples = 5000`, `refine_data_samples = []` and
+/// `common_cause_wells = 0` are the paper's.
 pub fn twin_node_default() -> NodeConfig {
     NodeConfig {
         data_wait_samples: 400,
         refine_data_samples: vec![1200, 3600],
+        common_cause_wells: 2,
         ..NodeConfig::default()
     }
 }

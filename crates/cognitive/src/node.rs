@@ -99,6 +99,13 @@ pub struct NodeConfig {
     pub refine_data_samples: Vec<usize>,
     /// Samples after a swap during which the trackers do not trigger.
     pub refractory_samples: usize,
+    /// When the estimator names this many wells or more for one drift, the answer is
+    /// "unknown", not that many valves: the estimator knows only valves, and a change common
+    /// to several wells (the liquid's density, friction, a shared line) reads as each of them
+    /// closing at once, which independent valves almost never do. The node then retrains on
+    /// process data instead of a DoE at valves that did not move. 0 takes the estimator's
+    /// answer whatever it names (the paper).
+    pub common_cause_wells: usize,
     /// Longest time the trainer may go without progress on the request in flight, on the
     /// caller's clock [s]: from the request to the trainer's acceptance, and between two of its
     /// progress heartbeats whose step count grew. A slow trainer that keeps working is waited
@@ -160,6 +167,7 @@ impl Default for NodeConfig {
             data_wait_samples: 5000,
             refine_data_samples: Vec::new(),
             refractory_samples: 300,
+            common_cause_wells: 0,
             trainer_silence_s: 60.0,
             silence_retries: 2,
             training_limit_plant_s: 3600.0,
@@ -475,6 +483,9 @@ pub struct CognitiveNode {
     /// Collecting process data because a DoE retraining failed to restore the coverage: the
     /// estimator's answer is not taken again until a swap.
     doe_failed: bool,
+    /// Collecting process data because the estimator named several wells at once
+    /// (`common_cause_wells`): its answer is not taken again until a swap or a new drift.
+    common_cause: bool,
     /// The wells whose openings the posterior serving was trained along a continuing
     /// degradation (its DoE spanned a range), with the rate it was retrained for [1/s]:
     /// watched for the degradation to stop.
@@ -530,6 +541,7 @@ impl CognitiveNode {
             doe_swap: None,
             moved_on: false,
             doe_failed: false,
+            common_cause: false,
             along_slope: Vec::new(),
             slope_base: None,
             next_init: None,
@@ -775,6 +787,7 @@ impl CognitiveNode {
     ) {
         let id = plan.id;
         self.in_flight = None;
+        self.common_cause = false;
         // A process-data retraining that failed is tried again with more data, at the next
         // refinement count: the old posterior serves meanwhile.
         let next = self.next_refinement(plan);
@@ -844,6 +857,7 @@ impl CognitiveNode {
             format!("posterior version {version} swapped in from outside the node")
         };
         self.doe_failed = false;
+        self.common_cause = false;
         self.doe_swap = match &plan {
             Some(RetrainPlan {
                 mode: RetrainMode::OfflineDoe { states, .. },
@@ -1038,6 +1052,7 @@ impl CognitiveNode {
                     .collect::<Vec<_>>()
                     .join(", ");
                 self.drift_seq = s.seq;
+                self.common_cause = false;
                 self.drift = fired.clone();
                 let dropped = self.refine.take().map_or_else(String::new, |r| {
                     format!(
@@ -1136,7 +1151,7 @@ impl CognitiveNode {
                 // A slow degradation may cross the estimator's threshold only after the
                 // trackers fired: a DoE at the identified state beats waiting for data.
                 let named = self.named_wells(s);
-                if named.is_empty() || self.doe_failed {
+                if named.is_empty() || self.doe_failed || self.common_cause {
                     self.collect(clock_s, s, step);
                 } else {
                     self.collect_from = None;
@@ -1284,6 +1299,24 @@ impl CognitiveNode {
             return self.start_collecting(clock_s, s, step);
         }
         let named = self.named_wells(s);
+        let n = self.config.common_cause_wells;
+        if n > 0 && named.len() >= n {
+            let wells: Vec<usize> = named.iter().map(|w| w.well).collect();
+            self.go(
+                clock_s,
+                NodeState::SourceUnidentified,
+                format!(
+                    "unknown: the estimator names wells {wells:?} at once; a change common to \
+                     several wells (density, friction, a shared line) is likelier than that many \
+                     valves moving together, and the estimator knows only valves; retraining on \
+                     process data"
+                ),
+                None,
+                step,
+            );
+            self.common_cause = true;
+            return self.start_collecting(clock_s, s, step);
+        }
         if !named.is_empty() {
             return self.identified(clock_s, s, named, step);
         }

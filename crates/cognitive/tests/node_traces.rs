@@ -40,6 +40,8 @@ struct Driver {
     /// constant-then-line fit still reads the ramp's slope (no longer a line: not
     /// continuing), its two-line fit's tail is flat.
     stopped_ramp: bool,
+    /// A second well the estimator names beside the verdict's.
+    second: Option<Verdict>,
 }
 
 impl Driver {
@@ -53,6 +55,7 @@ impl Driver {
             events: Vec::new(),
             actions: Vec::new(),
             stopped_ramp: false,
+            second: None,
         }
     }
 
@@ -75,7 +78,7 @@ impl Driver {
                     upper: 1.0,
                 })
                 .collect();
-            let mut identification = Some(report(self.seq, verdict));
+            let mut identification = Some(report_of(self.seq, verdict, self.second));
             if self.stopped_ramp {
                 for w in identification.iter_mut().flat_map(|r| &mut r.wells) {
                     if w.identified {
@@ -127,10 +130,16 @@ impl Driver {
 }
 
 fn report(seq: u64, verdict: Option<Verdict>) -> IdentificationReport {
+    report_of(seq, verdict, None)
+}
+
+fn report_of(seq: u64, verdict: Option<Verdict>, second: Option<Verdict>) -> IdentificationReport {
     let nominal = [0.8, 0.4, 0.6];
     let wells = (1..=3)
         .map(|well| {
-            let v = verdict.filter(|v| v.well == well);
+            let v = verdict
+                .filter(|v| v.well == well)
+                .or(second.filter(|v| v.well == well));
             let reference = nominal[well - 1];
             let estimate = v.map_or(reference, |v| v.estimate);
             WellEstimate {
@@ -637,6 +646,65 @@ fn a_new_drift_or_a_gap_drops_a_pending_refinement() {
             let spans: Vec<_> = d.actions.iter().filter_map(process_span).collect();
             assert_eq!(spans, [(101, 500), (from, from + 399)]);
         }
+    }
+}
+
+#[test]
+fn several_wells_named_at_once_are_unknown_not_as_many_valves() {
+    // A density step reads as wells 1 and 3 closing together: the node answers from process
+    // data, and the estimator naming them again while it collects does not end the wait.
+    let cfg = NodeConfig {
+        data_wait_samples: 400,
+        common_cause_wells: 2,
+        ..paper_node()
+    };
+    let v1 = Verdict {
+        well: 1,
+        estimate: 0.75,
+        slope: None,
+    };
+    let v3 = Verdict {
+        well: 3,
+        estimate: 0.55,
+        slope: None,
+    };
+    let mut d = Driver::new(cfg.clone());
+    d.samples(100, &[], None);
+    d.second = Some(v3);
+    d.samples(2, &["well1.m_l_kg", "well3.m_l_kg"], Some(v1));
+    assert_eq!(d.node.state(), CollectingData);
+    assert!(
+        d.events
+            .iter()
+            .any(|e| e.to == SourceUnidentified && e.reason.contains("wells [1, 3] at once")),
+        "{:#?}",
+        d.events
+    );
+    assert!(!d.events.iter().any(|e| e.to == SourceIdentified));
+    d.samples(399, &["well1.m_l_kg", "well3.m_l_kg"], Some(v1));
+    let plan = match d.actions.last() {
+        Some(Action::RequestRetrain(p)) => p.clone(),
+        a => panic!("{a:?}"),
+    };
+    assert_eq!(
+        plan.mode,
+        RetrainMode::ProcessData {
+            from_seq: 101,
+            to_seq: 500
+        }
+    );
+    assert_eq!(plan.wells, vec![1, 3]);
+    // One well named is a valve, as before; and 0 switches the rule off.
+    for (second, n, unknown) in [(None, 2, false), (Some(v3), 0, false)] {
+        let mut d = Driver::new(NodeConfig {
+            common_cause_wells: n,
+            ..cfg.clone()
+        });
+        d.samples(100, &[], None);
+        d.second = second;
+        d.samples(2, &["well1.m_l_kg"], Some(v1));
+        assert_eq!(d.node.state() == CollectingData, unknown);
+        assert!(d.events.iter().any(|e| e.to == SourceIdentified));
     }
 }
 
