@@ -102,8 +102,8 @@ pub struct NodeConfig {
     /// When the estimator names this many wells or more for one drift, the answer is
     /// "unknown", not that many valves: the estimator knows only valves, and a change common
     /// to several wells (the liquid's density, friction, a shared line) reads as each of them
-    /// closing at once, which independent valves almost never do. The node then retrains on
-    /// process data instead of a DoE at valves that did not move. 0 takes the estimator's
+    /// closing at once, which independent valves almost never do. The node then retrains
+    /// every well on process data instead of a DoE at valves that did not move. 0 takes the estimator's
     /// answer whatever it names (the paper).
     pub common_cause_wells: usize,
     /// Longest time the trainer may go without progress on the request in flight, on the
@@ -1300,16 +1300,25 @@ impl CognitiveNode {
         }
         let named = self.named_wells(s);
         let n = self.config.common_cause_wells;
-        if n > 0 && named.len() >= n {
-            let wells: Vec<usize> = named.iter().map(|w| w.well).collect();
+        // Wells that drift together and are all named: a well named whose own targets did
+        // not fire in this drift is an older change the estimator still sees (a valve that
+        // went on moving after its retraining), not part of this one.
+        let together: Vec<usize> = named
+            .iter()
+            .map(|w| w.well)
+            .filter(|w| self.drift.iter().any(|t| well_of(&t.target) == Some(*w)))
+            .collect();
+        if n > 0 && together.len() >= n {
+            let wells = together;
             self.go(
                 clock_s,
                 NodeState::SourceUnidentified,
                 format!(
-                    "unknown: the estimator names wells {wells:?} at once; a change common to \
+                    "unknown: wells {wells:?} drift together and the estimator names each; a \
+                     change common to \
                      several wells (density, friction, a shared line) is likelier than that many \
-                     valves moving together, and the estimator knows only valves; retraining on \
-                     process data"
+                     valves moving together, and the estimator knows only valves; retraining \
+                     every well on process data"
                 ),
                 None,
                 step,
@@ -1473,6 +1482,11 @@ impl CognitiveNode {
             .iter()
             .filter_map(|t| well_of(&t.target))
             .collect();
+        // A change common to several wells is every well's: one whose band still holds the
+        // plant has moved too, and its free run no longer reproduces it.
+        if self.common_cause {
+            wells.extend(s.identification.iter().flat_map(|r| r.wells.iter().map(|w| w.well)));
+        }
         wells.sort_unstable();
         wells.dedup();
         self.request(

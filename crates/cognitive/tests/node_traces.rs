@@ -676,7 +676,7 @@ fn several_wells_named_at_once_are_unknown_not_as_many_valves() {
     assert!(
         d.events
             .iter()
-            .any(|e| e.to == SourceUnidentified && e.reason.contains("wells [1, 3] at once")),
+            .any(|e| e.to == SourceUnidentified && e.reason.contains("wells [1, 3] drift together")),
         "{:#?}",
         d.events
     );
@@ -693,9 +693,11 @@ fn several_wells_named_at_once_are_unknown_not_as_many_valves() {
             to_seq: 500
         }
     );
-    assert_eq!(plan.wells, vec![1, 3]);
-    // One well named is a valve, as before; and 0 switches the rule off.
-    for (second, n, unknown) in [(None, 2, false), (Some(v3), 0, false)] {
+    // A common cause is every well's, the one whose band still holds too.
+    assert_eq!(plan.wells, vec![1, 2, 3]);
+    // One well named is a valve, as before; so are two named where only one drifts (the
+    // other an older change the estimator still sees); and 0 switches the rule off.
+    for (second, n, unknown) in [(None, 2, false), (Some(v3), 2, false), (Some(v3), 0, false)] {
         let mut d = Driver::new(NodeConfig {
             common_cause_wells: n,
             ..cfg.clone()
