@@ -1485,7 +1485,11 @@ impl CognitiveNode {
         // A change common to several wells is every well's: one whose band still holds the
         // plant has moved too, and its free run no longer reproduces it.
         if self.common_cause {
-            wells.extend(s.identification.iter().flat_map(|r| r.wells.iter().map(|w| w.well)));
+            wells.extend(
+                s.identification
+                    .iter()
+                    .flat_map(|r| r.wells.iter().map(|w| w.well)),
+            );
         }
         wells.sort_unstable();
         wells.dedup();
