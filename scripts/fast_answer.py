@@ -33,7 +33,14 @@ DEFAULT = [
 ]
 MODES = {
     "fast": [],
-    "paper": ["--data-wait-samples", "5000", "--refine-samples", "none", "--common-cause-wells", "0"],
+    "paper": [
+        "--data-wait-samples",
+        "5000",
+        "--refine-samples",
+        "none",
+        "--common-cause-wells",
+        "0",
+    ],
 }
 
 
