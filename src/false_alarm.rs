@@ -888,6 +888,11 @@ pub fn run_all<T: twin_core::Real>(
 /// The whole command: plan, run, sweep, choose, write; returns the report and a table.
 pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
     let t0 = std::time::Instant::now();
+    // Before hours of simulation, not after.
+    anyhow::ensure!(
+        !(args.streams && args.no_seq),
+        "--streams needs the sequential test (not --no-seq)"
+    );
     let bytes = std::fs::read(&args.model)
         .with_context(|| format!("reading the model {}", args.model.display()))?;
     let (runs, moves) = plan(args)?;
@@ -1001,10 +1006,6 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
         .with_context(|| format!("creating {}", args.out.display()))?;
     write_outputs(&report, &args.out)?;
     if args.streams {
-        anyhow::ensure!(
-            !args.no_seq,
-            "--streams needs the sequential test (not --no-seq)"
-        );
         crate::detector_streams::write(&args.out.join("streams"), &results, args, &spec)?;
         crate::common::run_python(
             &crate::common::python_interpreter(args.python.as_deref()),
