@@ -37,6 +37,7 @@ use crate::false_alarm_seq::{SeqGrid, SeqRun, SeqSetting};
 use crate::plant_daemon::sample_to_meas;
 use crate::scenario_report::Fault;
 use cognitive::cusum::CusumConfig;
+use cognitive::meter_check::{MeterCheck, MeterCheckConfig, MeterEvent};
 use cognitive::sensor_check::{SensorCheck, SensorCheckConfig, SensorEvent};
 
 /// Schema version of `false_alarm.json`.
@@ -201,6 +202,8 @@ pub struct RunResult {
     pub seq_z: Vec<f32>,
     /// The sensor check's alarms ([`crate::false_alarm_sensor`]).
     pub sensor_alarms: Vec<crate::false_alarm_sensor::SensorAlarm>,
+    /// The meter check's alarms (it acts on the first sequential setting's alarms only).
+    pub meter_alarms: Vec<crate::false_alarm_sensor::SensorAlarm>,
 }
 
 /// Samples per evaluation chunk: the K predictions of one chunk stay within a few MB.
@@ -233,7 +236,14 @@ pub fn run_once<T: twin_core::Real>(
         seq_alarms: Vec::new(),
         seq_z: Vec::new(),
         sensor_alarms: Vec::new(),
+        meter_alarms: Vec::new(),
     };
+    // The twin's physics is the nominal rig's; every plant of the batch differs from it.
+    let mut meter = MeterCheck::new(
+        MeterCheckConfig::default(),
+        &plant_sim::PlantParams::default(),
+    )
+    .map_err(|e| anyhow::anyhow!("meter check: {e}"))?;
     let sensor_names = crate::sensor_health::sensor_names(plant_sim::N_WELLS);
     let mut sensor_check = SensorCheck::new(SensorCheckConfig::default(), sensor_names.clone())?;
     let mut seq_run = seq.map(|g| SeqRun::new(post, g)).transpose()?;
@@ -290,15 +300,39 @@ pub fn run_once<T: twin_core::Real>(
         }
         hist.push(|name| meas.value(name))
             .with_context(|| format!("{}: sample {}", run.label, meas.seq))?;
+        let mut fired = Vec::new();
         if let Some(s) = seq_run.as_mut() {
+            let before = s.alarms.first().and_then(|a| a.first()).map_or(0, Vec::len);
             s.push(&meas)
                 .with_context(|| format!("{}: sample {} (sequential test)", run.label, meas.seq))?;
+            if let Some(a) = s.alarms.first().and_then(|a| a.first()) {
+                fired.extend(
+                    a[before..]
+                        .iter()
+                        .map(|&(_, i)| out.targets[i as usize].clone()),
+                );
+            }
         }
         let readings = crate::sensor_health::readings(&meas, &sensor_names);
         for ev in sensor_check.update(meas.t_s, &readings) {
             if let SensorEvent::Fault { sensor, check, .. } = ev {
                 let i = sensor_names.iter().position(|n| *n == sensor).unwrap_or(0);
-                out.sensor_alarms.push((meas.t_s, i as u8, check));
+                out.sensor_alarms.push((meas.t_s, i as u8, check.as_str()));
+            }
+        }
+        let isolated: Vec<String> = (0..sensor_names.len())
+            .filter(|&i| sensor_check.fault(i).is_some())
+            .map(|i| sensor_names[i].clone())
+            .collect();
+        let rig = crate::sensor_health::rig_sample(&meas);
+        for ev in meter
+            .update(&rig, &fired, &isolated)
+            .with_context(|| format!("{}: sample {} (meter check)", run.label, meas.seq))?
+        {
+            if let MeterEvent::Fault { sensor, check, .. } = ev {
+                let i = sensor_names.iter().position(|n| *n == sensor).unwrap_or(0);
+                let check = if check == "drift" { "drift" } else { "bias" };
+                out.meter_alarms.push((meas.t_s, i as u8, check));
             }
         }
         out.simulated_s = meas.t_s + run.scenario.dt_s;
@@ -719,6 +753,9 @@ pub struct BatchReport {
     pub sequential_chosen: Option<SeqSetting>,
     /// The model-free sensor check (its shipped settings) on every run.
     pub sensor_check: crate::false_alarm_sensor::SensorCheckReport,
+    /// The meter check (a bias or drift of one output against its well's physics, after the
+    /// sequential test's alarm), its shipped settings, on every run.
+    pub meter_check: crate::false_alarm_sensor::SensorCheckReport,
     /// The no-fault plants' `[mismatch]` spreads (theta_top, theta_res), if any.
     pub mismatch: Option<[f64; 2]>,
     pub wall_s: f64,
@@ -996,6 +1033,13 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
             &runs,
             &results,
             &crate::sensor_health::sensor_names(plant_sim::N_WELLS),
+            |r| &r.sensor_alarms,
+        ),
+        meter_check: crate::false_alarm_sensor::summarise(
+            &runs,
+            &results,
+            &crate::sensor_health::sensor_names(plant_sim::N_WELLS),
+            |r| &r.meter_alarms,
         ),
         mismatch: (args.mismatch_top > 0.0 || args.mismatch_res > 0.0)
             .then_some([args.mismatch_top, args.mismatch_res]),
@@ -1170,7 +1214,14 @@ pub fn format_report(r: &BatchReport) -> String {
             r.shipped.as_ref().map(|c| &c.delays_s),
         ));
     }
-    out.push_str(&crate::false_alarm_sensor::format(&r.sensor_check));
+    out.push_str(&crate::false_alarm_sensor::format(
+        "sensor check (model-free, per sensor)",
+        &r.sensor_check,
+    ));
+    out.push_str(&crate::false_alarm_sensor::format(
+        "meter check (one output against its well's physics, after the sequential test's alarm)",
+        &r.meter_check,
+    ));
     out
 }
 
@@ -1226,6 +1277,7 @@ mod tests {
             seq_alarms: Vec::new(),
             seq_z: Vec::new(),
             sensor_alarms: Vec::new(),
+            meter_alarms: Vec::new(),
         }
     }
 

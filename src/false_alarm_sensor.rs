@@ -1,29 +1,30 @@
-//! `sensor_check` of `sensitivity batch` (scoring code: it reads the scenarios' fault lists to
-//! say whether an alarm named the right sensor; the check itself sees only the readings).
+//! `sensor_check` and `meter_check` of `sensitivity batch` (scoring code: it reads the
+//! scenarios' fault lists to say whether an alarm named the right sensor; the checks
+//! themselves see only the readings).
 //!
-//! Per run, [`cognitive::sensor_check::SensorCheck`] with its shipped settings on every
-//! `plant/meas` sample. Reported: its false alarms on the no-fault runs (and before the fault
-//! of a fault run) with the ARL's lower bound, its alarms in the stressed run, and per fault
-//! run the first alarm after the fault: delay, sensor, check, and whether it is the faulty
-//! sensor. An alarm on a process fault's run is a wrong class (the process, not a sensor).
+//! Per run, [`cognitive::sensor_check::SensorCheck`] and [`cognitive::meter_check::MeterCheck`]
+//! with their shipped settings on every `plant/meas` sample. Reported per check: its false
+//! alarms on the no-fault runs (and before the fault of a fault run) with the ARL's lower
+//! bound, its alarms in the stressed run, and per fault run the first alarm after the fault:
+//! delay, sensor, check, and whether it is the faulty sensor. An alarm on a process fault's
+//! run is a wrong class (the process, not a sensor).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
-use cognitive::sensor_check::Check;
 use serde::Serialize;
 
 use crate::false_alarm::{DAY_S, RunResult, RunSpec, STRESS, poisson_upper95};
 
 /// One sensor alarm of a run: (time [s], sensor index, check).
-pub type SensorAlarm = (f64, u8, Check);
+pub type SensorAlarm = (f64, u8, &'static str);
 
 /// The first alarm after a fault run's fault.
 #[derive(Debug, Clone, Serialize)]
 pub struct FirstAlarm {
     pub delay_s: f64,
     pub sensor: String,
-    pub check: Check,
+    pub check: &'static str,
 }
 
 /// One fault run.
@@ -48,12 +49,18 @@ pub struct SensorCheckReport {
     pub arl_days_lower95: f64,
     pub stress_false_alarms: usize,
     /// The no-fault runs' alarms by sensor and check.
-    pub false_alarm_list: Vec<(String, f64, String, Check)>,
+    pub false_alarm_list: Vec<(String, f64, String, &'static str)>,
     pub fault_runs: Vec<FaultRun>,
 }
 
-/// The report over every run (`specs` in the order of `runs`).
-pub fn summarise(specs: &[RunSpec], runs: &[RunResult], names: &[String]) -> SensorCheckReport {
+/// The report over every run (`specs` in the order of `runs`) of the check whose alarms
+/// `alarms` picks out of a run.
+pub fn summarise(
+    specs: &[RunSpec],
+    runs: &[RunResult],
+    names: &[String],
+    alarms: impl Fn(&RunResult) -> &[SensorAlarm],
+) -> SensorCheckReport {
     let nominal = |r: &RunResult| r.fault.is_none() && !r.label.starts_with(STRESS);
     let nofault_days = runs
         .iter()
@@ -66,7 +73,7 @@ pub fn summarise(specs: &[RunSpec], runs: &[RunResult], names: &[String]) -> Sen
     let mut fault_runs = Vec::new();
     for (spec, r) in specs.iter().zip(runs) {
         let before = r.fault.map_or(f64::INFINITY, |f| f.t_s);
-        for &(t, i, c) in r.sensor_alarms.iter().filter(|a| a.0 < before) {
+        for &(t, i, c) in alarms(r).iter().filter(|a| a.0 < before) {
             if r.label.starts_with(STRESS) {
                 stress += 1;
             } else {
@@ -82,8 +89,7 @@ pub fn summarise(specs: &[RunSpec], runs: &[RunResult], names: &[String]) -> Sen
             .filter(|s| s.kind.is_sensor())
             .filter_map(|s| s.sensor.map(|x| (x.name(), format!("{:?}", s.kind))))
             .collect();
-        let first = r
-            .sensor_alarms
+        let first = alarms(r)
             .iter()
             .find(|a| a.0 >= f.t_s)
             .map(|&(t, i, c)| FirstAlarm {
@@ -122,21 +128,18 @@ pub fn summarise(specs: &[RunSpec], runs: &[RunResult], names: &[String]) -> Sen
     }
 }
 
-/// The table for the terminal: false alarms, then per fault scenario its seeds' first alarms.
-pub fn format(r: &SensorCheckReport) -> String {
+/// The table for the terminal (`title`: which check): false alarms, then per fault scenario
+/// its seeds' first alarms.
+pub fn format(title: &str, r: &SensorCheckReport) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "sensor check (model-free, per sensor): {} false alarm(s) in {:.1} no-fault days \
+        "{title}: {} false alarm(s) in {:.1} no-fault days \
          (ARL lower 95 % bound {:.1} d), {} in the stressed run",
         r.false_alarms, r.nofault_days, r.arl_days_lower95, r.stress_false_alarms
     );
     for (label, t, s, c) in &r.false_alarm_list {
-        let _ = writeln!(
-            out,
-            "  false alarm: {label} at {t:.0} s: {s} {}",
-            c.as_str()
-        );
+        let _ = writeln!(out, "  false alarm: {label} at {t:.0} s: {s} {}", c);
     }
     let mut by: BTreeMap<&str, Vec<&FaultRun>> = BTreeMap::new();
     for f in &r.fault_runs {
@@ -158,10 +161,10 @@ pub fn format(r: &SensorCheckReport) -> String {
                     "{:.0} s {} {}{}{}",
                     a.delay_s,
                     a.sensor,
-                    a.check.as_str(),
+                    a.check,
                     f.last.as_ref().filter(|l| l.check != a.check).map_or(
                         String::new(),
-                        |l| format!(" -> {} at {:.0} s", l.check.as_str(), l.delay_s)
+                        |l| format!(" -> {} at {:.0} s", l.check, l.delay_s)
                     ),
                     if right || f.faulty.is_empty() {
                         ""

@@ -60,6 +60,25 @@ pub fn readings(meas: &Meas, names: &[String]) -> Vec<Option<f64>> {
         .collect()
 }
 
+/// The readings the drift-source estimator and the meter check use, from a `plant/meas`
+/// sample (as the twin uses it: an isolated sensor holds its last healthy reading).
+pub fn rig_sample(m: &Meas) -> cognitive::identify::RigSample {
+    cognitive::identify::RigSample {
+        seq: m.seq,
+        t_s: m.t_s,
+        p_pump_bar: m.p_pump_bar,
+        wells: m
+            .wells
+            .iter()
+            .map(|w| cognitive::identify::WellReading {
+                q_g_slpm: w.q_g_slpm,
+                q_l_lpm: w.q_l_lpm,
+                p_rh_bar: w.p_rh_bar,
+            })
+            .collect(),
+    }
+}
+
 /// A change of a sensor's health as `twin/cognitive` reports it.
 pub fn to_bus(ev: &SensorEvent) -> bus::msg::CognitiveEvent {
     match ev {
@@ -79,6 +98,54 @@ pub fn to_bus(ev: &SensorEvent) -> bus::msg::CognitiveEvent {
     }
 }
 
+/// `[cognitive.meter_check]` in the twin's config file.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MeterCheckSettings {
+    /// Check a well's output meters against its physics after the sequential test's alarm,
+    /// and isolate a biased or drifting one (needs the sensor check on: the isolation is its).
+    pub enabled: bool,
+    /// The check's settings (cognitive::meter_check).
+    pub check: cognitive::meter_check::MeterCheckConfig,
+}
+
+impl Default for MeterCheckSettings {
+    fn default() -> Self {
+        MeterCheckSettings {
+            enabled: true,
+            check: cognitive::meter_check::MeterCheckConfig::default(),
+        }
+    }
+}
+
+impl MeterCheckSettings {
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.check
+            .validate()
+            .map_err(|e| anyhow::anyhow!("cognitive.meter_check.check.{e}"))
+    }
+}
+
+/// A change of a meter's standing, as `twin/cognitive` reports it.
+pub fn meter_to_bus(ev: &cognitive::meter_check::MeterEvent) -> bus::msg::CognitiveEvent {
+    use cognitive::meter_check::MeterEvent;
+    match ev {
+        MeterEvent::Fault {
+            sensor,
+            check,
+            detail,
+            ..
+        } => bus::msg::CognitiveEvent::SensorFault {
+            sensor: sensor.clone(),
+            check: check.clone(),
+            detail: detail.clone(),
+        },
+        MeterEvent::Cleared { sensor, .. } => bus::msg::CognitiveEvent::SensorCleared {
+            sensor: sensor.clone(),
+        },
+    }
+}
+
 /// The twin's sensor check and isolation, sample by sample.
 #[derive(Debug)]
 pub struct SensorGuard {
@@ -86,6 +153,8 @@ pub struct SensorGuard {
     names: Vec<String>,
     last_good: Vec<Option<f64>>,
     run: Option<(String, u64)>,
+    /// Meters the meter check named (cognitive::meter_check), isolated as the check's own.
+    meters: Vec<String>,
 }
 
 impl SensorGuard {
@@ -98,15 +167,34 @@ impl SensorGuard {
             check,
             names,
             run: None,
+            meters: Vec::new(),
         })
+    }
+
+    /// Whether sensor `i` is isolated: the check holds it faulty, or the meter check named it.
+    fn is_isolated(&self, i: usize) -> bool {
+        self.check.fault(i).is_some() || self.meters.contains(&self.names[i])
     }
 
     /// The sensors isolated now.
     pub fn isolated(&self) -> Vec<String> {
         (0..self.names.len())
+            .filter(|&i| self.is_isolated(i))
+            .map(|i| self.names[i].clone())
+            .collect()
+    }
+
+    /// The sensors the model-free check holds faulty (the meter check leaves them alone).
+    pub fn check_isolated(&self) -> Vec<String> {
+        (0..self.names.len())
             .filter(|&i| self.check.fault(i).is_some())
             .map(|i| self.names[i].clone())
             .collect()
+    }
+
+    /// The meters the meter check names now: isolated from the next sample on.
+    pub fn set_meters(&mut self, named: Vec<String>) {
+        self.meters = named;
     }
 
     /// Check a sample as read; the sample as the twin uses it (each isolated sensor flagged
@@ -123,10 +211,11 @@ impl SensorGuard {
         let readings = readings(meas, &self.names);
         let events = self.check.update(meas.t_s, &readings);
         let mut used = meas.clone();
-        for (i, name) in self.names.iter().enumerate() {
-            if self.check.fault(i).is_none() {
-                if readings[i].is_some() {
-                    self.last_good[i] = readings[i];
+        for (i, reading) in readings.iter().enumerate() {
+            let name = &self.names[i];
+            if !self.is_isolated(i) {
+                if reading.is_some() {
+                    self.last_good[i] = *reading;
                 }
                 continue;
             }
@@ -226,5 +315,23 @@ mod tests {
             }
             e => panic!("{e:?}"),
         }
+    }
+
+    #[test]
+    fn a_meter_the_meter_check_names_is_isolated_and_held() {
+        let mut g = SensorGuard::new(SensorCheckConfig::default(), 3).unwrap();
+        let (used, _) = g.apply(&meas(0, 6.0));
+        assert!(!used.is_flagged("well2.q_l_lpm"));
+        g.set_meters(vec!["well2.q_l_lpm".into()]);
+        assert_eq!(g.isolated(), vec!["well2.q_l_lpm".to_string()]);
+        assert!(g.check_isolated().is_empty());
+        // Held at the last reading before the naming, and flagged missing.
+        let (used, _) = g.apply(&meas(1, 7.5));
+        assert!(used.is_flagged("well2.q_l_lpm"));
+        assert_eq!(used.value("well2.q_l_lpm"), Some(6.0));
+        g.set_meters(Vec::new());
+        let (used, _) = g.apply(&meas(2, 7.5));
+        assert!(!used.is_flagged("well2.q_l_lpm"));
+        assert_eq!(used.value("well2.q_l_lpm"), Some(7.5));
     }
 }

@@ -9,7 +9,7 @@ use bus::msg::{
     BusMessage, Cognitive, CognitiveEvent, DoeFocus, DoeRequest, Meas, Pred, RetrainData,
     RetrainRequest, Tracker, TrainerState, TrainerStatus,
 };
-use cognitive::identify::{Identifier, IdentifierConfig, RigSample, WellReading};
+use cognitive::identify::{Identifier, IdentifierConfig};
 use cognitive::node::{
     Action, CognitiveNode, Event, EventDetail, Input, NodeConfig, NodeState, RetrainMode, Sample,
 };
@@ -85,6 +85,10 @@ pub struct CognitionSettings {
     /// The model-free check of each sensor (issue #25 item 3): a sensor that froze, got
     /// noisy, spikes or drops out is isolated, and no process model is retrained for it.
     pub sensor_check: crate::sensor_health::SensorCheckSettings,
+    /// The meter check (issue #25 item 3): after the sequential test's alarm, a well's output
+    /// meter that alone leaves the physics (a bias, a drift) is isolated like a faulty sensor,
+    /// and the estimator's naming of that well's valve waits for its verdict.
+    pub meter_check: crate::sensor_health::MeterCheckSettings,
 }
 
 impl Default for CognitionSettings {
@@ -98,6 +102,7 @@ impl Default for CognitionSettings {
             lockstep_hold: false,
             sequential: crate::sequential::SequentialSettings::default(),
             sensor_check: crate::sensor_health::SensorCheckSettings::default(),
+            meter_check: crate::sensor_health::MeterCheckSettings::default(),
         }
     }
 }
@@ -141,6 +146,7 @@ impl CognitionSettings {
             .map_err(|e| anyhow::anyhow!("cognitive.identifier: {e}"))?;
         self.sequential.validate()?;
         self.sensor_check.validate()?;
+        self.meter_check.validate()?;
         let d = &self.doe;
         anyhow::ensure!(
             d.n_experiments >= 1,
@@ -189,6 +195,8 @@ pub struct Cognition {
     settings: CognitionSettings,
     node: CognitiveNode,
     ident: Option<Identifier>,
+    /// The meter check, on the readings as they came (None: off).
+    meter: Option<cognitive::meter_check::MeterCheck>,
     twin_run_id: String,
     /// The current run's recent samples, for process-data requests.
     history: VecDeque<Meas>,
@@ -221,9 +229,16 @@ impl Cognition {
         } else {
             None
         };
+        let meter = (settings.meter_check.enabled && settings.sensor_check.enabled)
+            .then(|| {
+                cognitive::meter_check::MeterCheck::new(settings.meter_check.check, &physics.plant)
+                    .map_err(|e| anyhow::anyhow!("meter check: {e}"))
+            })
+            .transpose()?;
         Ok(Self {
             node,
             ident,
+            meter,
             twin_run_id: twin_run_id.to_string(),
             history: VecDeque::new(),
             run_id: String::new(),
@@ -314,8 +329,18 @@ impl Cognition {
             self.history.pop_front();
         }
         let report = match &mut self.ident {
-            Some(id) => match id.update(&rig_sample(meas)) {
-                Ok(r) => Some(r),
+            Some(id) => match id.update(&crate::sensor_health::rig_sample(meas)) {
+                Ok(mut r) => {
+                    // A well whose meter the meter check is still weighing against the
+                    // process (or has named) is not named: a biased flow meter reads as a valve
+                    // that moved for the first samples, before the other output shows it did not.
+                    if let Some(m) = &self.meter {
+                        for w in r.wells.iter_mut().filter(|w| m.holds(w.well)) {
+                            w.identified = false;
+                        }
+                    }
+                    Some(r)
+                }
                 Err(e) => {
                     self.warn(&format!("drift-source estimator at seq {}: {e}", meas.seq));
                     None
@@ -338,6 +363,37 @@ impl Cognition {
         }
         out.cognitive = Some(self.message(events));
         out
+    }
+
+    /// One sample as read, before the sensor guard changed it (`sequential`: the targets whose
+    /// sequential test fired at it; `isolated`: the sensors the model-free check holds
+    /// faulty). The meter check's changes; call before [`Self::on_meas`] of the same sample,
+    /// whose estimator answer then waits for a verdict still pending.
+    pub fn on_raw(
+        &mut self,
+        raw: &Meas,
+        sequential: &[String],
+        isolated: &[String],
+    ) -> Vec<cognitive::meter_check::MeterEvent> {
+        let Some(m) = self.meter.as_mut() else {
+            return Vec::new();
+        };
+        match m.update(&crate::sensor_health::rig_sample(raw), sequential, isolated) {
+            Ok(ev) => ev,
+            Err(e) => {
+                m.gap();
+                self.warn(&format!("meter check at seq {}: {e}", raw.seq));
+                Vec::new()
+            }
+        }
+    }
+
+    /// The meters the meter check names now.
+    pub fn named_meters(&self) -> Vec<String> {
+        self.meter
+            .as_ref()
+            .map(cognitive::meter_check::MeterCheck::named)
+            .unwrap_or_default()
     }
 
     /// A trainer's status about one of this twin's requests.
@@ -629,20 +685,3 @@ impl Cognition {
 
 /// Samples whose pump pressure sets a DoE's focus (a minute at 1 Hz).
 const FOCUS_SAMPLES: usize = 60;
-
-fn rig_sample(m: &Meas) -> RigSample {
-    RigSample {
-        seq: m.seq,
-        t_s: m.t_s,
-        p_pump_bar: m.p_pump_bar,
-        wells: m
-            .wells
-            .iter()
-            .map(|w| WellReading {
-                q_g_slpm: w.q_g_slpm,
-                q_l_lpm: w.q_l_lpm,
-                p_rh_bar: w.p_rh_bar,
-            })
-            .collect(),
-    }
-}

@@ -779,7 +779,8 @@ fn run_typed<T: Real>(
         let meas = meas.into_sensors();
         // The sensor check sees the readings as they came; the twin works on the sample with
         // its isolated sensors flagged and held.
-        let (meas, sensor_events, isolated) = match guard.as_mut() {
+        let raw = meas.clone();
+        let (meas, sensor_events, mut isolated) = match guard.as_mut() {
             Some(g) => {
                 let (m, ev) = g.apply(&meas);
                 for e in &ev {
@@ -795,10 +796,29 @@ fn run_typed<T: Real>(
             pred_pub.put(pred).context("publishing twin/pred")?;
         }
         if let Some(c) = cog.as_mut() {
+            // The meter check reads the sample as it came; a meter it names is isolated by
+            // the guard from the next sample on, and counts as isolated now for the node.
+            let meter_events = match guard.as_mut() {
+                Some(g) => {
+                    let ev = c.on_raw(&raw, &out.sequential, &g.check_isolated());
+                    if !ev.is_empty() {
+                        for e in &ev {
+                            tracing::warn!("meter check: {e:?}");
+                        }
+                        g.set_meters(c.named_meters());
+                        isolated = g.isolated();
+                    }
+                    ev
+                }
+                None => Vec::new(),
+            };
             let mut o = c.on_meas(clock(), &meas, out.pred.as_ref(), &out.sequential);
             let isolated_now = sensor_events
                 .iter()
-                .any(|e| matches!(e, cognitive::sensor_check::SensorEvent::Fault { .. }));
+                .any(|e| matches!(e, cognitive::sensor_check::SensorEvent::Fault { .. }))
+                || meter_events
+                    .iter()
+                    .any(|e| matches!(e, cognitive::meter_check::MeterEvent::Fault { .. }));
             let dropped = if isolated_now {
                 c.on_sensor_isolated(clock(), &isolated)
             } else {
@@ -807,6 +827,8 @@ fn run_typed<T: Real>(
             if let Some(g) = o.cognitive.as_mut() {
                 g.events
                     .extend(sensor_events.iter().map(crate::sensor_health::to_bus));
+                g.events
+                    .extend(meter_events.iter().map(crate::sensor_health::meter_to_bus));
                 if !dropped.is_empty() {
                     g.events.extend(dropped);
                     c.restamp(g);

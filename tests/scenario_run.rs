@@ -651,6 +651,43 @@ fn a_noisy_sensor_is_isolated_and_its_drift_dropped() {
     );
 }
 
+/// A biased meter moves its reading's level, which the model-free check cannot tell from the
+/// process; against its well's physics it can (issue #25 item 3): well 1's flow meter reading
+/// +1 L/min (the fault library's sensor_bias, on a mismatched plant) read as well 1's valve
+/// opening within 6 s before the meter check; now the meter is named and isolated within
+/// 120 s, the estimator's naming of the valve waits for it, and nothing is retrained.
+#[test]
+fn a_biased_meter_is_isolated_not_read_as_a_valve() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ScenarioArgs {
+        duration: Some(1600.0),
+        site: "meterbias".into(),
+        drain_timeout: 20.0,
+        no_trainer: true,
+        no_figure: true,
+        ..ScenarioArgs::new("scenarios/faults/sensor_bias.toml", dir.path().join("run"))
+    };
+    let outcome = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let s = &outcome.scorecard;
+    assert_eq!(s.sensor_isolations.len(), 1, "{:?}", s.sensor_isolations);
+    let iso = &s.sensor_isolations[0];
+    assert_eq!(iso.sensor, "well1.q_l_lpm");
+    assert_eq!(iso.check, "bias");
+    let after = iso.after_fault_s.unwrap();
+    assert!(
+        after > 0.0 && after <= 120.0,
+        "isolated {after} s after the fault"
+    );
+    assert_eq!(s.retrain_requests, 0, "{s:?}");
+    let text = std::fs::read_to_string(dir.path().join("run/events.json")).unwrap();
+    let events: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let events = events["events"].as_array().unwrap();
+    assert!(
+        !events.iter().any(|e| e["kind"] == "source_identified"),
+        "a biased meter was read as a valve: {events:#?}"
+    );
+}
+
 /// A fault the estimator cannot name (the fault library's quick restriction in well 3's
 /// production choke, on a mismatched plant) is answered from the 400 samples since the drift
 /// instead of the paper's 5000 (issue #25 item 4): the band covers again within 600 s of the

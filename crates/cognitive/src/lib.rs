@@ -69,6 +69,7 @@
 pub mod cusum;
 pub mod error;
 pub mod identify;
+pub mod meter_check;
 pub mod model;
 pub mod node;
 pub mod sensor_check;
