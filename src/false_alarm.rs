@@ -214,6 +214,7 @@ pub fn run_once<T: twin_core::Real>(
     post: &Posterior<T>,
     run: &RunSpec,
     seq: Option<&SeqGrid>,
+    meter_probe_every_s: f64,
     progress: &AtomicU64,
 ) -> anyhow::Result<RunResult> {
     let t0 = std::time::Instant::now();
@@ -324,6 +325,13 @@ pub fn run_once<T: twin_core::Real>(
             .filter(|&i| sensor_check.fault(i).is_some())
             .map(|i| sensor_names[i].clone())
             .collect();
+        if run.fault.is_none()
+            && meter_probe_every_s > 0.0
+            && meas.t_s > 0.0
+            && (meas.t_s % meter_probe_every_s) < run.scenario.dt_s
+        {
+            fired.extend(out.targets.iter().cloned());
+        }
         let rig = crate::sensor_health::rig_sample(&meas);
         for ev in meter
             .update(&rig, &fired, &isolated)
@@ -703,6 +711,12 @@ pub struct BatchArgs {
     /// beside the band's and the CUSUM's.
     #[arg(long)]
     pub streams: bool,
+    /// Also arm the meter check every SECONDS of plant time in the no-fault and stressed
+    /// runs, as if the sequential test had fired on every output of every well: the check
+    /// acts only after the test's alarm, so without this its own false namings are never
+    /// tried on the no-fault runs (0: off).
+    #[arg(long, default_value_t = 0.0, value_name = "SECONDS")]
+    pub meter_probe_every: f64,
     /// The no-fault (and stressed) runs' plants differ from the twin's physics: each well's
     /// theta_top drawn in +-REL (a `[mismatch]` per run, seeded by it).
     #[arg(long, default_value_t = 0.0, value_name = "REL")]
@@ -756,6 +770,9 @@ pub struct BatchReport {
     /// The meter check (a bias or drift of one output against its well's physics, after the
     /// sequential test's alarm), its shipped settings, on every run.
     pub meter_check: crate::false_alarm_sensor::SensorCheckReport,
+    /// `--meter-probe-every`: the meter check was also armed this often in the no-fault and
+    /// stressed runs [s] (0: only by the test's alarms).
+    pub meter_probe_every_s: f64,
     /// The no-fault plants' `[mismatch]` spreads (theta_top, theta_res), if any.
     pub mismatch: Option<[f64; 2]>,
     pub wall_s: f64,
@@ -870,6 +887,7 @@ pub fn run_all<T: twin_core::Real>(
     post: &Posterior<T>,
     runs: &[RunSpec],
     seq: Option<&SeqGrid>,
+    meter_probe_every_s: f64,
 ) -> anyhow::Result<Vec<RunResult>> {
     let total: u64 = runs.iter().map(|r| r.scenario.n_samples()).sum();
     let bar = indicatif::ProgressBar::new(total);
@@ -896,7 +914,10 @@ pub fn run_all<T: twin_core::Real>(
                         if i >= runs.len() {
                             return Ok(mine);
                         }
-                        mine.push((i, run_once(post, &runs[i], seq, &progress)?));
+                        mine.push((
+                            i,
+                            run_once(post, &runs[i], seq, meter_probe_every_s, &progress)?,
+                        ));
                     }
                 })
             })
@@ -946,10 +967,16 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
     });
     let (results, spec) = if args.f32 {
         let p = Posterior::<f32>::from_bytes(&bytes)?;
-        (run_all(&p, &runs, grid.as_ref())?, p.spec)
+        (
+            run_all(&p, &runs, grid.as_ref(), args.meter_probe_every)?,
+            p.spec,
+        )
     } else {
         let p = Posterior::<f64>::from_bytes(&bytes)?;
-        (run_all(&p, &runs, grid.as_ref())?, p.spec)
+        (
+            run_all(&p, &runs, grid.as_ref(), args.meter_probe_every)?,
+            p.spec,
+        )
     };
     let sequential = grid
         .as_ref()
@@ -1041,6 +1068,7 @@ pub fn run_batch(args: &BatchArgs) -> anyhow::Result<(BatchReport, String)> {
             &crate::sensor_health::sensor_names(plant_sim::N_WELLS),
             |r| &r.meter_alarms,
         ),
+        meter_probe_every_s: args.meter_probe_every,
         mismatch: (args.mismatch_top > 0.0 || args.mismatch_res > 0.0)
             .then_some([args.mismatch_top, args.mismatch_res]),
         wall_s: t0.elapsed().as_secs_f64(),
@@ -1218,10 +1246,17 @@ pub fn format_report(r: &BatchReport) -> String {
         "sensor check (model-free, per sensor)",
         &r.sensor_check,
     ));
-    out.push_str(&crate::false_alarm_sensor::format(
-        "meter check (one output against its well's physics, after the sequential test's alarm)",
-        &r.meter_check,
-    ));
+    let title = if r.meter_probe_every_s > 0.0 {
+        format!(
+            "meter check (one output against its well's physics, after the sequential test's \
+             alarm; in the no-fault runs also armed every {:.0} s on every output)",
+            r.meter_probe_every_s
+        )
+    } else {
+        "meter check (one output against its well's physics, after the sequential test's alarm)"
+            .to_string()
+    };
+    out.push_str(&crate::false_alarm_sensor::format(&title, &r.meter_check));
     out
 }
 

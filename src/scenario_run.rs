@@ -135,6 +135,11 @@ pub struct ScenarioArgs {
     #[arg(long, value_name = "on|off", value_parser = parse_on_off, default_value = "on",
           action = clap::ArgAction::Set)]
     pub sensor_check: bool,
+    /// The twin's meter check (`[cognitive.meter_check]`, docs/DETECTION.md "A meter against
+    /// its well"): `off` runs the twin without it, to compare (it needs the sensor check on).
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off, default_value = "on",
+          action = clap::ArgAction::Set)]
+    pub meter_check: bool,
     /// Samples of process data before the first retraining on an unidentified drift
     /// (`data_wait_samples`) [default: the twin's, 400; a record's 400]; 5000 with
     /// `--refine-samples none` is the paper's wait.
@@ -205,6 +210,7 @@ impl ScenarioArgs {
             trainer_stage_delay_s: None,
             max_band_over_noise: None,
             sensor_check: true,
+            meter_check: true,
             data_wait_samples: None,
             refine_samples: None,
             common_cause_wells: None,
@@ -583,6 +589,7 @@ pub fn run_scenario(
         settings.cognitive.physics.clone_from(&physics);
         settings.cognitive.lockstep_hold = args.clock == Clock::Lockstep;
         settings.cognitive.sensor_check.enabled = args.sensor_check;
+        settings.cognitive.meter_check.enabled = args.meter_check;
         if let Some(n) = args.data_wait_samples {
             node.data_wait_samples = n;
         }

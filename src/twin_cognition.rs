@@ -197,6 +197,9 @@ pub struct Cognition {
     ident: Option<Identifier>,
     /// The meter check, on the readings as they came (None: off).
     meter: Option<cognitive::meter_check::MeterCheck>,
+    /// Targets of a drift the node raised since the last sample (the band's count as well as
+    /// the sequential test): the meter check is armed by them on the next sample.
+    drift_targets: Vec<String>,
     twin_run_id: String,
     /// The current run's recent samples, for process-data requests.
     history: VecDeque<Meas>,
@@ -239,6 +242,7 @@ impl Cognition {
             node,
             ident,
             meter,
+            drift_targets: Vec::new(),
             twin_run_id: twin_run_id.to_string(),
             history: VecDeque::new(),
             run_id: String::new(),
@@ -378,7 +382,9 @@ impl Cognition {
         let Some(m) = self.meter.as_mut() else {
             return Vec::new();
         };
-        match m.update(&crate::sensor_health::rig_sample(raw), sequential, isolated) {
+        let mut fired = std::mem::take(&mut self.drift_targets);
+        fired.extend(sequential.iter().cloned());
+        match m.update(&crate::sensor_health::rig_sample(raw), &fired, isolated) {
             Ok(ev) => ev,
             Err(e) => {
                 m.gap();
@@ -500,6 +506,10 @@ impl Cognition {
         };
         for e in &step.events {
             events.extend(self.bus_events(e));
+            if let Some(EventDetail::Drift { fired }) = &e.detail {
+                self.drift_targets
+                    .extend(fired.iter().map(|t| t.target.clone()));
+            }
         }
         for a in step.actions {
             match a {
