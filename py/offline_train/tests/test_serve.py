@@ -429,8 +429,49 @@ def test_config_errors_name_the_field(tmp_path: Path) -> None:
         p.write_text(f"[band]\nmax_noise_over_typical = {bad}\n")
         with pytest.raises(ValueError, match=r"band.max_noise_over_typical must be 0 \(off\) or a finite number >= 1"):
             serve.load_config(p)
+    p.write_text("[band]\ncalibration_confidence = 1.0\n")
+    with pytest.raises(ValueError, match=r"band.calibration_confidence must be in \[0, 1\), got 1.0"):
+        serve.load_config(p)
     with pytest.raises(FileNotFoundError, match=r"online_nope\.toml"):
         serve.load_config("nope")
+
+
+def test_the_tolerance_level_covers_with_its_confidence_and_shrinks_with_the_rows() -> None:
+    """A band calibrated on n rows at :func:`serve.tolerance_level` reaches its level on fresh
+    data in about ``confidence`` of the draws; calibrated on the rows' own level, in about half.
+    Recomputed here by drawing Gaussian residuals, calibrating a symmetric band on n of them
+    and measuring its true coverage exactly (the normal CDF)."""
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(5)
+    level, conf, trials = 0.8, 0.9, 2000
+    for n in (190, 760):
+        lv = serve.tolerance_level(level, n, conf)
+        assert level < lv < 1
+        hits_tol = hits_plain = 0
+        for _ in range(trials):
+            r = np.sort(np.abs(rng.standard_normal(n)))
+            # The smallest half-width that leaves at most floor(n (1 - lv)) rows outside.
+            for lvl, counter in ((lv, "tol"), (level, "plain")):
+                half = r[int(np.ceil(lvl * n)) - 1]
+                covered = 2 * norm.cdf(half) - 1 >= level
+                if counter == "tol":
+                    hits_tol += covered
+                else:
+                    hits_plain += covered
+        assert abs(hits_tol / trials - conf) < 0.04, (n, hits_tol / trials)
+        assert hits_plain / trials < 0.65, (n, hits_plain / trials)
+    # The allowance shrinks as the rows grow, and vanishes when asked for none.
+    wide, narrow = serve.tolerance_level(level, 190, conf), serve.tolerance_level(level, 760, conf)
+    assert wide > narrow > level
+    assert serve.tolerance_level(level, 190, 0.0) == level
+    # Too few rows for a 99 % level at 90 % confidence: every row inside, never a level of 1
+    # (which the calibration cannot reach), and never below the level asked for.
+    top = serve.tolerance_level(0.99, 190, conf)
+    assert 1 - 1 / 190 < top < 1
+    assert serve.tolerance_level(0.999, 20_000, conf) > 0.999
+    for n in range(1, 3000, 7):
+        assert serve.tolerance_level(0.99, n, conf) < 1, n
 
 
 @pytest.fixture(scope="module")

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.stats
 import torch
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
@@ -89,6 +90,12 @@ class OnlineBandConfig:
     pressure the plant runs at) rather than on all of them: the band is a statement about the
     plant where it runs, and a design's far corner (a well at full opening and 3.9 bar, whose
     one-step error is 20-70 times the rest) otherwise sets one width for everywhere (issue #31)."""
+    calibration_confidence: float = 0.9
+    """noise_std is calibrated so that the band's coverage reaches its level with this
+    probability given how few calibration rows there are (a binomial tolerance bound,
+    :func:`tolerance_level`), not merely on these rows: a retraining on little data gets a
+    wider band, which narrows as the rows grow. 0: the empirical level (the band covers these
+    rows, and nothing is said of the next ones)."""
     max_noise_over_typical: float = 4.0
     """The acceptance check: a network whose calibrated noise_std is more than this many times
     the typical one-step error of its calibration data (the median over experiments of each
@@ -164,6 +171,10 @@ class OnlineConfig:
             raise ValueError(f"{where}: freerun.hold_share must be in (0, 1), got {fr.hold_share}")
         if self.process.block_samples < 20:
             raise ValueError(f"{where}: process.block_samples must be >= 20, got {self.process.block_samples}")
+        if not 0 <= self.band.calibration_confidence < 1:
+            raise ValueError(
+                f"{where}: band.calibration_confidence must be in [0, 1), got {self.band.calibration_confidence}"
+            )
         if not 0 <= self.band.target_coverage < 1:
             raise ValueError(f"{where}: band.target_coverage must be in [0, 1), got {self.band.target_coverage}")
         m = self.band.max_noise_over_typical
@@ -512,6 +523,31 @@ def calibration_level(target: float, noise_k: float, levels: dict[str, float], n
     return usable[-1]
 
 
+def tolerance_level(level: float, n: int, confidence: float) -> float:
+    """The coverage to calibrate at on ``n`` rows so that the band's true coverage is at least
+    ``level`` with probability ``confidence``.
+
+    Calibrating to cover ``level`` of the rows themselves leaves the true coverage below it
+    about half the time, and by more the fewer rows there are. If the band may leave at most
+    ``e`` of the ``n`` rows outside, a band whose true miscoverage is ``1 - level`` would have
+    passed with probability ``P(Binomial(n, 1 - level) <= e)``; the largest ``e`` for which
+    that is at most ``1 - confidence`` gives the level ``1 - e / n``. For a 0.8 level this is
+    0.84 on 190 rows (one 200-sample block) and 0.82 on 760: the allowance shrinks as
+    ``1/sqrt(n)``. The rows are taken as independent (one-step residuals nearly are).
+
+    Where no row may be left outside (too few rows for the level and the confidence), the level
+    is that band's: every row inside (``1 - 1/(2 n)``, which the calibration's bisection
+    reaches only by covering all of them).
+    """
+    if confidence <= 0 or n <= 0:
+        return level
+    p = 1.0 - level
+    e = int(scipy.stats.binom.ppf(1.0 - confidence, n, p))
+    while e >= 0 and scipy.stats.binom.cdf(e, n, p) > 1.0 - confidence:
+        e -= 1
+    return max(level, 1.0 - max(e, 0.5) / n)
+
+
 @dataclass
 class Finetuned:
     """A network after the one-step fine-tune (:func:`finetune_net`), before :func:`sample_net`."""
@@ -701,9 +737,10 @@ def sample_net(
             cal_note += f" (only {int(sub.sum())} rows in the {n_sub} focused ones)"
     p_cal, y_cal = preds[:, cal], y_va_raw[cal]
     level, level_k = calibration_level(target_coverage, band_spec.noise_k, levels or {}, len(y_cal))
+    level_cal = tolerance_level(level, len(y_cal), cfg.band.calibration_confidence)
     if level_k > 0:
         try:
-            k_rel = bandmod.calibrate_noise_k([p_cal], [y_cal], [sigma_phys], level, band_spec.kind)
+            k_rel = bandmod.calibrate_noise_k([p_cal], [y_cal], [sigma_phys], level_cal, band_spec.kind)
         except RuntimeError as e:
             raise RuntimeError(f"{spec.name}: noise_std calibration: {e}") from e
         noise_std = max(k_rel * sigma_phys / level_k, 1e-3 * sigma_phys)
@@ -738,6 +775,8 @@ def sample_net(
         "val_coverage": bandmod.coverage(y_va_raw, lo, hi),
         "val_coverage_calibrated_on": bandmod.coverage(y_cal, lo[cal], hi[cal]),
         "calibration_level": level,
+        "calibration_level_with_allowance": level_cal,
+        "calibration_rows": len(y_cal),
         "calibrated_on": cal_note,
         "typical_error": typical,
         "noise_over_typical": ratio,
