@@ -747,9 +747,16 @@ def test_noise_std_is_recalibrated_at_a_level_the_validation_rows_can_estimate()
     assert serve.calibration_level(0.999, 2.6, levels, 2000) == (0.99, 1.9)
     assert serve.calibration_level(0.999, 2.6, levels, 4000) == (0.995, 2.1)
     assert serve.calibration_level(0.999, 2.6, levels, 3999) == (0.99, 1.9)
-    # No recorded levels, or none usable: the target (the old behaviour).
-    assert serve.calibration_level(0.999, 2.6, {}, 1000) == (0.999, 2.6)
-    assert serve.calibration_level(0.999, 2.6, levels, 100) == (0.999, 2.6)
+    # No recorded level usable: the level the rows can estimate, noise_k scaled by the
+    # Gaussian tail ratio (recomputed here from the normal quantiles).
+    from scipy.stats import norm
+
+    for lv_map, n in (({}, 1000), (levels, 100), ({}, 196)):
+        level, k = serve.calibration_level(0.999, 2.6, lv_map, n)
+        assert level == pytest.approx(1 - 20 / n)
+        assert k == pytest.approx(2.6 * norm.ppf((1 + level) / 2) / norm.ppf(0.9995))
+    # Fewer rows than two estimable exceedances' worth: the target (nothing to extrapolate from).
+    assert serve.calibration_level(0.999, 2.6, {}, 30) == (0.999, 2.6)
 
 
 def test_a_band_far_wider_than_its_data_is_refused_and_the_focus_calibrates_where_the_plant_runs(

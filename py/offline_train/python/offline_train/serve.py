@@ -510,17 +510,28 @@ def calibration_level(target: float, noise_k: float, levels: dict[str, float], n
     so that that level's noise_k covers its share, and the file's noise_k (the target's)
     then widens it as it did for the parent. A process-data request of 5000 samples has 1000
     validation rows, too few for a 99.9 % level.
+
+    Where the parent recorded no usable level, the level the rows can estimate
+    (``1 - MIN_EXCEEDANCES / n_val``), with noise_k scaled by the Gaussian tail ratio: the
+    fast answer's one 200-sample validation block cannot estimate a 99.5 % quantile, and a band
+    set by its largest residual would not widen when it has less data, nor narrow when it has
+    more.
     """
-    if n_val * (1 - target) >= MIN_EXCEEDANCES or not levels:
+    if n_val * (1 - target) >= MIN_EXCEEDANCES or n_val < 2 * MIN_EXCEEDANCES:
         return target, noise_k
     usable = sorted(
         (float(lv), float(k))
         for lv, k in levels.items()
         if k is not None and n_val * (1 - float(lv)) >= MIN_EXCEEDANCES
     )
-    if not usable:
-        return target, noise_k
-    return usable[-1]
+    if usable:
+        return usable[-1]
+    level = 1.0 - MIN_EXCEEDANCES / n_val
+
+    def z(lv: float) -> float:
+        return float(scipy.stats.norm.ppf(0.5 * (1.0 + lv)))
+
+    return level, noise_k * z(level) / z(target)
 
 
 def tolerance_level(level: float, n: int, confidence: float) -> float:
