@@ -550,24 +550,41 @@ fn a_record_run_collects_enough_process_data_for_the_trainer() {
     );
 }
 
+/// A sensor-fault file of the library through the whole loop without a trainer (a
+/// retraining would show as a request), 1600 s of it: the run's folder and outcome.
+fn sensor_fault_run(
+    file: &str,
+    site: &str,
+    optimizer: Option<bool>,
+) -> (
+    tempfile::TempDir,
+    gaslift_twin::scenario_run::ScenarioOutcome,
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ScenarioArgs {
+        duration: Some(1600.0),
+        site: site.into(),
+        drain_timeout: 20.0,
+        no_trainer: true,
+        no_figure: true,
+        optimizer,
+        ..ScenarioArgs::new(file, dir.path().join("run"))
+    };
+    let outcome = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    (dir, outcome)
+}
+
 /// A sensor fault is the instrument's, not the process's (issue #25 item 3): well 2's frozen
 /// liquid-flow meter (the fault library's sensor_stuck, on a mismatched plant) is isolated by
 /// the twin's sensor check within 120 s, with an event that names it, and no process model is
 /// retrained; the optimiser keeps deciding.
 #[test]
 fn a_frozen_meter_is_isolated_and_retrains_nothing() {
-    let dir = tempfile::tempdir().unwrap();
-    let args = ScenarioArgs {
-        duration: Some(1600.0),
-        site: "sensorcheck".into(),
-        drain_timeout: 20.0,
-        // A retraining would need the trainer: its absence would show as a request.
-        no_trainer: true,
-        no_figure: true,
-        optimizer: Some(true),
-        ..ScenarioArgs::new("scenarios/faults/sensor_stuck.toml", dir.path().join("run"))
-    };
-    let outcome = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let (dir, outcome) = sensor_fault_run(
+        "scenarios/faults/sensor_stuck.toml",
+        "sensorcheck",
+        Some(true),
+    );
     let s = &outcome.scorecard;
     assert_eq!(s.fault_t_s, Some(1200.0));
     assert_eq!(s.sensor_isolations.len(), 1, "{:?}", s.sensor_isolations);
@@ -610,16 +627,8 @@ fn a_frozen_meter_is_isolated_and_retrains_nothing() {
 /// no process data for it.
 #[test]
 fn a_noisy_sensor_is_isolated_and_its_drift_dropped() {
-    let dir = tempfile::tempdir().unwrap();
-    let args = ScenarioArgs {
-        duration: Some(1600.0),
-        site: "sensornoise".into(),
-        drain_timeout: 20.0,
-        no_trainer: true,
-        no_figure: true,
-        ..ScenarioArgs::new("scenarios/faults/sensor_noise.toml", dir.path().join("run"))
-    };
-    let outcome = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let (dir, outcome) =
+        sensor_fault_run("scenarios/faults/sensor_noise.toml", "sensornoise", None);
     let s = &outcome.scorecard;
     let iso = s.sensor_isolations.first().expect("an isolation");
     assert_eq!(iso.sensor, "well1.p_rh_bar");
@@ -658,16 +667,7 @@ fn a_noisy_sensor_is_isolated_and_its_drift_dropped() {
 /// 120 s, the estimator's naming of the valve waits for it, and nothing is retrained.
 #[test]
 fn a_biased_meter_is_isolated_not_read_as_a_valve() {
-    let dir = tempfile::tempdir().unwrap();
-    let args = ScenarioArgs {
-        duration: Some(1600.0),
-        site: "meterbias".into(),
-        drain_timeout: 20.0,
-        no_trainer: true,
-        no_figure: true,
-        ..ScenarioArgs::new("scenarios/faults/sensor_bias.toml", dir.path().join("run"))
-    };
-    let outcome = run_scenario(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    let (dir, outcome) = sensor_fault_run("scenarios/faults/sensor_bias.toml", "meterbias", None);
     let s = &outcome.scorecard;
     assert_eq!(s.sensor_isolations.len(), 1, "{:?}", s.sensor_isolations);
     let iso = &s.sensor_isolations[0];
