@@ -764,7 +764,7 @@ mod tests {
     use crate::model::NOMINAL_V_O;
 
     /// A three-well rig through the model, with seeded Gaussian sensor noise (0.2 L/min,
-    /// 2 mbar) and a fault `f(seq, well, v_o, y)` applied to the truth or the reading.
+    /// 2 mbar) and a fault `f(seq, well, v_o, y)` applied to the rig or to its reading.
     struct Rig {
         models: Vec<WellModel>,
         x: Vec<[f64; 2]>,
