@@ -550,6 +550,13 @@ fn a_record_run_collects_enough_process_data_for_the_trainer() {
     );
 }
 
+/// The events of a run (`events.json`), as written.
+fn run_events(run: &std::path::Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(run.join("events.json")).unwrap();
+    let events: serde_json::Value = serde_json::from_str(&text).unwrap();
+    events["events"].as_array().unwrap().clone()
+}
+
 /// A sensor-fault file of the library through the whole loop without a trainer (a
 /// retraining would show as a request), 1600 s of it: the run's folder and outcome.
 fn sensor_fault_run(
@@ -638,9 +645,7 @@ fn a_noisy_sensor_is_isolated_and_its_drift_dropped() {
         "isolated {after} s after the fault"
     );
     assert_eq!(s.retrain_requests, 0, "{s:?}");
-    let text = std::fs::read_to_string(dir.path().join("run/events.json")).unwrap();
-    let events: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let events = events["events"].as_array().unwrap();
+    let events = run_events(&dir.path().join("run"));
     assert!(
         !events.iter().any(|e| e["text"]
             .as_str()
@@ -679,9 +684,7 @@ fn a_biased_meter_is_isolated_not_read_as_a_valve() {
         "isolated {after} s after the fault"
     );
     assert_eq!(s.retrain_requests, 0, "{s:?}");
-    let text = std::fs::read_to_string(dir.path().join("run/events.json")).unwrap();
-    let events: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let events = events["events"].as_array().unwrap();
+    let events = run_events(&dir.path().join("run"));
     assert!(
         !events.iter().any(|e| e["kind"] == "source_identified"),
         "a biased meter was read as a valve: {events:#?}"
@@ -716,9 +719,7 @@ fn an_unnamed_fault_is_answered_from_400_samples_within_600_s() {
     assert!(delay <= 20.0, "detected {delay} s after the fault");
     assert_eq!(c.false_triggers, 0);
     assert!(c.identified.is_none(), "{:?}", c.identified);
-    let text = std::fs::read_to_string(dir.path().join("run/events.json")).unwrap();
-    let events: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let events = events["events"].as_array().unwrap();
+    let events = run_events(&dir.path().join("run"));
     let swapped = events
         .iter()
         .filter_map(|e| e["text"].as_str())
