@@ -11,6 +11,9 @@
 //! - [`PyPosterior`] (`Posterior` in Python): twin_core's posterior loader and batched
 //!   ensemble evaluator, for parity tests against torch and offline analysis.
 //! - [`push_posterior`]: the bus crate's client for the twin's `twin/posterior` queryable.
+//! - [`allocate_field`], [`synthetic_field`]: the field_alloc crate's lift-gas allocation of
+//!   a field (JSON in and out), for scripts/bench_field_alloc.py and its tests against scipy
+//!   and HiGHS.
 //!
 //! Every error from Rust is raised as `offline_train._native.NativeError` carrying the Rust
 //! error's message (it names the field, tensor or experiment and the problem); a push the twin
@@ -403,6 +406,36 @@ fn push_posterior(
     }
 }
 
+/// The field decision of a problem (field_alloc's `Problem` as JSON) as JSON: the
+/// allocation, ranked moves, active limits with shadow prices. A bad problem raises
+/// NativeError naming the field.
+#[pyfunction]
+fn allocate_field(py: Python<'_>, problem_json: &str) -> PyResult<String> {
+    let problem: field_alloc::Problem = serde_json::from_str(problem_json).map_err(err)?;
+    let decision = py.detach(|| field_alloc::decide(&problem)).map_err(err)?;
+    serde_json::to_string(&decision).map_err(err)
+}
+
+/// A synthetic field's problem as JSON (field_alloc::synthetic, seeded).
+#[pyfunction]
+#[pyo3(signature = (wells, plants, seed, compressor_share = 0.0, shut_in_share = 0.0))]
+fn synthetic_field(
+    wells: usize,
+    plants: usize,
+    seed: u64,
+    compressor_share: f64,
+    shut_in_share: f64,
+) -> PyResult<String> {
+    let spec = field_alloc::synthetic::Spec {
+        wells,
+        plants,
+        compressor_share,
+        shut_in_share,
+        seed,
+    };
+    serde_json::to_string(&field_alloc::synthetic::field(&spec)).map_err(err)
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("NativeError", m.py().get_type::<NativeError>())?;
@@ -412,6 +445,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(simulate_inputs, m)?)?;
     m.add_function(wrap_pyfunction!(normalize_physics, m)?)?;
     m.add_function(wrap_pyfunction!(interval_score, m)?)?;
+    m.add_function(wrap_pyfunction!(allocate_field, m)?)?;
+    m.add_function(wrap_pyfunction!(synthetic_field, m)?)?;
     m.add_class::<PyPosterior>()?;
     Ok(())
 }

@@ -55,6 +55,19 @@ def simulate_inputs(
 def normalize_physics(text: str) -> str:
     """A physics file parsed and validated by plant_sim, every field written out."""
 
+def allocate_field(problem_json: str) -> str:
+    """field_alloc's decision (JSON) for a field problem (JSON): allocation, ranked moves,
+    active limits and their shadow prices."""
+
+def synthetic_field(
+    wells: int,
+    plants: int,
+    seed: int,
+    compressor_share: float = 0.0,
+    shut_in_share: float = 0.0,
+) -> str:
+    """A seeded synthetic field problem (JSON) with curves of the rig's size and shape."""
+
 class Posterior:
     @staticmethod
     def from_file(path: str | PathLike[str]) -> Posterior: ...
