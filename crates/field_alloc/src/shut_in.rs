@@ -3,10 +3,11 @@
 //!
 //! With the choice to shut a well in, the problem is a knapsack with concave items (NP-hard
 //! as such: a well whose minimum gas is its maximum is a knapsack item). The search starts
-//! with every well producing (and again with every optional well shut in), estimates each flip's gain from the limits' prices (a well's
-//! value less the gas it frees at its plant's price, or the reverse), and re-solves the
-//! best-looking flips exactly, keeping one only if the objective rises. The answer is a
-//! local optimum of one flip. Any prices give an upper bound (weak duality): the sum over
+//! with every well producing (and again with every optional well shut in), estimates each
+//! flip's gain from the limits' prices (a well's value less the gas it frees at its plant's
+//! price, or the reverse), and re-solves exactly: first all the flips that look good at
+//! once (then half of them, and so on), then the best-looking ones one by one, keeping a
+//! change only if the objective rises. The answer is a local optimum of one flip. Any prices give an upper bound (weak duality): the sum over
 //! wells of their best value less priced gas, on or off, plus the priced limits. The gap
 //! between the two is reported; the benchmark (scripts/bench_field_alloc.py) measures it
 //! against HiGHS's branch and bound on the same problems.
@@ -124,7 +125,37 @@ fn climb(
         // The estimates are first-order: a flip that looks slightly bad may still gain, so
         // the best few are tried whatever their sign.
         est.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        // Many flips that each look good (from every optional well shut in, most of them
+        // are) are tried together first, then half as many, so that a field of a thousand
+        // wells does not climb one flip per round; a batch is kept only if it gains.
+        let positive = est.iter().take_while(|e| e.0 > 0.0).count();
+        let mut batch = positive;
         let mut kept = false;
+        while batch > 1 && !kept {
+            for &(_, i) in &est[..batch] {
+                prep.on[i] = !prep.on[i];
+            }
+            solves += 1;
+            if prep.check_feasible().is_ok() {
+                let t = prep.fill(None);
+                let a = prep.allocation(&t);
+                if a.objective > best.objective + 1e-12 * best.objective.abs().max(1.0) {
+                    best = a;
+                    take = t;
+                    flips += batch;
+                    kept = true;
+                }
+            }
+            if !kept {
+                for &(_, i) in &est[..batch] {
+                    prep.on[i] = !prep.on[i];
+                }
+                batch /= 2;
+            }
+        }
+        if kept {
+            continue;
+        }
         for &(_, i) in est.iter().take(CANDIDATES_PER_ROUND) {
             prep.on[i] = !prep.on[i];
             solves += 1;

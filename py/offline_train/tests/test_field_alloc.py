@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 from offline_train import _native
-from offline_train.field_reference import Segments, field, highs_lp, highs_milp
+from offline_train.field_reference import Segments, field, highs_lp, highs_milp, shut_in_field
 
 
 def decide(p: dict) -> dict:
@@ -82,15 +82,7 @@ def test_equal_slope_reaches_the_highs_optimum_and_prices_its_limits(n: int) -> 
 
 
 def test_the_shut_in_search_is_within_its_bound_of_the_milp() -> None:
-    p = field(40, seed=3, shut_in_share=0.5)
-    # Make shutting in worth it: the optional wells' liquid is worth little (a high water
-    # cut), gas costs, and one plant is short of it.
-    for w in p["wells"]:
-        if w["may_shut_in"]:
-            w["weight"] = 1.0
-    for pl in p["plants"]:
-        pl["gas_cost_per_slpm"] = 4.0
-    p["plants"][0]["gas_limit_slpm"] *= 0.5
+    p = shut_in_field(40, seed=3)
     d = decide(p)
     assert d["method"] == "shut_in_search"
     j, plant, _ = recomputed(p, d)

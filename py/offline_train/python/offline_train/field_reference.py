@@ -41,6 +41,21 @@ def field(n: int, seed: int, shut_in_share: float) -> dict:
     return p
 
 
+def shut_in_field(n: int, seed: int) -> dict:
+    """A field where shutting wells in pays: half the wells may be shut in and their liquid
+    is worth little (a high water cut, 1-3 per L/min against the others' 10-30), gas costs 4
+    per sL/min, and the first plant has half its gas."""
+    p = field(n, seed, 0.5)
+    rng = np.random.default_rng(seed)
+    for w in p["wells"]:
+        if w["may_shut_in"]:
+            w["weight"] = float(rng.uniform(1.0, 3.0))
+    for pl in p["plants"]:
+        pl["gas_cost_per_slpm"] = 4.0
+    p["plants"][0]["gas_limit_slpm"] *= 0.5
+    return p
+
+
 class Segments:
     """The problem as HiGHS sees it: each open well's segments between its bounds."""
 
@@ -163,8 +178,9 @@ def highs_milp(s: Segments, time_limit_s: float) -> tuple[float, float, float]:
     return fixed_value - r.fun, bound, ms
 
 
-def slsqp(p: dict, maxiter: int) -> tuple[float, float]:
-    """SLSQP on the same curves from the present gas: objective, time [ms]."""
+def slsqp(p: dict, maxiter: int) -> tuple[float, float, float]:
+    """SLSQP on the same curves from the present gas: objective, the most any gas limit is
+    exceeded by [sL/min] (an iterate SLSQP stopped at need not be feasible), time [ms]."""
     wells = p["wells"]
     open_ = [i for i, w in enumerate(wells) if w.get("status", "open") == "open"]
     locked = [i for i in range(len(wells)) if i not in open_]
@@ -208,11 +224,10 @@ def slsqp(p: dict, maxiter: int) -> tuple[float, float]:
     )
     ms = (time.perf_counter() - t) * 1e3
     u = np.clip(r.x, lo, hi)
-    # Infeasible iterates are not answers: scale the open wells back into every limit.
     value = -f(u) + sum(
         wells[i]["weight"]
         * np.interp(wells[i]["current_q_g_slpm"], wells[i]["curve"]["q_g_slpm"], wells[i]["curve"]["q_l_lpm"])
         for i in locked
     )
     viol = max((-c["fun"](u) for c in cons), default=0.0)
-    return (value if viol <= 1e-6 else np.nan), ms
+    return value, max(viol, 0.0), ms
