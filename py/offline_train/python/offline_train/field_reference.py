@@ -66,10 +66,10 @@ class Segments:
         self.base_value = np.zeros(len(p["wells"]))
         for i, w in enumerate(p["wells"]):
             x = np.asarray(w["curve"]["q_g_slpm"])
-            cost = p["plants"][w["plant"]]["gas_cost_per_slpm"]
+            cost = p["plants"][w["plant"]].get("gas_cost_per_slpm", 0.0)
 
             def value(q: np.ndarray, w=w, x=x, cost=cost) -> np.ndarray:
-                return w["weight"] * np.interp(q, x, w["curve"]["q_l_lpm"]) - cost * q
+                return w.get("weight", 1.0) * np.interp(q, x, w["curve"]["q_l_lpm"]) - cost * q
 
             if w.get("status", "open") == "locked":
                 self.base[i] = w["current_q_g_slpm"]
@@ -95,7 +95,7 @@ class Segments:
             names.append(f"plant {pl['name']}")
             members.append([i for i, w in enumerate(p["wells"]) if w["plant"] == k])
             limits.append(pl["gas_limit_slpm"])
-        for c, comp in enumerate(p["compressors"]):
+        for c, comp in enumerate(p.get("compressors", [])):
             ks = {k for k, pl in enumerate(p["plants"]) if pl.get("compressor") == c}
             names.append(f"compressor {comp['name']}")
             members.append([i for i, w in enumerate(p["wells"]) if w["plant"] in ks])
