@@ -23,7 +23,10 @@ allocation against u0, and both objectives on the same model. HiGHS's LP on the 
 is the cross-check of the solver. DRTO_results_trial_2 is left out: its u0 is the first move
 of a dynamic optimisation, not a steady-state optimum.
 
-    .venv/bin/python scripts/published_allocation.py [--records ...] [--every K]
+    .venv/bin/python scripts/published_allocation.py [--records ...] [--every K] [--figure F]
+
+`--figure F` writes a PNG: per record, the published u0 and field_alloc's allocation of each
+well over the record's solves, and the objective difference on the same model.
 """
 
 from __future__ import annotations
@@ -198,15 +201,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--records", nargs="+", default=RECORDS)
     ap.add_argument("--every", type=int, default=1, help="every K-th logged solve")
+    ap.add_argument("--figure", type=Path, help="write the comparison as a PNG here")
     args = ap.parse_args()
     print(
         f"{'record':<24} {'solves':>6} {'model err %':>11} {'max':>6} "
         f"{'|u-u0| med':>10} {'max':>6} {'gain over u0 %':>14} {'min':>7} {'max':>7}"
     )
     everything = []
+    per_record = {}
     for name in args.records:
         ss = solves(name, args.every)
         everything += ss
+        per_record[name] = ss
         s = summary(ss)
         print(
             f"{name:<24} {s['solves']:>6} {100 * s['model_q_l_rel_err_mean']:>11.2f} "
@@ -215,6 +221,60 @@ def main() -> None:
             f"{s['gain_over_u0_pct_min']:>7.4f} {s['gain_over_u0_pct_max']:>7.4f}"
         )
     print(json.dumps(summary(everything), indent=1))
+    if args.figure:
+        figure(per_record, args.figure)
+        print(f"wrote {args.figure}")
+
+
+def figure(per_record: dict[str, list[Solve]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(
+        2,
+        len(per_record),
+        figsize=(4.2 * len(per_record), 6),
+        sharex=True,
+        squeeze=False,
+    )
+    for c, (name, ss) in enumerate(per_record.items()):
+        t = np.asarray([10.0 * s.column for s in ss])
+        ax = axes[0, c]
+        for i, color in enumerate(("C0", "C1", "C2")):
+            ax.plot(
+                t,
+                [s.u0[i] for s in ss],
+                color=color,
+                lw=2.5,
+                alpha=0.4,
+                label=f"well {i + 1}: published u0",
+            )
+            ax.plot(
+                t,
+                [s.u[i] for s in ss],
+                color=color,
+                lw=1,
+                ls="--",
+                label=f"well {i + 1}: field_alloc",
+            )
+        ax.set_title(name.replace("_results", ""), fontsize=10)
+        ax.set_ylabel("Q_g [sL/min]")
+        ax = axes[1, c]
+        ax.plot(
+            t, [100 * (s.objective / s.objective_at_u0 - 1) for s in ss], "k.", ms=3
+        )
+        ax.axhline(0, color="0.6", lw=0.8)
+        ax.set_ylabel("objective, field_alloc vs u0 [%]")
+        ax.set_xlabel("record time [s]")
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    fig.suptitle(
+        "Matias et al. (2022) rig RTO: published optimum vs field_alloc on the same model",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
 
 
 if __name__ == "__main__":
