@@ -129,25 +129,36 @@ fn describe(
     let (plant_used, comp_used) = p.gas_used(&a.q_g_slpm, &a.on);
     let mut active = Vec::new();
     let tight = |used: f64, lim: f64| used >= lim - 1e-9 * lim.max(1.0);
-    for (k, c) in p.compressors.iter().enumerate() {
-        if tight(comp_used[k], c.gas_limit_slpm) {
+    let limits = p
+        .compressors
+        .iter()
+        .enumerate()
+        .map(|(k, c)| {
+            (
+                "compressor_gas_limit",
+                &c.name,
+                c.gas_limit_slpm,
+                comp_used[k],
+                Limit::Compressor(k),
+            )
+        })
+        .chain(p.plants.iter().enumerate().map(|(k, pl)| {
+            (
+                "plant_gas_limit",
+                &pl.name,
+                pl.gas_limit_slpm,
+                plant_used[k],
+                Limit::Plant(k),
+            )
+        }));
+    for (kind, name, limit_slpm, used, limit) in limits {
+        if tight(used, limit_slpm) {
             active.push(Active {
-                kind: "compressor_gas_limit",
-                name: c.name.clone(),
-                limit_slpm: c.gas_limit_slpm,
-                shadow_price_per_slpm: prep.price(&take, Limit::Compressor(k), d),
-                shadow_price_down_per_slpm: prep.price(&take, Limit::Compressor(k), -d),
-            });
-        }
-    }
-    for (k, pl) in p.plants.iter().enumerate() {
-        if tight(plant_used[k], pl.gas_limit_slpm) {
-            active.push(Active {
-                kind: "plant_gas_limit",
-                name: pl.name.clone(),
-                limit_slpm: pl.gas_limit_slpm,
-                shadow_price_per_slpm: prep.price(&take, Limit::Plant(k), d),
-                shadow_price_down_per_slpm: prep.price(&take, Limit::Plant(k), -d),
+                kind,
+                name: name.clone(),
+                limit_slpm,
+                shadow_price_per_slpm: prep.price(&take, limit, d),
+                shadow_price_down_per_slpm: prep.price(&take, limit, -d),
             });
         }
     }

@@ -96,6 +96,30 @@ fn bound(prep: &Prepared<'_>, plant: &[f64], comp: &[f64]) -> f64 {
     limits + wells
 }
 
+/// Flips the wells of `set` and re-solves: the allocation and its fill if it gains on
+/// `objective` (by more than round-off, or the search could cycle); otherwise the flips are
+/// undone.
+fn flip_if_better(
+    prep: &mut Prepared<'_>,
+    set: &[(f64, usize)],
+    objective: f64,
+) -> Option<(Allocation, Vec<f64>)> {
+    for &(_, i) in set {
+        prep.on[i] = !prep.on[i];
+    }
+    if prep.check_feasible().is_ok() {
+        let t = prep.fill(None);
+        let a = prep.allocation(&t);
+        if a.objective > objective + 1e-12 * objective.abs().max(1.0) {
+            return Some((a, t));
+        }
+    }
+    for &(_, i) in set {
+        prep.on[i] = !prep.on[i];
+    }
+    None
+}
+
 /// One search from the on/off pattern in `prep.on`: flips kept until none of the
 /// best-looking ones gains. Returns the allocation, its fill, the flips kept and the solves.
 fn climb(
@@ -129,49 +153,22 @@ fn climb(
         // are) are tried together first, then half as many, so that a field of a thousand
         // wells does not climb one flip per round; a batch is kept only if it gains.
         let positive = est.iter().take_while(|e| e.0 > 0.0).count();
-        let mut batch = positive;
+        let mut tries: Vec<&[(f64, usize)]> =
+            std::iter::successors(Some(positive), |b| Some(b / 2))
+                .take_while(|b| *b > 1)
+                .map(|b| &est[..b])
+                .collect();
+        // Then the best few one by one.
+        tries.extend(est.chunks(1).take(CANDIDATES_PER_ROUND));
         let mut kept = false;
-        while batch > 1 && !kept {
-            for &(_, i) in &est[..batch] {
-                prep.on[i] = !prep.on[i];
-            }
+        for set in tries {
             solves += 1;
-            if prep.check_feasible().is_ok() {
-                let t = prep.fill(None);
-                let a = prep.allocation(&t);
-                if a.objective > best.objective + 1e-12 * best.objective.abs().max(1.0) {
-                    best = a;
-                    take = t;
-                    flips += batch;
-                    kept = true;
-                }
+            if let Some((a, t)) = flip_if_better(prep, set, best.objective) {
+                (best, take) = (a, t);
+                flips += set.len();
+                kept = true;
+                break;
             }
-            if !kept {
-                for &(_, i) in &est[..batch] {
-                    prep.on[i] = !prep.on[i];
-                }
-                batch /= 2;
-            }
-        }
-        if kept {
-            continue;
-        }
-        for &(_, i) in est.iter().take(CANDIDATES_PER_ROUND) {
-            prep.on[i] = !prep.on[i];
-            solves += 1;
-            if prep.check_feasible().is_ok() {
-                let t = prep.fill(None);
-                let a = prep.allocation(&t);
-                // A flip must gain more than round-off, or the search could cycle.
-                if a.objective > best.objective + 1e-12 * best.objective.abs().max(1.0) {
-                    best = a;
-                    take = t;
-                    flips += 1;
-                    kept = true;
-                    break;
-                }
-            }
-            prep.on[i] = !prep.on[i];
         }
         if !kept {
             return (best, take, flips, solves);
