@@ -30,14 +30,37 @@ pub struct Searched {
     pub solves: usize,
 }
 
-/// Each well's price of gas: its plant's right-derivative price plus its compressor's.
+/// Each well's price of gas: its plant's right-derivative price plus its compressor's. A
+/// limit with gas to spare costs nothing, so only the full ones take a pass each (the
+/// search asks for prices every round).
 pub(crate) fn well_prices(prep: &Prepared<'_>, take: &[f64], d: f64) -> (Vec<f64>, Vec<f64>) {
     let p = prep.problem;
+    let (mut plant_used, mut comp_used) = prep.base_use();
+    for (t, &(i, _)) in take.iter().zip(&prep.order) {
+        let pl = p.wells[i].plant;
+        plant_used[pl] += t;
+        if let Some(c) = p.compressor_of(pl) {
+            comp_used[c] += t;
+        }
+    }
+    let full = |used: f64, lim: f64| used >= lim - 1e-9 * lim.max(1.0);
     let plant: Vec<f64> = (0..p.plants.len())
-        .map(|k| prep.price(take, Limit::Plant(k), d).max(0.0))
+        .map(|k| {
+            if full(plant_used[k], p.plants[k].gas_limit_slpm) {
+                prep.price(take, Limit::Plant(k), d).max(0.0)
+            } else {
+                0.0
+            }
+        })
         .collect();
     let comp: Vec<f64> = (0..p.compressors.len())
-        .map(|k| prep.price(take, Limit::Compressor(k), d).max(0.0))
+        .map(|k| {
+            if full(comp_used[k], p.compressors[k].gas_limit_slpm) {
+                prep.price(take, Limit::Compressor(k), d).max(0.0)
+            } else {
+                0.0
+            }
+        })
         .collect();
     (plant, comp)
 }
