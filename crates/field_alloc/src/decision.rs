@@ -4,9 +4,9 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::equal_slope::{Allocation, Limit, Prepared};
+use crate::equal_slope::{Allocation, Limit, Prepared, is_full, price_step};
 use crate::problem::{Problem, ProblemError, Status};
-use crate::shut_in;
+use crate::shut_in::{self, Priced};
 
 /// Schema version of a serialised [`Decision`].
 pub const DECISION_SCHEMA_VERSION: u32 = 1;
@@ -82,6 +82,7 @@ pub struct Decision {
     pub wells: Vec<WellAnswer>,
     /// Gas used per plant [sL/min].
     pub plant_gas_slpm: Vec<f64>,
+    /// The whole decision's time: the solve, its prices and the moves [ms].
     pub solve_ms: f64,
 }
 
@@ -92,43 +93,48 @@ pub fn decide(problem: &Problem) -> Result<Decision, ProblemError> {
         .wells
         .iter()
         .any(|w| w.may_shut_in && w.status == Status::Open);
-    let (alloc, upper_bound, method) = if shut_in_choice {
-        let s = shut_in::solve(problem)?;
-        (s.allocation, s.upper_bound, Method::ShutInSearch)
+    let mut prep = Prepared::new(problem, true)?;
+    let (alloc, upper_bound, method, priced) = if shut_in_choice {
+        let (s, priced) = shut_in::search(&mut prep)?;
+        (s.allocation, s.upper_bound, Method::ShutInSearch, priced)
     } else {
-        let a = crate::equal_slope::solve(problem)?;
+        prep.check_feasible()?;
+        let take = prep.fill(None);
+        let a = prep.allocation(&take);
+        let (plant_price, comp_price) = shut_in::well_prices(&prep, &take, price_step(problem));
         let j = a.objective;
-        (a, j, Method::EqualSlope)
+        let priced = Priced {
+            take,
+            plant_price,
+            comp_price,
+        };
+        (a, j, Method::EqualSlope, priced)
     };
-    let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
-    Ok(describe(problem, alloc, upper_bound, method, solve_ms))
+    let mut d = describe(&prep, &priced, alloc, upper_bound, method);
+    d.solve_ms = t0.elapsed().as_secs_f64() * 1e3;
+    Ok(d)
 }
 
 fn signed(x: f64, digits: usize) -> String {
     format!("{x:+.digits$}")
 }
 
-/// The decision of a given allocation: moves, prices, active limits.
+/// The decision of an allocation, given the pass and prices that found it: moves, prices,
+/// active limits (`solve_ms` left for the caller).
 fn describe(
-    p: &Problem,
+    prep: &Prepared<'_>,
+    priced: &Priced,
     a: Allocation,
     upper_bound: f64,
     method: Method,
-    solve_ms: f64,
 ) -> Decision {
+    let p = prep.problem;
     let n = p.wells.len();
-    // The prices on the chosen on/off set (every open well is concave: checked already).
-    let mut prep = Prepared::new(p, true).expect("validated by the solve");
-    prep.on.clone_from(&a.on);
-    let take = prep.fill(None);
-    let d = 1e-6
-        * p.plants
-            .iter()
-            .map(|x| x.gas_limit_slpm)
-            .fold(1.0, f64::max);
+    let take = &priced.take;
+    let (plant_price, comp_price) = (&priced.plant_price, &priced.comp_price);
+    let d = price_step(p);
     let (plant_used, comp_used) = p.gas_used(&a.q_g_slpm, &a.on);
     let mut active = Vec::new();
-    let tight = |used: f64, lim: f64| used >= lim - 1e-9 * lim.max(1.0);
     let limits = p
         .compressors
         .iter()
@@ -140,6 +146,7 @@ fn describe(
                 c.gas_limit_slpm,
                 comp_used[k],
                 Limit::Compressor(k),
+                comp_price[k],
             )
         })
         .chain(p.plants.iter().enumerate().map(|(k, pl)| {
@@ -149,22 +156,22 @@ fn describe(
                 pl.gas_limit_slpm,
                 plant_used[k],
                 Limit::Plant(k),
+                plant_price[k],
             )
         }));
-    for (kind, name, limit_slpm, used, limit) in limits {
-        if tight(used, limit_slpm) {
+    for (kind, name, limit_slpm, used, limit, right) in limits {
+        if is_full(used, limit_slpm) {
             active.push(Active {
                 kind,
                 name: name.clone(),
                 limit_slpm,
-                shadow_price_per_slpm: prep.price(&take, limit, d),
-                shadow_price_down_per_slpm: prep.price(&take, limit, -d),
+                shadow_price_per_slpm: right,
+                shadow_price_down_per_slpm: prep.price(take, limit, -d),
             });
         }
     }
     // A well's own bound costs the difference between its slope there and its plant's
     // price of gas (what the gas it cannot take, or must keep, is worth elsewhere).
-    let (plant_price, comp_price) = shut_in::well_prices(&prep, &take, d);
     for (i, w) in p.wells.iter().enumerate() {
         if !a.on[i] || w.status != Status::Open || w.q_g_max_slpm <= w.q_g_min_slpm {
             continue;
@@ -287,7 +294,7 @@ fn describe(
         active,
         wells,
         plant_gas_slpm: plant_used,
-        solve_ms,
+        solve_ms: 0.0,
     }
 }
 

@@ -145,6 +145,20 @@ impl<'a> Prepared<'a> {
         Ok(())
     }
 
+    /// The gas each plant and compressor uses after the pass `take` [sL/min].
+    pub fn use_of(&self, take: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let p = self.problem;
+        let (mut plant, mut comp) = self.base_use();
+        for (t, &(i, _)) in take.iter().zip(&self.order) {
+            let pl = p.wells[i].plant;
+            plant[pl] += t;
+            if let Some(c) = p.compressor_of(pl) {
+                comp[c] += t;
+            }
+        }
+        (plant, comp)
+    }
+
     /// The gas taken from each segment of `order` with the limits moved by `shift`.
     pub fn fill(&self, shift: Option<(Limit, f64)>) -> Vec<f64> {
         let p = self.problem;
@@ -225,6 +239,21 @@ impl<'a> Prepared<'a> {
             .sum();
         gain / d
     }
+}
+
+/// The step by which a limit moves to take its shadow price [sL/min]: small against every
+/// limit and every segment.
+pub(crate) fn price_step(p: &Problem) -> f64 {
+    1e-6 * p
+        .plants
+        .iter()
+        .map(|x| x.gas_limit_slpm)
+        .fold(1.0, f64::max)
+}
+
+/// Whether `used` fills `limit`, round-off allowed.
+pub(crate) fn is_full(used: f64, limit: f64) -> bool {
+    used >= limit - 1e-9 * limit.max(1.0)
 }
 
 /// The exact optimum of a problem whose curves are concave and whose wells the optimiser may

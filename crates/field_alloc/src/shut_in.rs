@@ -12,7 +12,7 @@
 //! between the two is reported; the benchmark (scripts/bench_field_alloc.py) measures it
 //! against HiGHS's branch and bound on the same problems.
 
-use crate::equal_slope::{Allocation, Limit, Prepared};
+use crate::equal_slope::{Allocation, Limit, Prepared, is_full, price_step};
 use crate::problem::{Problem, ProblemError, Status};
 
 /// Flips re-solved exactly per round before the search stops.
@@ -35,31 +35,24 @@ pub struct Searched {
 /// search asks for prices every round).
 pub(crate) fn well_prices(prep: &Prepared<'_>, take: &[f64], d: f64) -> (Vec<f64>, Vec<f64>) {
     let p = prep.problem;
-    let (mut plant_used, mut comp_used) = prep.base_use();
-    for (t, &(i, _)) in take.iter().zip(&prep.order) {
-        let pl = p.wells[i].plant;
-        plant_used[pl] += t;
-        if let Some(c) = p.compressor_of(pl) {
-            comp_used[c] += t;
+    let (plant_used, comp_used) = prep.use_of(take);
+    let price = |used: f64, lim: f64, limit: Limit| {
+        if is_full(used, lim) {
+            prep.price(take, limit, d).max(0.0)
+        } else {
+            0.0
         }
-    }
-    let full = |used: f64, lim: f64| used >= lim - 1e-9 * lim.max(1.0);
-    let plant: Vec<f64> = (0..p.plants.len())
-        .map(|k| {
-            if full(plant_used[k], p.plants[k].gas_limit_slpm) {
-                prep.price(take, Limit::Plant(k), d).max(0.0)
-            } else {
-                0.0
-            }
-        })
+    };
+    let plant = (0..p.plants.len())
+        .map(|k| price(plant_used[k], p.plants[k].gas_limit_slpm, Limit::Plant(k)))
         .collect();
-    let comp: Vec<f64> = (0..p.compressors.len())
+    let comp = (0..p.compressors.len())
         .map(|k| {
-            if full(comp_used[k], p.compressors[k].gas_limit_slpm) {
-                prep.price(take, Limit::Compressor(k), d).max(0.0)
-            } else {
-                0.0
-            }
+            price(
+                comp_used[k],
+                p.compressors[k].gas_limit_slpm,
+                Limit::Compressor(k),
+            )
         })
         .collect();
     (plant, comp)
@@ -199,11 +192,26 @@ fn climb(
     }
 }
 
+/// The final pass of a solve and the prices of gas it leaves (each plant's and compressor's
+/// right derivative), for the decision's moves and shadow prices.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Priced {
+    pub take: Vec<f64>,
+    pub plant_price: Vec<f64>,
+    pub comp_price: Vec<f64>,
+}
+
 /// The search: from every well producing (after shutting in what the minima force), and
 /// from every optional well shut in; the better answer is kept.
 pub fn solve(problem: &Problem) -> Result<Searched, ProblemError> {
     let mut prep = Prepared::new(problem, true)?;
-    let p = problem;
+    search(&mut prep).map(|(s, _)| s)
+}
+
+/// [`solve`] on a prepared problem; leaves `prep.on` at the answer's wells and returns its
+/// pass and prices too.
+pub(crate) fn search(prep: &mut Prepared<'_>) -> Result<(Searched, Priced), ProblemError> {
+    let p = prep.problem;
     let can_flip: Vec<usize> = (0..p.wells.len())
         .filter(|i| p.wells[*i].may_shut_in && p.wells[*i].status == Status::Open)
         .collect();
@@ -223,18 +231,14 @@ pub fn solve(problem: &Problem) -> Result<Searched, ProblemError> {
             None => return Err(e),
         }
     }
-    let d = 1e-6
-        * p.plants
-            .iter()
-            .map(|x| x.gas_limit_slpm)
-            .fold(1.0, f64::max);
-    let (mut best, mut take, mut flips, mut solves) = climb(&mut prep, &can_flip, d);
+    let d = price_step(p);
+    let (mut best, mut take, mut flips, mut solves) = climb(prep, &can_flip, d);
     let mut best_on = prep.on.clone();
     for &i in &can_flip {
         prep.on[i] = false;
     }
     if prep.check_feasible().is_ok() {
-        let (a, t, f, s) = climb(&mut prep, &can_flip, d);
+        let (a, t, f, s) = climb(prep, &can_flip, d);
         solves += s;
         if a.objective > best.objective {
             (best, take, flips) = (a, t, f);
@@ -242,14 +246,21 @@ pub fn solve(problem: &Problem) -> Result<Searched, ProblemError> {
         }
     }
     prep.on = best_on;
-    let (plant, comp) = well_prices(&prep, &take, d);
-    let upper_bound = bound(&prep, &plant, &comp).max(best.objective);
-    Ok(Searched {
-        allocation: best,
-        upper_bound,
-        flips,
-        solves,
-    })
+    let (plant_price, comp_price) = well_prices(prep, &take, d);
+    let upper_bound = bound(prep, &plant_price, &comp_price).max(best.objective);
+    Ok((
+        Searched {
+            allocation: best,
+            upper_bound,
+            flips,
+            solves,
+        },
+        Priced {
+            take,
+            plant_price,
+            comp_price,
+        },
+    ))
 }
 
 #[cfg(test)]
