@@ -18,7 +18,8 @@ limits. On the same piecewise-linear curves:
   shut_in_field). HiGHS solves the MILP (one binary per optional well); field_alloc's on/off
   search reports its objective, its Lagrangian bound, and its gap to the MILP's optimum.
 
-Timings: field_alloc's `solve_ms` (its own clock around the solve) over `--repeats` calls,
+Timings: field_alloc's `solve_ms` (its own clock around the whole decision: the solve, the
+shadow prices and the moves) over `--repeats` calls,
 median and p99 (a tenth as many calls in the shut-in rows), and the median wall time of the
 whole call with JSON in and out; HiGHS and SLSQP are timed around their solver call only
 (the model is built beforehand): the LP best of three, the MILP and SLSQP once (SLSQP stops
