@@ -4,7 +4,7 @@
 //! `scripts/bench_allocation_vs_scipy.py` times the same solve with scipy's COBYLA.
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use gaslift_twin::allocation::{Curves, OptimizerConfig, solve};
+use ensemble_alloc::{Curves, OptimizerConfig, solve};
 use twin_core::Posterior;
 
 fn posterior(k: usize) -> Posterior<f64> {

@@ -3,7 +3,7 @@
 //! `scripts/bench_allocation_vs_scipy.py` to time the same solve with scipy's COBYLA.
 //! Usage: `cargo run --release --example allocation_timing -- K`
 
-use gaslift_twin::allocation::{Curves, OptimizerConfig, solve};
+use ensemble_alloc::{Curves, OptimizerConfig, solve};
 use twin_core::Posterior;
 
 fn main() {

@@ -2,8 +2,8 @@
 //! simulated plant's exact ones at given valve openings, and the regret of deciding on them.
 //! Usage: `cargo run --release --example curve_check -- POSTERIOR V1 V2 V3 [QG1 QG2 QG3]`
 
-use gaslift_twin::allocation::{Curves, OptimizerConfig, solve};
-use gaslift_twin::optimum::{OptimumOracle, true_q_l};
+use ensemble_alloc::{Curves, OptimizerConfig, solve};
+use gaslift_twin::scoring::optimum::{OptimumOracle, true_q_l};
 use plant_sim::{Inputs, IntegratorOptions, Plant, PlantParams};
 use twin_core::Posterior;
 
@@ -35,8 +35,8 @@ fn main() -> anyhow::Result<()> {
         .collect();
     let mut cfg = OptimizerConfig::default().narrowed();
     match std::env::var("FIT").as_deref() {
-        Ok("none") => cfg.curve_fit = gaslift_twin::allocation::CurveFit::None,
-        Ok("quadratic") => cfg.curve_fit = gaslift_twin::allocation::CurveFit::Quadratic,
+        Ok("none") => cfg.curve_fit = ensemble_alloc::CurveFit::None,
+        Ok("quadratic") => cfg.curve_fit = ensemble_alloc::CurveFit::Quadratic,
         _ => {}
     }
     if let Ok(h) = std::env::var("BW") {

@@ -2,11 +2,11 @@
 //! scenario, with the true optimum beside it every 100 s, to see where the gain is lost.
 //! Usage: `cargo run --release --example opt_trace -- SCENARIO [MODEL]`
 
-use gaslift_twin::allocation::{N_WELLS, OptimizerConfig};
-use gaslift_twin::optimizer_score::{
+use ensemble_alloc::{N_WELLS, OptimizerConfig};
+use gaslift_twin::scoring::optimizer_score::{
     ORACLE_STEP_SLPM, simulate_baseline, simulate_baseline_decisions,
 };
-use gaslift_twin::optimum::OptimumOracle;
+use gaslift_twin::scoring::optimum::OptimumOracle;
 use plant_sim::Scenario;
 use plant_sim::scenario::{RunOptions, ScenarioRun};
 use twin_core::Posterior;

@@ -11,8 +11,8 @@ use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use gaslift_twin::allocation::{MeasuredSample, N_WELLS, OptimizerConfig, stood_still};
-use gaslift_twin::table::{Record, Table};
+use ensemble_alloc::{MeasuredSample, N_WELLS, OptimizerConfig, stood_still};
+use gaslift_twin::shared::table::{Record, Table};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();

@@ -1,6 +1,7 @@
 """Fail when a domain crate pulls in IO machinery.
 
-The domain crates (plant_sim, twin_core, cognitive, field_alloc) are pure: input to output. Only `bus`
+The domain crates (plant_sim, twin_core, cognitive, field_alloc,
+ensemble_alloc) are pure: input to output. Only `bus`
 talks to the network and to recordings, and only the pyo3 crate links Python. This walks the
 resolved dependency graph from `cargo metadata` (normal dependencies, transitively) so that an
 indirect pull through some helper crate is caught too.
@@ -12,7 +13,7 @@ import json
 import subprocess
 import sys
 
-DOMAIN = ("plant_sim", "twin_core", "cognitive", "field_alloc")
+DOMAIN = ("plant_sim", "twin_core", "cognitive", "field_alloc", "ensemble_alloc")
 FORBIDDEN = ("zenoh", "tokio", "mcap", "pyo3", "async-std")
 
 

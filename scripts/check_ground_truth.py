@@ -63,18 +63,18 @@ ALLOWED = {
     "crates/bus/src/msg.rs": "defines the type: Meas::truth, GroundTruth, WellTruth, and "
     "Meas::into_sensors, which drops the truth part",
     "crates/plant_sim/src/": "the plant simulator: its states and openings are the truth it produces",
-    "src/plant_daemon.rs": "the plant daemon: publishes the truth part of plant/meas (or poisons it, for the test)",
-    "src/simulate.rs": "`plant simulate`: writes the simulator's samples, states included, to a CSV",
-    "src/scenario_run.rs": "the scenario runner: reads the recorded truth after the run, for "
+    "src/plant/daemon.rs": "the plant daemon: publishes the truth part of plant/meas (or poisons it, for the test)",
+    "src/shared/meas.rs": "a simulator sample as plant/meas: the truth part only when the plant daemon asks; the batch "
+    "analysis and the optimiser's scoring ask for none",
+    "src/plant/simulate.rs": "`plant simulate`: writes the simulator's samples, states included, to a CSV",
+    "src/scoring/": "scoring: the scorecards (scenario_report, record_report, band_score), the true "
+    "optimum from the true plant (optimum) and the optimiser's decisions against it "
+    "(optimizer_score), the sensor check's alarms against the batch's faults "
+    "(false_alarm_sensor); nothing on the loop imports it",
+    "src/scenario/run.rs": "the scenario runner: reads the recorded truth after the run, for "
     "trace.csv and the scorecards",
-    "src/scenario_report.rs": "scoring: the scorecard and trace.csv's truth_* columns",
-    "src/record_report.rs": "scoring: a record's scorecard against its [truth] columns",
-    "src/optimum.rs": "scoring: the true optimum, from the true plant; the optimiser never calls it",
-    "src/optimizer_score.rs": "scoring: the optimiser's decisions against optimum.rs",
-    "src/false_alarm_sensor.rs": "scoring: the sensor check's alarms against the batch's fault "
-    "scenarios' [[faults]] (which sensor was faulty); the check itself reads the readings only",
-    "src/table.rs": "the record reader: keeps the tag map's [truth] columns apart in "
-    "RecordSample::truth for scoring; its to_meas publishes `truth: None` (data_source.rs, "
+    "src/shared/table.rs": "the record reader: keeps the tag map's [truth] columns apart in "
+    "RecordSample::truth for scoring; its to_meas publishes `truth: None` (plant/source.rs, "
     "which publishes, is scanned)",
     "py/offline_train/python/offline_train/rig.py": "imports the rig's records: labels their "
     "applied openings as the tag map's [truth] (it produces a record's truth)",
@@ -86,7 +86,7 @@ ALLOWED = {
 # same words on another line or in another file are flagged.
 HOLDUP_TARGET = (
     "a tracker's target name: the paper's holdup twin names its networks so, and the "
-    "twin refuses such a model (twin_daemon.rs sensors_only)"
+    "twin refuses such a model (src/twin/daemon.rs sensors_only)"
 )
 DOE_STATES = (
     "the trainer's own DoE simulation on the request's physics file: its model states, "
@@ -107,7 +107,7 @@ EXCEPTIONS: dict[str, list[tuple[str, list[str]]]] = {
             ["truth: None,"],
         ),
     ],
-    "src/twin_daemon.rs": [
+    "src/twin/daemon.rs": [
         (
             "the doc of sensors_only(), which refuses a model that names a holdup",
             [
@@ -122,7 +122,7 @@ EXCEPTIONS: dict[str, list[tuple[str, list[str]]]] = {
             ],
         ),
     ],
-    "src/data_source.rs": [
+    "src/plant/source.rs": [
         (
             "says that the data source publishes none",
             [
@@ -130,13 +130,13 @@ EXCEPTIONS: dict[str, list[tuple[str, list[str]]]] = {
             ],
         ),
     ],
-    "src/allocation.rs": [
+    "crates/ensemble_alloc/src/lib.rs": [
         (
             "says that the optimiser reads none",
             ["//! outputs as the members' starting point): no ground truth."],
         ),
     ],
-    "src/false_alarm.rs": [
+    "src/sensitivity/false_alarm.rs": [
         (
             (
                 "scoring and the plant: the batch's fault scenarios (`--faults FILE`), each one's "
@@ -153,13 +153,13 @@ EXCEPTIONS: dict[str, list[tuple[str, list[str]]]] = {
             ],
         ),
     ],
-    "src/sequential.rs": [
+    "src/detect/sequential.rs": [
         (
             "a test's scoring: the fault's start, to assert the delay; the test under it runs without it",
             ["let (t0, _) = s.first_fault().unwrap();"],
         ),
     ],
-    "src/sensitivity.rs": [
+    "src/sensitivity/mod.rs": [
         (
             "scoring: the fault's time scores the grid's detection delays (recorded predictions)",
             ["Some(p) => Fault::of(&Scenario::from_file(p)?).map(|f| f.t_s),"],

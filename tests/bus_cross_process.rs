@@ -4,7 +4,7 @@
 //! `plant/doe` query.
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use bus::codec::encode;
@@ -14,17 +14,10 @@ use bus::session::free_port;
 use bus::{Bus, Role, SessionConfig};
 use zenoh::Wait;
 
+mod common;
+use common::Daemon;
+
 const T: Duration = Duration::from_secs(60);
-
-/// A child killed on drop, so a failing test leaves no daemon behind.
-struct Daemon(Child);
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 impl Daemon {
     fn spawn(bin: &str, args: &[&str]) -> Self {
@@ -188,7 +181,7 @@ fn record_read_back_and_replay_the_same_payloads() {
     let meas = bus.subscribe::<Meas>(10_000).unwrap();
     let mut rec = recorder(port, site, &out);
     wait_for_recorder(bus.session(), site);
-    let client = gaslift_twin::scenario_run::client_config(dir.path(), port).unwrap();
+    let client = gaslift_twin::scenario::run::client_config(dir.path(), port).unwrap();
     let mut p = Daemon::spawn(
         env!("CARGO_BIN_EXE_plant"),
         &[

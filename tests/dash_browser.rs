@@ -25,7 +25,7 @@ use bus::msg::{
     PushOutcome, Tracker,
 };
 use bus::{Bus, Role, SessionConfig, session::free_port};
-use gaslift_twin::twin_daemon::push_posterior;
+use gaslift_twin::twin::daemon::push_posterior;
 use twin_core::testing::{persistence_posterior, rig_spec};
 use twin_core::to_safetensors;
 
@@ -386,7 +386,7 @@ fn dashboard_in_a_real_browser() {
 /// `twin/cognitive`, and the band the page plots must be the one the twin published.
 #[test]
 fn dashboard_on_a_real_fault_scenario() {
-    use gaslift_twin::scenario_run::{ScenarioArgs, run_scenario};
+    use gaslift_twin::scenario::run::{ScenarioArgs, run_scenario};
     use std::sync::Arc;
     use std::sync::atomic::AtomicBool;
 

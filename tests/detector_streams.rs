@@ -3,7 +3,7 @@
 //! as the batch did (issue #25 item 2).
 
 use clap::Parser;
-use gaslift_twin::false_alarm::{BatchArgs, run_batch};
+use gaslift_twin::sensitivity::false_alarm::{BatchArgs, run_batch};
 
 #[derive(Parser)]
 struct Cli {

@@ -7,7 +7,7 @@
 //! restarted under a running plant and twin.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -17,23 +17,15 @@ use bus::session::free_port;
 use bus::signing::{SigningKey, TrustedKeys, write_key_pair};
 use bus::{Bus, Role, SessionConfig};
 use gaslift_twin::secure::{HubArgs, InitArgs, init, open_hub, role_config_path};
-use gaslift_twin::twin_daemon::{
+use gaslift_twin::twin::daemon::{
     CURRENT_FILE, TwinConfig, TwinFileConfig, push_posterior, run_twin,
 };
-use twin_core::testing::{persistence_posterior, rig_spec};
-use twin_core::to_safetensors;
 use zenoh::Wait;
 
+mod common;
+use common::Daemon;
+
 const T: Duration = Duration::from_secs(90);
-
-struct Daemon(Child);
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 /// One row of the printed table.
 struct Row {
@@ -44,12 +36,11 @@ struct Row {
 
 fn posterior_bytes(v: u64) -> Vec<u8> {
     // A larger ensemble makes each swap take long enough to be killed in the middle of.
-    let spec = rig_spec(v, 20);
-    to_safetensors(&persistence_posterior::<f64>(&spec, 64, v, 0.05), &spec).unwrap()
+    common::posterior_bytes(v, 20, 64)
 }
 
 fn key() -> SigningKey {
-    SigningKey::from_bytes(&[7; 32])
+    common::signing_key(7)
 }
 
 /// The plant binary with `args` (pace, endpoints, site), quiet.
@@ -486,7 +477,7 @@ fn trainer_killed_during_training(dir: &Path) -> Row {
     );
     let trainer = || {
         Daemon(
-            Command::new(gaslift_twin::common::python_interpreter(None))
+            Command::new(gaslift_twin::shared::common::python_interpreter(None))
                 .args([
                     "-m",
                     "offline_train",

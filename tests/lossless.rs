@@ -4,7 +4,7 @@
 //! sample; with zenoh's default it loses some, and reports each run of them as a miss.
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::mpsc::sync_channel;
 use std::time::{Duration, Instant};
 
@@ -13,17 +13,11 @@ use bus::session::free_port;
 use bus::{Keys, Role, SessionConfig};
 use zenoh::Wait;
 
+mod common;
+use common::Daemon;
+
 const N: u64 = 200_000;
 const STALL: Duration = Duration::from_secs(7);
-
-struct Daemon(Child);
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 /// The plant at --speed max for N samples, as the hub on `port`; `config` replaces the
 /// default zenoh config (the same endpoints).

@@ -4,8 +4,8 @@
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
-use gaslift_twin::scenario_report::Scorecard;
-use gaslift_twin::scenario_run::{ScenarioArgs, run_scenario};
+use gaslift_twin::scenario::run::{ScenarioArgs, run_scenario};
+use gaslift_twin::scoring::scenario_report::Scorecard;
 
 #[test]
 fn baseline_with_the_default_posterior_covers_every_sample() {
@@ -48,7 +48,7 @@ fn baseline_with_the_default_posterior_covers_every_sample() {
             .unwrap();
     assert_eq!(
         summary["schema_version"],
-        gaslift_twin::scenario_run::SUMMARY_SCHEMA_VERSION
+        gaslift_twin::scenario::run::SUMMARY_SCHEMA_VERSION
     );
     assert_eq!(summary["missed_predictions"], 0);
 }
@@ -306,7 +306,7 @@ fn scenario1_detects_identifies_retrains_and_recovers() {
         "the optimiser never moved"
     );
     assert_eq!(da, db, "the decisions differ with the truth poisoned");
-    let trainings = |o: &gaslift_twin::scenario_run::ScenarioOutcome| -> Vec<(Vec<u32>, String)> {
+    let trainings = |o: &gaslift_twin::scenario::run::ScenarioOutcome| -> Vec<(Vec<u32>, String)> {
         o.summary
             .trainings
             .iter()
@@ -361,7 +361,7 @@ fn identification_is_switched_with_on_or_off() {
     let e = ScenarioArgs::try_parse_from(["scenario", "--identification", "maybe"]).unwrap_err();
     assert!(e.to_string().contains("on or off"), "{e}");
     let t =
-        gaslift_twin::twin_daemon::TwinArgs::try_parse_from(["twin", "--identification", "off"])
+        gaslift_twin::twin::daemon::TwinArgs::try_parse_from(["twin", "--identification", "off"])
             .unwrap();
     assert_eq!(t.identification, Some(false));
 }
@@ -521,7 +521,7 @@ fn poisoned_ground_truth_changes_nothing_the_loop_outputs() {
 
     // The trainer's work, had there been any: the same requests, outcomes and stages.
     let trainings =
-        |o: &gaslift_twin::scenario_run::ScenarioOutcome| -> Vec<(Vec<u32>, String, String)> {
+        |o: &gaslift_twin::scenario::run::ScenarioOutcome| -> Vec<(Vec<u32>, String, String)> {
             o.summary
                 .trainings
                 .iter()
@@ -543,9 +543,9 @@ fn a_record_run_collects_enough_process_data_for_the_trainer() {
     let cfg: toml::Table = toml::from_str(&text).unwrap();
     let block = cfg["process"]["block_samples"].as_integer().unwrap() as usize;
     assert!(
-        gaslift_twin::scenario_run::RECORD_DATA_WAIT_SAMPLES >= 2 * block,
+        gaslift_twin::scenario::run::RECORD_DATA_WAIT_SAMPLES >= 2 * block,
         "a record run collects {} samples, the trainer needs {}",
-        gaslift_twin::scenario_run::RECORD_DATA_WAIT_SAMPLES,
+        gaslift_twin::scenario::run::RECORD_DATA_WAIT_SAMPLES,
         2 * block
     );
 }
@@ -565,7 +565,7 @@ fn sensor_fault_run(
     optimizer: Option<bool>,
 ) -> (
     tempfile::TempDir,
-    gaslift_twin::scenario_run::ScenarioOutcome,
+    gaslift_twin::scenario::run::ScenarioOutcome,
 ) {
     let dir = tempfile::tempdir().unwrap();
     let args = ScenarioArgs {
@@ -757,7 +757,7 @@ fn an_unnamed_fault_is_answered_from_400_samples_within_600_s() {
             (lo, hi) = (lo.min(q), hi.max(q));
         }
     }
-    let margin = gaslift_twin::allocation::OptimizerConfig::default().process_data_margin_slpm;
+    let margin = ensemble_alloc::OptimizerConfig::default().process_data_margin_slpm;
     let after: Vec<f64> = decisions(&dir.path().join("run"))
         .iter()
         .filter(|d| d["seq"].as_f64().unwrap() > swap_t)

@@ -5,7 +5,7 @@
 //! that no role gets an answer on `plant/doe`, and that the twin serves throughout.
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -15,26 +15,17 @@ use bus::session::free_port;
 use bus::signing::{TrustedKeys, read_signing_key};
 use bus::{Bus, BusError, Role, SessionConfig};
 use gaslift_twin::secure::{HubArgs, InitArgs, ROLES, init, open_hub, role_config_path};
-use gaslift_twin::twin_daemon::{TwinConfig, TwinFileConfig, push_posterior, run_twin};
-use twin_core::testing::{persistence_posterior, rig_spec};
-use twin_core::to_safetensors;
+use gaslift_twin::twin::daemon::{TwinConfig, TwinFileConfig, push_posterior, run_twin};
 use zenoh::Wait;
+
+mod common;
+use common::Daemon;
 
 const T: Duration = Duration::from_secs(60);
 const SITE: &str = "secure";
 
-struct Daemon(Child);
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 fn posterior_bytes(v: u64) -> Vec<u8> {
-    let spec = rig_spec(v, 8);
-    to_safetensors(&persistence_posterior::<f64>(&spec, 6, v, 0.05), &spec).unwrap()
+    common::posterior_bytes(v, 8, 6)
 }
 
 fn role(dir: &Path, role: &str) -> Bus {

@@ -5,7 +5,7 @@
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -13,16 +13,11 @@ use bus::msg::Pred;
 use bus::session::free_port;
 use bus::{Bus, Role, SessionConfig};
 
+mod common;
+use common::Daemon;
+use common::get_json;
+
 const T: Duration = Duration::from_secs(90);
-
-struct Daemon(Child);
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 /// Start a binary with stderr captured line by line into a channel.
 fn spawn(bin: &str, args: &[String]) -> (Daemon, mpsc::Receiver<String>) {
@@ -72,25 +67,10 @@ fn plant(port: u16) -> Daemon {
     )
 }
 
-/// GET a JSON document from the dashboard (plain HTTP/1.1, connection closed after).
-fn get_json(http: u16, path: &str) -> Option<serde_json::Value> {
-    let mut s = TcpStream::connect(("127.0.0.1", http)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    let body = text.split_once("\r\n\r\n")?.1;
-    serde_json::from_str(body).ok()
-}
-
 fn wait_status(http: u16, what: &str, f: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
     let start = Instant::now();
     loop {
-        if let Some(v) = get_json(http, "/api/snapshot")
+        if let Some(v) = get_json(("127.0.0.1", http), "/api/snapshot")
             && f(&v["status"])
         {
             return v;

@@ -5,8 +5,7 @@
 //! `--unsigned-model` by name. (The twin's pushes: tests/twin_daemon.rs; the trainer's parent:
 //! py/offline_train/tests/test_serve.py; the recorder: crates/bus/tests/recorded_posteriors.rs.)
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -15,28 +14,18 @@ use std::time::{Duration, Instant};
 use bus::session::free_port;
 use bus::signing::{PosteriorSignature, SigningKey, TrustedKeys, sign_file};
 use bus::{Bus, Role, SessionConfig};
-use gaslift_twin::allocation::OptimizerConfig;
+use ensemble_alloc::OptimizerConfig;
 use gaslift_twin::dash::{DashConfig, DashFileConfig, run_dash};
-use gaslift_twin::optimize_daemon::{OptimizeConfig, run_optimize};
+use gaslift_twin::optimize::daemon::{OptimizeConfig, run_optimize};
 use zenoh::Wait;
+
+mod common;
+use common::get_json;
 
 const T: Duration = Duration::from_secs(60);
 
 fn key(b: u8) -> SigningKey {
-    SigningKey::from_bytes(&[b; 32])
-}
-
-fn get_json(addr: SocketAddr, path: &str) -> Option<serde_json::Value> {
-    let mut s = TcpStream::connect(addr).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    serde_json::from_str(text.split_once("\r\n\r\n")?.1).ok()
+    common::signing_key(b)
 }
 
 fn signed_model(dir: &Path, k: &SigningKey) -> std::path::PathBuf {

@@ -10,7 +10,7 @@
 //!   restart is flagged as a gap and predictions resume after the regressors refill.
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -19,15 +19,18 @@ use bus::msg::{Meas, Pred, PushOutcome, TwinStatus};
 use bus::session::free_port;
 use bus::signing::{SigningKey, TrustedKeys, write_key_pair};
 use bus::{Bus, Role, SessionConfig};
-use gaslift_twin::twin_daemon::{TwinConfig, TwinFileConfig, push_posterior, run_twin};
+use gaslift_twin::twin::daemon::{TwinConfig, TwinFileConfig, push_posterior, run_twin};
 use twin_core::testing::{persistence_posterior, rig_spec};
 use twin_core::{Evaluator, History, Posterior, Spec, band, to_safetensors};
+
+mod common;
+use common::Daemon;
 
 const T: Duration = Duration::from_secs(120);
 
 /// The trainer's key in these tests (the twin trusts its public half).
 fn key() -> SigningKey {
-    SigningKey::from_bytes(&[7; 32])
+    common::signing_key(7)
 }
 
 /// Write the test key pair into `dir`; the public key's path (for `--trusted-key`).
@@ -38,16 +41,6 @@ fn trusted_key_file(dir: &Path) -> std::path::PathBuf {
 }
 const K: usize = 12;
 const HIDDEN: usize = 20;
-
-/// A child process killed on drop, so a failing test leaves no daemon behind.
-struct Daemon(Child);
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 impl Daemon {
     fn kill(&mut self) {
@@ -95,9 +88,7 @@ fn spoke(port: u16, site: &str) -> Bus {
 /// A posterior file of the rig's structure with version `v` (seeded per version so that
 /// each version predicts differently).
 fn posterior_bytes(v: u64) -> Vec<u8> {
-    let spec = rig_spec(v, HIDDEN);
-    let p = persistence_posterior::<f64>(&spec, K, v, 0.05);
-    to_safetensors(&p, &spec).unwrap()
+    common::posterior_bytes(v, HIDDEN, K)
 }
 
 /// The twin's settings here; it signs `model` with the test key, as an operator who trusts
@@ -234,7 +225,7 @@ fn hot_swap_under_load_tags_every_prediction_with_the_version_in_force() {
     // (the twin or this test), so this test checks predictions from its own first one on.
     let _hub = Bus::open(&SessionConfig::hub_on_port(port), Role::Hub, site).unwrap();
     let bus = spoke(port, site);
-    let client = gaslift_twin::scenario_run::client_config(dir.path(), port).unwrap();
+    let client = gaslift_twin::scenario::run::client_config(dir.path(), port).unwrap();
     let twin = InProcessTwin::start(twin_config(port, site, &model, None));
     let mut plant = Daemon(
         Command::new(env!("CARGO_BIN_EXE_plant"))

@@ -8,8 +8,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
-use field_alloc::{Decision, Method, Problem, synthetic};
-use gaslift_twin::common::report_error;
+use field_alloc::{Decision, Method, Problem, ProblemError, synthetic};
+use gaslift_twin::shared::common::report_error;
+use gaslift_twin::shared::toml_file::{self, FieldError};
 
 #[derive(Debug, Parser)]
 #[command(about = "Lift-gas allocation of a field of wells (docs/FIELD_ALLOCATION.md)")]
@@ -41,17 +42,30 @@ struct Args {
 }
 
 fn load(path: &PathBuf) -> anyhow::Result<Problem> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let problem: Problem = if path.extension().is_some_and(|e| e == "json") {
-        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?
-    } else {
-        toml::from_str(&text).with_context(|| format!("{}", path.display()))?
-    };
-    problem
-        .validate()
-        .with_context(|| format!("{}", path.display()))?;
-    Ok(problem)
+    if path.extension().is_some_and(|e| e == "json") {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("field problem {}: cannot read it", path.display()))?;
+        let problem: Problem = serde_json::from_str(&text)
+            .with_context(|| format!("field problem {}", path.display()))?;
+        problem
+            .validate()
+            .with_context(|| format!("field problem {}", path.display()))?;
+        return Ok(problem);
+    }
+    Ok(toml_file::load_checked(
+        path,
+        "field problem",
+        |p: &Problem| p.validate().map_err(as_field_error),
+    )?)
+}
+
+/// A problem's own error as the loader's: a field error keeps its field, the others (an
+/// infeasible limit, a curve that is not concave) are about the problem as a whole.
+fn as_field_error(e: ProblemError) -> FieldError {
+    match e {
+        ProblemError::Field { field, problem } => FieldError::new(field, problem),
+        other => FieldError::new("(the problem)", other.to_string()),
+    }
 }
 
 fn print(d: &Decision, moves: usize) {

@@ -5,8 +5,8 @@ use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use clap::Parser;
-use gaslift_twin::common::{init_tracing, report_error, shutdown_on_ctrl_c};
 use gaslift_twin::secure::{HubArgs, open_hub};
+use gaslift_twin::shared::common::{init_tracing, report_error, shutdown_on_ctrl_c};
 
 fn main() -> ExitCode {
     let args = HubArgs::parse();

@@ -1,11 +1,11 @@
 //! `optimize`: gas-lift allocation from the twin's posterior; see
-//! `gaslift_twin::optimize_daemon`.
+//! `gaslift_twin::optimize::daemon`.
 
 use std::process::ExitCode;
 
 use clap::Parser;
-use gaslift_twin::common::{init_tracing, report_error, shutdown_on_ctrl_c};
-use gaslift_twin::optimize_daemon::{OptimizeArgs, OptimizeConfig, run_optimize};
+use gaslift_twin::optimize::daemon::{OptimizeArgs, OptimizeConfig, run_optimize};
+use gaslift_twin::shared::common::{init_tracing, report_error, shutdown_on_ctrl_c};
 
 fn main() -> ExitCode {
     let args = OptimizeArgs::parse();

@@ -3,17 +3,17 @@
 //! `plant simulate --scenario FILE --out FILE.csv [--no-noise]` runs a scenario offline.
 //! `plant source TABLE [--tags FILE] [--speed N|max] [--lockstep]` publishes a recorded run
 //! (CSV or Parquet and its tag map, docs/DATA_SOURCE.md) in the plant's place.
-//! With no subcommand the plant runs as the bus daemon (`gaslift_twin::plant_daemon`):
+//! With no subcommand the plant runs as the bus daemon (`gaslift_twin::plant::daemon`):
 //! `plant [--scenario FILE] [--speed N|max] [--duration S] [--wait-subscriber S]
 //! [--plant-config FILE] [--config FILE] [--connect EP] [--listen EP] [--site NAME]`.
 
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use gaslift_twin::common::shutdown_on_ctrl_c;
-use gaslift_twin::data_source::{SourceArgs, run_source};
-use gaslift_twin::plant_daemon::{PlantDaemonArgs, run_plant};
-use gaslift_twin::simulate::{SimulateArgs, run_simulate};
+use gaslift_twin::plant::daemon::{PlantDaemonArgs, run_plant};
+use gaslift_twin::plant::simulate::{SimulateArgs, run_simulate};
+use gaslift_twin::plant::source::{SourceArgs, run_source};
+use gaslift_twin::shared::common::shutdown_on_ctrl_c;
 
 #[derive(Debug, Parser)]
 #[command(name = "plant", version, about = "The virtual three-well gas-lift rig")]

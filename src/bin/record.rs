@@ -3,8 +3,8 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use gaslift_twin::common::{init_tracing, report_error, shutdown_on_ctrl_c};
 use gaslift_twin::record::{RecordArgs, run_record};
+use gaslift_twin::shared::common::{init_tracing, report_error, shutdown_on_ctrl_c};
 
 fn main() -> ExitCode {
     let args = RecordArgs::parse();

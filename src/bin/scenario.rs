@@ -1,12 +1,12 @@
-//! `scenario`: a scenario end to end on a fresh loopback bus; see `gaslift_twin::scenario_run`.
+//! `scenario`: a scenario end to end on a fresh loopback bus; see `gaslift_twin::scenario::run`.
 
 use std::process::ExitCode;
 
 use clap::Parser;
-use gaslift_twin::common::{init_tracing, report_error, shutdown_on_ctrl_c};
-use gaslift_twin::record_report::format_record_scorecard;
-use gaslift_twin::scenario_report::format_scorecard;
-use gaslift_twin::scenario_run::{ScenarioArgs, format_summary, run_scenario};
+use gaslift_twin::scenario::run::{ScenarioArgs, format_summary, run_scenario};
+use gaslift_twin::scoring::record_report::format_record_scorecard;
+use gaslift_twin::scoring::scenario_report::format_scorecard;
+use gaslift_twin::shared::common::{init_tracing, report_error, shutdown_on_ctrl_c};
 
 fn main() -> ExitCode {
     let args = ScenarioArgs::parse();

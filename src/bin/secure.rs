@@ -3,8 +3,8 @@
 use std::process::ExitCode;
 
 use clap::Parser;
-use gaslift_twin::common::{init_tracing, report_error};
 use gaslift_twin::secure::{SecureArgs, SecureCmd, init};
+use gaslift_twin::shared::common::{init_tracing, report_error};
 
 fn main() -> ExitCode {
     let args = SecureArgs::parse();

@@ -1,13 +1,13 @@
 //! `sensitivity batch`, `sensitivity replay RUN.mcap --scenario FILE` and `sensitivity
-//! sensor-check TABLE...`: see `gaslift_twin::sensitivity`, `gaslift_twin::false_alarm` and
-//! `gaslift_twin::sensor_record`.
+//! sensor-check TABLE...`: see `gaslift_twin::sensitivity`, `gaslift_twin::sensitivity::false_alarm` and
+//! `gaslift_twin::sensitivity::sensor_record`.
 
 use std::process::ExitCode;
 
 use clap::Parser;
-use gaslift_twin::common::{init_tracing, report_error};
-use gaslift_twin::false_alarm::run_batch;
+use gaslift_twin::sensitivity::false_alarm::run_batch;
 use gaslift_twin::sensitivity::{Mode, SensitivityCli, run_sensitivity};
+use gaslift_twin::shared::common::{init_tracing, report_error};
 
 fn main() -> ExitCode {
     let cli = SensitivityCli::parse();
@@ -20,7 +20,8 @@ fn main() -> ExitCode {
         }),
         Mode::Replay(args) => run_sensitivity(args).map(|(_, table)| table),
         Mode::SensorCheck(args) => {
-            gaslift_twin::sensor_record::run_sensor_record(args).map(|(_, table)| table)
+            gaslift_twin::sensitivity::sensor_record::run_sensor_record(args)
+                .map(|(_, table)| table)
         }
     };
     match table {

@@ -1,10 +1,10 @@
-//! `twin`: the digital twin daemon; see `gaslift_twin::twin_daemon`.
+//! `twin`: the digital twin daemon; see `gaslift_twin::twin::daemon`.
 
 use std::process::ExitCode;
 
 use clap::Parser;
-use gaslift_twin::common::{init_tracing, report_error, shutdown_on_ctrl_c};
-use gaslift_twin::twin_daemon::{TwinArgs, TwinConfig, run_twin};
+use gaslift_twin::shared::common::{init_tracing, report_error, shutdown_on_ctrl_c};
+use gaslift_twin::twin::daemon::{TwinArgs, TwinConfig, run_twin};
 
 fn main() -> ExitCode {
     let args = TwinArgs::parse();

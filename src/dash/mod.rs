@@ -39,8 +39,11 @@ use bus::{Bus, DecodeError, Keys, Role, SessionConfig};
 use serde::Deserialize;
 use zenoh::Wait;
 
-use crate::common::CommonArgs;
-use window::{Ages, Window, read_posterior_header};
+use crate::ensure_field;
+use crate::shared::common::CommonArgs;
+use crate::shared::posterior_header::read_posterior_header;
+use crate::shared::toml_file::{self, FieldError, FileError};
+use window::{Ages, Window};
 
 /// Command-line flags of `dash`.
 #[derive(Debug, Clone, clap::Parser)]
@@ -104,32 +107,29 @@ impl Default for DashFileConfig {
 }
 
 impl DashFileConfig {
-    /// Parse a TOML file, naming the file in errors.
-    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let cfg: Self =
-            toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        cfg.validate()
-            .with_context(|| format!("checking {}", path.display()))?;
-        Ok(cfg)
+    /// Read and check a config file; errors name the file and the field.
+    pub fn from_file(path: &Path) -> Result<Self, FileError> {
+        toml_file::load_checked(path, "dash config", Self::validate)
     }
 
     /// Check the values that serde cannot.
-    pub fn validate(&self) -> anyhow::Result<()> {
-        anyhow::ensure!(
+    pub fn validate(&self) -> Result<(), FieldError> {
+        ensure_field!(
             self.window_s.is_finite() && self.window_s > 0.0,
-            "window_s must be > 0 [s], is {}",
+            "window_s",
+            "must be > 0 [s], is {}",
             self.window_s
         );
-        anyhow::ensure!(
+        ensure_field!(
             self.status_period_s.is_finite() && self.status_period_s > 0.0,
-            "status_period_s must be > 0 [s], is {}",
+            "status_period_s",
+            "must be > 0 [s], is {}",
             self.status_period_s
         );
-        anyhow::ensure!(
+        ensure_field!(
             self.stream_capacity >= 16,
-            "stream_capacity must be >= 16, is {}",
+            "stream_capacity",
+            "must be >= 16, is {}",
             self.stream_capacity
         );
         Ok(())
@@ -163,7 +163,7 @@ impl DashConfig {
             session: args.common.session(),
             site: args.common.site.clone(),
             settings,
-            trusted_keys: crate::trust::load_trusted(&args.trusted_keys)?,
+            trusted_keys: crate::shared::trust::load_trusted(&args.trusted_keys)?,
         })
     }
 }
@@ -265,13 +265,12 @@ impl Shared {
             // Shown as the posterior in force only when its signature verifies: a forged
             // announcement is counted as refused (the panel's counters) and shown nowhere.
             "twin/posterior" => {
-                match crate::trust::check_announcement(&self.trusted, payload, attachment).and_then(
-                    |signer| {
+                match crate::shared::trust::check_announcement(&self.trusted, payload, attachment)
+                    .and_then(|signer| {
                         read_posterior_header(payload)
                             .map(|info| (info, signer))
                             .map_err(|e| e.to_string())
-                    },
-                ) {
+                    }) {
                     Ok((mut info, signer)) => {
                         d.count(key, None);
                         info.signature = format!("{signer}; verified by the dashboard");

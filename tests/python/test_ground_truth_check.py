@@ -32,6 +32,7 @@ def test_every_file_on_the_paths_is_scanned() -> None:
         + list((ROOT / "py/offline_train/src").glob("*.rs"))
         + list((ROOT / "src").glob("*.rs"))
         + list((ROOT / "src").glob("*/*.rs"))
+        + list((ROOT / "src").glob("*/*/*.rs"))
         + list((ROOT / "crates").glob("*/src/*.rs"))
     )
     missing = {p.relative_to(ROOT).as_posix() for p in on_paths} - scanned
@@ -50,17 +51,20 @@ def test_every_file_on_the_paths_is_scanned() -> None:
     for f in [
         "py/offline_train/src/lib.rs",
         "src/bin/twin.rs",
-        "src/twin_daemon.rs",
-        "src/optimize_daemon.rs",
+        "src/twin/daemon.rs",
+        "src/optimize/daemon.rs",
+        "crates/ensemble_alloc/src/lib.rs",
     ]:
         assert f in scanned
     # What is allowed is few files, none of them on the twin's, the optimiser's or the
     # trainer's own code.
     allowed = {f for f in scanned if check.allowed(f)}
     for f in [
-        "src/twin_daemon.rs",
-        "src/twin_cognition.rs",
-        "src/allocation.rs",
+        "src/twin/daemon.rs",
+        "src/twin/cognition.rs",
+        "src/optimize/daemon.rs",
+        "src/optimize/seen.rs",
+        "crates/ensemble_alloc/src/lib.rs",
         f"{PKG}/serve.py",
     ]:
         assert f not in allowed
@@ -91,8 +95,8 @@ def append(tree: pathlib.Path, rel: str, text: str) -> None:
         (f"{PKG}/serve.py", "v_o = [w.v_o for w in meas.truth]"),
         (f"{PKG}/doe.py", 'x = getattr(m, "truth")'),
         (f"{PKG}/pipeline.py", "# the holdups: read from the truth part"),
-        ("src/twin_daemon.rs", "let v = meas.truth.as_ref().map(|t| t.wells[0].v_o);"),
-        ("src/allocation.rs", "fn f(t: &bus::msg::GroundTruth) {}"),
+        ("src/twin/daemon.rs", "let v = meas.truth.as_ref().map(|t| t.wells[0].v_o);"),
+        ("crates/ensemble_alloc/src/lib.rs", "fn f(t: &bus::msg::GroundTruth) {}"),
         ("src/bin/optimize.rs", 'let v: serde_json::Value = raw["truth"].clone();'),
         ("crates/cognitive/src/identify.rs", 'let m = row.value("well1.m_l_kg");'),
         ("crates/twin_core/src/band.rs", "// reads the plant's ground truth"),
@@ -113,7 +117,7 @@ def test_a_new_file_on_the_paths_is_scanned(tree: pathlib.Path) -> None:
 
 def test_exceptions_and_allowances_are_narrow(tree: pathlib.Path) -> None:
     # An allowed file may read the truth.
-    append(tree, "src/scenario_report.rs", "\nlet v = meas.truth.as_ref();\n")
+    append(tree, "src/scoring/scenario_report.rs", "\nlet v = meas.truth.as_ref();\n")
     assert check.errors(tree) == []
     # An excepted line is excepted in its own file only, and only as written.
     excepted = "# never read (scripts/check_ground_truth.py)."

@@ -184,24 +184,10 @@ impl Decoder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msg::{BusMessage, CmdAction, Meas, PlantCmd, WellMeas};
+    use crate::msg::{CmdAction, Meas, PlantCmd};
 
     fn meas() -> Meas {
-        Meas {
-            schema_version: Meas::SCHEMA_VERSION,
-            run_id: "r".into(),
-            seq: 3,
-            t_s: 3.0,
-            p_pump_bar: 1.3,
-            wells: vec![WellMeas {
-                well: 1,
-                q_g_slpm: 2.5,
-                q_l_lpm: 7.8,
-                p_rh_bar: 1.02,
-            }],
-            truth: None,
-            quality: None,
-        }
+        crate::testing::meas("r", 3, 1)
     }
 
     #[test]

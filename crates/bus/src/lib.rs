@@ -32,6 +32,7 @@ pub mod pubsub;
 pub mod schema;
 pub mod session;
 pub mod signing;
+pub mod testing;
 
 pub use error::{BusError, DecodeError};
 pub use keys::{DEFAULT_SITE, Keys};

@@ -852,7 +852,7 @@ pub fn remap_site(key: &str, site: &str) -> String {
 mod tests {
     use super::*;
     use crate::codec::encode;
-    use crate::msg::{BusMessage, Meas, WellMeas};
+    use crate::msg::Meas;
 
     #[test]
     fn seq_tracker_reports_each_run_of_missing_samples() {
@@ -881,21 +881,7 @@ mod tests {
     }
 
     fn meas(seq: u64) -> Meas {
-        Meas {
-            schema_version: Meas::SCHEMA_VERSION,
-            run_id: "r".into(),
-            seq,
-            t_s: seq as f64,
-            p_pump_bar: 1.3,
-            wells: vec![WellMeas {
-                well: 1,
-                q_g_slpm: 2.5,
-                q_l_lpm: 7.8,
-                p_rh_bar: 1.02,
-            }],
-            truth: None,
-            quality: None,
-        }
+        crate::testing::meas("r", seq, 1)
     }
 
     #[test]

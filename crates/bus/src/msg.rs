@@ -1196,32 +1196,22 @@ mod tests {
     use super::*;
 
     pub(crate) fn meas(seq: u64) -> Meas {
-        Meas {
-            schema_version: Meas::SCHEMA_VERSION,
-            run_id: "r1".into(),
-            seq,
-            t_s: seq as f64,
-            p_pump_bar: 1.298,
+        let mut m = crate::testing::meas("r1", seq, 3);
+        m.p_pump_bar = 1.298;
+        for w in &mut m.wells {
+            w.q_l_lpm = 7.0 + w.well as f64;
+        }
+        m.truth = Some(GroundTruth {
             wells: (1..=3)
-                .map(|w| WellMeas {
+                .map(|w| WellTruth {
                     well: w,
-                    q_g_slpm: 2.5,
-                    q_l_lpm: 7.0 + w as f64,
-                    p_rh_bar: 1.02,
+                    m_g_kg: 4.3e-4,
+                    m_l_kg: 0.94,
+                    v_o: 0.1 * w as f64,
                 })
                 .collect(),
-            truth: Some(GroundTruth {
-                wells: (1..=3)
-                    .map(|w| WellTruth {
-                        well: w,
-                        m_g_kg: 4.3e-4,
-                        m_l_kg: 0.94,
-                        v_o: 0.1 * w as f64,
-                    })
-                    .collect(),
-            }),
-            quality: None,
-        }
+        });
+        m
     }
 
     #[test]

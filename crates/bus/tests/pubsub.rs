@@ -44,23 +44,12 @@ fn wait_until_routed<T: BusMessage + Clone>(
 }
 
 fn meas(seq: u64) -> Meas {
-    Meas {
-        schema_version: Meas::SCHEMA_VERSION,
-        run_id: "run-a".into(),
-        seq,
-        t_s: seq as f64,
-        p_pump_bar: 1.298,
-        wells: (1..=3)
-            .map(|w| WellMeas {
-                well: w,
-                q_g_slpm: 2.5,
-                q_l_lpm: 7.0,
-                p_rh_bar: 1.02,
-            })
-            .collect(),
-        truth: None,
-        quality: None,
+    let mut m = bus::testing::meas("run-a", seq, 3);
+    m.p_pump_bar = 1.298;
+    for w in &mut m.wells {
+        w.q_l_lpm = 7.0;
     }
+    m
 }
 
 #[test]

@@ -60,6 +60,10 @@ pub fn noise_sd(readings: &[f64]) -> f64 {
     noise_sd_of_diffs(readings.windows(2).map(|w| (w[1] - w[0]).abs()).collect())
 }
 
+/// The nominal miss rate the interval score is taken at: the shipped posteriors' 99.5 % band
+/// (their provenance's `band.target_coverage`). The scorecards and the dashboard both use it.
+pub const DEFAULT_ALPHA: f64 = 0.005;
+
 /// The interval (Winkler) score of a central `1 - alpha` prediction interval `[lower, upper]`
 /// for the observation `y` (Gneiting and Raftery 2007, eq. 43): its width, plus `2 / alpha`
 /// times how far `y` falls outside. A proper score: lower is better, and a band cannot improve

@@ -32,7 +32,7 @@ import numpy as np
 N_WELLS = 3
 
 # Unit -> (scale, add p_atm): the bus unit (bar a, L/min, sL/min, fraction) is
-# value * scale (+ p_atm_bar for gauge pressures), as src/table.rs converts for the data source.
+# value * scale (+ p_atm_bar for gauge pressures), as src/shared/table.rs converts for the data source.
 UNITS: dict[str, tuple[float, bool]] = {
     "bar_a": (1.0, False),
     "bar_g": (1.0, True),

@@ -1,0 +1,4 @@
+//! The `optimize` binary: the `ensemble_alloc` crate's decisions on the bus.
+
+pub mod daemon;
+pub(crate) mod seen;
