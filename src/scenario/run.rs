@@ -458,6 +458,23 @@ fn wait_flag(
     Ok(())
 }
 
+/// A daemon of the run in a thread named `name`, stopped by `stop`; returns once it says it
+/// is ready (within 20 s), or with an error when it stops before.
+fn spawn_ready<R: Send + 'static>(
+    name: &str,
+    what: &str,
+    stop: &Arc<AtomicBool>,
+    run: impl FnOnce(&AtomicBool, &AtomicBool) -> R + Send + 'static,
+) -> anyhow::Result<JoinHandle<R>> {
+    let ready = Arc::new(AtomicBool::new(false));
+    let (stop, r) = (Arc::clone(stop), Arc::clone(&ready));
+    let h = std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || run(&stop, &r))?;
+    wait_flag(&ready, what, Duration::from_secs(20), &|| h.is_finished())?;
+    Ok(h)
+}
+
 fn join<T>(h: JoinHandle<anyhow::Result<T>>, what: &str) -> anyhow::Result<T> {
     h.join()
         .map_err(|_| anyhow::anyhow!("{what} thread panicked"))?
@@ -479,22 +496,7 @@ pub fn run_scenario(
         "posterior {} does not exist (models/README.md says how the default is made)",
         args.model.display()
     );
-    // A record is read once here for its checks (a bad file fails before anything starts);
-    // its ground truth is read only after the run, by the scorer.
-    let record = match &args.record {
-        Some(table) => {
-            let tags = args
-                .tags
-                .clone()
-                .unwrap_or_else(|| crate::shared::table::Record::tags_beside(table));
-            Some((
-                table.clone(),
-                tags.clone(),
-                crate::shared::table::Record::load(table, &tags)?,
-            ))
-        }
-        None => None,
-    };
+    let record = load_record(args)?;
     let physics = args.physics_file();
     let physics_file = match &physics {
         Some(p) => Some(plant_sim::PhysicsFile::from_file(p)?),
@@ -529,69 +531,40 @@ pub fn run_scenario(
         site: args.site.clone(),
         ..CommonArgs::default()
     };
-    // The collector listens on the hub session itself; a deep queue so that it never slows
-    // the run (the typed subscription blocks the bus rather than dropping).
-    let preds = hub.subscribe::<Pred>(1 << 16)?;
-    let meas = hub.subscribe::<Meas>(1 << 16)?;
-    let cogs = hub.subscribe::<Cognitive>(1 << 16)?;
-    let trainer_status = hub.subscribe::<TrainerStatus>(1024)?;
-    let retrains = hub.subscribe::<RetrainRequest>(64)?;
-    let decisions_sub = hub.subscribe::<Decision>(1 << 14)?;
+    let mut c = Collector::new(&hub, t0)?;
 
-    // A key pair for this run only: the trainer signs its pushes with it and the twin trusts
-    // nothing else, the same check a deployment makes with `secure init`'s keys.
-    let run_key = bus::signing::generate_key();
-    let keys_dir = args.out.join("keys");
-    std::fs::create_dir_all(&keys_dir)
-        .with_context(|| format!("creating {}", keys_dir.display()))?;
-    let trainer_key = keys_dir.join("trainer.key.pem");
-    bus::signing::write_key_pair(&run_key, &trainer_key, &keys_dir.join("trainer.pub.pem"))?;
-    // The run's operator trusts the model it was started with: a copy signed with the run's
-    // key starts the chain of trust that every consumer checks (twin, trainer, optimiser).
-    let run_model = keys_dir.join("model.safetensors");
-    std::fs::copy(&args.model, &run_model)
-        .with_context(|| format!("copying {} for the run", args.model.display()))?;
-    bus::signing::sign_file(&run_model, &run_key)?;
-    let run_trust = bus::signing::TrustedKeys::from_keys([run_key.verifying_key()]);
+    let RunKeys {
+        keys_dir,
+        trainer_key,
+        run_model,
+        run_trust,
+    } = run_keys(args)?;
 
     let stop_daemons = Arc::new(AtomicBool::new(false));
     let mcap_path = args.out.join("run.mcap");
-    let rec_ready = Arc::new(AtomicBool::new(false));
-    let recorder = {
-        let rec_args = RecordArgs {
-            out: mcap_path.clone(),
-            flush_s: 1.0,
-            trusted_keys: vec![keys_dir.join("trainer.pub.pem")],
-            common: client.clone(),
-        };
-        let (stop, ready) = (Arc::clone(&stop_daemons), Arc::clone(&rec_ready));
-        std::thread::Builder::new()
-            .name("record".into())
-            .spawn(move || run_record(&rec_args, &stop, Some(&ready)))?
+    let rec_args = RecordArgs {
+        out: mcap_path.clone(),
+        flush_s: 1.0,
+        trusted_keys: vec![keys_dir.join("trainer.pub.pem")],
+        common: client.clone(),
     };
-    wait_flag(&rec_ready, "the recorder", Duration::from_secs(20), &|| {
-        recorder.is_finished()
-    })?;
-
-    let twin_ready = Arc::new(AtomicBool::new(false));
-    let twin = {
-        let settings = twin_settings(args, tracker.as_ref(), physics.as_ref())?;
-        let cfg = TwinConfig {
-            session: client.session(),
-            site: args.site.clone(),
-            model: run_model.clone(),
-            state_dir: None,
-            settings,
-            trusted_keys: run_trust.clone(),
-            unsigned_model: false,
-        };
-        let (stop, ready) = (Arc::clone(&stop_daemons), Arc::clone(&twin_ready));
-        std::thread::Builder::new()
-            .name("twin".into())
-            .spawn(move || run_twin(&cfg, &stop, Some(&ready)))?
+    let recorder = spawn_ready(
+        "record",
+        "the recorder",
+        &stop_daemons,
+        move |stop, ready| run_record(&rec_args, stop, Some(ready)),
+    )?;
+    let twin_cfg = TwinConfig {
+        session: client.session(),
+        site: args.site.clone(),
+        model: run_model.clone(),
+        state_dir: None,
+        settings: twin_settings(args, tracker.as_ref(), physics.as_ref())?,
+        trusted_keys: run_trust.clone(),
+        unsigned_model: false,
     };
-    wait_flag(&twin_ready, "the twin", Duration::from_secs(20), &|| {
-        twin.is_finished()
+    let twin = spawn_ready("twin", "the twin", &stop_daemons, move |stop, ready| {
+        run_twin(&twin_cfg, stop, Some(ready))
     })?;
     let optimizer_thread = match &optimizer {
         Some(settings) => {
@@ -604,15 +577,12 @@ pub fn run_scenario(
                 trusted_keys: run_trust.clone(),
                 unsigned_model: false,
             };
-            let ready = Arc::new(AtomicBool::new(false));
-            let (stop, r) = (Arc::clone(&stop_daemons), Arc::clone(&ready));
-            let h = std::thread::Builder::new()
-                .name("optimize".into())
-                .spawn(move || run_optimize(&cfg, &stop, Some(&r)))?;
-            wait_flag(&ready, "the optimiser", Duration::from_secs(20), &|| {
-                h.is_finished()
-            })?;
-            Some(h)
+            Some(spawn_ready(
+                "optimize",
+                "the optimiser",
+                &stop_daemons,
+                move |stop, ready| run_optimize(&cfg, stop, Some(ready)),
+            )?)
         }
         None => None,
     };
@@ -624,7 +594,7 @@ pub fn run_scenario(
             port,
             &run_model,
             &trainer_key,
-            &trainer_status,
+            &c.trainer_status,
             &shutdown,
         )?)
     };
@@ -644,21 +614,6 @@ pub fn run_scenario(
         indicatif::ProgressStyle::with_template("{spinner} {elapsed} {msg}")
             .expect("static template"),
     );
-    let mut c = Collector {
-        meas_sub: meas,
-        preds,
-        cogs,
-        trainer_status,
-        retrains,
-        decisions_sub,
-        t0,
-        seen: Collected::default(),
-        trace: Trace::default(),
-        decisions: Vec::new(),
-        state: String::from("-"),
-        trainings: Vec::new(),
-        limits_reached: Vec::new(),
-    };
     while !plant.is_finished() {
         c.drain();
         bar.set_message(format!(
@@ -807,6 +762,26 @@ struct Collector {
 }
 
 impl Collector {
+    /// Subscribe on the hub session itself, with deep queues so that the collector never
+    /// slows the run (the typed subscription blocks the bus rather than dropping).
+    fn new(hub: &Bus, t0: Instant) -> anyhow::Result<Self> {
+        Ok(Self {
+            meas_sub: hub.subscribe::<Meas>(1 << 16)?,
+            preds: hub.subscribe::<Pred>(1 << 16)?,
+            cogs: hub.subscribe::<Cognitive>(1 << 16)?,
+            trainer_status: hub.subscribe::<TrainerStatus>(1024)?,
+            retrains: hub.subscribe::<RetrainRequest>(64)?,
+            decisions_sub: hub.subscribe::<Decision>(1 << 14)?,
+            t0,
+            seen: Collected::default(),
+            trace: Trace::default(),
+            decisions: Vec::new(),
+            state: String::from("-"),
+            trainings: Vec::new(),
+            limits_reached: Vec::new(),
+        })
+    }
+
     /// Take in everything queued, then predictions for up to 20 ms.
     fn drain(&mut self) {
         while let Some(m) = self.meas_sub.try_recv() {
@@ -878,6 +853,62 @@ impl Collector {
             self.trace.add_pred(&p);
         }
     }
+}
+
+/// A record is read once before the run for its checks (a bad file fails before anything
+/// starts); its ground truth is read only after the run, by the scorer.
+fn load_record(
+    args: &ScenarioArgs,
+) -> anyhow::Result<Option<(PathBuf, PathBuf, crate::shared::table::Record)>> {
+    Ok(match &args.record {
+        Some(table) => {
+            let tags = args
+                .tags
+                .clone()
+                .unwrap_or_else(|| crate::shared::table::Record::tags_beside(table));
+            Some((
+                table.clone(),
+                tags.clone(),
+                crate::shared::table::Record::load(table, &tags)?,
+            ))
+        }
+        None => None,
+    })
+}
+
+/// The run's chain of trust.
+struct RunKeys {
+    keys_dir: PathBuf,
+    /// The trainer's private key (it signs its pushes with it).
+    trainer_key: PathBuf,
+    /// The starting model, signed with the run's key.
+    run_model: PathBuf,
+    /// The run's public key, the only one the twin and the optimiser trust.
+    run_trust: bus::signing::TrustedKeys,
+}
+
+/// A key pair for this run only: the trainer signs its pushes with it and the twin trusts
+/// nothing else, the same check a deployment makes with `secure init`'s keys. The run's
+/// operator trusts the model it was started with: a copy signed with the run's key starts the
+/// chain of trust that every consumer checks (twin, trainer, optimiser).
+fn run_keys(args: &ScenarioArgs) -> anyhow::Result<RunKeys> {
+    let run_key = bus::signing::generate_key();
+    let keys_dir = args.out.join("keys");
+    std::fs::create_dir_all(&keys_dir)
+        .with_context(|| format!("creating {}", keys_dir.display()))?;
+    let trainer_key = keys_dir.join("trainer.key.pem");
+    bus::signing::write_key_pair(&run_key, &trainer_key, &keys_dir.join("trainer.pub.pem"))?;
+    let run_model = keys_dir.join("model.safetensors");
+    std::fs::copy(&args.model, &run_model)
+        .with_context(|| format!("copying {} for the run", args.model.display()))?;
+    bus::signing::sign_file(&run_model, &run_key)?;
+    let run_trust = bus::signing::TrustedKeys::from_keys([run_key.verifying_key()]);
+    Ok(RunKeys {
+        keys_dir,
+        trainer_key,
+        run_model,
+        run_trust,
+    })
 }
 
 /// The twin's settings for this run: the scenario's tracker (a record: the shipped one, with

@@ -578,80 +578,20 @@ fn run_typed<T: Real>(
     };
     announce(initial_served);
 
-    // Pushes are handled one at a time (validate, persist, store); the step loop never
-    // touches this lock.
-    let push_lock = Arc::new(Mutex::new(()));
-    let _queryable = {
-        let swap = Arc::clone(&swap);
-        let window = Arc::clone(&window);
-        let counters = Arc::clone(&counters);
-        let state_dir = config.state_dir.clone();
-        let trusted = config.trusted_keys.clone();
-        let key = posterior_key.clone();
-        let announce = announce.clone();
-        let note_tx = Mutex::new(note_tx);
-        ctl.session()
-            .declare_queryable(posterior_key.clone())
-            .callback(move |query| {
-                let _g = push_lock.lock().unwrap_or_else(|e| e.into_inner());
-                let bytes = query
-                    .payload()
-                    .map(|p| p.to_bytes().to_vec())
-                    .unwrap_or_default();
-                let sig = query.attachment().map(|a| a.to_bytes().to_vec());
-                let outcome = handle_push(
-                    &swap,
-                    &bytes,
-                    sig.as_deref(),
-                    &trusted,
-                    &window.load(),
-                    &bounds,
-                    state_dir.as_deref(),
-                );
-                let note = match &outcome {
-                    PushOutcome::Accepted { version } => {
-                        counters.pushes_accepted.fetch_add(1, Ordering::Relaxed);
-                        tracing::info!(version, bytes = bytes.len(), "posterior accepted");
-                        let request_id = request_id_of(&swap.load().spec);
-                        let trust = sig.as_deref().map_or_else(String::new, |s| {
-                            format!("signed by {}", trusted.signer(s))
-                        });
-                        announce(Served { bytes, sig, trust });
-                        PushNote::Accepted {
-                            version: *version,
-                            request_id,
-                        }
-                    }
-                    PushOutcome::Rejected { reason } => {
-                        counters.pushes_rejected.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(bytes = bytes.len(), "posterior rejected: {reason}");
-                        // What the push claimed to be, if it reads at all.
-                        let spec = Posterior::<T>::from_bytes(&bytes).ok().map(|p| p.spec);
-                        PushNote::Rejected {
-                            version: spec.as_ref().map_or(0, |s| s.version),
-                            request_id: spec.as_ref().and_then(request_id_of),
-                            reason: reason.clone(),
-                        }
-                    }
-                };
-                // The step loop may have stopped; then nobody needs the note.
-                let _ = note_tx.lock().unwrap_or_else(|e| e.into_inner()).send(note);
-                let reply = PosteriorReply {
-                    schema_version: PosteriorReply::SCHEMA_VERSION,
-                    outcome,
-                };
-                match bus::codec::encode(&reply) {
-                    Ok(payload) => {
-                        if let Err(e) = query.reply(key.clone(), payload).wait() {
-                            tracing::warn!("replying to a posterior push: {e}");
-                        }
-                    }
-                    Err(e) => tracing::error!("encoding the push reply: {e}"),
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("declaring the queryable {posterior_key}: {e}"))?
-    };
+    let _queryable = declare_push_queryable(
+        &ctl,
+        &posterior_key,
+        PushTarget {
+            swap: Arc::clone(&swap),
+            window: Arc::clone(&window),
+            counters: Arc::clone(&counters),
+            state_dir: config.state_dir.clone(),
+            trusted: config.trusted_keys.clone(),
+            bounds,
+        },
+        announce.clone(),
+        note_tx,
+    )?;
     if let Some(r) = ready {
         r.store(true, Ordering::SeqCst);
     }
@@ -667,21 +607,7 @@ fn run_typed<T: Real>(
     // the step loop (the lockstep clock's go-ahead) must not wait for it. A job that finds
     // the worker busy is skipped: a forecast is a view of now, not a record to complete.
     let (fc_tx, fc_rx) = std::sync::mpsc::sync_channel::<ForecastJob<T>>(1);
-    let forecaster = std::thread::Builder::new()
-        .name("twin-forecast".into())
-        .spawn(move || {
-            while let Ok(job) = fc_rx.recv() {
-                match job.run() {
-                    Ok(f) => {
-                        if let Err(e) = forecast_pub.put(&f) {
-                            tracing::warn!("publishing twin/forecast: {e}");
-                        }
-                    }
-                    Err(e) => tracing::warn!("forecast at seq {}: {e}", job.seq),
-                }
-            }
-        })
-        .context("starting the forecast thread")?;
+    let forecaster = start_forecaster(fc_rx, forecast_pub)?;
     let mut lp = StepLoop::<T>::new(config, &swap, frozen);
     let twin_run_id = format!(
         "twin-{}-{}",
@@ -693,8 +619,6 @@ fn run_typed<T: Real>(
     );
     let status_period = Duration::from_secs_f64(s.status_period_s);
     let mut last_status = Instant::now() - status_period;
-    let started = Instant::now();
-    let clock = || started.elapsed().as_secs_f64();
     let mut guard = if s.cognitive.enabled && s.cognitive.sensor_check.enabled {
         Some(crate::detect::sensor_health::SensorGuard::new(
             s.cognitive.sensor_check.check,
@@ -712,69 +636,32 @@ fn run_typed<T: Real>(
     } else {
         None
     };
-    let publish = |out: CogOutput| -> anyhow::Result<()> {
-        for r in &out.retrain {
-            tracing::info!(request = %r.request_id, wells = ?r.wells, "requesting online learning");
-            retrain_pub.put(r).context("publishing twin/retrain")?;
-        }
-        if let Some(c) = &out.cognitive {
-            cognitive_pub.put(c).context("publishing twin/cognitive")?;
-        }
-        Ok(())
-    };
-    // Trainer status and push outcomes, for the node.
-    let drain_notes = |cog: &mut Option<Cognition>| -> anyhow::Result<()> {
-        while let Some(st) = trainer_sub.try_recv() {
-            if let Some(c) = cog.as_mut() {
-                publish(c.on_trainer(clock(), &st))?;
-            }
-        }
-        while let Ok(note) = note_rx.try_recv() {
-            let Some(c) = cog.as_mut() else { continue };
-            let out = match note {
-                PushNote::Accepted {
-                    version,
-                    request_id,
-                } => c.on_swap(clock(), version, request_id.as_deref()),
-                PushNote::Rejected {
-                    version,
-                    request_id,
-                    reason,
-                } => c.on_rejected(clock(), version, request_id.as_deref(), &reason),
-            };
-            publish(out)?;
-        }
-        Ok(())
+    let io = NodeIo {
+        retrain_pub,
+        cognitive_pub,
+        trainer_sub,
+        note_rx,
+        started: Instant::now(),
     };
     while !shutdown.load(Ordering::SeqCst) {
         if last_status.elapsed() >= status_period {
             last_status = Instant::now();
-            let mut lat = std::mem::take(&mut lp.latencies_us);
-            let served = swap.load();
-            let status = TwinStatus {
-                schema_version: TwinStatus::SCHEMA_VERSION,
-                twin_run_id: twin_run_id.clone(),
-                plant_run_id: lp.run_id.clone().unwrap_or_default(),
-                seq: lp.last_seq.unwrap_or(0),
-                posterior_version: served.spec.version,
-                ensemble_size: served.k as u32,
-                samples_in: lp.samples_in,
-                preds_out: lp.preds_out,
-                gaps: lp.gaps,
-                pushes_accepted: counters.pushes_accepted.load(Ordering::Relaxed),
-                pushes_rejected: counters.pushes_rejected.load(Ordering::Relaxed),
-                step_latency: LatencyStats::from_samples(&mut lat),
-                counters: bus.decoder().snapshot(),
-                posterior: summary.lock().unwrap_or_else(|e| e.into_inner()).clone(),
-            };
+            let status = status_of(
+                &mut lp,
+                &swap,
+                &twin_run_id,
+                &counters,
+                &bus,
+                summary.lock().unwrap_or_else(|e| e.into_inner()).clone(),
+            );
             if let Err(e) = status_pub.put(&status) {
                 tracing::warn!("publishing twin/status: {e}");
             }
         }
-        drain_notes(&mut cog)?;
+        io.drain_notes(&mut cog)?;
         let Some(meas) = meas_sub.recv_timeout(Duration::from_millis(100)) else {
             if let Some(c) = cog.as_mut() {
-                publish(c.tick(clock()))?;
+                io.publish(c.tick(io.clock()))?;
             }
             continue;
         };
@@ -816,7 +703,7 @@ fn run_typed<T: Real>(
                 }
                 None => Vec::new(),
             };
-            let mut o = c.on_meas(clock(), &meas, out.pred.as_ref(), &out.sequential);
+            let mut o = c.on_meas(io.clock(), &meas, out.pred.as_ref(), &out.sequential);
             let isolated_now = sensor_events
                 .iter()
                 .any(|e| matches!(e, cognitive::sensor_check::SensorEvent::Fault { .. }))
@@ -824,7 +711,7 @@ fn run_typed<T: Real>(
                     .iter()
                     .any(|e| matches!(e, cognitive::meter_check::MeterEvent::Fault { .. }));
             let dropped = if isolated_now {
-                c.on_sensor_isolated(clock(), &isolated)
+                c.on_sensor_isolated(io.clock(), &isolated)
             } else {
                 Vec::new()
             };
@@ -845,50 +732,9 @@ fn run_typed<T: Real>(
                 }
                 g.isolated_sensors = isolated;
             }
-            let mut go_ahead = o.cognitive.take();
-            publish(o)?;
-            // Lockstep: plant time stands still while the trainer works, however long it
-            // takes; the node still hears the trainer and the pushes, and gives up only on a
-            // trainer that shows no progress. This sample's events go out now, marked as not
-            // the go-ahead; the go-ahead follows. The held mark goes out again every few
-            // seconds, so that the plant knows the twin is alive (and waits) while it holds.
-            let mut still_held = None;
-            if c.holds_clock()
-                && let Some(g) = go_ahead.as_mut()
-            {
-                let mut now = g.clone();
-                now.clock_held = true;
-                cognitive_pub
-                    .put(&now)
-                    .context("publishing twin/cognitive")?;
-                g.events.clear();
-                now.events.clear();
-                still_held = Some(now);
-            }
-            let mut held = false;
-            let mut beat = Instant::now();
-            while cog.as_ref().is_some_and(Cognition::holds_clock)
-                && !shutdown.load(Ordering::SeqCst)
-            {
-                held = true;
-                drain_notes(&mut cog)?;
-                if let Some(c) = cog.as_mut().filter(|c| c.holds_clock()) {
-                    publish(c.tick(clock()))?;
-                }
-                if beat.elapsed() >= HELD_CLOCK_BEAT
-                    && let Some(h) = &still_held
-                {
-                    beat = Instant::now();
-                    cognitive_pub.put(h).context("publishing twin/cognitive")?;
-                }
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            if let (Some(mut g), Some(c)) = (go_ahead, cog.as_ref()) {
-                if held {
-                    c.restamp(&mut g);
-                }
-                cognitive_pub.put(&g).context("publishing twin/cognitive")?;
-            }
+            let go_ahead = o.cognitive.take();
+            io.publish(o)?;
+            hold_clock(&io, &mut cog, go_ahead, shutdown)?;
         }
         if let Some(job) = out.forecast {
             match fc_tx.try_send(job) {
@@ -912,6 +758,264 @@ fn run_typed<T: Real>(
         "twin stopped"
     );
     Ok(())
+}
+
+/// The node's side of the bus besides the samples: what it publishes, what it hears of the
+/// trainer and of the pushes, and its clock.
+struct NodeIo {
+    retrain_pub: bus::Publisher<RetrainRequest>,
+    cognitive_pub: bus::Publisher<Cognitive>,
+    trainer_sub: bus::Subscription<TrainerStatus>,
+    note_rx: std::sync::mpsc::Receiver<PushNote>,
+    started: Instant,
+}
+
+impl NodeIo {
+    /// Wall seconds since the twin started (the node's clock for timeouts).
+    fn clock(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    fn publish(&self, out: CogOutput) -> anyhow::Result<()> {
+        for r in &out.retrain {
+            tracing::info!(request = %r.request_id, wells = ?r.wells, "requesting online learning");
+            self.retrain_pub.put(r).context("publishing twin/retrain")?;
+        }
+        if let Some(c) = &out.cognitive {
+            self.cognitive_pub
+                .put(c)
+                .context("publishing twin/cognitive")?;
+        }
+        Ok(())
+    }
+
+    /// Trainer status and push outcomes, for the node.
+    fn drain_notes(&self, cog: &mut Option<Cognition>) -> anyhow::Result<()> {
+        while let Some(st) = self.trainer_sub.try_recv() {
+            if let Some(c) = cog.as_mut() {
+                self.publish(c.on_trainer(self.clock(), &st))?;
+            }
+        }
+        while let Ok(note) = self.note_rx.try_recv() {
+            let Some(c) = cog.as_mut() else { continue };
+            let out = match note {
+                PushNote::Accepted {
+                    version,
+                    request_id,
+                } => c.on_swap(self.clock(), version, request_id.as_deref()),
+                PushNote::Rejected {
+                    version,
+                    request_id,
+                    reason,
+                } => c.on_rejected(self.clock(), version, request_id.as_deref(), &reason),
+            };
+            self.publish(out)?;
+        }
+        Ok(())
+    }
+}
+
+/// After a sample's node output: hold the plant's clock while the node holds it, then send
+/// the go-ahead (the sample's `twin/cognitive`).
+fn hold_clock(
+    io: &NodeIo,
+    cog: &mut Option<Cognition>,
+    mut go_ahead: Option<Cognitive>,
+    shutdown: &AtomicBool,
+) -> anyhow::Result<()> {
+    let Some(c) = cog.as_ref() else {
+        return Ok(());
+    };
+    // Lockstep: plant time stands still while the trainer works, however long it
+    // takes; the node still hears the trainer and the pushes, and gives up only on a
+    // trainer that shows no progress. This sample's events go out now, marked as not
+    // the go-ahead; the go-ahead follows. The held mark goes out again every few
+    // seconds, so that the plant knows the twin is alive (and waits) while it holds.
+    let mut still_held = None;
+    if c.holds_clock()
+        && let Some(g) = go_ahead.as_mut()
+    {
+        let mut now = g.clone();
+        now.clock_held = true;
+        io.cognitive_pub
+            .put(&now)
+            .context("publishing twin/cognitive")?;
+        g.events.clear();
+        now.events.clear();
+        still_held = Some(now);
+    }
+    let mut held = false;
+    let mut beat = Instant::now();
+    while cog.as_ref().is_some_and(Cognition::holds_clock) && !shutdown.load(Ordering::SeqCst) {
+        held = true;
+        io.drain_notes(cog)?;
+        if let Some(c) = cog.as_mut().filter(|c| c.holds_clock()) {
+            io.publish(c.tick(io.clock()))?;
+        }
+        if beat.elapsed() >= HELD_CLOCK_BEAT
+            && let Some(h) = &still_held
+        {
+            beat = Instant::now();
+            io.cognitive_pub
+                .put(h)
+                .context("publishing twin/cognitive")?;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    if let (Some(mut g), Some(c)) = (go_ahead, cog.as_ref()) {
+        if held {
+            c.restamp(&mut g);
+        }
+        io.cognitive_pub
+            .put(&g)
+            .context("publishing twin/cognitive")?;
+    }
+    Ok(())
+}
+
+/// What a push changes or is checked against, shared with the step loop.
+struct PushTarget<T: Real> {
+    swap: Arc<HotSwap<T>>,
+    window: Arc<ArcSwap<SmokeWindow>>,
+    counters: Arc<Counters>,
+    state_dir: Option<PathBuf>,
+    trusted: TrustedKeys,
+    bounds: PhysicalBounds,
+}
+
+/// The push queryable on the control session: each push is validated, persisted and stored
+/// (one at a time; the step loop never touches this lock), announced when accepted, noted for
+/// the node, and answered with its outcome.
+fn declare_push_queryable<T: Real>(
+    ctl: &Bus,
+    posterior_key: &str,
+    target: PushTarget<T>,
+    announce: impl Fn(Served) + Send + Sync + 'static,
+    note_tx: std::sync::mpsc::Sender<PushNote>,
+) -> anyhow::Result<zenoh::query::Queryable<()>> {
+    let push_lock = Mutex::new(());
+    let note_tx = Mutex::new(note_tx);
+    let key = posterior_key.to_string();
+    ctl.session()
+        .declare_queryable(posterior_key.to_string())
+        .callback(move |query| {
+            let PushTarget {
+                swap,
+                window,
+                counters,
+                state_dir,
+                trusted,
+                bounds,
+            } = &target;
+            let _g = push_lock.lock().unwrap_or_else(|e| e.into_inner());
+            let bytes = query
+                .payload()
+                .map(|p| p.to_bytes().to_vec())
+                .unwrap_or_default();
+            let sig = query.attachment().map(|a| a.to_bytes().to_vec());
+            let outcome = handle_push(
+                swap,
+                &bytes,
+                sig.as_deref(),
+                trusted,
+                &window.load(),
+                bounds,
+                state_dir.as_deref(),
+            );
+            let note = match &outcome {
+                PushOutcome::Accepted { version } => {
+                    counters.pushes_accepted.fetch_add(1, Ordering::Relaxed);
+                    tracing::info!(version, bytes = bytes.len(), "posterior accepted");
+                    let request_id = request_id_of(&swap.load().spec);
+                    let trust = sig
+                        .as_deref()
+                        .map_or_else(String::new, |s| format!("signed by {}", trusted.signer(s)));
+                    announce(Served { bytes, sig, trust });
+                    PushNote::Accepted {
+                        version: *version,
+                        request_id,
+                    }
+                }
+                PushOutcome::Rejected { reason } => {
+                    counters.pushes_rejected.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(bytes = bytes.len(), "posterior rejected: {reason}");
+                    // What the push claimed to be, if it reads at all.
+                    let spec = Posterior::<T>::from_bytes(&bytes).ok().map(|p| p.spec);
+                    PushNote::Rejected {
+                        version: spec.as_ref().map_or(0, |s| s.version),
+                        request_id: spec.as_ref().and_then(request_id_of),
+                        reason: reason.clone(),
+                    }
+                }
+            };
+            // The step loop may have stopped; then nobody needs the note.
+            let _ = note_tx.lock().unwrap_or_else(|e| e.into_inner()).send(note);
+            let reply = PosteriorReply {
+                schema_version: PosteriorReply::SCHEMA_VERSION,
+                outcome,
+            };
+            match bus::codec::encode(&reply) {
+                Ok(payload) => {
+                    if let Err(e) = query.reply(key.clone(), payload).wait() {
+                        tracing::warn!("replying to a posterior push: {e}");
+                    }
+                }
+                Err(e) => tracing::error!("encoding the push reply: {e}"),
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring the queryable {posterior_key}: {e}"))
+}
+
+/// The forecast worker: runs each job it receives and publishes the forecast.
+fn start_forecaster<T: Real>(
+    fc_rx: std::sync::mpsc::Receiver<ForecastJob<T>>,
+    forecast_pub: bus::Publisher<Forecast>,
+) -> anyhow::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("twin-forecast".into())
+        .spawn(move || {
+            while let Ok(job) = fc_rx.recv() {
+                match job.run() {
+                    Ok(f) => {
+                        if let Err(e) = forecast_pub.put(&f) {
+                            tracing::warn!("publishing twin/forecast: {e}");
+                        }
+                    }
+                    Err(e) => tracing::warn!("forecast at seq {}: {e}", job.seq),
+                }
+            }
+        })
+        .context("starting the forecast thread")
+}
+
+/// The `twin/status` of now (taking the step latencies gathered since the last one).
+fn status_of<T: Real>(
+    lp: &mut StepLoop<T>,
+    swap: &HotSwap<T>,
+    twin_run_id: &str,
+    counters: &Counters,
+    bus: &Bus,
+    posterior: Option<PosteriorSummary>,
+) -> TwinStatus {
+    let mut lat = std::mem::take(&mut lp.latencies_us);
+    let served = swap.load();
+    TwinStatus {
+        schema_version: TwinStatus::SCHEMA_VERSION,
+        twin_run_id: twin_run_id.to_string(),
+        plant_run_id: lp.run_id.clone().unwrap_or_default(),
+        seq: lp.last_seq.unwrap_or(0),
+        posterior_version: served.spec.version,
+        ensemble_size: served.k as u32,
+        samples_in: lp.samples_in,
+        preds_out: lp.preds_out,
+        gaps: lp.gaps,
+        pushes_accepted: counters.pushes_accepted.load(Ordering::Relaxed),
+        pushes_rejected: counters.pushes_rejected.load(Ordering::Relaxed),
+        step_latency: LatencyStats::from_samples(&mut lat),
+        counters: bus.decoder().snapshot(),
+        posterior,
+    }
 }
 
 /// Validate, persist and store a push; the reply's outcome.

@@ -1285,93 +1285,113 @@ impl Allocator {
                 curves_ms,
             );
         }
-        let t0 = Instant::now();
-        let sol = solve(curves, &cfg, &self.setpoints);
-        let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let Some((opt, opt_band)) = sol else {
-            let mut o = held(self, "held: the solver failed".into(), curves_ms);
-            o.solve_ms = solve_ms;
-            return o;
+        let out = match step_toward_optimum(curves, &cfg, self.setpoints, &pinned, curves_ms) {
+            Ok(out) => out,
+            Err(solve_ms) => {
+                let mut o = held(self, "held: the solver failed".into(), curves_ms);
+                o.solve_ms = solve_ms;
+                return o;
+            }
         };
-        // Filtered move, limited per decision: the whole step is scaled (not each setpoint
-        // clamped), so the target stays on the segment between two feasible points and so
-        // feasible, and no setpoint moves more than the limit.
-        let cur = self.setpoints;
-        let step: [f64; N_WELLS] = std::array::from_fn(|i| cfg.filter * (opt[i] - cur[i]));
-        let largest = step.iter().fold(0.0f64, |a, s| a.max(s.abs()));
-        let scale = if largest > cfg.max_move_slpm {
-            cfg.max_move_slpm / largest
-        } else {
-            1.0
-        };
-        let limited: [bool; N_WELLS] =
-            std::array::from_fn(|i| scale < 1.0 && step[i].abs() >= largest - 1e-12);
-        let target: [f64; N_WELLS] = std::array::from_fn(|i| cur[i] + scale * step[i]);
-        let next = cfg.project(&target);
-        let mut js = Vec::new();
-        curves.objectives(&cfg.weights, &next, &mut js);
-        let next_band = band_of(&cfg, &js, &mut Vec::new());
-        let members = curves.members;
-        let mut out = Outcome {
-            moved: false,
-            reason: String::new(),
-            setpoints: cur,
-            optimum: Some(opt),
-            expected: None,
-            optimum_expected: Some(opt_band),
-            active: Vec::new(),
-            solve_ms,
-            curves_ms,
-            members,
-        };
-        let biggest = (0..N_WELLS)
-            .map(|i| (next[i] - cur[i]).abs())
-            .fold(0.0, f64::max);
-        if next_band.std > cfg.max_spread {
-            out.reason = format!(
-                "held: the members disagree at the candidate (objective std {:.2} > {:.2})",
-                next_band.std, cfg.max_spread
-            );
-        } else if !cfg.feasible(&next) {
-            out.reason = "held: the candidate is outside the limits".into();
-        } else if biggest <= cfg.deadband_slpm {
-            out.reason = format!(
-                "held: at the optimum (no setpoint would move more than {} sL/min)",
-                cfg.deadband_slpm
-            );
-        } else {
-            out.moved = true;
-            out.setpoints = next;
-            out.reason = format!(
-                "moved {:.0} % of the way to the optimum (expected gain {:+.2})",
-                cfg.filter * 100.0,
-                next_band.risk_adjusted - {
-                    let mut j0 = Vec::new();
-                    curves.objectives(&cfg.weights, &cur, &mut j0);
-                    band_of(&cfg, &j0, &mut Vec::new()).risk_adjusted
-                }
-            );
-            self.setpoints = next;
+        if out.moved {
+            self.setpoints = out.setpoints;
             self.steady_since = Some(s.t_s);
             self.moved_yet = true;
         }
-        if !pinned.is_empty() {
-            let list = pinned
-                .iter()
-                .map(|w| (w + 1).to_string())
-                .collect::<Vec<_>>()
-                .join(", ");
-            out.reason += &format!(
-                "; well(s) {list} kept where they are: retrained on process data, their \
-                 response curves are convex (the slope is not identified yet)"
-            );
-        }
-        let mut j = Vec::new();
-        curves.objectives(&cfg.weights, &out.setpoints, &mut j);
-        out.expected = Some(band_of(&cfg, &j, &mut Vec::new()));
-        out.active = active(&cfg, &out.setpoints, out.moved.then_some(&limited));
         out
     }
+}
+
+/// The solve from the setpoints `cur`, and the filtered move, limited per decision, toward
+/// its optimum (or why it holds); `Err(solve_ms)` when the solver fails. Wells in `pinned`
+/// stay where they are (their curves say nothing of their slope).
+fn step_toward_optimum(
+    curves: &Curves,
+    cfg: &OptimizerConfig,
+    cur: [f64; N_WELLS],
+    pinned: &[usize],
+    curves_ms: f64,
+) -> Result<Outcome, f64> {
+    let t0 = Instant::now();
+    let sol = solve(curves, cfg, &cur);
+    let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let Some((opt, opt_band)) = sol else {
+        return Err(solve_ms);
+    };
+    // Filtered move, limited per decision: the whole step is scaled (not each setpoint
+    // clamped), so the target stays on the segment between two feasible points and so
+    // feasible, and no setpoint moves more than the limit.
+    let step: [f64; N_WELLS] = std::array::from_fn(|i| cfg.filter * (opt[i] - cur[i]));
+    let largest = step.iter().fold(0.0f64, |a, s| a.max(s.abs()));
+    let scale = if largest > cfg.max_move_slpm {
+        cfg.max_move_slpm / largest
+    } else {
+        1.0
+    };
+    let limited: [bool; N_WELLS] =
+        std::array::from_fn(|i| scale < 1.0 && step[i].abs() >= largest - 1e-12);
+    let target: [f64; N_WELLS] = std::array::from_fn(|i| cur[i] + scale * step[i]);
+    let next = cfg.project(&target);
+    let mut js = Vec::new();
+    curves.objectives(&cfg.weights, &next, &mut js);
+    let next_band = band_of(cfg, &js, &mut Vec::new());
+    let members = curves.members;
+    let mut out = Outcome {
+        moved: false,
+        reason: String::new(),
+        setpoints: cur,
+        optimum: Some(opt),
+        expected: None,
+        optimum_expected: Some(opt_band),
+        active: Vec::new(),
+        solve_ms,
+        curves_ms,
+        members,
+    };
+    let biggest = (0..N_WELLS)
+        .map(|i| (next[i] - cur[i]).abs())
+        .fold(0.0, f64::max);
+    if next_band.std > cfg.max_spread {
+        out.reason = format!(
+            "held: the members disagree at the candidate (objective std {:.2} > {:.2})",
+            next_band.std, cfg.max_spread
+        );
+    } else if !cfg.feasible(&next) {
+        out.reason = "held: the candidate is outside the limits".into();
+    } else if biggest <= cfg.deadband_slpm {
+        out.reason = format!(
+            "held: at the optimum (no setpoint would move more than {} sL/min)",
+            cfg.deadband_slpm
+        );
+    } else {
+        out.moved = true;
+        out.setpoints = next;
+        out.reason = format!(
+            "moved {:.0} % of the way to the optimum (expected gain {:+.2})",
+            cfg.filter * 100.0,
+            next_band.risk_adjusted - {
+                let mut j0 = Vec::new();
+                curves.objectives(&cfg.weights, &cur, &mut j0);
+                band_of(cfg, &j0, &mut Vec::new()).risk_adjusted
+            }
+        );
+    }
+    if !pinned.is_empty() {
+        let list = pinned
+            .iter()
+            .map(|w| (w + 1).to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        out.reason += &format!(
+            "; well(s) {list} kept where they are: retrained on process data, their \
+             response curves are convex (the slope is not identified yet)"
+        );
+    }
+    let mut j = Vec::new();
+    curves.objectives(&cfg.weights, &out.setpoints, &mut j);
+    out.expected = Some(band_of(cfg, &j, &mut Vec::new()));
+    out.active = active(cfg, &out.setpoints, out.moved.then_some(&limited));
+    Ok(out)
 }
 
 impl Allocator {

@@ -853,6 +853,93 @@ def _same_net(a: narx.NetSpec, b: narx.NetSpec) -> bool:
     return {**a.to_json(), "noise_std": 0.0} == {**b.to_json(), "noise_std": 0.0}
 
 
+@dataclasses.dataclass
+class _FreeRun:
+    """What the free-run stage leaves for the band stage and the provenance."""
+
+    cfg: freerun.FreeRunConfig
+    data: dict[str, np.ndarray]
+    holds: dict | None
+    infos: dict[str, dict[str, object]]
+
+
+def _free_run_stage(
+    req: RetrainRequest,
+    cfg: OnlineConfig,
+    td: TrainingData,
+    split: tuple[np.ndarray, np.ndarray],
+    dt_s: float,
+    todo: list[str],
+    spec_of: dict[str, narx.NetSpec],
+    tuned: dict[str, Finetuned],
+    wall: dict[str, float],
+    log: Progress,
+    tag: str,
+) -> _FreeRun:
+    """The free-run refinement of the fine-tuned networks, one well at a time (its networks
+    feed each other's lags), on the focused experiments and the hold experiments where the
+    config asks for them; updates ``tuned`` in place."""
+    train_ids, val_ids = split
+    focus = req.data.doe.focus if isinstance(req.data, OfflineDoe) else None
+    doe_req = req.data.doe if isinstance(req.data, OfflineDoe) else None
+    freeruns: dict[str, dict[str, object]] = {}
+    fr_cfg = cfg.freerun
+    if req.init_version is not None:
+        fr_cfg = dataclasses.replace(fr_cfg, iters=fr_cfg.iters_settled)
+    fr_train, fr_val, fr_on = train_ids, val_ids, "all experiments"
+    if fr_cfg.enabled and fr_cfg.focus_only and focus is not None and focus.share > 0:
+        near = freerun.focus_experiments(td.columns, focus.p_pump_bar)
+        ft, fv = np.intersect1d(train_ids, near), np.intersect1d(val_ids, near)
+        if len(ft) >= fr_cfg.min_focus_experiments and len(fv) >= 1:
+            fr_train, fr_val = ft, fv
+            fr_on = f"the {len(ft)}/{len(fv)} focused experiments"
+        else:
+            fr_on = f"all experiments (only {len(ft)}/{len(fv)} focused)"
+    fr_data, holds = td.columns, None
+    if fr_cfg.enabled and fr_cfg.holds and focus is not None and focus.share > 0 and doe_req.v_o_end is None:
+        t0 = time.perf_counter()
+        cols, holds = hold_data(doe_req, dt_s, fr_cfg.hold_step_slpm, int(td.columns["experiment"].max()) + 1)
+        if cols:
+            fr_data = {k: np.concatenate([v, cols[k]]) for k, v in td.columns.items() if k in cols}
+            fr_train, fr_val = np.r_[fr_train, holds["train"]], np.r_[fr_val, holds["val"]]
+            fr_on += f" and {len(holds['train'])}/{len(holds['val'])} hold experiments"
+        else:
+            fr_on += f" (no hold experiments: {holds['skipped']})"
+        wall["holds"] = time.perf_counter() - t0
+    if fr_cfg.enabled:
+        wells = dict.fromkeys(spec_of[n].target.split(".")[0] for n in todo)
+        for well in wells:
+            group = [n for n in todo if spec_of[n].target.startswith(f"{well}.")]
+            t0 = time.perf_counter()
+            fr = freerun.refine(
+                [spec_of[n] for n in group],
+                {n: tuned[n].theta for n in group},
+                fr_data,
+                fr_train,
+                fr_val,
+                fr_cfg,
+                cfg.seed + 7,
+                None if holds is None else np.r_[holds["train"], holds["val"]],
+            )
+            fr.info["on"] = fr_on
+            if holds is not None:
+                fr.info["holds"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in holds.items()}
+            for n in group:
+                tuned[n].theta = fr.thetas[n]
+                tuned[n].times["freerun"] = (time.perf_counter() - t0) / len(group)
+            freeruns[well] = fr.info
+            inf = fr.info
+            if "skipped" in inf:
+                log(f"{tag} {well}: free run skipped: {inf['skipped']}")
+            else:
+                log(
+                    f"{tag} {well}: free run on {fr_on}, {inf['steps']} steps, validation simulation MSE (scaled) "
+                    f"{inf['val_sim_mse_before']:.3g} -> {inf['val_sim_mse_after']:.3g}"
+                    f"{'' if fr.kept else ' (not kept)'} ({inf['wall_s']:.1f} s)"
+                )
+    return _FreeRun(fr_cfg, fr_data, holds, freeruns)
+
+
 def handle_request(
     req: RetrainRequest,
     parent_bytes: bytes,
@@ -936,64 +1023,10 @@ def handle_request(
         tuned[name] = finetune_net(
             parent.nets[i], start[name], td.columns, train_ids, val_ids, cfg, cfg.seed + 1000 * j + 1
         )
-    # Free run, one well at a time: its networks feed each other's lags.
-    freeruns: dict[str, dict[str, object]] = {}
-    fr_cfg = cfg.freerun
-    if req.init_version is not None:
-        fr_cfg = dataclasses.replace(fr_cfg, iters=fr_cfg.iters_settled)
-    fr_train, fr_val, fr_on = train_ids, val_ids, "all experiments"
     focus = req.data.doe.focus if isinstance(req.data, OfflineDoe) else None
-    if fr_cfg.enabled and fr_cfg.focus_only and focus is not None and focus.share > 0:
-        near = freerun.focus_experiments(td.columns, focus.p_pump_bar)
-        ft, fv = np.intersect1d(train_ids, near), np.intersect1d(val_ids, near)
-        if len(ft) >= fr_cfg.min_focus_experiments and len(fv) >= 1:
-            fr_train, fr_val = ft, fv
-            fr_on = f"the {len(ft)}/{len(fv)} focused experiments"
-        else:
-            fr_on = f"all experiments (only {len(ft)}/{len(fv)} focused)"
-    fr_data, holds = td.columns, None
     doe_req = req.data.doe if isinstance(req.data, OfflineDoe) else None
-    if fr_cfg.enabled and fr_cfg.holds and focus is not None and focus.share > 0 and doe_req.v_o_end is None:
-        t0 = time.perf_counter()
-        cols, holds = hold_data(doe_req, dt_s, fr_cfg.hold_step_slpm, int(td.columns["experiment"].max()) + 1)
-        if cols:
-            fr_data = {k: np.concatenate([v, cols[k]]) for k, v in td.columns.items() if k in cols}
-            fr_train, fr_val = np.r_[fr_train, holds["train"]], np.r_[fr_val, holds["val"]]
-            fr_on += f" and {len(holds['train'])}/{len(holds['val'])} hold experiments"
-        else:
-            fr_on += f" (no hold experiments: {holds['skipped']})"
-        wall["holds"] = time.perf_counter() - t0
-    if fr_cfg.enabled:
-        wells = dict.fromkeys(spec_of[n].target.split(".")[0] for n in todo)
-        for well in wells:
-            group = [n for n in todo if spec_of[n].target.startswith(f"{well}.")]
-            t0 = time.perf_counter()
-            fr = freerun.refine(
-                [spec_of[n] for n in group],
-                {n: tuned[n].theta for n in group},
-                fr_data,
-                fr_train,
-                fr_val,
-                fr_cfg,
-                cfg.seed + 7,
-                None if holds is None else np.r_[holds["train"], holds["val"]],
-            )
-            fr.info["on"] = fr_on
-            if holds is not None:
-                fr.info["holds"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in holds.items()}
-            for n in group:
-                tuned[n].theta = fr.thetas[n]
-                tuned[n].times["freerun"] = (time.perf_counter() - t0) / len(group)
-            freeruns[well] = fr.info
-            inf = fr.info
-            if "skipped" in inf:
-                log(f"{tag} {well}: free run skipped: {inf['skipped']}")
-            else:
-                log(
-                    f"{tag} {well}: free run on {fr_on}, {inf['steps']} steps, validation simulation MSE (scaled) "
-                    f"{inf['val_sim_mse_before']:.3g} -> {inf['val_sim_mse_after']:.3g}"
-                    f"{'' if fr.kept else ' (not kept)'} ({inf['wall_s']:.1f} s)"
-                )
+    fr = _free_run_stage(req, cfg, td, (train_ids, val_ids), dt_s, todo, spec_of, tuned, wall, log, tag)
+    fr_cfg, fr_data, holds, freeruns = fr.cfg, fr.data, fr.holds, fr.infos
     cal_exps = None
     if cfg.band.calibrate_on_focus and focus is not None and focus.share > 0:
         cal_exps = freerun.focus_experiments(td.columns, focus.p_pump_bar)
