@@ -16,6 +16,8 @@ step "domain crates stay pure"
 .venv/bin/python scripts/check_crate_deps.py
 step "the sensor-only paths read no ground truth"
 .venv/bin/python scripts/check_ground_truth.py
+step "src/ keeps its floor plan (no daemon borrows another's helpers)"
+.venv/bin/python scripts/check_layout.py
 step "dashboard assets match the pinned chart library"
 (cd web && npm run --silent check)
 step "cargo test"

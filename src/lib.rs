@@ -19,7 +19,7 @@
 //! | `sensitivity/` | `sensitivity` | `mod.rs` (replay grid), `false_alarm*.rs` (`sensitivity batch`), `detector_streams.rs`, `sensor_record.rs` (`sensitivity sensor-check`) |
 //! | (bin only) | `allocate` | field-scale allocation: the `field_alloc` crate |
 //! | `shared/` | - | `common.rs` (bus flags, tracing, Ctrl-C, Python), `trust.rs` (posterior signatures), `table.rs` (recorded tables), `meas.rs` (a simulator sample as `plant/meas`), `posterior_header.rs` (a posterior's header without its weights), `toml_file.rs` (the one TOML loader and its error) |
-//! | `detect/` | - | detection that the twin and the false-alarm analysis share: `sequential.rs`, `sensor_health.rs` |
+//! | `detect/` | - | detection that the twin and the false-alarm analysis share: `sequential.rs`, `sensor_health.rs`, `targets.rs` (a prediction as the tracker reads it) |
 //! | `scoring/` | - | the only code that may read the plant's hidden states and the scenario's schedule: `scenario_report.rs`, `record_report.rs`, `band_score.rs`, `optimum.rs`, `optimizer_score.rs`, `false_alarm_sensor.rs` |
 
 pub mod dash;

@@ -2,3 +2,4 @@
 
 pub mod sensor_health;
 pub mod sequential;
+pub mod targets;

@@ -116,7 +116,7 @@ pub fn grid(
     // The same samples for every grid point: built once.
     let samples: Vec<(f64, u64, Vec<TargetSample>)> = preds
         .iter()
-        .map(|p| (p.t_s, p.seq, crate::twin::cognition::target_samples(p)))
+        .map(|p| (p.t_s, p.seq, crate::detect::targets::target_samples(p)))
         .collect();
     let mut out = Vec::new();
     for &mh in mhs {

@@ -5,6 +5,7 @@
 
 use std::collections::VecDeque;
 
+use crate::detect::targets::target_samples;
 use crate::ensure_field;
 use crate::shared::toml_file::FieldError;
 use bus::msg::{
@@ -15,7 +16,7 @@ use cognitive::identify::{Identifier, IdentifierConfig};
 use cognitive::node::{
     Action, CognitiveNode, Event, EventDetail, Input, NodeConfig, NodeState, RetrainMode, Sample,
 };
-use cognitive::tracker::{TargetSample, TargetStatus};
+use cognitive::tracker::TargetStatus;
 use plant_sim::PhysicsFile;
 use serde::Deserialize;
 
@@ -659,22 +660,6 @@ impl Cognition {
             isolated_sensors: Vec::new(),
         }
     }
-}
-
-/// The tracker's view of a prediction: band and measurement of every target that has a
-/// measurement.
-pub fn target_samples(p: &Pred) -> Vec<TargetSample> {
-    p.targets
-        .iter()
-        .filter_map(|t| {
-            Some(TargetSample {
-                target: t.name.clone(),
-                measured: t.measured?,
-                lower: t.lower,
-                upper: t.upper,
-            })
-        })
-        .collect()
 }
 
 impl Cognition {
