@@ -623,26 +623,12 @@ pub fn run_scenario(
         bar.tick();
     }
     let (published, loop_wall_s) = join(plant, "the plant")?;
-    // The twin answers each sample shortly after it; wait for the last one.
-    // The twin may lag the plant at --speed max (the bus blocks rather than drops); wait for
-    // its last prediction for as long as it keeps making progress.
-    let patience = Duration::from_secs_f64(args.drain_timeout.max(0.0));
-    let last_seq = published.saturating_sub(1);
-    let mut progress = (c.seen.meas, c.seen.preds, Instant::now());
-    while c.seen.meas < published || c.seen.last_pred_seq < Some(last_seq) {
-        c.drain();
-        if (c.seen.meas, c.seen.preds) != (progress.0, progress.1) {
-            progress = (c.seen.meas, c.seen.preds, Instant::now());
-        }
-        bar.set_message(format!(
-            "plant done; twin at {} of {} predictions",
-            c.seen.preds, published
-        ));
-        bar.tick();
-        if shutdown.load(Ordering::SeqCst) || progress.2.elapsed() > patience {
-            break;
-        }
-    }
+    c.wait_for_twin(
+        published,
+        Duration::from_secs_f64(args.drain_timeout.max(0.0)),
+        &shutdown,
+        &bar,
+    );
     bar.finish_and_clear();
     // Let the recorder see the twin's last messages before it closes the file.
     std::thread::sleep(Duration::from_millis(300));
@@ -780,6 +766,34 @@ impl Collector {
             trainings: Vec::new(),
             limits_reached: Vec::new(),
         })
+    }
+
+    /// After the plant's last sample: the twin answers each sample shortly after it, but may
+    /// lag the plant at --speed max (the bus blocks rather than drops); wait for its last
+    /// prediction for as long as it keeps making progress.
+    fn wait_for_twin(
+        &mut self,
+        published: u64,
+        patience: Duration,
+        shutdown: &AtomicBool,
+        bar: &indicatif::ProgressBar,
+    ) {
+        let last_seq = published.saturating_sub(1);
+        let mut progress = (self.seen.meas, self.seen.preds, Instant::now());
+        while self.seen.meas < published || self.seen.last_pred_seq < Some(last_seq) {
+            self.drain();
+            if (self.seen.meas, self.seen.preds) != (progress.0, progress.1) {
+                progress = (self.seen.meas, self.seen.preds, Instant::now());
+            }
+            bar.set_message(format!(
+                "plant done; twin at {} of {} predictions",
+                self.seen.preds, published
+            ));
+            bar.tick();
+            if shutdown.load(Ordering::SeqCst) || progress.2.elapsed() > patience {
+                break;
+            }
+        }
     }
 
     /// Take in everything queued, then predictions for up to 20 ms.

@@ -704,34 +704,14 @@ fn run_typed<T: Real>(
                 None => Vec::new(),
             };
             let mut o = c.on_meas(io.clock(), &meas, out.pred.as_ref(), &out.sequential);
-            let isolated_now = sensor_events
-                .iter()
-                .any(|e| matches!(e, cognitive::sensor_check::SensorEvent::Fault { .. }))
-                || meter_events
-                    .iter()
-                    .any(|e| matches!(e, cognitive::meter_check::MeterEvent::Fault { .. }));
-            let dropped = if isolated_now {
-                c.on_sensor_isolated(io.clock(), &isolated)
-            } else {
-                Vec::new()
-            };
-            if let Some(g) = o.cognitive.as_mut() {
-                g.events.extend(
-                    sensor_events
-                        .iter()
-                        .map(crate::detect::sensor_health::to_bus),
-                );
-                g.events.extend(
-                    meter_events
-                        .iter()
-                        .map(crate::detect::sensor_health::meter_to_bus),
-                );
-                if !dropped.is_empty() {
-                    g.events.extend(dropped);
-                    c.restamp(g);
-                }
-                g.isolated_sensors = isolated;
-            }
+            add_sensor_events(
+                c,
+                &mut o,
+                io.clock(),
+                &sensor_events,
+                &meter_events,
+                isolated,
+            );
             let go_ahead = o.cognitive.take();
             io.publish(o)?;
             hold_clock(&io, &mut cog, go_ahead, shutdown)?;
@@ -758,6 +738,47 @@ fn run_typed<T: Real>(
         "twin stopped"
     );
     Ok(())
+}
+
+/// The sensor and meter checks' events of this sample into the node's `twin/cognitive`, with
+/// the sensors isolated now; a sensor isolated at this sample also drops what the node had
+/// collected with it.
+fn add_sensor_events(
+    c: &mut Cognition,
+    o: &mut CogOutput,
+    now: f64,
+    sensor_events: &[cognitive::sensor_check::SensorEvent],
+    meter_events: &[cognitive::meter_check::MeterEvent],
+    isolated: Vec<String>,
+) {
+    let isolated_now = sensor_events
+        .iter()
+        .any(|e| matches!(e, cognitive::sensor_check::SensorEvent::Fault { .. }))
+        || meter_events
+            .iter()
+            .any(|e| matches!(e, cognitive::meter_check::MeterEvent::Fault { .. }));
+    let dropped = if isolated_now {
+        c.on_sensor_isolated(now, &isolated)
+    } else {
+        Vec::new()
+    };
+    if let Some(g) = o.cognitive.as_mut() {
+        g.events.extend(
+            sensor_events
+                .iter()
+                .map(crate::detect::sensor_health::to_bus),
+        );
+        g.events.extend(
+            meter_events
+                .iter()
+                .map(crate::detect::sensor_health::meter_to_bus),
+        );
+        if !dropped.is_empty() {
+            g.events.extend(dropped);
+            c.restamp(g);
+        }
+        g.isolated_sensors = isolated;
+    }
 }
 
 /// The node's side of the bus besides the samples: what it publishes, what it hears of the
