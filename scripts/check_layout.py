@@ -10,10 +10,15 @@ uses `scoring/`. A `src/bin` main uses only the folders of its binary.
 
 Reads `crate::<folder>` (and `gaslift_twin::<folder>` in src/bin) on code lines; comments and
 doc links do not count. Run by scripts/test.sh.
+
+`--long N` also lists the functions of more than N lines in src/, crates/ and the trainer
+package (a report, not a failure: issue #26 asked for none over about 250).
 """
 
 from __future__ import annotations
 
+import argparse
+import ast
 import re
 import sys
 from pathlib import Path
@@ -104,7 +109,49 @@ def errors(root: Path = ROOT) -> list[str]:
     return errs
 
 
+RUST_FN = re.compile(r"^(\s*)(?:pub(?:\([\w:]+\))? )?(?:async )?(?:unsafe )?fn (\w+)")
+
+
+def long_functions(limit: int, root: Path = ROOT) -> list[tuple[int, str, str]]:
+    """(lines, file, name) of every function longer than `limit` lines, longest first: Rust by
+    its indentation (rustfmt puts a body's closing brace at the `fn`'s indentation), Python by
+    its syntax tree."""
+    found = []
+    rust = [*(root / "src").rglob("*.rs"), *(root / "crates").glob("*/src/**/*.rs")]
+    rust += list((root / "py/offline_train/src").rglob("*.rs"))
+    for path in rust:
+        lines = path.read_text(encoding="utf-8").splitlines()
+        for i, line in enumerate(lines):
+            m = RUST_FN.match(line)
+            if not m or line.rstrip().endswith(";"):
+                continue
+            close = m.group(1) + "}"
+            end = next(
+                (j for j in range(i + 1, len(lines)) if lines[j].rstrip() == close), i
+            )
+            if end - i + 1 > limit:
+                found.append(
+                    (end - i + 1, path.relative_to(root).as_posix(), m.group(2))
+                )
+    for path in (root / "py/offline_train/python/offline_train").rglob("*.py"):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                n = node.end_lineno - node.lineno + 1
+                if n > limit:
+                    found.append((n, path.relative_to(root).as_posix(), node.name))
+    return sorted(found, reverse=True)
+
+
 def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--long", type=int, metavar="N", help="also list the functions over N lines"
+    )
+    args = ap.parse_args()
+    if args.long is not None:
+        for n, file, name in long_functions(args.long):
+            print(f"{n:5d}  {file}  {name}")
     errs = errors()
     for e in errs:
         print(f"error: {e}", file=sys.stderr)
