@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use bus::msg::{
@@ -130,6 +130,54 @@ fn to_band(b: Band) -> ObjectiveBand {
     }
 }
 
+/// How long a decision waits for the twin's word on its sample (see `run_optimize`): the twin
+/// answers within milliseconds, so this only bounds the wait on a twin that fell silent.
+const TWIN_WORD_WAIT: Duration = Duration::from_secs(2);
+
+/// What the optimiser knows of the twin, from `twin/cognitive`.
+#[derive(Debug)]
+struct TwinView {
+    /// The node's state (decisions hold while it drifts or retrains).
+    state: String,
+    /// The posterior version the twin serves.
+    version: Option<u64>,
+    /// The plant run and sample of its latest word.
+    last: Option<(String, u64)>,
+}
+
+impl Default for TwinView {
+    fn default() -> Self {
+        Self {
+            state: String::from("tracking"),
+            version: None,
+            last: None,
+        }
+    }
+}
+
+impl TwinView {
+    fn hear(&mut self, c: Cognitive, seen: &mut Seen) {
+        self.state = c.state;
+        self.version = Some(c.posterior_version);
+        self.last = Some((c.run_id, c.seq));
+        seen.isolated = c.isolated_sensors;
+    }
+
+    /// Whether the twin has spoken in plant run `run_id`.
+    fn heard_in(&self, run_id: &str) -> bool {
+        self.last.as_ref().is_some_and(|(r, _)| r == run_id)
+    }
+
+    /// Whether the twin has spoken on sample `m` (or later), and the posterior it names is the
+    /// one at hand (or will not come: its announcement was `refused`).
+    fn answered(&self, m: &Meas, version: u64, refused: bool) -> bool {
+        self.last
+            .as_ref()
+            .is_some_and(|(r, seq)| *r == m.run_id && *seq >= m.seq)
+            && (refused || self.version == Some(version))
+    }
+}
+
 /// Run the optimiser until `stop`; sets `ready` once subscribed.
 pub fn run_optimize(
     cfg: &OptimizeConfig,
@@ -182,20 +230,14 @@ pub fn run_optimize(
     let mut post = initial;
     let mut summary = OptimizeSummary::default();
     let mut seen = Seen::default();
-    let mut node_state = String::from("tracking");
-    let mut twin_version: Option<u64> = None;
+    let mut twin = TwinView::default();
     let mut allocator: Option<Allocator> = None;
     let mut cmd_n = 0u64;
-    while !stop.load(Ordering::SeqCst) {
-        while let Some(c) = cog_sub.try_recv() {
-            if !cfg.frozen {
-                node_state = c.state;
-                twin_version = Some(c.posterior_version);
-                seen.isolated = c.isolated_sensors;
-            }
-        }
+    // A new announcement, checked, replaces the posterior decided on; `Some(false)`: one was
+    // refused.
+    let take_announcement = |post: &mut Posterior<f64>, summary: &mut OptimizeSummary| {
         let next = announced.lock().unwrap_or_else(|e| e.into_inner()).take();
-        if let Some((bytes, sig)) = next {
+        next.map(|(bytes, sig)| {
             let checked =
                 crate::shared::trust::check_announcement(&cfg.trusted_keys, &bytes, sig.as_deref())
                     .and_then(|signer| {
@@ -209,14 +251,29 @@ pub fn run_optimize(
                         version = p.spec.version,
                         "optimiser: posterior in force loaded ({signer})"
                     );
-                    post = p;
+                    *post = p;
                     summary.posteriors_loaded += 1;
+                    true
                 }
                 Err(e) => {
                     summary.posteriors_refused += 1;
                     tracing::warn!("optimiser: {e}");
+                    false
                 }
             }
+        })
+    };
+    // Since the last posterior loaded, an announcement was refused: the twin's version will
+    // not come, and is not waited for.
+    let mut refused_since_load = false;
+    while !stop.load(Ordering::SeqCst) {
+        while let Some(c) = cog_sub.try_recv() {
+            if !cfg.frozen {
+                twin.hear(c, &mut seen);
+            }
+        }
+        if let Some(loaded) = take_announcement(&mut post, &mut summary) {
+            refused_since_load = !loaded;
         }
         let Some(m) = meas_sub.recv_timeout(Duration::from_millis(50)) else {
             continue;
@@ -229,12 +286,26 @@ pub fn run_optimize(
         if m.seq == 0 || m.seq % n != 0 {
             continue;
         }
-        // The node state of this very sample, when the twin has published it already.
-        while let Some(c) = cog_sub.try_recv() {
-            if !cfg.frozen {
-                node_state = c.state;
-                twin_version = Some(c.posterior_version);
-                seen.isolated = c.isolated_sensors;
+        // The twin's word on this very sample, and the posterior it names. The twin publishes
+        // both within milliseconds of the sample, in a race with this decision; waiting for
+        // them makes the decision the same however the messages race (in lockstep, the same
+        // in every run). A twin that has not spoken in this run, or falls silent, is not
+        // waited for past TWIN_WORD_WAIT: the decision then rests on its last word.
+        if !cfg.frozen {
+            let deadline = Instant::now() + TWIN_WORD_WAIT;
+            while twin.heard_in(&m.run_id)
+                && !twin.answered(&m, post.spec.version, refused_since_load)
+                && Instant::now() < deadline
+            {
+                if let Some(c) = cog_sub.recv_timeout(Duration::from_millis(2)) {
+                    twin.hear(c, &mut seen);
+                }
+                while let Some(c) = cog_sub.try_recv() {
+                    twin.hear(c, &mut seen);
+                }
+                if let Some(loaded) = take_announcement(&mut post, &mut summary) {
+                    refused_since_load = !loaded;
+                }
             }
         }
         let alloc = allocator.get_or_insert_with(|| {
@@ -245,7 +316,7 @@ pub fn run_optimize(
             )
         });
         let p_pump = seen.mean_p_pump().unwrap_or(m.p_pump_bar);
-        let outcome = if let Some(v) = twin_version.filter(|v| *v != post.spec.version) {
+        let outcome = if let Some(v) = twin.version.filter(|v| *v != post.spec.version) {
             // Joined after a swap whose announcement it missed: deciding on another
             // posterior than the twin's would be deciding blind.
             let mut o = alloc.decide(
@@ -269,7 +340,7 @@ pub fn run_optimize(
             alloc.decide(
                 &post,
                 &Situation {
-                    node_state: &node_state,
+                    node_state: &twin.state,
                     version: post.spec.version,
                     p_pump_bar: p_pump,
                     start: &seen.start,
@@ -320,7 +391,7 @@ pub fn run_optimize(
                 DecisionAction::Held
             },
             reason: outcome.reason.clone(),
-            node_state: node_state.clone(),
+            node_state: twin.state.clone(),
             q_g_slpm: outcome.setpoints.to_vec(),
             optimum_q_g_slpm: outcome.optimum.map(|u| u.to_vec()),
             expected: outcome.expected.map(to_band),
