@@ -126,7 +126,7 @@ EXCEPTIONS: dict[str, list[tuple[str, list[str]]]] = {
         (
             "says that the data source publishes none",
             [
-                "//! would: sensors only, never a ground-truth part, data-quality flags on each message, at the",
+                "//! `plant/meas` the way a rig's data acquisition would: sensors only, never a ground-truth",
             ],
         ),
     ],

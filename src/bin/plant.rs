@@ -30,9 +30,10 @@ struct Cli {
 enum Command {
     /// Run a scenario without the bus and write one CSV row per sample.
     Simulate(SimulateArgs),
-    /// Publish a recorded run (a table and its tag map) on plant/meas, sensors only, as a
-    /// rig's data acquisition would.
-    Source(SourceArgs),
+    /// Publish a recorded run (a table and its tag map), or follow a live plant's OPC UA
+    /// server (opc.tcp://HOST:PORT), on plant/meas, sensors only, as a rig's data acquisition
+    /// would.
+    Source(Box<SourceArgs>),
 }
 
 fn main() -> ExitCode {

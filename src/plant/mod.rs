@@ -1,7 +1,9 @@
-//! The `plant` binary: the virtual plant on the bus, a recorded table in its place, and the
-//! simulator without a bus.
+//! The `plant` binary: the virtual plant on the bus, a recorded table or a live OPC UA server
+//! in its place, and the simulator without a bus.
 
 pub mod daemon;
 pub(crate) mod link;
+pub mod opcua;
+pub mod outlet;
 pub mod simulate;
 pub mod source;

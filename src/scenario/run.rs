@@ -985,6 +985,7 @@ fn start_plant(
             lockstep_timeout: 600.0,
             wait_subscriber: 0.0,
             from: 0.0,
+            opcua: crate::plant::opcua::OpcUaArgs::default(),
             common: client.clone(),
         };
         let stop = Arc::clone(shutdown);

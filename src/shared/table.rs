@@ -81,8 +81,14 @@ fn default_frozen() -> u32 {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SignalSpec {
-    /// Column name in the table.
-    pub column: String,
+    /// Column name in the table (what `plant source TABLE` reads).
+    #[serde(default)]
+    pub column: Option<String>,
+    /// The tag's OPC UA NodeId, in the standard string form (`ns=2;s=PI-104`,
+    /// `nsu=urn:rig;s=PI-104`, `ns=3;i=1017`): what `plant source opc.tcp://...` subscribes to
+    /// (docs/OPCUA.md).
+    #[serde(default)]
+    pub node: Option<String>,
     /// The column's unit (see [`Unit`]).
     pub unit: Unit,
     /// Plausible range, in the column's unit; outside it a reading is flagged out of range.
@@ -224,6 +230,18 @@ impl TagMap {
             .unwrap_or(0)
     }
 
+    /// The published signals in their fixed order: `p_pump_bar`, then per well `q_g_slpm`,
+    /// `q_l_lpm`, `p_rh_bar` (the order of [`RecordSample::from_values`]).
+    pub fn published_order(&self) -> Vec<String> {
+        let mut order = vec!["p_pump_bar".to_string()];
+        for w in 1..=self.n_wells() {
+            for v in Meas::WELL_VARS {
+                order.push(format!("well{w}.{v}"));
+            }
+        }
+        order
+    }
+
     fn check(&self) -> Result<(), FieldError> {
         ensure_field!(
             self.schema_version == TAG_MAP_SCHEMA_VERSION,
@@ -264,6 +282,11 @@ impl TagMap {
                 s.unit
             );
             check_range(&format!("signals.{name:?}"), s)?;
+            ensure_field!(
+                s.column.is_some() || s.node.is_some(),
+                format!("signals.{name:?}"),
+                "names neither a `column` (a table) nor a `node` (an OPC UA server)"
+            );
         }
         let n = self.n_wells();
         ensure_field!(n > 0, "signals", "no well signals (well1.q_g_slpm, ...)");
@@ -487,6 +510,17 @@ pub struct RecordSample {
 }
 
 impl RecordSample {
+    /// A sample from its values in [`TagMap::published_order`] (bus units), no ground truth.
+    pub fn from_values(t_s: f64, v: &[f64], flags: Vec<QualityFlag>) -> Self {
+        Self {
+            t_s,
+            p_pump_bar: v[0],
+            wells: v[1..].chunks_exact(3).map(|w| [w[0], w[1], w[2]]).collect(),
+            flags,
+            truth: BTreeMap::new(),
+        }
+    }
+
     /// The `plant/meas` message of this sample (sensors only, the flags attached).
     pub fn to_meas(&self, run_id: &str, seq: u64) -> Meas {
         Meas {
@@ -525,15 +559,76 @@ pub struct Record {
     pub report: QualityReport,
 }
 
-/// Per-signal state while reading: the last good value and the repeat count.
-struct SignalState {
-    name: String,
-    col: usize,
-    spec: SignalSpec,
+/// One signal's data-quality state while reading, whatever the source (a table's column, an
+/// OPC UA tag): the last good value, held in place of a bad one, and the repeat count that
+/// flags a frozen reading.
+#[derive(Debug, Clone)]
+pub struct SignalQuality {
+    /// The signal's CONTRACTS.md name.
+    pub name: String,
+    unit: Unit,
+    p_atm_bar: f64,
     range: (f64, f64),
+    frozen_after: u32,
     last_good: Option<f64>,
     last_raw: Option<f64>,
     repeats: u32,
+}
+
+impl SignalQuality {
+    /// The state of signal `name` read with `spec`, under the table-wide settings.
+    pub fn new(name: &str, spec: &SignalSpec, table: &TableSpec) -> Self {
+        let p_atm = table.p_atm_bar;
+        let (lo, hi) = default_range(spec.unit.kind());
+        Self {
+            name: name.to_string(),
+            unit: spec.unit,
+            p_atm_bar: p_atm,
+            range: (
+                spec.min.map_or(lo, |v| spec.unit.to_bus(v, p_atm)),
+                spec.max.map_or(hi, |v| spec.unit.to_bus(v, p_atm)),
+            ),
+            frozen_after: table.frozen_samples,
+            last_good: None,
+            last_raw: None,
+            repeats: 0,
+        }
+    }
+
+    /// A reading in the column's unit (`None`: no value): the value to publish in the bus
+    /// unit (the last good one, held, when this one is missing or out of range; `None` until
+    /// there has been a good one) and its flag.
+    pub fn take(&mut self, raw: Option<f64>) -> (Option<f64>, Option<QualityKind>) {
+        let bus = raw.map(|v| self.unit.to_bus(v, self.p_atm_bar));
+        let kind = match bus {
+            None => Some(QualityKind::Missing),
+            Some(v) if !(self.range.0..=self.range.1).contains(&v) => Some(QualityKind::OutOfRange),
+            Some(_) => None,
+        };
+        match (raw, self.last_raw) {
+            (Some(a), Some(b)) if a == b => self.repeats += 1,
+            _ => self.repeats = 0,
+        }
+        self.last_raw = raw;
+        match kind {
+            Some(k) => (self.last_good, Some(k)),
+            None => {
+                self.last_good = bus;
+                let frozen = (self.repeats >= self.frozen_after).then_some(QualityKind::Frozen);
+                (bus, frozen)
+            }
+        }
+    }
+
+    /// No usable reading (`kind`: bad, stale): the last good value, held, and the flag.
+    pub fn hold(&mut self, kind: QualityKind) -> (Option<f64>, Option<QualityKind>) {
+        (self.last_good, Some(kind))
+    }
+
+    /// The last reading taken, in the column's unit.
+    pub fn last_raw(&self) -> Option<f64> {
+        self.last_raw
+    }
 }
 
 impl Record {
@@ -554,48 +649,28 @@ impl Record {
         let field = |f: String| format!("tag map {}: {f}", tags_path.display());
         let time_col = t.column(&field("table.time_column".into()), &tags.table.time_column)?;
         let p_atm = tags.table.p_atm_bar;
-        let make = |name: &String, spec: &SignalSpec, kind: Kind| -> anyhow::Result<SignalState> {
-            let col = t.column(&field(format!("{name}.column")), &spec.column)?;
-            let (lo, hi) = default_range(kind);
-            let range = (
-                spec.min.map_or(lo, |v| spec.unit.to_bus(v, p_atm)),
-                spec.max.map_or(hi, |v| spec.unit.to_bus(v, p_atm)),
-            );
-            Ok(SignalState {
-                name: name.clone(),
-                col,
-                spec: spec.clone(),
-                range,
-                last_good: None,
-                last_raw: None,
-                repeats: 0,
-            })
+        let column = |name: &str, spec: &SignalSpec, what: &str| -> anyhow::Result<usize> {
+            let f = field(format!("{what}.{name}.column"));
+            let c = spec.column.as_deref().with_context(|| {
+                format!("{f}: missing (a table source reads each signal's `column`)")
+            })?;
+            t.column(&f, c)
         };
-        let n_wells = tags.n_wells();
-        // Published signals in a fixed order: p_pump, then per well q_g, q_l, p_rh.
-        let mut order = vec!["p_pump_bar".to_string()];
-        for w in 1..=n_wells {
-            for v in Meas::WELL_VARS {
-                order.push(format!("well{w}.{v}"));
-            }
-        }
-        let mut sig: Vec<SignalState> = order
+        let order = tags.published_order();
+        let mut sig: Vec<(usize, SignalQuality)> = order
             .iter()
             .map(|n| {
                 let spec = &tags.signals[n];
-                make(n, spec, spec.unit.kind())
+                Ok((
+                    column(n, spec, "signals")?,
+                    SignalQuality::new(n, spec, &tags.table),
+                ))
             })
             .collect::<anyhow::Result<_>>()?;
         let truth_cols: Vec<(String, usize, SignalSpec)> = tags
             .truth
             .iter()
-            .map(|(n, s)| {
-                Ok((
-                    n.clone(),
-                    t.column(&field(format!("truth.{n}.column")), &s.column)?,
-                    s.clone(),
-                ))
-            })
+            .map(|(n, s)| Ok((n.clone(), column(n, s, "truth")?, s.clone())))
             .collect::<anyhow::Result<_>>()?;
         let time_scale = if tags.table.time_unit == "ms" {
             1e-3
@@ -603,7 +678,6 @@ impl Record {
             1.0
         };
         let dt = tags.table.dt_s;
-        let frozen_after = tags.table.frozen_samples;
 
         let mut report = QualityReport {
             rows_read: t.rows.len() as u64,
@@ -641,40 +715,15 @@ impl Record {
             }
             let mut flags = Vec::new();
             let mut values = Vec::with_capacity(sig.len());
-            for s in sig.iter_mut() {
-                let raw = row[s.col];
-                let bus = raw.map(|v| s.spec.unit.to_bus(v, p_atm));
-                let kind = match bus {
-                    None => Some(QualityKind::Missing),
-                    Some(v) if !(s.range.0..=s.range.1).contains(&v) => {
-                        Some(QualityKind::OutOfRange)
-                    }
-                    Some(_) => None,
-                };
-                match (raw, s.last_raw) {
-                    (Some(a), Some(b)) if a == b => s.repeats += 1,
-                    _ => s.repeats = 0,
+            for (col, s) in sig.iter_mut() {
+                let (value, kind) = s.take(row[*col]);
+                if let Some(k) = kind {
+                    flags.push(QualityFlag {
+                        signal: s.name.clone(),
+                        kind: k,
+                    });
                 }
-                s.last_raw = raw;
-                match kind {
-                    Some(k) => {
-                        flags.push(QualityFlag {
-                            signal: s.name.clone(),
-                            kind: k,
-                        });
-                        values.push(s.last_good);
-                    }
-                    None => {
-                        s.last_good = bus;
-                        if s.repeats >= frozen_after {
-                            flags.push(QualityFlag {
-                                signal: s.name.clone(),
-                                kind: QualityKind::Frozen,
-                            });
-                        }
-                        values.push(bus);
-                    }
-                }
+                values.push(value);
             }
             // Until every signal has had a good value there is nothing to hold.
             if values.iter().any(Option::is_none) {
@@ -704,15 +753,9 @@ impl Record {
                 .iter()
                 .map(|(n, c, s)| (n.clone(), row[*c].map(|v| s.unit.to_bus(v, p_atm))))
                 .collect();
-            samples.push(RecordSample {
-                t_s: time - t0,
-                p_pump_bar: v[0],
-                wells: (0..n_wells)
-                    .map(|w| [v[1 + 3 * w], v[2 + 3 * w], v[3 + 3 * w]])
-                    .collect(),
-                flags,
-                truth,
-            });
+            let mut sample = RecordSample::from_values(time - t0, &v, flags);
+            sample.truth = truth;
+            samples.push(sample);
         }
         report.samples = samples.len() as u64;
         ensure!(

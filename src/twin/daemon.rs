@@ -1223,7 +1223,10 @@ impl<T: Real> StepLoop<T> {
                 // A duplicate or reordered sample: the history is already past it.
                 return out;
             }
-            (true, Some(last)) if meas.seq == last + 1 => {}
+            // A time gap the source flagged (a hole in a record, a live link that was down)
+            // breaks the lagged regressors as a lost sample does: start over, never score
+            // the stale lags against the new readings.
+            (true, Some(last)) if meas.seq == last + 1 && !meas.has_gap() => {}
             (_, None) if self.run_id.is_none() => {}
             _ => {
                 self.hist.clear();

@@ -149,6 +149,15 @@ pub enum QualityKind {
     /// The time since the previous sample exceeds 1.5 sampling intervals (`signal` = `t_s`):
     /// the lagged inputs of this sample are older than the model assumes.
     Gap,
+    /// The live source's server called the reading bad (an OPC UA Bad status, or a value
+    /// that is not a number): the last good value is held in its place.
+    Bad,
+    /// The live source's server called the reading uncertain (an OPC UA Uncertain status):
+    /// published as read, but not a measurement to score.
+    Uncertain,
+    /// No fresh reading of this tag for longer than the source allows while others kept
+    /// coming: the last good value is held in its place.
+    Stale,
 }
 
 /// The sensor readings of one well in a [`Meas`].
@@ -256,13 +265,32 @@ impl Meas {
             || well_name(name).is_some_and(|(_, v)| Self::WELL_VARS.contains(&v))
     }
 
-    /// Whether the reading `name` is flagged missing or out of range on this sample (the
-    /// value in `wells` is then the last good one, held): not a measurement to score.
+    /// Whether the reading `name` is flagged missing, out of range, bad, stale (the value in
+    /// `wells` is then the last good one, held) or uncertain on this sample: not a
+    /// measurement to score.
     pub fn is_flagged(&self, name: &str) -> bool {
         self.quality.as_ref().is_some_and(|q| {
             q.flags.iter().any(|f| {
-                f.signal == name && matches!(f.kind, QualityKind::Missing | QualityKind::OutOfRange)
+                f.signal == name
+                    && matches!(
+                        f.kind,
+                        QualityKind::Missing
+                            | QualityKind::OutOfRange
+                            | QualityKind::Bad
+                            | QualityKind::Uncertain
+                            | QualityKind::Stale
+                    )
             })
+        })
+    }
+
+    /// Whether the source flagged a gap in time before this sample (`t_s` flagged `gap`):
+    /// the readings before it are older than the sampling interval says.
+    pub fn has_gap(&self) -> bool {
+        self.quality.as_ref().is_some_and(|q| {
+            q.flags
+                .iter()
+                .any(|f| f.signal == "t_s" && f.kind == QualityKind::Gap)
         })
     }
 

@@ -200,10 +200,11 @@ class DoeFocus:
 WELL_FIELDS = ("q_g_slpm", "q_l_lpm", "p_rh_bar")
 """The sensors of one well: all that a twin or a trainer reads of a sample."""
 TRUTH_FIELDS = ("m_g_kg", "m_l_kg", "v_o")
-QUALITY_KINDS = ("missing", "out_of_range", "frozen", "gap")
+QUALITY_KINDS = ("missing", "out_of_range", "frozen", "gap", "bad", "uncertain", "stale")
 """``bus::msg::QualityKind``: what a data source found wrong with a reading."""
-QUALITY_HELD = ("missing", "out_of_range")
-"""The kinds whose published value is the last good one, held: not a measurement."""
+QUALITY_UNSCORED = ("missing", "out_of_range", "bad", "uncertain", "stale")
+"""The kinds that are not a measurement to score: the last good value held in its place (or,
+for ``uncertain``, a value its server would not vouch for)."""
 
 
 @dataclass
@@ -260,7 +261,7 @@ class Meas:
     def flagged(self, name: str) -> bool:
         """Whether the reading ``name`` is a held value (missing or out of range): not a
         measurement to train or score on."""
-        return any(f["signal"] == name and f["kind"] in QUALITY_HELD for f in self.quality or [])
+        return any(f["signal"] == name and f["kind"] in QUALITY_UNSCORED for f in self.quality or [])
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {

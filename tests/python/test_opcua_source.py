@@ -1,0 +1,385 @@
+"""The live OPC UA source against a server that is not ours: asyncua's server
+(scripts/opcua_replay.py) replays a real rig record over a secure channel
+(Basic256Sha256, SignAndEncrypt, a user name), `plant source opc.tcp://...` follows it, and a
+Python zenoh subscriber reads what reaches the bus; the same record through `plant source
+TABLE` is the reference, sample for sample. Then what a plant floor does to it: an untrusted
+certificate, an endpoint without the asked security, a server that restarts.
+
+Needs the binaries: `cargo build --bins` (or set GASLIFT_BIN_DIR).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jsonschema
+import pytest
+import zenoh
+from busutil import ROOT, TIMEOUT_S, bin_path, client_config, free_port
+from test_data_source import _import, _publish
+
+REPLAY = ROOT / "scripts" / "opcua_replay.py"
+PASSWORD = "rig-operator-pw"
+
+
+def _opcua_tags(tags: Path, out: Path) -> Path:
+    """The importer's tag map with each signal's NodeId (ns=2;s=<its column>)."""
+    lines = []
+    for ln in tags.read_text().splitlines():
+        if ln.startswith('"') and "column = " in ln and "unit = " in ln:
+            col = ln.split('column = "')[1].split('"')[0]
+            ln = ln.replace("{ column", f'{{ node = "ns=2;s={col}", column')
+        lines.append(ln)
+    out.write_text("\n".join(lines) + "\n")
+    return out
+
+
+def _server(
+    table: Path,
+    tags: Path,
+    cert_dir: Path,
+    port: int,
+    *extra: str,
+    security: str = "Basic256Sha256:SignAndEncrypt",
+) -> subprocess.Popen:
+    env = {**os.environ, "GASLIFT_OPCUA_PASSWORD": PASSWORD}
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(REPLAY),
+            str(table),
+            "--tags",
+            str(tags),
+            "--port",
+            str(port),
+            "--security",
+            security,
+            "--cert-dir",
+            str(cert_dir),
+            "--quiet",
+            *extra,
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    line = proc.stdout.readline()
+    assert line.startswith("READY "), (
+        line,
+        proc.stderr.read() if proc.poll() is not None else "",
+    )
+    return proc
+
+
+def _source(
+    url: str, tags: Path, pki: Path, site: str, port: int, *extra: str
+) -> subprocess.Popen:
+    env = {**os.environ, "GASLIFT_OPCUA_PASSWORD": PASSWORD}
+    return subprocess.Popen(
+        [
+            str(bin_path("plant")),
+            "source",
+            url,
+            "--tags",
+            str(tags),
+            "--pki",
+            str(pki),
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--site",
+            site,
+            *extra,
+        ],
+        cwd=ROOT,
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _collect(site: str, port: int, until, idle_s: float = 20.0) -> list[dict]:
+    """Every plant/meas message until `until(msgs)` holds or nothing came for `idle_s`."""
+    got: queue.Queue[bytes] = queue.Queue()
+    msgs: list[dict] = []
+    with zenoh.open(client_config(port)) as session:
+        sub = session.declare_subscriber(
+            f"gaslift/{site}/plant/meas", lambda s: got.put(s.payload.to_bytes())
+        )
+        while not until(msgs):
+            try:
+                msgs.append(json.loads(got.get(timeout=idle_s)))
+            except queue.Empty:
+                break
+        sub.undeclare()
+    return msgs
+
+
+def _stop(*procs: subprocess.Popen) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> tuple[Path, Path]:
+    table = tmp_path / "hrto1.parquet"
+    _import(table)
+    return table, _opcua_tags(
+        tmp_path / "hrto1.tags.toml", tmp_path / "hrto1.opcua.tags.toml"
+    )
+
+
+def _with_bad_cells(table: Path, tags: Path) -> tuple[Path, Path]:
+    """The record with what a historian has: two empty cells of FI-102 (rows 100, 101) and
+    a dead riser-pressure transmitter's reading (PI-101 at row 200)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(table)
+    fi = t.column("FI-102").to_pylist()
+    fi[100] = fi[101] = None
+    pi = t.column("PI-101").to_pylist()
+    pi[200] = 99_999.0
+    t = t.set_column(
+        t.column_names.index("FI-102"), "FI-102", pa.array(fi, pa.float64())
+    )
+    t = t.set_column(
+        t.column_names.index("PI-101"), "PI-101", pa.array(pi, pa.float64())
+    )
+    out = table.with_name("hrto1_bad.parquet")
+    pq.write_table(t, out)
+    return out, tags
+
+
+def test_a_rig_record_from_an_independent_server_is_the_table_source_sample_for_sample(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """HRTO trial 1 (1,184 samples, three bad cells put in) from asyncua's server at 40 times
+    its pace, over Basic256Sha256 SignAndEncrypt with a user name and a trusted server
+    certificate: every reading reaches the bus as the table source publishes it, value for
+    value, flag for flag (an empty cell, served Bad, is flagged `bad` where the table says
+    `missing`; both are held), seq consecutive, nothing lost; the messages pass the bus
+    schema."""
+    table, tags = _with_bad_cells(*rig)
+    reference, done = _publish(table, ["--tags", str(tags)])
+    assert done.returncode == 0, done.stderr[-2000:]
+    n = len(reference)
+    assert n == 1184
+    port, zport = free_port(), free_port()
+    cert_dir, pki = tmp_path / "server", tmp_path / "pki"
+    server = _server(table, tags, cert_dir, port, "--speed", "40", "--user", "operator")
+    (pki / "trusted").mkdir(parents=True)
+    shutil.copy(cert_dir / "server_cert.der", pki / "trusted" / "rig-server.der")
+    site = f"opc{os.getpid()}"
+    src = _source(
+        f"opc.tcp://127.0.0.1:{port}/gaslift/",
+        tags,
+        pki,
+        site,
+        zport,
+        "--user",
+        "operator",
+        "--samples",
+        str(n),
+        "--wait-subscriber",
+        "30",
+    )
+    try:
+        msgs = _collect(site, zport, lambda m: len(m) >= n)
+        _, err = src.communicate(timeout=TIMEOUT_S)
+    finally:
+        _stop(src, server)
+    assert src.returncode == 0, err[-3000:]
+    assert len(msgs) == n, (len(msgs), err[-3000:])
+    assert [m["seq"] for m in msgs] == list(range(n))
+    schema = json.loads((ROOT / "schemas" / "gaslift.Meas.json").read_text())
+    for a, b in zip(msgs, reference, strict=True):
+        jsonschema.validate(a, schema)
+        assert abs(a["t_s"] - b["t_s"]) < 0.01, (a["seq"], a["t_s"], b["t_s"])
+        assert a["p_pump_bar"] == b["p_pump_bar"] and a["wells"] == b["wells"], a["seq"]
+        # An empty cell is `missing` in a table; the server serves it as Bad (BadNoData).
+        want = [
+            {**f, "kind": "bad" if f["kind"] == "missing" else f["kind"]}
+            for f in (b.get("quality") or {}).get("flags", [])
+        ]
+        assert (a.get("quality") or {}).get("flags", []) == want, a["seq"]
+        assert a.get("truth") is None
+    flagged = [
+        (m["seq"], f["signal"], f["kind"])
+        for m in msgs
+        for f in (m.get("quality") or {}).get("flags", [])
+    ]
+    assert flagged == [
+        (100, "well2.q_l_lpm", "bad"),
+        (101, "well2.q_l_lpm", "bad"),
+        (200, "well1.p_rh_bar", "out_of_range"),
+    ], flagged
+    assert msgs[100]["wells"][1]["q_l_lpm"] == msgs[99]["wells"][1]["q_l_lpm"], "held"
+
+
+def test_an_untrusted_server_certificate_is_refused_naming_it(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """No certificate in the trust list: the source stops at once with an error that names
+    the server's certificate (subject and thumbprint) and where to put it; nothing is
+    published."""
+    table, tags = rig
+    port = free_port()
+    cert_dir = tmp_path / "server"
+    server = _server(table, tags, cert_dir, port)
+    try:
+        src = _source(
+            f"opc.tcp://127.0.0.1:{port}/gaslift/",
+            tags,
+            tmp_path / "pki",
+            "u",
+            free_port(),
+        )
+        _, err = src.communicate(timeout=TIMEOUT_S)
+    finally:
+        _stop(server)
+    assert src.returncode != 0
+    thumb = hashlib.sha1((cert_dir / "server_cert.der").read_bytes()).hexdigest()
+    assert "is not trusted" in err and "gaslift-twin OPC UA replay" in err, err[-2000:]
+    assert thumb in err.lower(), (thumb, err[-2000:])
+    assert str(tmp_path / "pki" / "trusted") in err
+
+
+def test_security_none_only_when_asked_for_by_name(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A server that offers only an insecure endpoint: the source (secure by default) refuses
+    it and lists what the server offers; `--security none` connects."""
+    table, tags = rig
+    port = free_port()
+    server = _server(
+        table, tags, tmp_path / "server", port, "--rows", "50", security="none"
+    )
+    url = f"opc.tcp://127.0.0.1:{port}/gaslift/"
+    try:
+        src = _source(url, tags, tmp_path / "pki", "n", free_port())
+        _, err = src.communicate(timeout=TIMEOUT_S)
+        assert src.returncode != 0
+        assert "offers no endpoint with Basic256Sha256" in err and "None:None" in err, (
+            err[-2000:]
+        )
+        zport = free_port()
+        src = _source(
+            url,
+            tags,
+            tmp_path / "pki",
+            "n2",
+            zport,
+            "--security",
+            "none",
+            "--samples",
+            "50",
+            "--wait-subscriber",
+            "30",
+        )
+        msgs = _collect("n2", zport, lambda m: len(m) >= 50)
+        _, err = src.communicate(timeout=TIMEOUT_S)
+    finally:
+        _stop(server)
+    assert src.returncode == 0 and len(msgs) == 50, err[-2000:]
+
+
+def test_a_server_restart_is_a_flagged_gap_and_the_source_reconnects_by_itself(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The server goes away after 100 samples and comes back (a new process, the same
+    certificate) 5 s later with the record's stamps 60 s on: the source reconnects by itself,
+    makes no sample for the outage, flags the gap on the first sample after it, and goes on."""
+    table, tags = rig
+    port, zport = free_port(), free_port()
+    cert_dir, pki = tmp_path / "server", tmp_path / "pki"
+    stamp0 = time.time()
+    server = _server(
+        table,
+        tags,
+        cert_dir,
+        port,
+        "--rows",
+        "100",
+        "--speed",
+        "20",
+        "--stamp0",
+        str(stamp0),
+    )
+    (pki / "trusted").mkdir(parents=True)
+    shutil.copy(cert_dir / "server_cert.der", pki / "trusted")
+    site = f"rs{os.getpid()}"
+    src = _source(
+        f"opc.tcp://127.0.0.1:{port}/gaslift/",
+        tags,
+        pki,
+        site,
+        zport,
+        "--samples",
+        "150",
+        "--stale-after",
+        "600",
+        "--wait-subscriber",
+        "30",
+    )
+    second = None
+    try:
+        got: list[dict] = []
+
+        def until(m: list[dict]) -> bool:
+            nonlocal server, second
+            if len(m) >= 100 and second is None:
+                # The first replay is done (its last rows wait for their lag): restart.
+                assert server.stdout.readline().startswith("DONE")
+                _stop(server)
+                time.sleep(5)
+                second = _server(
+                    table,
+                    tags,
+                    cert_dir,
+                    port,
+                    "--skip-rows",
+                    "160",
+                    "--rows",
+                    "60",
+                    "--speed",
+                    "20",
+                    "--stamp0",
+                    str(stamp0 + 160),
+                )
+            return len(m) >= 150
+
+        got = _collect(site, zport, until, idle_s=60)
+        _, err = src.communicate(timeout=TIMEOUT_S)
+    finally:
+        _stop(src, server, *([second] if second else []))
+    assert src.returncode == 0, err[-3000:]
+    assert len(got) == 150, (len(got), err[-3000:])
+    assert [m["seq"] for m in got] == list(range(150))
+    gaps = [
+        m["seq"]
+        for m in got
+        if any(f["kind"] == "gap" for f in (m.get("quality") or {}).get("flags", []))
+    ]
+    t = [m["t_s"] for m in got]
+    # Samples 0..99 from the first server; the second's first stamp is 160 s in.
+    assert t[99] == pytest.approx(99.0, abs=0.01) and t[100] == pytest.approx(
+        160.0, abs=0.01
+    ), t[95:105]
+    assert gaps == [100], gaps
+    assert "OPC UA link down" in err and "OPC UA link up" in err
