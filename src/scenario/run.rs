@@ -175,6 +175,26 @@ pub struct ScenarioArgs {
     /// The record's tag map [default: NAME.tags.toml beside it].
     #[arg(long, value_name = "FILE")]
     pub tags: Option<PathBuf>,
+    /// With --record: read its samples live from this OPC UA server (opc.tcp://HOST:PORT,
+    /// one serving the record, e.g. scripts/opcua_replay.py) instead of the file, which then
+    /// gives only the ground truth the scorecard is scored on and the number of samples to
+    /// wait for (docs/OPCUA.md). The tag map needs each signal's `node`.
+    #[arg(long, value_name = "URL", requires = "record")]
+    pub opcua: Option<String>,
+    /// With --opcua: the source's OPC UA security, PKI folder and user (`plant source`'s
+    /// --security, --pki, --user; the password from $GASLIFT_OPCUA_PASSWORD).
+    #[arg(
+        long,
+        value_name = "POLICY:MODE|none",
+        default_value = "Basic256Sha256:SignAndEncrypt"
+    )]
+    pub opcua_security: String,
+    /// With --opcua: the source's PKI folder.
+    #[arg(long, value_name = "DIR", default_value = "state/opcua/pki")]
+    pub opcua_pki: PathBuf,
+    /// With --opcua: the OPC UA user name.
+    #[arg(long, value_name = "NAME")]
+    pub opcua_user: Option<String>,
     /// The physics file of the twin's estimator and retraining DoE [default: with --record
     /// models/physics/rig_calibrated.toml, else the embedded nominal rig].
     #[arg(long, value_name = "FILE")]
@@ -220,6 +240,10 @@ impl ScenarioArgs {
             poison_truth: false,
             record: None,
             tags: None,
+            opcua: None,
+            opcua_security: "Basic256Sha256:SignAndEncrypt".into(),
+            opcua_pki: PathBuf::from("state/opcua/pki"),
+            opcua_user: None,
             physics: None,
             optimizer: None,
             port: None,
@@ -976,16 +1000,25 @@ fn start_plant(
     optimizer: Option<&OptimizerConfig>,
     shutdown: &Arc<AtomicBool>,
 ) -> anyhow::Result<JoinHandle<anyhow::Result<(u64, f64)>>> {
-    if let Some((table, tags, _)) = record {
+    if let Some((table, tags, rec)) = record {
         let src = SourceArgs {
-            table: table.clone(),
+            table: args
+                .opcua
+                .as_ref()
+                .map_or_else(|| table.clone(), PathBuf::from),
             tags: Some(tags.clone()),
             speed: args.speed.clone(),
             lockstep: args.clock == Clock::Lockstep,
             lockstep_timeout: 600.0,
             wait_subscriber: 0.0,
             from: 0.0,
-            opcua: crate::plant::opcua::OpcUaArgs::default(),
+            opcua: crate::plant::opcua::OpcUaArgs {
+                security: args.opcua_security.clone(),
+                pki: args.opcua_pki.clone(),
+                user: args.opcua_user.clone(),
+                samples: Some(rec.samples.len() as u64),
+                ..crate::plant::opcua::OpcUaArgs::default()
+            },
             common: client.clone(),
         };
         let stop = Arc::clone(shutdown);

@@ -383,3 +383,90 @@ def test_a_server_restart_is_a_flagged_gap_and_the_source_reconnects_by_itself(
     ), t[95:105]
     assert gaps == [100], gaps
     assert "OPC UA link down" in err and "OPC UA link up" in err
+
+
+def _same_card(a: object, b: object, path: str = "") -> list[str]:
+    """Where two scorecards differ: times (`*_t_s`, `delay_s`, a name's time) may differ by
+    the record's stamp jitter (the live source puts samples on the 1-s grid; a table keeps
+    303.999), everything else must be equal."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [
+            d
+            for k in sorted(set(a) | set(b))
+            for d in _same_card(a.get(k), b.get(k), f"{path}.{k}")
+        ]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [
+            d
+            for i, (x, y) in enumerate(zip(a, b, strict=True))
+            for d in _same_card(x, y, f"{path}[{i}]")
+        ]
+    timeish = (
+        path.endswith(("t_s", "delay_s"))
+        or "t_s[" in path
+        or (".named[" in path and path.endswith("[0]"))
+    )
+    if timeish and isinstance(a, float) and isinstance(b, float):
+        return [] if abs(a - b) <= 0.01 else [f"{path}: {a} != {b}"]
+    return [] if a == b else [f"{path}: {a!r} != {b!r}"]
+
+
+def test_a_rig_record_over_opcua_into_the_twin_scores_as_the_file_does(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """`scenario --record FILE --opcua URL`: the record's samples come live from asyncua's
+    server (secure channel, 50 times the recorded pace) through the OPC UA source into the
+    twin and its cognition; the scorecard (triggers, names, coverage, band) is the one of the
+    same record read from the file."""
+    table, tags = rig
+
+    def scenario(out: Path, *extra: str) -> dict:
+        r = subprocess.run(
+            [
+                str(bin_path("scenario")),
+                "--record",
+                str(table),
+                "--tags",
+                str(tags),
+                "--out",
+                str(out),
+                "--model",
+                str(ROOT / "models" / "rig_adapted.safetensors"),
+                "--no-trainer",
+                "--clock",
+                "realtime",
+                "--speed",
+                "max",
+                "--python",
+                sys.executable,
+                *extra,
+            ],
+            cwd=ROOT,
+            check=False,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+        return json.loads((out / "scorecard.json").read_text())
+
+    from_file = scenario(tmp_path / "file")
+    port = free_port()
+    cert_dir, pki = tmp_path / "server", tmp_path / "pki"
+    server = _server(table, tags, cert_dir, port, "--speed", "50")
+    (pki / "trusted").mkdir(parents=True)
+    shutil.copy(cert_dir / "server_cert.der", pki / "trusted")
+    try:
+        live = scenario(
+            tmp_path / "live",
+            "--opcua",
+            f"opc.tcp://127.0.0.1:{port}/gaslift/",
+            "--opcua-pki",
+            str(pki),
+        )
+    finally:
+        _stop(server)
+    assert from_file["triggers_t_s"], (
+        "the record's first move is detected (the comparison means something)"
+    )
+    assert _same_card(from_file, live) == []

@@ -60,7 +60,8 @@ pub struct AlignReport {
     pub incomplete: u64,
     /// Slots skipped: nothing arrived for them (the link down, the server silent).
     pub skipped_slots: u64,
-    /// Readings dropped before the first one with a value (the clock had no origin yet).
+    /// Readings of a tag dropped before its first one with a value (the clock's origin is the
+    /// first value of any tag).
     pub before_first_value: u64,
     /// Samples dropped at the start, before every tag had a good value.
     pub leading_dropped: u64,
@@ -79,6 +80,8 @@ pub struct Aligner {
     pending: Vec<BTreeMap<i64, Reading>>,
     /// Per tag, the slot of its last reading and that reading's status.
     last: Vec<Option<(i64, Status)>>,
+    /// Per tag, whether a reading with a value has arrived.
+    has_had_value: Vec<bool>,
     s0: Option<f64>,
     next: i64,
     /// The newest slot seen, and the wall time [s] it arrived at.
@@ -104,6 +107,7 @@ impl Aligner {
             quality,
             pending: vec![BTreeMap::new(); n],
             last: vec![None; n],
+            has_had_value: vec![false; n],
             s0: None,
             next: 0,
             clock: None,
@@ -124,10 +128,15 @@ impl Aligner {
         }
         // The clock starts at the first reading with a value: a server's "no data yet" (the
         // Bad status of a tag that has never been written) is no time origin.
-        if self.s0.is_none() && (r.status == Status::Bad || r.value.is_none()) {
+        // Likewise a tag's Bad readings before its first value: there is nothing to hold
+        // yet, and a server's initial "waiting for data" must not stand in a slot that the
+        // tag's first real reading is about to fill.
+        let has_value = r.status != Status::Bad && r.value.is_some();
+        if !has_value && !self.has_had_value[r.tag] {
             self.report.before_first_value += 1;
             return;
         }
+        self.has_had_value[r.tag] |= has_value;
         let s0 = *self.s0.get_or_insert(r.stamp_s);
         let slot = ((r.stamp_s - s0) / self.dt).round() as i64;
         if slot < self.next {

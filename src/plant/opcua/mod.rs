@@ -184,25 +184,37 @@ pub fn run_opcua_source(
             if a.samples.is_some_and(|n| aligner.report.samples >= n) {
                 break;
             }
-            match rx.recv_timeout(Duration::from_millis(50)) {
-                Ok(Event::Reading(r)) => aligner.push(r, now_s()),
-                Ok(Event::Link(up, why)) => {
-                    links += 1;
-                    if up {
-                        tracing::info!(url, why, "OPC UA link up");
-                    } else {
-                        tracing::warn!(
-                            url,
-                            why,
-                            "OPC UA link down: no samples until it is back; the first after it carries a gap"
-                        );
-                    }
-                    aligner.link(up, now_s());
+            // One event, then every one already queued: a publish response's notifications
+            // land together, and the clock decides on all of them at once.
+            let first = rx.recv_timeout(Duration::from_millis(50));
+            let mut events = Vec::new();
+            match first {
+                Ok(ev) => {
+                    events.push(ev);
+                    events.extend(rx.try_iter());
                 }
-                Ok(Event::Fatal(why)) => anyhow::bail!(why),
                 Err(mpsc::RecvTimeoutError::Timeout) => {}
                 Err(mpsc::RecvTimeoutError::Disconnected) => {
                     anyhow::bail!("{url}: the OPC UA session ended")
+                }
+            }
+            for ev in events {
+                match ev {
+                    Event::Reading(r) => aligner.push(r, now_s()),
+                    Event::Link(up, why) => {
+                        links += 1;
+                        if up {
+                            tracing::info!(url, why, "OPC UA link up");
+                        } else {
+                            tracing::warn!(
+                                url,
+                                why,
+                                "OPC UA link down: no samples until it is back; the first after it carries a gap"
+                            );
+                        }
+                        aligner.link(up, now_s());
+                    }
+                    Event::Fatal(why) => anyhow::bail!(why),
                 }
             }
             while let Some(s) = aligner.pop(now_s()) {
