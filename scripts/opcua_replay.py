@@ -12,7 +12,8 @@ it into the source's `PKI/trusted/` to trust it. A missing cell is served as a B
 (BadNoData) with no value, the way a historian serves a hole. `--speed N` plays N times the
 recorded pace with the stamps still at the recorded times (1 = real time). The replay waits
 for a subscription before its first row (`--wait-subscription`), so that a source that is not
-up yet misses nothing; it prints `READY <url>` when it serves and `DONE <rows>` at the end, and
+up yet misses nothing; it prints `READY <url>` when it serves, `START <stamp0>` at its first row and `DONE
+<rows>` at the end, and
 then keeps serving the last values until it is stopped.
 """
 
@@ -202,6 +203,7 @@ async def main(a: argparse.Namespace) -> int:
         t_first = body[0][tcol] * scale
         stamp0 = time.time() if a.stamp0 is None else a.stamp0
         start = time.monotonic()
+        print(f"START {stamp0:.6f}", flush=True)
         for r in tqdm(
             body, desc="replay", unit="row", disable=a.quiet, file=sys.stderr
         ):

@@ -9,7 +9,7 @@
 //!
 //! | folder | makes | holds |
 //! |---|---|---|
-//! | `plant/` | `plant` | `daemon.rs` (a scenario on the bus), `source.rs` (`plant source`: a recorded table in the plant's place), `simulate.rs` (`plant simulate`), `link.rs` (the run id, status and the twin's acknowledgement that both publishers use) |
+//! | `plant/` | `plant` | `daemon.rs` (a scenario on the bus), `source.rs` (`plant source`: a recorded table in the plant's place), `opcua/` (`plant source opc.tcp://...`: a live plant over OPC UA; `client.rs` the session, `align.rs` the sample clock), `outlet.rs` (the bus side both sources share), `simulate.rs` (`plant simulate`), `link.rs` (the run id, status and the twin's acknowledgement that both publishers use) |
 //! | `twin/` | `twin` | `daemon.rs` (the posterior ensemble on the bus, the hot swap), `cognition.rs` (the cognitive crate wired to bus messages) |
 //! | `optimize/` | `optimize` | `daemon.rs` (the decision loop on the bus), `seen.rs` (the measured plant as the optimiser keeps it); the allocation itself is the `ensemble_alloc` crate |
 //! | `dash/` | `dash` | the web dashboard: `mod.rs` (bus side), `window.rs` (what the page shows), `http.rs`, `assets.rs` |

@@ -345,6 +345,7 @@ def test_a_server_restart_is_a_flagged_gap_and_the_source_reconnects_by_itself(
             nonlocal server, second
             if len(m) >= 100 and second is None:
                 # The first replay is done (its last rows wait for their lag): restart.
+                assert server.stdout.readline().startswith("START")
                 assert server.stdout.readline().startswith("DONE")
                 _stop(server)
                 time.sleep(5)

@@ -384,11 +384,15 @@ async fn subscribe(
     tx: Sender<Event>,
 ) -> anyhow::Result<()> {
     let sampling_ms = settings.sampling_s * 1e3;
+    // The publishing interval bounds the latency a reading waits at the server: a fiftieth of
+    // the sampling interval (20 ms at 1 Hz), 5 ms at least; a keep-alive each second, and the
+    // subscription lives a minute without a publish request (a stalled client recovers).
+    let publish_s = (settings.sampling_s / 50.0).max(0.005);
     let sub = session
         .create_subscription(
-            Duration::from_secs_f64((settings.sampling_s / 2.0).max(0.01)),
-            60,
-            10,
+            Duration::from_secs_f64(publish_s),
+            (60.0 / publish_s).ceil() as u32,
+            (1.0 / publish_s).ceil() as u32,
             0,
             0,
             true,
