@@ -10,7 +10,9 @@ implementation of the protocol (docs/OPCUA.md, issue #29).
 The server's certificate (self-signed, made on first use) is `CERT_DIR/server_cert.der`: copy
 it into the source's `PKI/trusted/` to trust it. A missing cell is served as a Bad status
 (BadNoData) with no value, the way a historian serves a hole. `--speed N` plays N times the
-recorded pace with the stamps still at the recorded times (1 = real time). The replay waits
+recorded pace with the stamps still at the recorded times (1 = real time). The tag map's
+`[setpoints]` are served as writable Double variables (read-only with
+`--read-only-setpoints`, as a controller in local mode refuses writes). The replay waits
 for a subscription before its first row (`--wait-subscription`), so that a source that is not
 up yet misses nothing; it prints `READY <url>` when it serves, `START <stamp0>` at its first row and `DONE
 <rows>` at the end, and
@@ -188,6 +190,26 @@ async def main(a: argparse.Namespace) -> int:
                 StatusCode=ua.StatusCode(ua.StatusCodes.BadWaitingForInitialData)
             ),
         )
+    # The setpoints a client may write (the tag map's [setpoints]), as a plant's controller
+    # exposes them; their first value is the table's column of the same name, if any.
+    for name, spec in tags.get("setpoints", {}).items():
+        node = ua.NodeId.from_string(spec["node"])
+        col = node.Identifier if isinstance(node.Identifier, str) else None
+        first = next(
+            (
+                r[cols.index(col)]
+                for r in rows
+                if col in cols and r[cols.index(col)] is not None
+            ),
+            0.0,
+        )
+        var = await rig.add_variable(
+            node,
+            ua.QualifiedName(f"{name}.sp", node.NamespaceIndex),
+            float(first),
+            varianttype=ua.VariantType.Double,
+        )
+        await var.set_writable(not a.read_only_setpoints)
     async with server:
         print(f"READY {url}", flush=True)
         deadline = time.monotonic() + a.wait_subscription
@@ -269,6 +291,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         help="wait up to S s for a subscription first",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--read-only-setpoints",
+        action="store_true",
+        help="refuse every write (a controller in local mode)",
+    )
     a = p.parse_args(argv)
     if not a.speed > 0:
         p.error(f"--speed {a.speed}: must be positive")

@@ -15,8 +15,11 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use bus::msg::{
     BusMessage, CmdAction, Cognitive, Decision, DecisionAction, Meas, ObjectiveBand, PlantCmd,
+    PlantStatus,
 };
 use bus::{Bus, Role, SessionConfig};
+
+use crate::optimize::refusal::Refusals;
 use twin_core::Posterior;
 use zenoh::Wait;
 
@@ -197,6 +200,10 @@ pub fn run_optimize(
     let cog_sub = bus.subscribe::<Cognitive>(1 << 16)?;
     let decision_pub = bus.publisher::<Decision>()?;
     let cmd_pub = bus.publisher::<PlantCmd>()?;
+    // The plant's answers to this optimiser's setpoints: a failed write holds it
+    // (docs/OPCUA.md).
+    let answers = bus.subscribe::<PlantStatus>(1024)?;
+    let mut refusals = Refusals::default();
     // The posterior in force, as the twin announces it (safetensors bytes on twin/posterior,
     // the signature as the attachment).
     type Announced = (Vec<u8>, Option<Vec<u8>>);
@@ -316,7 +323,25 @@ pub fn run_optimize(
             )
         });
         let p_pump = seen.mean_p_pump().unwrap_or(m.p_pump_bar);
-        let outcome = if let Some(v) = twin.version.filter(|v| *v != post.spec.version) {
+        while let Some(st) = answers.try_recv() {
+            refusals.hear(st, m.t_s);
+        }
+        let outcome = if let Some(why) = refusals.holding(m.t_s) {
+            let mut o = alloc.decide(
+                &post,
+                &Situation {
+                    node_state: "plant_refused",
+                    version: post.spec.version,
+                    p_pump_bar: p_pump,
+                    start: &seen.start,
+                    t_s: m.t_s,
+                    measured_q_l: seen.mean_q_l(),
+                    plant_settled: seen.stood_still(settings),
+                },
+            );
+            o.reason = why;
+            o
+        } else if let Some(v) = twin.version.filter(|v| *v != post.spec.version) {
             // Joined after a swap whose announcement it missed: deciding on another
             // posterior than the twin's would be deciding blind.
             let mut o = alloc.decide(

@@ -360,6 +360,7 @@ pub fn run_plant(run: &PlantRun, shutdown: Arc<AtomicBool>) -> anyhow::Result<Pl
                     PlantEvent::CmdRejected {
                         id: cmd.id,
                         reason: e.to_string(),
+                        write_failed: false,
                     }
                 }
             };

@@ -49,6 +49,7 @@ pub struct Outlet {
     lockstep: Lockstep,
     label: String,
     no_cmd_reason: String,
+    own_commands: bool,
     dt_s: f64,
     summary: SourceSummary,
     last: (u64, f64),
@@ -93,6 +94,7 @@ impl Outlet {
             lockstep,
             label,
             no_cmd_reason: no_cmd_reason.to_string(),
+            own_commands: false,
             dt_s,
             summary: SourceSummary {
                 run_id,
@@ -182,15 +184,50 @@ impl Outlet {
             self.status(PlantEvent::CmdRejected {
                 id: cmd.id,
                 reason: self.no_cmd_reason.clone(),
+                write_failed: false,
             })?;
         }
         Ok(())
     }
 
+    /// The source answers commands itself ([`Outlet::take_commands`], [`Outlet::answer`])
+    /// instead of refusing them all.
+    pub fn own_commands(&mut self) {
+        self.own_commands = true;
+    }
+
+    /// The commands waiting, for a source that answers them itself.
+    pub fn take_commands(&mut self) -> Vec<PlantCmd> {
+        std::iter::from_fn(|| self.cmds.try_recv()).collect()
+    }
+
+    /// A command's result on `plant/status`: accepted, or refused with the reason, and
+    /// whether it was a write to the plant that failed.
+    pub fn answer(
+        &mut self,
+        id: String,
+        result: Result<(), String>,
+        write_failed: bool,
+    ) -> anyhow::Result<()> {
+        match result {
+            Ok(()) => self.status(PlantEvent::CmdAccepted { id }),
+            Err(reason) => {
+                self.summary.commands_rejected += 1;
+                self.status(PlantEvent::CmdRejected {
+                    id,
+                    reason,
+                    write_failed,
+                })
+            }
+        }
+    }
+
     /// Publish one sample as `plant/meas` (the next `seq`), then, in lockstep, wait for the
     /// twin's answer to it; a heartbeat goes out once a second.
     pub fn publish(&mut self, s: &RecordSample, shutdown: &Arc<AtomicBool>) -> anyhow::Result<()> {
-        self.refuse_commands()?;
+        if !self.own_commands {
+            self.refuse_commands()?;
+        }
         let k = self.summary.samples;
         let meas = s.to_meas(&self.summary.run_id, k);
         self.summary.flagged += u64::from(meas.quality.is_some());

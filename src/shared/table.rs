@@ -45,6 +45,31 @@ pub struct TagMap {
     /// scoring code only, never published.
     #[serde(default)]
     pub truth: BTreeMap<String, SignalSpec>,
+    /// The setpoints a live source may write (`p_pump_bar`, `well{i}.q_g_slpm`), each with its
+    /// OPC UA node and the bounds a write must keep (docs/OPCUA.md). A table takes none.
+    #[serde(default)]
+    pub setpoints: BTreeMap<String, SetpointSpec>,
+}
+
+/// One writable setpoint of a [`TagMap`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetpointSpec {
+    /// The setpoint's OPC UA NodeId (`ns=2;s=FIC-104.SP`).
+    pub node: String,
+    /// Its unit (see [`Unit`]); the value is written in it.
+    pub unit: Unit,
+    /// The lowest value a write may set, in that unit.
+    pub min: f64,
+    /// The highest value a write may set, in that unit.
+    pub max: f64,
+}
+
+impl SetpointSpec {
+    /// A bus-unit value in the setpoint's own unit.
+    pub fn from_bus(&self, v: f64, p_atm_bar: f64) -> f64 {
+        self.unit.bus_to_unit(v, p_atm_bar)
+    }
 }
 
 /// Table-wide settings of a [`TagMap`].
@@ -166,6 +191,22 @@ impl Unit {
             Unit::LMin | Unit::M3H => Kind::LiquidFlow,
             Unit::SlMin | Unit::Sm3H => Kind::GasFlow,
             Unit::Fraction | Unit::Percent => Kind::Fraction,
+        }
+    }
+
+    /// A bus-unit value in this unit (the inverse of [`Unit::to_bus`]).
+    fn bus_to_unit(self, v: f64, p_atm_bar: f64) -> f64 {
+        match self {
+            Unit::BarA => v,
+            Unit::BarG => v - p_atm_bar,
+            Unit::MbarA => v * 1e3,
+            Unit::MbarG => (v - p_atm_bar) * 1e3,
+            Unit::KpaA => v * 1e2,
+            Unit::KpaG => (v - p_atm_bar) * 1e2,
+            Unit::PaA => v * 1e5,
+            Unit::LMin | Unit::SlMin | Unit::Fraction => v,
+            Unit::M3H | Unit::Sm3H => v * 60.0 / 1000.0,
+            Unit::Percent => v * 100.0,
         }
     }
 
@@ -310,6 +351,31 @@ impl TagMap {
         );
         for (name, s) in &self.truth {
             check_range(&format!("truth.{name:?}"), s)?;
+        }
+        for (name, s) in &self.setpoints {
+            let field = format!("setpoints.{name:?}");
+            let kind = match signal_kind(name) {
+                Some(k) if name == "p_pump_bar" || name.ends_with(".q_g_slpm") => k,
+                _ => {
+                    return Err(FieldError::new(
+                        field,
+                        "not a setpoint the optimiser moves (p_pump_bar, well<i>.q_g_slpm)",
+                    ));
+                }
+            };
+            ensure_field!(
+                s.unit.kind() == kind,
+                format!("{field}.unit"),
+                "{:?} is not a unit of {kind:?}",
+                s.unit
+            );
+            ensure_field!(
+                s.min.is_finite() && s.max.is_finite() && s.min < s.max,
+                field,
+                "min {} must be below max {}, both finite",
+                s.min,
+                s.max
+            );
         }
         Ok(())
     }
@@ -809,6 +875,18 @@ p_pump_bar = { column = "PI-104", unit = "bar_g" }
         let tags = write(dir.path(), "r.tags.toml", TAGS);
         let table = write(dir.path(), "r.csv", csv);
         Record::load(&table, &tags)
+    }
+
+    #[test]
+    fn a_setpoint_written_in_its_unit_reads_back_as_the_bus_value() {
+        use Unit::*;
+        for u in [
+            BarA, BarG, MbarA, MbarG, KpaA, KpaG, PaA, LMin, M3H, SlMin, Sm3H, Fraction, Percent,
+        ] {
+            let v = 1.7;
+            let back = u.to_bus(u.bus_to_unit(v, 1.01325), 1.01325);
+            assert!((back - v).abs() < 1e-12, "{u:?}: {back}");
+        }
     }
 
     #[test]

@@ -471,3 +471,150 @@ def test_a_rig_record_over_opcua_into_the_twin_scores_as_the_file_does(
         "the record's first move is detected (the comparison means something)"
     )
     assert _same_card(from_file, live) == []
+
+
+def _with_setpoints(tags: Path) -> Path:
+    """The tag map with the rig's gas and pump setpoints writable, and their bounds."""
+    text = tags.read_text() + "\n[setpoints]\n"
+    for w in (1, 2, 3):
+        text += f'"well{w}.q_g_slpm" = {{ node = "ns=2;s=FIC-10{w + 3}.SP", unit = "sl_min", min = 0.5, max = 5.0 }}\n'
+    text += 'p_pump_bar = { node = "ns=2;s=PI-104.SP", unit = "bar_g", min = 0.1, max = 0.6 }\n'
+    out = tags.with_name("setpoints.tags.toml")
+    out.write_text(text)
+    return out
+
+
+def _read_node(url: str, node: str) -> float:
+    """The node's value, read by an independent client (asyncua's)."""
+    import asyncio
+
+    from asyncua import Client
+
+    async def read() -> float:
+        async with Client(url) as c:
+            return float(await c.get_node(node).read_value())
+
+    return asyncio.run(read())
+
+
+def _commands(site: str, port: int, cmds: list[dict]) -> list[dict]:
+    """Send each command on plant/cmd once the source publishes, and collect each one's result."""
+    status: queue.Queue[dict] = queue.Queue()
+    meas: queue.Queue[bytes] = queue.Queue()
+    results = []
+    with zenoh.open(client_config(port)) as session:
+        session.declare_subscriber(
+            f"gaslift/{site}/plant/status",
+            lambda s: status.put(json.loads(s.payload.to_bytes())),
+        )
+        session.declare_subscriber(
+            f"gaslift/{site}/plant/meas", lambda s: meas.put(s.payload.to_bytes())
+        )
+        meas.get(timeout=TIMEOUT_S)
+        for cmd in cmds:
+            session.put(
+                f"gaslift/{site}/plant/cmd", json.dumps({"schema_version": 1, **cmd})
+            )
+            while True:
+                ev = status.get(timeout=TIMEOUT_S)["event"]
+                if ev.get("id") == cmd["id"]:
+                    results.append(ev)
+                    break
+    return results
+
+
+def test_setpoints_reach_the_plant_only_in_auto_mode_within_bounds_and_read_back(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The command path against asyncua's server, its setpoints read back by asyncua's own
+    client: advise (the default) writes nothing; auto writes a setpoint within the tag map's
+    bounds, in its unit, and reads it back; out of bounds, too soon after the last write, a
+    setpoint the tag map lacks, or a server that refuses the write: refused, with the reason;
+    only the failed write is marked `write_failed`, the mark the optimiser holds on."""
+    table, tags = rig
+    tags = _with_setpoints(tags)
+    gas = [{"kind": "gas_lift", "well": 1, "q_g_slpm": q} for q in (3.0, 3.2)]
+
+    def run(
+        mode: list[str], cmds: list[dict], *server_flags: str
+    ) -> tuple[list[dict], str]:
+        port, zport = free_port(), free_port()
+        server = _server(
+            table,
+            tags,
+            tmp_path / "server",
+            port,
+            "--rows",
+            "50",
+            *server_flags,
+            security="none",
+        )
+        url = f"opc.tcp://127.0.0.1:{port}/gaslift/"
+        site = f"c{os.getpid()}{port}"
+        src = _source(
+            url,
+            tags,
+            tmp_path / "pki",
+            site,
+            zport,
+            "--security",
+            "none",
+            "--wait-subscriber",
+            "30",
+            *mode,
+        )
+        try:
+            results = _commands(site, zport, cmds)
+            after = _read_node(url, "ns=2;s=FIC-104.SP")
+        finally:
+            _stop(src, server)
+        return results, after
+
+    first_sp = pq_first(table, "FIC-104.SP")
+    results, after = run([], [{"id": "a1", "action": gas[0]}])
+    assert (
+        results[0]["kind"] == "cmd_rejected" and "advise mode" in results[0]["reason"]
+    ), results
+    assert after == first_sp, "advise wrote nothing"
+
+    results, after = run(
+        ["--commands", "auto", "--write-interval", "60"],
+        [
+            {"id": "b1", "action": gas[0]},
+            {"id": "b2", "action": gas[1]},
+            {"id": "b3", "action": {"kind": "gas_lift", "well": 2, "q_g_slpm": 9.0}},
+            {"id": "b4", "action": {"kind": "pump_pressure", "p_pump_bar": 1.31325}},
+            {"id": "b5", "action": {"kind": "valve", "well": 1, "v_o": 0.5}},
+        ],
+    )
+    kinds = [(r["id"], r["kind"]) for r in results]
+    assert kinds == [
+        ("b1", "cmd_accepted"),
+        ("b2", "cmd_rejected"),
+        ("b3", "cmd_rejected"),
+        ("b4", "cmd_accepted"),
+        ("b5", "cmd_rejected"),
+    ], results
+    assert "at most one write per 60" in results[1]["reason"]
+    assert "outside the tag map's bounds 0.5..5" in results[2]["reason"]
+    assert "not the twin's to move" in results[4]["reason"]
+    assert after == 3.0, "the accepted write is on the server"
+
+    results, after = run(
+        ["--commands", "auto"],
+        [{"id": "r1", "action": gas[0]}],
+        "--read-only-setpoints",
+    )
+    assert (
+        results[0]["kind"] == "cmd_rejected"
+        and "refused the write" in results[0]["reason"]
+    ), results
+    assert after == first_sp
+
+
+def pq_first(table: Path, column: str) -> float:
+    import pyarrow.parquet as pq
+
+    return next(
+        v for v in pq.read_table(table).column(column).to_pylist() if v is not None
+    )

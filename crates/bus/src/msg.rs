@@ -456,6 +456,11 @@ pub enum PlantEvent {
         id: String,
         /// Why, naming the field.
         reason: String,
+        /// The command was let through but its write to a live plant failed (the server
+        /// refused it, or the value did not read back): the optimiser holds on it. Absent
+        /// (false) for a command refused before anything was written.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        write_failed: bool,
     },
     /// The run ended (duration reached or shutdown requested).
     Stopped {

@@ -912,6 +912,11 @@ pub fn solve(
     Some((u, band_of(cfg, &js, &mut Vec::new())))
 }
 
+/// States the optimise daemon sets itself, in which the optimiser holds whatever its
+/// `hold_states` say: `unknown_posterior` (the twin serves a posterior this optimiser has not
+/// loaded) and `plant_refused` (the plant refused one of its setpoints, docs/OPCUA.md).
+pub const ALWAYS_HOLD: &[&str] = &["unknown_posterior", "plant_refused"];
+
 /// Moved or held, and why.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Outcome {
@@ -1124,7 +1129,8 @@ impl Allocator {
         };
         // While the twin is not sure of itself its posterior is not rebuilt into curves
         // either: the hold keeps the last setpoints, whatever the members now say.
-        if cfg.hold_states.iter().any(|h| h == s.node_state) {
+        if ALWAYS_HOLD.contains(&s.node_state) || cfg.hold_states.iter().any(|h| h == s.node_state)
+        {
             return held(
                 self,
                 format!(

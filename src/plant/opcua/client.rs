@@ -21,7 +21,7 @@ use opcua::crypto::{CertificateStore, SecurityPolicy, X509};
 use opcua::types::{
     AttributeId, DataChangeFilter, DataChangeTrigger, DataValue, DeadbandType, ExtensionObject,
     MessageSecurityMode, MonitoredItemCreateRequest, MonitoringMode, MonitoringParameters, NodeId,
-    ReadValueId, StatusCode, TimestampsToReturn,
+    ReadValueId, StatusCode, TimestampsToReturn, Variant, WriteValue,
 };
 
 use crate::plant::opcua::align::{Reading, Status};
@@ -443,4 +443,46 @@ async fn subscribe(
         }
     }
     Ok(())
+}
+
+/// Write `value` to a setpoint node, then read it back: `Ok` only when the server took the
+/// write and the value read is the one written. The error says which step failed and why.
+pub async fn write_checked(session: &Session, node: &NodeId, value: f64) -> Result<(), String> {
+    let write = WriteValue {
+        node_id: node.clone(),
+        attribute_id: AttributeId::Value as u32,
+        index_range: Default::default(),
+        value: DataValue::new_now(Variant::Double(value)),
+    };
+    let status = session
+        .write(&[write])
+        .await
+        .map_err(|e| format!("writing {node}: {e}"))?;
+    match status.first() {
+        Some(s) if s.is_good() => {}
+        Some(s) => {
+            return Err(format!(
+                "the server refused the write of {value} to {node}: {s}"
+            ));
+        }
+        None => return Err(format!("the server answered no status for {node}")),
+    }
+    let read = ReadValueId {
+        node_id: node.clone(),
+        attribute_id: AttributeId::Value as u32,
+        ..Default::default()
+    };
+    let back = session
+        .read(&[read], TimestampsToReturn::Neither, 0.0)
+        .await
+        .map_err(|e| format!("reading {node} back: {e}"))?;
+    let got = back
+        .first()
+        .and_then(|dv| dv.value.as_ref())
+        .and_then(|v| v.as_f64());
+    match got {
+        Some(r) if (r - value).abs() <= 1e-9 * value.abs().max(1.0) => Ok(()),
+        Some(r) => Err(format!("wrote {value} to {node} but read back {r}")),
+        None => Err(format!("wrote {value} to {node} but read back no number")),
+    }
 }

@@ -1,10 +1,12 @@
 //! `plant source opc.tcp://HOST:PORT --tags FILE`: a live plant's tags, read over OPC UA
 //! (async-opcua's client), put on the twin's sample clock and published on `plant/meas`
-//! exactly like a recorded table (docs/OPCUA.md). It writes nothing to the plant: a command
-//! on `plant/cmd` is refused with the reason (the advise mode).
+//! exactly like a recorded table (docs/OPCUA.md). In the default advise mode it writes
+//! nothing to the plant: a command on `plant/cmd` is refused with the reason; in auto mode a
+//! setpoint within the tag map's bounds is written, rate-limited, and read back (`command`).
 
 pub mod align;
 pub mod client;
+pub mod command;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -14,6 +16,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::plant::opcua::align::Aligner;
 use crate::plant::opcua::client::{ClientSettings, Event, Fatal, Security, parse_node};
+use crate::plant::opcua::command::{Gate, Mode};
 use crate::plant::outlet::{Outlet, SourceSummary};
 use crate::plant::source::{SourceArgs, lockstep};
 use crate::shared::table::{SignalQuality, TagMap};
@@ -50,6 +53,13 @@ pub struct OpcUaArgs {
     /// [sampling intervals].
     #[arg(long, value_name = "N", default_value_t = 2)]
     pub lag: i64,
+    /// OPC UA: what reaches the plant of the setpoints on plant/cmd: advise (nothing is
+    /// written) or auto (the tag map's [setpoints], within their bounds, read back).
+    #[arg(long, value_enum, default_value = "advise")]
+    pub commands: Mode,
+    /// OPC UA, auto mode: at most one write per setpoint in this many seconds.
+    #[arg(long, value_name = "S", default_value_t = 5.0)]
+    pub write_interval: f64,
 }
 
 impl Default for OpcUaArgs {
@@ -61,6 +71,8 @@ impl Default for OpcUaArgs {
             samples: None,
             stale_after: 10.0,
             lag: 2,
+            commands: Mode::Advise,
+            write_interval: 5.0,
         }
     }
 }
@@ -88,6 +100,17 @@ fn settings(
         a.stale_after
     );
     anyhow::ensure!(a.lag >= 0, "--lag {}: must be >= 0", a.lag);
+    anyhow::ensure!(
+        a.write_interval.is_finite() && a.write_interval >= 0.0,
+        "--write-interval {}: must be a non-negative number of seconds",
+        a.write_interval
+    );
+    for (name, sp) in &tags.setpoints {
+        parse_node(
+            &format!("tag map {}: setpoints.{name:?}.node", tags_path.display()),
+            &sp.node,
+        )?;
+    }
     let user = match &a.user {
         Some(u) => Some((
             u.clone(),
@@ -148,6 +171,8 @@ pub fn run_opcua_source(
         "the OPC UA source runs in advise mode: it writes nothing to the plant",
         dt,
     )?;
+    out.own_commands();
+    let mut gate = Gate::new(a.commands, a.write_interval);
     out.wait_for_consumers(args.wait_subscriber, &shutdown)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -216,6 +241,37 @@ pub fn run_opcua_source(
                     }
                     Event::Fatal(why) => anyhow::bail!(why),
                 }
+            }
+            for cmd in out.take_commands() {
+                let mut wrote = false;
+                let result = match gate.check(&cmd, &tags, now_s()) {
+                    Ok(w) => {
+                        wrote = true;
+                        gate.wrote(&w.name, now_s());
+                        let node = parse_node(&format!("setpoints.{:?}.node", w.name), &w.node)?;
+                        let r = rt.block_on(client::write_checked(&session, &node, w.value));
+                        match &r {
+                            Ok(()) => tracing::info!(
+                                url,
+                                id = cmd.id,
+                                setpoint = w.name,
+                                value = w.value,
+                                "written and read back"
+                            ),
+                            Err(why) => tracing::warn!(
+                                url,
+                                id = cmd.id,
+                                setpoint = w.name,
+                                why,
+                                "write failed: the command is refused"
+                            ),
+                        }
+                        r
+                    }
+                    Err(why) => Err(why),
+                };
+                let failed = wrote && result.is_err();
+                out.answer(cmd.id, result, failed)?;
             }
             while let Some(s) = aligner.pop(now_s()) {
                 out.publish(&s, &shutdown)?;
