@@ -326,55 +326,37 @@ pub fn run_optimize(
         while let Some(st) = answers.try_recv() {
             refusals.hear(st, m.t_s);
         }
-        let outcome = if let Some(why) = refusals.holding(m.t_s) {
-            let mut o = alloc.decide(
-                &post,
-                &Situation {
-                    node_state: "plant_refused",
-                    version: post.spec.version,
-                    p_pump_bar: p_pump,
-                    start: &seen.start,
-                    t_s: m.t_s,
-                    measured_q_l: seen.mean_q_l(),
-                    plant_settled: seen.stood_still(settings),
-                },
-            );
-            o.reason = why;
-            o
-        } else if let Some(v) = twin.version.filter(|v| *v != post.spec.version) {
+        // A hold the daemon itself decides on (ensemble_alloc::ALWAYS_HOLD), and why.
+        let hold = if let Some(why) = refusals.holding(m.t_s) {
+            Some(("plant_refused", why))
+        } else {
             // Joined after a swap whose announcement it missed: deciding on another
             // posterior than the twin's would be deciding blind.
-            let mut o = alloc.decide(
-                &post,
-                &Situation {
-                    node_state: "unknown_posterior",
-                    version: post.spec.version,
-                    p_pump_bar: p_pump,
-                    start: &seen.start,
-                    t_s: m.t_s,
-                    measured_q_l: seen.mean_q_l(),
-                    plant_settled: seen.stood_still(settings),
-                },
-            );
-            o.reason = format!(
-                "held: the twin serves posterior version {v}, this optimiser holds {} (the announcement of the swap has not reached it)",
-                post.spec.version
-            );
-            o
-        } else {
-            alloc.decide(
-                &post,
-                &Situation {
-                    node_state: &twin.state,
-                    version: post.spec.version,
-                    p_pump_bar: p_pump,
-                    start: &seen.start,
-                    t_s: m.t_s,
-                    measured_q_l: seen.mean_q_l(),
-                    plant_settled: seen.stood_still(settings),
-                },
-            )
+            twin.version.filter(|v| *v != post.spec.version).map(|v| {
+                (
+                    "unknown_posterior",
+                    format!(
+                        "held: the twin serves posterior version {v}, this optimiser holds {} (the announcement of the swap has not reached it)",
+                        post.spec.version
+                    ),
+                )
+            })
         };
+        let mut outcome = alloc.decide(
+            &post,
+            &Situation {
+                node_state: hold.as_ref().map_or(twin.state.as_str(), |h| h.0),
+                version: post.spec.version,
+                p_pump_bar: p_pump,
+                start: &seen.start,
+                t_s: m.t_s,
+                measured_q_l: seen.mean_q_l(),
+                plant_settled: seen.stood_still(settings),
+            },
+        );
+        if let Some((_, why)) = hold {
+            outcome.reason = why;
+        }
         summary.decisions += 1;
         let mut sent = false;
         if outcome.moved {

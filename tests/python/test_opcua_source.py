@@ -618,3 +618,125 @@ def pq_first(table: Path, column: str) -> float:
     return next(
         v for v in pq.read_table(table).column(column).to_pylist() if v is not None
     )
+
+
+def test_an_outage_is_no_drift_to_the_twin(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The twin (the rig's adapted posterior, its cognition on the calibrated physics) follows
+    the live source through a server restart in the quiet first 300 s of HRTO trial 1: 50
+    recorded seconds are lost, the first sample after them is flagged `gap`, and the twin
+    restarts its lags there instead of scoring stale ones (its first prediction after the gap
+    comes once the lags refilled, flagged): no drift, no trigger."""
+    table, tags = rig
+    port, zport = free_port(), free_port()
+    cert_dir, pki = tmp_path / "server", tmp_path / "pki"
+    stamp0 = time.time()
+    server = _server(
+        table,
+        tags,
+        cert_dir,
+        port,
+        "--rows",
+        "150",
+        "--speed",
+        "10",
+        "--stamp0",
+        str(stamp0),
+    )
+    (pki / "trusted").mkdir(parents=True)
+    shutil.copy(cert_dir / "server_cert.der", pki / "trusted")
+    site = f"og{os.getpid()}"
+    src = _source(
+        f"opc.tcp://127.0.0.1:{port}/gaslift/",
+        tags,
+        pki,
+        site,
+        zport,
+        "--samples",
+        "250",
+        "--stale-after",
+        "600",
+        "--lockstep",
+    )
+    twin = subprocess.Popen(
+        [
+            str(bin_path("twin")),
+            "--model",
+            str(ROOT / "models" / "rig_adapted.safetensors"),
+            "--unsigned-model",
+            "--physics",
+            str(ROOT / "models" / "physics" / "rig_calibrated.toml"),
+            "--state-dir",
+            str(tmp_path / "state"),
+            "--connect",
+            f"tcp/127.0.0.1:{zport}",
+            "--site",
+            site,
+        ],
+        cwd=ROOT,
+        stderr=subprocess.DEVNULL,
+    )
+    got: queue.Queue[dict] = queue.Queue()
+    cog: list[dict] = []
+    preds: list[dict] = []
+    second = None
+    try:
+        with zenoh.open(client_config(zport)) as session:
+            session.declare_subscriber(
+                f"gaslift/{site}/twin/cognitive",
+                lambda s: got.put(json.loads(s.payload.to_bytes())),
+            )
+            session.declare_subscriber(
+                f"gaslift/{site}/twin/pred",
+                lambda s: preds.append(json.loads(s.payload.to_bytes())),
+            )
+            restarted = False
+            while True:
+                try:
+                    c = got.get(timeout=60)
+                except queue.Empty:
+                    break
+                cog.append(c)
+                if c["seq"] >= 149 and not restarted:
+                    assert server.stdout.readline().startswith("START")
+                    assert server.stdout.readline().startswith("DONE")
+                    _stop(server)
+                    time.sleep(3)
+                    second = _server(
+                        table,
+                        tags,
+                        cert_dir,
+                        port,
+                        "--skip-rows",
+                        "200",
+                        "--rows",
+                        "100",
+                        "--speed",
+                        "10",
+                        "--stamp0",
+                        str(stamp0 + 200),
+                    )
+                    restarted = True
+                if c["seq"] >= 249:
+                    break
+        _, err = src.communicate(timeout=TIMEOUT_S)
+    finally:
+        _stop(src, twin, server, *([second] if second else []))
+    assert src.returncode == 0, err[-3000:]
+    seqs = sorted({c["seq"] for c in cog})
+    assert seqs[-1] == 249 and 150 in seqs, seqs[-5:]
+    drifts = [
+        (c["seq"], e)
+        for c in cog
+        for e in c["events"]
+        if e["kind"] in ("drift", "retrain_requested")
+    ]
+    assert drifts == [], drifts
+    assert {c["state"] for c in cog if c["seq"] >= 150} <= {"tracking", "warming_up"}, {
+        c["state"] for c in cog
+    }
+    # The lags restarted at the gap: no prediction from the stale ones at the first sample
+    # after it, and the first one after it is flagged.
+    after = sorted((p for p in preds if p["seq"] >= 150), key=lambda p: p["seq"])
+    assert after and after[0]["seq"] > 150 and after[0]["gap"] is True, after[:2]
