@@ -268,7 +268,15 @@ def test_security_none_only_when_asked_for_by_name(
     table, tags = rig
     port = free_port()
     server = _server(
-        table, tags, tmp_path / "server", port, "--rows", "50", security="none"
+        table,
+        tags,
+        tmp_path / "server",
+        port,
+        "--rows",
+        "50",
+        "--speed",
+        "20",
+        security="none",
     )
     url = f"opc.tcp://127.0.0.1:{port}/gaslift/"
     try:
