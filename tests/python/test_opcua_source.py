@@ -169,7 +169,7 @@ def _with_bad_cells(table: Path, tags: Path) -> tuple[Path, Path]:
 def test_a_rig_record_from_an_independent_server_is_the_table_source_sample_for_sample(
     rig: tuple[Path, Path], tmp_path: Path
 ) -> None:
-    """HRTO trial 1 (1,184 samples, three bad cells put in) from asyncua's server at 40 times
+    """HRTO trial 1 (1,184 samples, three bad cells put in) from asyncua's server at 100 times
     its pace, over Basic256Sha256 SignAndEncrypt with a user name and a trusted server
     certificate: every reading reaches the bus as the table source publishes it, value for
     value, flag for flag (an empty cell, served Bad, is flagged `bad` where the table says
@@ -182,7 +182,7 @@ def test_a_rig_record_from_an_independent_server_is_the_table_source_sample_for_
     assert n == 1184
     port, zport = free_port(), free_port()
     cert_dir, pki = tmp_path / "server", tmp_path / "pki"
-    server = _server(table, tags, cert_dir, port, "--speed", "40", "--user", "operator")
+    server = _server(table, tags, cert_dir, port, "--speed", "100", "--user", "operator")
     (pki / "trusted").mkdir(parents=True)
     shutil.copy(cert_dir / "server_cert.der", pki / "trusted" / "rig-server.der")
     site = f"opc{os.getpid()}"
@@ -424,7 +424,7 @@ def test_a_rig_record_over_opcua_into_the_twin_scores_as_the_file_does(
     rig: tuple[Path, Path], tmp_path: Path
 ) -> None:
     """`scenario --record FILE --opcua URL`: the record's samples come live from asyncua's
-    server (secure channel, 50 times the recorded pace) through the OPC UA source into the
+    server (secure channel, 100 times the recorded pace) through the OPC UA source into the
     twin and its cognition; the scorecard (triggers, names, coverage, band) is the one of the
     same record read from the file."""
     table, tags = rig
@@ -462,7 +462,7 @@ def test_a_rig_record_over_opcua_into_the_twin_scores_as_the_file_does(
     from_file = scenario(tmp_path / "file")
     port = free_port()
     cert_dir, pki = tmp_path / "server", tmp_path / "pki"
-    server = _server(table, tags, cert_dir, port, "--speed", "50")
+    server = _server(table, tags, cert_dir, port, "--speed", "100")
     (pki / "trusted").mkdir(parents=True)
     shutil.copy(cert_dir / "server_cert.der", pki / "trusted")
     try:
