@@ -182,7 +182,9 @@ def test_a_rig_record_from_an_independent_server_is_the_table_source_sample_for_
     assert n == 1184
     port, zport = free_port(), free_port()
     cert_dir, pki = tmp_path / "server", tmp_path / "pki"
-    server = _server(table, tags, cert_dir, port, "--speed", "100", "--user", "operator")
+    server = _server(
+        table, tags, cert_dir, port, "--speed", "100", "--user", "operator"
+    )
     (pki / "trusted").mkdir(parents=True)
     shutil.copy(cert_dir / "server_cert.der", pki / "trusted" / "rig-server.der")
     site = f"opc{os.getpid()}"
