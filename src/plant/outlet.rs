@@ -48,8 +48,7 @@ pub struct Outlet {
     acks: Option<Subscription<Cognitive>>,
     lockstep: Lockstep,
     label: String,
-    no_cmd_reason: String,
-    own_commands: bool,
+    no_cmd_reason: Option<String>,
     dt_s: f64,
     summary: SourceSummary,
     last: (u64, f64),
@@ -67,12 +66,13 @@ impl std::fmt::Debug for Outlet {
 
 impl Outlet {
     /// Open the bus as the hub role. `label` names the run in `plant/status` (`record FILE`,
-    /// `opc.tcp://...`); `no_cmd_reason` is what a refused command is told.
+    /// `opc.tcp://...`); `no_cmd_reason` is what a refused command is told, or `None` for a
+    /// source that answers commands itself ([`Outlet::take_commands`], [`Outlet::answer`]).
     pub fn open(
         common: &CommonArgs,
         lockstep: Lockstep,
         label: String,
-        no_cmd_reason: &str,
+        no_cmd_reason: Option<&str>,
         dt_s: f64,
     ) -> anyhow::Result<Self> {
         let bus = Bus::open(&common.session(), Role::Hub, &common.site)?;
@@ -93,8 +93,7 @@ impl Outlet {
             acks,
             lockstep,
             label,
-            no_cmd_reason: no_cmd_reason.to_string(),
-            own_commands: false,
+            no_cmd_reason: no_cmd_reason.map(str::to_string),
             dt_s,
             summary: SourceSummary {
                 run_id,
@@ -177,23 +176,21 @@ impl Outlet {
         })
     }
 
-    /// Answer every command waiting (refused, with the reason).
+    /// Answer every command waiting (refused, with the reason), unless this source answers
+    /// them itself.
     pub fn refuse_commands(&mut self) -> anyhow::Result<()> {
+        let Some(reason) = self.no_cmd_reason.clone() else {
+            return Ok(());
+        };
         while let Some(cmd) = self.cmds.try_recv() {
             self.summary.commands_rejected += 1;
             self.status(PlantEvent::CmdRejected {
                 id: cmd.id,
-                reason: self.no_cmd_reason.clone(),
+                reason: reason.clone(),
                 write_failed: false,
             })?;
         }
         Ok(())
-    }
-
-    /// The source answers commands itself ([`Outlet::take_commands`], [`Outlet::answer`])
-    /// instead of refusing them all.
-    pub fn own_commands(&mut self) {
-        self.own_commands = true;
     }
 
     /// The commands waiting, for a source that answers them itself.
@@ -225,9 +222,7 @@ impl Outlet {
     /// Publish one sample as `plant/meas` (the next `seq`), then, in lockstep, wait for the
     /// twin's answer to it; a heartbeat goes out once a second.
     pub fn publish(&mut self, s: &RecordSample, shutdown: &Arc<AtomicBool>) -> anyhow::Result<()> {
-        if !self.own_commands {
-            self.refuse_commands()?;
-        }
+        self.refuse_commands()?;
         let k = self.summary.samples;
         let meas = s.to_meas(&self.summary.run_id, k);
         self.summary.flagged += u64::from(meas.quality.is_some());

@@ -83,7 +83,7 @@ pub fn run_source(args: &SourceArgs, shutdown: Arc<AtomicBool>) -> anyhow::Resul
         &args.common,
         lockstep(args),
         format!("record {}", args.table.display()),
-        "a recorded run takes no commands",
+        Some("a recorded run takes no commands"),
         record.tags.table.dt_s,
     )?;
     out.wait_for_consumers(args.wait_subscriber, &shutdown)?;

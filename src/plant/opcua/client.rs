@@ -383,7 +383,6 @@ async fn subscribe(
     settings: &ClientSettings,
     tx: Sender<Event>,
 ) -> anyhow::Result<()> {
-    let sampling_ms = settings.sampling_s * 1e3;
     // The publishing interval bounds the latency a reading waits at the server: a fiftieth of
     // the sampling interval (20 ms at 1 Hz), 5 ms at least; a keep-alive each second, and the
     // subscription lives a minute without a publish request (a stalled client recovers).
@@ -422,7 +421,7 @@ async fn subscribe(
             requested_parameters: MonitoringParameters {
                 client_handle: i as u32 + 1,
                 // 0: every change as it happens (exception-based), queued for the publish.
-                sampling_interval: if sampling_ms > 0.0 { 0.0 } else { sampling_ms },
+                sampling_interval: 0.0,
                 filter: filter.clone(),
                 queue_size: 1000,
                 discard_oldest: true,

@@ -164,14 +164,7 @@ pub fn run_opcua_source(
         .collect();
     let stale_slots = (a.stale_after / dt).ceil() as i64;
     let mut aligner = Aligner::new(dt, a.lag, stale_slots, quality);
-    let mut out = Outlet::open(
-        &args.common,
-        lockstep(args),
-        url.to_string(),
-        "the OPC UA source runs in advise mode: it writes nothing to the plant",
-        dt,
-    )?;
-    out.own_commands();
+    let mut out = Outlet::open(&args.common, lockstep(args), url.to_string(), None, dt)?;
     let mut gate = Gate::new(a.commands, a.write_interval);
     out.wait_for_consumers(args.wait_subscriber, &shutdown)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
