@@ -263,7 +263,7 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
     // a subscriber exactly when this table, written here and not read from the ACL, says that
     // role may publish there. Forged posteriors, retrain requests, cognitive events and
     // decisions from every other role included.
-    let may: [(&str, &[&str]); 5] = [
+    let may: [(&str, &[&str]); 6] = [
         ("plant", &["plant/meas", "plant/status"]),
         (
             "twin",
@@ -278,11 +278,14 @@ fn roles_are_authenticated_and_each_may_do_exactly_its_actions() {
         ),
         ("trainer", &["trainer/status"]),
         ("operator", &["plant/cmd", "twin/decision"]),
+        ("approver", &["plant/cmd", "plant/approval"]),
         ("observer", &[]),
     ];
     // Every key of the bus is some role's to publish on: the union is the whole bus.
-    let keys: Vec<&str> = may.iter().flat_map(|(_, k)| k.iter().copied()).collect();
-    assert_eq!(keys.len(), 11);
+    let mut keys: Vec<&str> = may.iter().flat_map(|(_, k)| k.iter().copied()).collect();
+    keys.sort_unstable();
+    keys.dedup();
+    assert_eq!(keys.len(), 12);
     let everything = Collect::new(&watcher, "**");
     std::thread::sleep(Duration::from_millis(300));
     let senders: Vec<(&str, Bus)> = ROLES.iter().map(|r| (*r, role(&dir, r))).collect();

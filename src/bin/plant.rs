@@ -3,6 +3,8 @@
 //! `plant simulate --scenario FILE --out FILE.csv [--no-noise]` runs a scenario offline.
 //! `plant source TABLE [--tags FILE] [--speed N|max] [--lockstep]` publishes a recorded run
 //! (CSV or Parquet and its tag map, docs/DATA_SOURCE.md) in the plant's place.
+//! `plant approve ID [--reject]` (or `--list`) answers a move that a live source in confirm
+//! mode holds for an operator.
 //! With no subcommand the plant runs as the bus daemon (`gaslift_twin::plant::daemon`):
 //! `plant [--scenario FILE] [--speed N|max] [--duration S] [--wait-subscriber S]
 //! [--plant-config FILE] [--config FILE] [--connect EP] [--listen EP] [--site NAME]`.
@@ -10,6 +12,7 @@
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use gaslift_twin::plant::approve::{ApproveArgs, run_approve};
 use gaslift_twin::plant::daemon::{PlantDaemonArgs, run_plant};
 use gaslift_twin::plant::simulate::{SimulateArgs, run_simulate};
 use gaslift_twin::plant::source::{SourceArgs, run_source};
@@ -34,6 +37,9 @@ enum Command {
     /// server (opc.tcp://HOST:PORT), on plant/meas, sensors only, as a rig's data acquisition
     /// would.
     Source(Box<SourceArgs>),
+    /// Approve (or --reject) a move that a live source in `--commands confirm` holds, or
+    /// --list the moves waiting.
+    Approve(ApproveArgs),
 }
 
 fn main() -> ExitCode {
@@ -47,6 +53,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Some(Command::Simulate(args)) => run_simulate(args),
+        Some(Command::Approve(args)) => run_approve(args).map(|s| println!("{s}")),
         Some(Command::Source(args)) => (|| {
             let shutdown = shutdown_on_ctrl_c()?;
             let s = run_source(args, shutdown)?;

@@ -11,7 +11,7 @@ use axum::http::{StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use bus::msg::PlantCmd;
+use bus::msg::{BusMessage, PlantApproval, PlantCmd};
 use futures_util::Stream;
 use tokio::sync::broadcast::error::RecvError;
 
@@ -27,6 +27,7 @@ pub(crate) fn router(shared: Arc<Shared>) -> Router {
         .route("/api/snapshot", get(snapshot))
         .route("/api/config", get(config))
         .route("/api/cmd", post(cmd))
+        .route("/api/approval", post(approval))
         .with_state(shared)
 }
 
@@ -75,29 +76,46 @@ fn error(status: StatusCode, reason: impl Into<String>) -> Response {
 /// `POST /api/cmd`: a `PlantCmd` (JSON, its schema) relayed to `plant/cmd`. The plant checks
 /// the values and answers on `plant/status`; this only checks the shape.
 async fn cmd(State(s): State<Arc<Shared>>, body: Bytes) -> Response {
+    relay(s, body, "a valid plant command", |s, c: &PlantCmd| {
+        s.send_cmd(c).map(|()| c.id.clone())
+    })
+    .await
+}
+
+/// `POST /api/approval`: a `PlantApproval` relayed to `plant/approval`; the source that holds
+/// the move answers on `plant/status`.
+async fn approval(State(s): State<Arc<Shared>>, body: Bytes) -> Response {
+    relay(s, body, "a valid approval", |s, a: &PlantApproval| {
+        s.send_approval(a).map(|()| a.id.clone())
+    })
+    .await
+}
+
+/// Decode `body` as `T` and publish it with `send` (which names what was sent); 403 while the
+/// controls are off.
+async fn relay<T: BusMessage>(
+    s: Arc<Shared>,
+    body: Bytes,
+    what: &str,
+    send: fn(&Shared, &T) -> Result<String, String>,
+) -> Response {
     if !s.controls_enabled {
         return error(StatusCode::FORBIDDEN, CONTROLS_OFF);
     }
-    let cmd: PlantCmd = match bus::codec::decode(&body) {
+    let msg: T = match bus::codec::decode(&body) {
         Ok(c) => c,
-        Err(e) => {
-            return error(
-                StatusCode::BAD_REQUEST,
-                format!("not a valid plant command: {e}"),
-            );
-        }
+        Err(e) => return error(StatusCode::BAD_REQUEST, format!("not {what}: {e}")),
     };
-    let id = cmd.id.clone();
     // zenoh's blocking put is kept off the async workers.
-    let sent = tokio::task::spawn_blocking(move || s.send_cmd(&cmd)).await;
+    let sent = tokio::task::spawn_blocking(move || send(&s, &msg)).await;
     match sent {
-        Ok(Ok(())) => json(
+        Ok(Ok(id)) => json(
             StatusCode::ACCEPTED,
             serde_json::json!({ "sent": id, "answer_on": "plant/status" }).to_string(),
         ),
         Ok(Err(e)) => error(
             StatusCode::BAD_GATEWAY,
-            format!("publishing on plant/cmd: {e}"),
+            format!("publishing on {}: {e}", T::TOPIC),
         ),
         Err(e) => error(
             StatusCode::INTERNAL_SERVER_ERROR,

@@ -13,6 +13,9 @@
 //! - `POST /api/cmd`: a [`bus::msg::PlantCmd`] relayed to `plant/cmd`, refused with 403 unless
 //!   `[controls] enabled = true` in the config (read-only by default). The plant validates it
 //!   and answers on `plant/status`, which the page shows.
+//! - `POST /api/approval`: a [`bus::msg::PlantApproval`] relayed to `plant/approval` (the
+//!   page's approve and refuse buttons beside each move a live source in confirm mode holds),
+//!   under the same `[controls]` switch.
 //!
 //! Threads: zenoh's callback thread decodes each sample and, under the window lock, updates
 //! the window and broadcasts the update; an SSE connection subscribes to the broadcast and
@@ -33,7 +36,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use anyhow::Context;
 use bus::codec::Decoder;
 use bus::msg::{
-    Cognitive, Decision, Meas, PlantCmd, PlantStatus, Pred, RetrainRequest, TwinStatus,
+    Cognitive, Decision, Meas, PlantApproval, PlantCmd, PlantStatus, Pred, RetrainRequest,
+    TwinStatus,
 };
 use bus::{Bus, DecodeError, Keys, Role, SessionConfig};
 use serde::Deserialize;
@@ -199,6 +203,7 @@ pub(crate) struct Shared {
     decoder: Decoder,
     /// Set once the bus is up (the page is served before: the dashboard never waits on it).
     cmd_pub: OnceLock<bus::Publisher<PlantCmd>>,
+    approval_pub: OnceLock<bus::Publisher<PlantApproval>>,
     controls_enabled: bool,
     settings: DashFileConfig,
     trusted: bus::signing::TrustedKeys,
@@ -344,6 +349,19 @@ impl Shared {
     }
 }
 
+impl Shared {
+    /// Relay an operator's answer to a held move (already decoded and validated).
+    pub(crate) fn send_approval(&self, a: &PlantApproval) -> Result<(), String> {
+        if !self.controls_enabled {
+            return Err(CONTROLS_OFF.into());
+        }
+        let Some(p) = self.approval_pub.get() else {
+            return Err("waiting for the bus: the answer was not sent".into());
+        };
+        p.put(a).map_err(|e| e.to_string())
+    }
+}
+
 /// The answer to a command when controls are off.
 pub(crate) const CONTROLS_OFF: &str = "controls are disabled: the dashboard is read-only unless [controls] enabled = true in its config";
 
@@ -366,6 +384,7 @@ fn connect_bus(
     let bus = Bus::open(session, Role::Spoke, site).context("opening the bus")?;
     if shared.controls_enabled {
         let _ = shared.cmd_pub.set(bus.publisher::<PlantCmd>()?);
+        let _ = shared.approval_pub.set(bus.publisher::<PlantApproval>()?);
     }
     let all = bus.keys().all();
     let _sub = {
@@ -419,6 +438,7 @@ pub fn run_dash(
         keys,
         decoder: Decoder::new(),
         cmd_pub: OnceLock::new(),
+        approval_pub: OnceLock::new(),
         controls_enabled,
         settings: config.settings.clone(),
         trusted: config.trusted_keys.clone(),

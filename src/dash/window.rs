@@ -127,6 +127,9 @@ pub struct StatusView {
     pub last_cmd: Option<PlantEvent>,
     /// Last `twin/status` seen.
     pub twin: Option<TwinStatus>,
+    /// The moves a live source in confirm mode holds for an operator's approval, as last
+    /// announced (`cmd_pending`), until answered or the run ends.
+    pub pending_moves: Vec<PendingMove>,
     /// This dashboard's decoder counters per key.
     pub counters: Vec<KeyCounters>,
     /// Messages received on `gaslift/<site>/**` since the dashboard started.
@@ -139,6 +142,19 @@ pub struct StatusView {
     /// The band as a prediction interval over the last [`BAND_SAMPLES`] measured samples of
     /// each target (the posterior panel shows it beside the coverage).
     pub band: Vec<BandView>,
+}
+
+/// A move waiting for an operator's approval (`plant/status` `cmd_pending`).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct PendingMove {
+    /// The command's id, to approve by.
+    pub id: String,
+    /// The setpoint it moves.
+    pub setpoint: String,
+    /// The value it asks for, in the unit its name says.
+    pub value: f64,
+    /// Seconds left before it expires, when it was last announced.
+    pub expires_in_s: f64,
 }
 
 /// Samples the posterior panel's band scores are taken over.
@@ -545,10 +561,34 @@ impl Window {
                 scenario: Some(scenario),
                 ..
             } => self.status.plant_scenario = Some(scenario.clone()),
-            PlantEvent::CmdAccepted { .. } | PlantEvent::CmdRejected { .. } => {
+            PlantEvent::CmdAccepted { id } | PlantEvent::CmdRejected { id, .. } => {
+                self.status.pending_moves.retain(|m| &m.id != id);
                 self.status.last_cmd = Some(s.event.clone())
             }
+            PlantEvent::CmdPending {
+                id,
+                setpoint,
+                value,
+                expires_in_s,
+            } => {
+                let m = PendingMove {
+                    id: id.clone(),
+                    setpoint: setpoint.clone(),
+                    value: *value,
+                    expires_in_s: *expires_in_s,
+                };
+                match self.status.pending_moves.iter_mut().find(|p| &p.id == id) {
+                    Some(p) => *p = m,
+                    None => self.status.pending_moves.push(m),
+                }
+            }
+            PlantEvent::Stopped { .. } | PlantEvent::Failed { .. } => {
+                self.status.pending_moves.clear()
+            }
             _ => {}
+        }
+        if matches!(s.event, PlantEvent::Started { .. }) {
+            self.status.pending_moves.clear();
         }
         self.status.plant = Some(s);
     }

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use bus::msg::{Cognitive, Meas, PlantCmd, PlantEvent, PlantStatus, TwinStatus};
+use bus::msg::{Cognitive, Meas, PlantApproval, PlantCmd, PlantEvent, PlantStatus, TwinStatus};
 use bus::{Bus, Publisher, Role, Subscription};
 use zenoh::Wait;
 
@@ -45,6 +45,7 @@ pub struct Outlet {
     meas_pub: Publisher<Meas>,
     status_pub: Publisher<PlantStatus>,
     cmds: Subscription<PlantCmd>,
+    approvals: Option<Subscription<PlantApproval>>,
     acks: Option<Subscription<Cognitive>>,
     lockstep: Lockstep,
     label: String,
@@ -80,6 +81,12 @@ impl Outlet {
         let meas_pub = bus.publisher::<Meas>()?;
         let status_pub = bus.publisher::<PlantStatus>()?;
         let cmds = bus.subscribe::<PlantCmd>(1024)?;
+        // Only a source that answers commands itself can hold one for an operator's approval.
+        let approvals = if no_cmd_reason.is_none() {
+            Some(bus.subscribe::<PlantApproval>(1024)?)
+        } else {
+            None
+        };
         let acks = if lockstep.on {
             Some(bus.subscribe::<Cognitive>(4096)?)
         } else {
@@ -90,6 +97,7 @@ impl Outlet {
             meas_pub,
             status_pub,
             cmds,
+            approvals,
             acks,
             lockstep,
             label,
@@ -198,6 +206,31 @@ impl Outlet {
         std::iter::from_fn(|| self.cmds.try_recv()).collect()
     }
 
+    /// The operators' answers waiting on `plant/approval` (none for a source that refuses
+    /// every command).
+    pub fn take_approvals(&mut self) -> Vec<PlantApproval> {
+        match &self.approvals {
+            Some(sub) => std::iter::from_fn(|| sub.try_recv()).collect(),
+            None => Vec::new(),
+        }
+    }
+
+    /// Announce a move that waits for an operator's approval.
+    pub fn pending(
+        &self,
+        id: &str,
+        setpoint: &str,
+        value: f64,
+        expires_in_s: f64,
+    ) -> anyhow::Result<()> {
+        self.status(PlantEvent::CmdPending {
+            id: id.to_string(),
+            setpoint: setpoint.to_string(),
+            value,
+            expires_in_s,
+        })
+    }
+
     /// A command's result on `plant/status`: accepted, or refused with the reason, and
     /// whether it was a write to the plant that failed.
     pub fn answer(
@@ -273,11 +306,12 @@ impl Outlet {
             meas_pub,
             status_pub,
             cmds,
+            approvals,
             acks,
             summary,
             ..
         } = self;
-        drop((meas_pub, status_pub, cmds, acks));
+        drop((meas_pub, status_pub, cmds, approvals, acks));
         bus.session()
             .close()
             .wait()

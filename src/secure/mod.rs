@@ -30,7 +30,9 @@ use rcgen::{
 };
 
 /// The roles, in the order `secure init` writes them.
-pub const ROLES: [&str; 5] = ["plant", "twin", "trainer", "operator", "observer"];
+pub const ROLES: [&str; 6] = [
+    "plant", "twin", "trainer", "operator", "approver", "observer",
+];
 
 /// Where `secure init` writes by default (relative to the working directory).
 pub const DEFAULT_DIR: &str = "state/keys";
@@ -289,6 +291,14 @@ pub fn acl_json5() -> String {
             "ingress",
             &["plant/cmd", "twin/decision"],
         ),
+        // A person in the loop: commands, and the approval of a move that a live source in
+        // confirm mode holds. Not the optimiser's (operator) role: it cannot approve itself.
+        rule(
+            "approver_put",
+            &["put"],
+            "ingress",
+            &["plant/cmd", "plant/approval"],
+        ),
         // A recorder tells the plant how far it got, so that the plant waits for it to have
         // the tail of a run before closing its links (bus::mcap_io::wait_for_recorders).
         rule(
@@ -338,6 +348,7 @@ pub fn acl_json5() -> String {
             &["trainer"],
         ),
         policy(&["operator_put"], &["operator"]),
+        policy(&["approver_put"], &["approver"]),
         policy(&["recorder_progress"], &["observer"]),
         policy(
             &["plant_put", "plant_ask_progress", "plant_hear_progress"],

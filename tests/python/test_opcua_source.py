@@ -622,6 +622,175 @@ def test_setpoints_reach_the_plant_only_in_auto_mode_within_bounds_and_read_back
     assert after == first_sp
 
 
+def test_confirm_mode_writes_only_what_an_operator_approves_and_lets_the_rest_expire(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """`--commands confirm` against asyncua's server, each setpoint read back by asyncua's own
+    client: a move is announced as `cmd_pending` and never written without an approval; it
+    expires; a newer move of the same setpoint supersedes the older; an operator's refusal
+    writes nothing; an approval by `plant approve` and one by the dashboard's button
+    (`POST /api/approval`, a dashboard with controls on) are written and read back; an
+    approval for a move that does not wait gets no answer."""
+    import urllib.request
+
+    table, tags = rig
+    tags = _with_setpoints(tags)
+    port, zport, http = free_port(), free_port(), free_port()
+    server = _server(
+        table, tags, tmp_path / "server", port, "--rows", "300", security="none"
+    )
+    url = f"opc.tcp://127.0.0.1:{port}/gaslift/"
+    site = f"k{os.getpid()}{port}"
+    expiry_s = 15.0
+    src = _source(
+        url,
+        tags,
+        tmp_path / "pki",
+        site,
+        zport,
+        "--security",
+        "none",
+        "--commands",
+        "confirm",
+        "--confirm-expiry",
+        str(expiry_s),
+        "--write-interval",
+        "0",
+    )
+    dash_cfg = tmp_path / "dash.toml"
+    dash_cfg.write_text(f'http = "127.0.0.1:{http}"\n[controls]\nenabled = true\n')
+    dash = subprocess.Popen(
+        [
+            str(bin_path("dash")),
+            "--dash-config",
+            str(dash_cfg),
+            "--connect",
+            f"tcp/127.0.0.1:{zport}",
+            "--site",
+            site,
+        ],
+        cwd=ROOT,
+        stderr=subprocess.DEVNULL,
+    )
+    status: queue.Queue[dict] = queue.Queue()
+    first_sp = pq_first(table, "FIC-104.SP")
+
+    def approve(*args: str, wait: float = 10) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [str(bin_path("plant")), "approve", *args, "--connect"]
+            + [f"tcp/127.0.0.1:{zport}", "--site", site, "--wait", str(wait)],
+            capture_output=True,
+            text=True,
+            timeout=TIMEOUT_S,
+        )
+
+    def until(pred, timeout: float = TIMEOUT_S) -> dict:
+        end = time.monotonic() + timeout
+        while True:
+            ev = status.get(timeout=max(0.1, end - time.monotonic()))["event"]
+            if pred(ev):
+                return ev
+
+    try:
+        with zenoh.open(client_config(zport)) as session:
+            session.declare_subscriber(
+                f"gaslift/{site}/plant/status",
+                lambda s: status.put(json.loads(s.payload.to_bytes())),
+            )
+
+            def send(id_: str, action: dict) -> dict:
+                session.put(
+                    f"gaslift/{site}/plant/cmd",
+                    json.dumps({"schema_version": 1, "id": id_, "action": action}),
+                )
+                return until(lambda e: e.get("id") == id_)
+
+            until(lambda e: e["kind"] == "heartbeat" and e["samples_published"] > 0)
+            gas = lambda q: {"kind": "gas_lift", "well": 1, "q_g_slpm": q}  # noqa: E731
+
+            # Nobody answers: announced, never written, expired.
+            t0 = time.monotonic()
+            ev = send("k1", gas(3.0))
+            assert ev["kind"] == "cmd_pending", ev
+            assert (ev["setpoint"], ev["value"]) == ("well1.q_g_slpm", 3.0), ev
+            assert 0 < ev["expires_in_s"] <= expiry_s, ev
+            assert _read_node(url, "ns=2;s=FIC-104.SP") == first_sp
+            ev = until(lambda e: e.get("id") == "k1" and e["kind"] != "cmd_pending")
+            waited = time.monotonic() - t0
+            assert ev["kind"] == "cmd_rejected" and "expired" in ev["reason"], ev
+            assert not ev.get("write_failed"), ev
+            assert expiry_s - 1 <= waited <= expiry_s + 5, waited
+            assert _read_node(url, "ns=2;s=FIC-104.SP") == first_sp, "never written"
+
+            # Approved on the bus by `plant approve`: written and read back.
+            assert send("k2", gas(3.2))["kind"] == "cmd_pending"
+            listed = approve("--list", wait=6)
+            assert listed.returncode == 0 and "k2: well1.q_g_slpm = 3.2" in listed.stdout, (
+                listed.stdout,
+                listed.stderr,
+            )
+            done = approve("k2", "--by", "shift-lead")
+            assert done.returncode == 0, done.stderr
+            assert "k2: approved, written and read back" in done.stdout, done.stdout
+            assert until(lambda e: e.get("id") == "k2" and e["kind"] != "cmd_pending")[
+                "kind"
+            ] == "cmd_accepted"
+            assert _read_node(url, "ns=2;s=FIC-104.SP") == 3.2
+
+            # Superseded, then refused: nothing written.
+            assert send("k3", gas(3.4))["kind"] == "cmd_pending"
+            session.put(
+                f"gaslift/{site}/plant/cmd",
+                json.dumps({"schema_version": 1, "id": "k4", "action": gas(3.6)}),
+            )
+            ev = until(lambda e: e.get("id") == "k3" and e["kind"] != "cmd_pending")
+            assert ev["kind"] == "cmd_rejected" and "superseded by k4" in ev["reason"]
+            refused = approve("k4", "--reject", "--by", "shift-lead")
+            assert "k4: not written: refused by the operator (shift-lead)" in (
+                refused.stdout
+            ), (refused.stdout, refused.stderr)
+            assert _read_node(url, "ns=2;s=FIC-104.SP") == 3.2
+
+            # The dashboard's button: the move shows on the page's status, the approval
+            # goes through its HTTP API, the pump setpoint (bar g on the server) is written.
+            assert send("k5", {"kind": "pump_pressure", "p_pump_bar": 1.41325})[
+                "kind"
+            ] == "cmd_pending"
+            end = time.monotonic() + TIMEOUT_S
+            while True:
+                try:
+                    with urllib.request.urlopen(
+                        f"http://127.0.0.1:{http}/api/snapshot", timeout=5
+                    ) as r:
+                        snap = json.loads(r.read())
+                    moves = snap["status"]["pending_moves"]
+                    if [m["id"] for m in moves] == ["k5"]:
+                        break
+                except OSError:
+                    pass
+                assert time.monotonic() < end, "the dashboard never showed k5"
+                time.sleep(0.3)
+            req = urllib.request.Request(
+                f"http://127.0.0.1:{http}/api/approval",
+                data=json.dumps(
+                    {"schema_version": 1, "id": "k5", "approve": True, "by": "dash"}
+                ).encode(),
+                headers={"content-type": "application/json"},
+                method="POST",
+            )
+            with urllib.request.urlopen(req, timeout=10) as r:
+                assert r.status == 202
+            ev = until(lambda e: e.get("id") == "k5" and e["kind"] != "cmd_pending")
+            assert ev["kind"] == "cmd_accepted", ev
+            assert abs(_read_node(url, "ns=2;s=PI-104.SP") - 0.4) < 1e-9
+
+            # An approval for what does not wait: no answer, said so.
+            late = approve("k1", wait=3)
+            assert late.returncode != 0 and "no answer from the source" in late.stderr
+    finally:
+        _stop(dash, src, server)
+
+
 def pq_first(table: Path, column: str) -> float:
     import pyarrow.parquet as pq
 

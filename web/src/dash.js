@@ -382,6 +382,10 @@ function redrawPanels() {
     text("plant-scenario", s.plant_scenario ?? "–");
     text("plant-seq", p ? p.seq : "–");
     text("plant-rate", p?.event?.kind === "heartbeat" ? `${fmt(p.event.sim_rate, 3)} s/s` : "–");
+    const pb = $("pending").tBodies[0];
+    const esc = (v) => String(v).replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
+    const pendingHtml = (s.pending_moves || []).map((m) => `<tr><td>${esc(m.id)}</td><td>${esc(m.setpoint)}</td><td>${fmt(m.value, 4)}</td><td>${fmt(m.expires_in_s, 3)} s</td><td><button data-id="${esc(m.id)}" data-approve="true">approve</button> <button data-id="${esc(m.id)}" data-approve="false">refuse</button></td></tr>`).join("");
+    if (pb.innerHTML !== pendingHtml) pb.innerHTML = pendingHtml;
     const lc = s.last_cmd;
     text("plant-cmd", !lc ? "–" : lc.kind === "cmd_accepted" ? `accepted (${lc.id})` : `rejected (${lc.id}): ${lc.reason}`);
     const t = s.twin;
@@ -472,6 +476,14 @@ async function setupControls() {
     const r = await fetch("api/cmd", { method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify(cmd) });
     const body = await r.json();
     text("cmd-result", r.ok ? `sent ${body.sent}; the plant answers on plant/status` : `refused: ${body.error}`);
+  });
+  $("pending").tBodies[0].addEventListener("click", async (ev) => {
+    const btn = ev.target.closest("button[data-id]");
+    if (!btn) return;
+    const answer = { schema_version: 1, id: btn.dataset.id, approve: btn.dataset.approve === "true", by: "dashboard" };
+    const r = await fetch("api/approval", { method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify(answer) });
+    const body = await r.json();
+    text("approval-result", r.ok ? `${answer.approve ? "approved" : "refused"} ${body.sent}; the source answers on plant/status` : `refused: ${body.error}`);
   });
 }
 

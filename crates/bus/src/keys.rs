@@ -54,6 +54,10 @@ impl Keys {
     pub fn plant_cmd(&self) -> String {
         self.key("plant/cmd")
     }
+    /// An operator's approval of a pending move, [`crate::msg::PlantApproval`].
+    pub fn plant_approval(&self) -> String {
+        self.key("plant/approval")
+    }
     /// Plant status and command results, [`crate::msg::PlantStatus`].
     pub fn plant_status(&self) -> String {
         self.key("plant/status")

@@ -403,6 +403,31 @@ bus_message!(PlantCmd, "gaslift.PlantCmd", 1, "plant/cmd", |s, c| {
     }
 });
 
+/// An operator's answer to a move that waits for approval (`plant/approval`): a live source in
+/// `confirm` mode announces each move as [`PlantEvent::CmdPending`] and writes it only when an
+/// approval with its id arrives before it expires. Only the `approver` role may put this key
+/// (docs/SECURITY.md), so the optimiser cannot approve its own moves.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlantApproval {
+    /// Wire format version, [`PlantApproval::SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// The pending command's id (as in [`PlantCmd::id`]).
+    pub id: String,
+    /// `true` writes the move; `false` refuses it.
+    pub approve: bool,
+    /// Who answered, for the log (a name, free text).
+    pub by: String,
+}
+
+bus_message!(
+    PlantApproval,
+    "gaslift.PlantApproval",
+    1,
+    "plant/approval",
+    |_s, _c| {}
+);
+
 /// Plant status (`plant/status`): lifecycle, command results and a periodic heartbeat.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -450,6 +475,21 @@ pub enum PlantEvent {
         /// The command's id.
         id: String,
     },
+    /// A command waits for an operator's approval on `plant/approval` (a live source in
+    /// `confirm` mode): nothing is written until then. Announced when it arrives and again
+    /// every few seconds until it is answered, so a late joiner sees it too; it ends as
+    /// [`PlantEvent::CmdAccepted`] (approved and written) or [`PlantEvent::CmdRejected`]
+    /// (refused, expired, superseded by a newer move of the same setpoint, or a failed write).
+    CmdPending {
+        /// The command's id, to approve by.
+        id: String,
+        /// The setpoint it moves, by its CONTRACTS.md name (`well1.q_g_slpm`, `p_pump_bar`).
+        setpoint: String,
+        /// The value it asks for, in the unit its name says.
+        value: f64,
+        /// Seconds left before it expires unwritten.
+        expires_in_s: f64,
+    },
     /// A command was refused; nothing changed.
     CmdRejected {
         /// The command's id (empty if the command could not be decoded).
@@ -488,6 +528,14 @@ bus_message!(
             }
             PlantEvent::Heartbeat { sim_rate, .. } => {
                 c.f(|| "event.sim_rate".into(), *sim_rate);
+            }
+            PlantEvent::CmdPending {
+                value,
+                expires_in_s,
+                ..
+            } => {
+                c.f(|| "event.value".into(), *value)
+                    .f(|| "event.expires_in_s".into(), *expires_in_s);
             }
             _ => {}
         }

@@ -2,8 +2,8 @@
 //! checked-in `schemas/*.json` (a test keeps the two identical).
 
 use crate::msg::{
-    BusMessage, Cognitive, Decision, DoeRequest, Forecast, Meas, PlantCmd, PlantStatus,
-    PosteriorReply, Pred, RetrainRequest, TrainerStatus, TwinStatus,
+    BusMessage, Cognitive, Decision, DoeRequest, Forecast, Meas, PlantApproval, PlantCmd,
+    PlantStatus, PosteriorReply, Pred, RetrainRequest, TrainerStatus, TwinStatus,
 };
 
 /// The JSON Schema of `T`, pretty-printed, with a trailing newline.
@@ -39,6 +39,7 @@ pub fn all() -> Vec<SchemaEntry> {
     vec![
         entry::<Meas>(),
         entry::<PlantCmd>(),
+        entry::<PlantApproval>(),
         entry::<PlantStatus>(),
         entry::<DoeRequest>(),
         entry::<Pred>(),
@@ -59,6 +60,7 @@ pub fn for_put_topic(topic: &str) -> Option<SchemaEntry> {
     Some(match topic {
         "plant/meas" => entry::<Meas>(),
         "plant/cmd" => entry::<PlantCmd>(),
+        "plant/approval" => entry::<PlantApproval>(),
         "plant/status" => entry::<PlantStatus>(),
         "twin/pred" => entry::<Pred>(),
         "twin/forecast" => entry::<Forecast>(),
@@ -78,6 +80,7 @@ pub fn check_put_payload(topic: &str, payload: &[u8]) -> Option<Result<(), crate
     Some(match topic {
         "plant/meas" => decode::<Meas>(payload).map(drop),
         "plant/cmd" => decode::<PlantCmd>(payload).map(drop),
+        "plant/approval" => decode::<PlantApproval>(payload).map(drop),
         "plant/status" => decode::<PlantStatus>(payload).map(drop),
         "twin/pred" => decode::<Pred>(payload).map(drop),
         "twin/forecast" => decode::<Forecast>(payload).map(drop),

@@ -1,8 +1,10 @@
 //! `plant source opc.tcp://HOST:PORT --tags FILE`: a live plant's tags, read over OPC UA
 //! (async-opcua's client), put on the twin's sample clock and published on `plant/meas`
 //! exactly like a recorded table (docs/OPCUA.md). In the default advise mode it writes
-//! nothing to the plant: a command on `plant/cmd` is refused with the reason; in auto mode a
-//! setpoint within the tag map's bounds is written, rate-limited, and read back (`command`).
+//! nothing to the plant: a command on `plant/cmd` is refused with the reason; in confirm mode
+//! each move waits for an operator's approval on `plant/approval` and expires without it; in
+//! auto mode a setpoint within the tag map's bounds is written, rate-limited, and read back
+//! (`command`).
 
 pub mod align;
 pub mod client;
@@ -16,7 +18,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::plant::opcua::align::Aligner;
 use crate::plant::opcua::client::{ClientSettings, Event, Fatal, Security, parse_node};
-use crate::plant::opcua::command::{Gate, Mode};
+use crate::plant::opcua::command::{Gate, Mode, Pending, Write};
 use crate::plant::outlet::{Outlet, SourceSummary};
 use crate::plant::source::{SourceArgs, lockstep};
 use crate::shared::table::{SignalQuality, TagMap};
@@ -54,9 +56,14 @@ pub struct OpcUaArgs {
     #[arg(long, value_name = "N", default_value_t = 2)]
     pub lag: i64,
     /// OPC UA: what reaches the plant of the setpoints on plant/cmd: advise (nothing is
-    /// written) or auto (the tag map's [setpoints], within their bounds, read back).
+    /// written), confirm (each move waits for an operator's approval on plant/approval) or
+    /// auto (the tag map's [setpoints], within their bounds, read back).
     #[arg(long, value_enum, default_value = "advise")]
     pub commands: Mode,
+    /// OPC UA, confirm mode: a move nobody approved within this many seconds expires
+    /// unwritten.
+    #[arg(long, value_name = "S", default_value_t = 120.0)]
+    pub confirm_expiry: f64,
     /// OPC UA, auto mode: at most one write per setpoint in this many seconds.
     #[arg(long, value_name = "S", default_value_t = 5.0)]
     pub write_interval: f64,
@@ -72,6 +79,7 @@ impl Default for OpcUaArgs {
             stale_after: 10.0,
             lag: 2,
             commands: Mode::Advise,
+            confirm_expiry: 120.0,
             write_interval: 5.0,
         }
     }
@@ -100,6 +108,11 @@ fn settings(
         a.stale_after
     );
     anyhow::ensure!(a.lag >= 0, "--lag {}: must be >= 0", a.lag);
+    anyhow::ensure!(
+        a.confirm_expiry.is_finite() && a.confirm_expiry > 0.0,
+        "--confirm-expiry {}: must be a positive number of seconds",
+        a.confirm_expiry
+    );
     anyhow::ensure!(
         a.write_interval.is_finite() && a.write_interval >= 0.0,
         "--write-interval {}: must be a non-negative number of seconds",
@@ -166,6 +179,7 @@ pub fn run_opcua_source(
     let mut aligner = Aligner::new(dt, a.lag, stale_slots, quality);
     let mut out = Outlet::open(&args.common, lockstep(args), url.to_string(), None, dt)?;
     let mut gate = Gate::new(a.commands, a.write_interval);
+    let mut pending = Pending::new(a.confirm_expiry);
     out.wait_for_consumers(args.wait_subscriber, &shutdown)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -236,35 +250,52 @@ pub fn run_opcua_source(
                 }
             }
             for cmd in out.take_commands() {
-                let mut wrote = false;
-                let result = match gate.check(&cmd, &tags, now_s()) {
-                    Ok(w) => {
-                        wrote = true;
-                        gate.wrote(&w.name, now_s());
-                        let node = parse_node(&format!("setpoints.{:?}.node", w.name), &w.node)?;
-                        let r = rt.block_on(client::write_checked(&session, &node, w.value));
-                        match &r {
-                            Ok(()) => tracing::info!(
-                                url,
-                                id = cmd.id,
-                                setpoint = w.name,
-                                value = w.value,
-                                "written and read back"
-                            ),
-                            Err(why) => tracing::warn!(
-                                url,
-                                id = cmd.id,
-                                setpoint = w.name,
-                                why,
-                                "write failed: the command is refused"
-                            ),
+                match gate.check(&cmd, &tags, now_s()) {
+                    Ok(_) if gate.mode() == Mode::Confirm => {
+                        tracing::info!(url, id = cmd.id, "held for an operator's approval");
+                        for d in pending.hold(cmd, now_s()) {
+                            out.answer(d.id, Err(d.reason), false)?;
                         }
-                        r
                     }
-                    Err(why) => Err(why),
-                };
-                let failed = wrote && result.is_err();
-                out.answer(cmd.id, result, failed)?;
+                    Ok(w) => write_move(&rt, &session, &mut gate, &mut out, url, cmd.id, &w)?,
+                    Err(why) => out.answer(cmd.id, Err(why), false)?,
+                }
+            }
+            for ap in out.take_approvals() {
+                match pending.take(&ap.id) {
+                    None => tracing::warn!(
+                        url,
+                        id = ap.id,
+                        by = ap.by,
+                        "an answer for no move that waits (unknown, answered or expired): ignored"
+                    ),
+                    Some(h) if !ap.approve => {
+                        tracing::info!(url, id = h.cmd.id, by = ap.by, "refused by the operator");
+                        let why =
+                            format!("refused by the operator ({}); nothing was written", ap.by);
+                        out.answer(h.cmd.id, Err(why), false)?;
+                    }
+                    // Checked again: the bounds, and the rate limit as it stands now.
+                    Some(h) => match gate.check(&h.cmd, &tags, now_s()) {
+                        Ok(w) => {
+                            tracing::info!(
+                                url,
+                                id = h.cmd.id,
+                                by = ap.by,
+                                "approved by the operator"
+                            );
+                            write_move(&rt, &session, &mut gate, &mut out, url, h.cmd.id, &w)?;
+                        }
+                        Err(why) => out.answer(h.cmd.id, Err(why), false)?,
+                    },
+                }
+            }
+            for d in pending.expire(now_s()) {
+                tracing::info!(url, id = d.id, "a move expired without approval");
+                out.answer(d.id, Err(d.reason), false)?;
+            }
+            for h in pending.due(now_s()) {
+                out.pending(&h.cmd.id, &h.setpoint, h.value, h.expires_at_s - now_s())?;
             }
             while let Some(s) = aligner.pop(now_s()) {
                 out.publish(&s, &shutdown)?;
@@ -284,4 +315,38 @@ pub fn run_opcua_source(
     rt.shutdown_timeout(Duration::from_secs(1));
     let summary = out.close()?;
     result.map(|()| summary)
+}
+
+/// Write a move the gate let through, read it back, and answer its command: accepted, or
+/// refused as a failed write (which holds the optimiser).
+fn write_move(
+    rt: &tokio::runtime::Runtime,
+    session: &Arc<opcua::client::Session>,
+    gate: &mut Gate,
+    out: &mut Outlet,
+    url: &str,
+    id: String,
+    w: &Write,
+) -> anyhow::Result<()> {
+    gate.wrote(&w.name, now_s());
+    let node = parse_node(&format!("setpoints.{:?}.node", w.name), &w.node)?;
+    let r = rt.block_on(client::write_checked(session, &node, w.value));
+    match &r {
+        Ok(()) => tracing::info!(
+            url,
+            id,
+            setpoint = w.name,
+            value = w.value,
+            "written and read back"
+        ),
+        Err(why) => tracing::warn!(
+            url,
+            id,
+            setpoint = w.name,
+            why,
+            "write failed: the command is refused"
+        ),
+    }
+    let failed = r.is_err();
+    out.answer(id, r, failed)
 }
