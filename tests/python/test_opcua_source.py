@@ -14,9 +14,11 @@ import hashlib
 import json
 import os
 import queue
+import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -394,6 +396,113 @@ def test_a_server_restart_is_a_flagged_gap_and_the_source_reconnects_by_itself(
     ), t[95:105]
     assert gaps == [100], gaps
     assert "OPC UA link down" in err and "OPC UA link up" in err
+
+
+@pytest.mark.parametrize(
+    "drop_s,speed,rows",
+    [
+        (12.0, 5.0, 200),
+        pytest.param(
+            300.0,
+            3.0,
+            1100,
+            marks=pytest.mark.skipif(
+                os.environ.get("GASLIFT_SLOW") != "1",
+                reason="slow (6.5 min): set GASLIFT_SLOW=1 to run",
+            ),
+        ),
+    ],
+    ids=["12s", "5min"],
+)
+def test_a_network_drop_is_flagged_and_the_source_comes_back_by_itself(
+    rig: tuple[Path, Path], tmp_path: Path, drop_s: float, speed: float, rows: int
+) -> None:
+    """The network between the source and asyncua's server drops (netdrop.DropProxy: nothing
+    crosses, what was sent is held as TCP would hold it) after 50 samples, for 12 s (and, with
+    GASLIFT_SLOW=1, for 5 minutes, past the session's 60-s timeout, so that the server forgets
+    the session and its subscription). The source says the link went down, makes no sample
+    from nothing, comes back by itself, and follows the record to its end: `seq` stays
+    consecutive, time only moves on, and every hole in time is flagged `gap` on the sample
+    after it."""
+    from netdrop import DropProxy
+
+    table, tags = rig
+    port, zport = free_port(), free_port()
+    server = _server(
+        table,
+        tags,
+        tmp_path / "server",
+        port,
+        "--rows",
+        str(rows),
+        "--speed",
+        str(speed),
+        security="none",
+    )
+    proxy = DropProxy(port)
+    site = f"nd{os.getpid()}{port}"
+    src = _source(
+        f"opc.tcp://127.0.0.1:{proxy.port}/gaslift/",
+        tags,
+        tmp_path / "pki",
+        site,
+        zport,
+        "--security",
+        "none",
+        "--wait-subscriber",
+        "30",
+    )
+    dropped_at: list[float] = []
+
+    def restore() -> None:
+        proxy.up()
+        dropped_at.append(time.monotonic())
+
+    def until(m: list[dict]) -> bool:
+        if len(m) >= 50 and not dropped_at:
+            proxy.down()
+            dropped_at.append(time.monotonic())
+            threading.Timer(drop_s, restore).start()
+        return bool(m) and m[-1]["t_s"] >= rows - 1
+
+    try:
+        # A message may take the whole drop to come: the collector waits that long.
+        got = _collect(site, zport, until, idle_s=drop_s + 60)
+    finally:
+        proxy.up()
+        _stop(src, server)
+        proxy.close()
+    err = src.stderr.read()
+    assert len(dropped_at) == 2, (len(got), err[-3000:])
+    assert got and got[-1]["t_s"] == pytest.approx(rows - 1, abs=0.01), (
+        got[-1:],
+        err[-3000:],
+    )
+    assert [m["seq"] for m in got] == list(range(len(got)))
+    t = [m["t_s"] for m in got]
+    assert all(b > a for a, b in zip(t, t[1:], strict=False)), "time only moves on"
+    flagged = {
+        m["seq"]
+        for m in got
+        if any(f["kind"] == "gap" for f in (m.get("quality") or {}).get("flags", []))
+    }
+    holes = {i for i in range(1, len(t)) if t[i] - t[i - 1] > 1.5}
+    assert holes <= flagged, (sorted(holes), sorted(flagged))
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", err)
+    report = json.loads(plain.split("report=")[-1].split("\n")[0].rsplit("}", 1)[0] + "}")
+    lost = rows - len(got)
+    if drop_s < 30:
+        # Shorter than the session's patience: the network held what was sent, and every
+        # slot is made from its own readings once it comes, none from the last values.
+        assert lost == 0 and report["late"] == 0 and report["incomplete"] == 0, report
+    else:
+        # The session was lost and made anew: the outage is a hole, flagged.
+        assert "OPC UA link down" in err and "OPC UA link up" in err, err[-3000:]
+        assert lost > 0 and holes, (lost, report)
+    print(
+        f"drop {drop_s:.0f} s at {speed}x: {lost} of {rows} samples lost, holes "
+        f"{sorted(holes)}, gap flags {sorted(flagged)}, report {report}"
+    )
 
 
 def _same_card(a: object, b: object, path: str = "") -> list[str]:

@@ -92,6 +92,9 @@ pub struct Aligner {
     outage: bool,
     fresh_since_up: bool,
     link_up: bool,
+    /// The newest wall time [s] the server was heard from (a reading, or an answered publish
+    /// request: a keep-alive when nothing changed).
+    last_alive: f64,
     /// The counts.
     pub report: AlignReport,
 }
@@ -116,6 +119,7 @@ impl Aligner {
             outage: false,
             fresh_since_up: false,
             link_up: true,
+            last_alive: f64::NEG_INFINITY,
             report: AlignReport::default(),
         }
     }
@@ -123,6 +127,7 @@ impl Aligner {
     /// A reading arrived at wall time `now_s`.
     pub fn push(&mut self, r: Reading, now_s: f64) {
         self.report.readings += 1;
+        self.alive(now_s);
         if self.outage && self.link_up {
             self.fresh_since_up = true;
         }
@@ -152,6 +157,15 @@ impl Aligner {
         self.first_seen.entry(slot).or_insert(now_s);
     }
 
+    /// The server was heard from at wall time `at_s` (an answered publish request). A slot
+    /// nothing arrived for is published by the clock only once the server has been heard from
+    /// after that slot's time: silence from a live server is a plant that did not change, and
+    /// silence from a dead network (before the session notices it) is not, so its samples wait
+    /// for what the network holds instead of being made from the last values.
+    pub fn alive(&mut self, at_s: f64) {
+        self.last_alive = self.last_alive.max(at_s);
+    }
+
     /// The link to the server went down (`false`) or came back (`true`). While it is down the
     /// clock stands still and no sample is made for a slot nothing arrived for; once readings
     /// come again, the slots of the outage are skipped and the first sample after it carries a
@@ -174,12 +188,13 @@ impl Aligner {
     /// The wall time slot `n` became known at: the first arrival for it or a later slot, or,
     /// past the newest slot seen, when the clock (running from that slot's arrival) reached
     /// it.
-    fn known_at(&self, n: i64) -> Option<f64> {
+    /// Whether only the clock knows it (nothing arrived for it or after it).
+    fn known_at(&self, n: i64) -> Option<(f64, bool)> {
         let seen = self.first_seen.range(n..).map(|(_, &t)| t).reduce(f64::min);
         let (c, at) = self.clock?;
         Some(match seen {
-            Some(t) => t,
-            None => at + (n - c) as f64 * self.dt,
+            Some(t) => (t, false),
+            None => (at + (n - c) as f64 * self.dt, true),
         })
     }
 
@@ -222,8 +237,10 @@ impl Aligner {
                         _ => return None,
                     }
                 }
-                let known = self.known_at(n)?;
-                if now_s - known < self.lag_slots as f64 * self.dt {
+                let (known, by_clock) = self.known_at(n)?;
+                if now_s - known < self.lag_slots as f64 * self.dt
+                    || (by_clock && self.last_alive < known)
+                {
                     return None;
                 }
             }
@@ -462,9 +479,14 @@ mod tests {
         let mut a = aligner(1);
         a.push(r(0, 0.0, 2.0), 0.0);
         assert!(a.pop(0.0).is_some());
-        // Nothing changes for 4 s of wall time: slots 1 and 2 are due by the clock.
+        // Nothing changes for 4 s of wall time, and the server's keep-alives say it is there:
+        // slots 1 and 2 are due by the clock.
+        a.alive(1.0);
+        assert!(a.pop(4.0).is_some(), "slot 1: heard from after it");
+        assert!(a.pop(4.0).is_none(), "slot 2: not heard from since it");
+        a.alive(3.0);
         let out: Vec<_> = std::iter::from_fn(|| a.pop(4.0)).collect();
-        assert_eq!(out.len(), 2, "{:?}", a.report);
+        assert_eq!(out.len(), 1, "{:?}", a.report);
         assert!(
             out.iter()
                 .all(|s| s.p_pump_bar == 2.0 && s.flags.is_empty())
@@ -472,5 +494,29 @@ mod tests {
         // And a reading stamped in a slot already published is late, not a new sample.
         a.push(r(0, 1.0, 5.0), 4.0);
         assert_eq!(a.report.late, 1);
+    }
+
+    #[test]
+    fn a_silent_network_makes_no_samples_and_what_it_held_fills_them() {
+        let mut a = aligner(1);
+        a.push(r(0, 0.0, 2.0), 0.0);
+        assert!(a.pop(0.0).is_some());
+        // The network drops (the session has not noticed yet): no keep-alive, no reading,
+        // for 12 s. Nothing is made from the last value.
+        assert!(a.pop(12.0).is_none(), "{:?}", a.report);
+        // It comes back with what it held: every slot from its own reading, none late.
+        for k in 1..=12 {
+            a.push(r(0, f64::from(k), 2.0 + 0.01 * f64::from(k)), 12.1);
+        }
+        let out: Vec<f64> = std::iter::from_fn(|| a.pop(14.5))
+            .map(|s| s.p_pump_bar)
+            .collect();
+        assert_eq!(
+            out,
+            (1..=12)
+                .map(|k| 2.0 + 0.01 * f64::from(k))
+                .collect::<Vec<_>>()
+        );
+        assert_eq!((a.report.late, a.report.incomplete), (0, 0));
     }
 }

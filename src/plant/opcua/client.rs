@@ -15,7 +15,7 @@ use anyhow::Context;
 use futures_util::StreamExt;
 use opcua::client::{
     Client, ClientBuilder, DataChangeCallback, IdentityToken, Session, SessionConnectMode,
-    SessionPollResult,
+    SessionPollResult, SubscriptionActivity,
 };
 use opcua::crypto::{CertificateStore, SecurityPolicy, X509};
 use opcua::types::{
@@ -95,6 +95,10 @@ pub enum Event {
     Reading(Reading),
     /// The link went down (`false`) or came back (`true`), and why.
     Link(bool, String),
+    /// The server answered a publish request (data, or the subscription's keep-alive each
+    /// second when nothing changed): the link was alive at this wall time [s]. A plant that
+    /// does not change is told from a silent network by these alone.
+    Alive(f64),
     /// The session cannot go on (an untrusted certificate, a tag the server does not have).
     Fatal(String),
 }
@@ -111,7 +115,8 @@ pub fn parse_node(field: &str, s: &str) -> anyhow::Result<NodeId> {
     })
 }
 
-fn now_s() -> f64 {
+/// Wall time [s since the Unix epoch], the clock of the link's events and of the aligner's lag.
+pub fn now_s() -> f64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0.0, |d| d.as_secs_f64())
@@ -352,6 +357,9 @@ pub async fn start(
                 }
                 Ok(SessionPollResult::ReconnectFailed(s)) => {
                     Event::Link(false, format!("reconnect failed: {s}"))
+                }
+                Ok(SessionPollResult::Subscription(SubscriptionActivity::Publish)) => {
+                    Event::Alive(now_s())
                 }
                 Ok(_) => continue,
                 Err(s) => {

@@ -14,10 +14,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use crate::plant::opcua::align::Aligner;
-use crate::plant::opcua::client::{ClientSettings, Event, Fatal, Security, parse_node};
+use crate::plant::opcua::client::{ClientSettings, Event, Fatal, Security, now_s, parse_node};
 use crate::plant::opcua::command::{Gate, Mode, Pending, Write};
 use crate::plant::outlet::{Outlet, SourceSummary};
 use crate::plant::source::{SourceArgs, lockstep};
@@ -83,12 +83,6 @@ impl Default for OpcUaArgs {
             write_interval: 5.0,
         }
     }
-}
-
-fn now_s() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// The client's settings from the flags and the tag map (every signal needs its `node`).
@@ -233,6 +227,7 @@ pub fn run_opcua_source(
             for ev in events {
                 match ev {
                     Event::Reading(r) => aligner.push(r, now_s()),
+                    Event::Alive(at) => aligner.alive(at),
                     Event::Link(up, why) => {
                         links += 1;
                         if up {
