@@ -14,9 +14,12 @@ recorded pace with the stamps still at the recorded times (1 = real time). The t
 `[setpoints]` are served as writable Double variables (read-only with
 `--read-only-setpoints`, as a controller in local mode refuses writes). The replay waits
 for a subscription before its first row (`--wait-subscription`), so that a source that is not
-up yet misses nothing; it prints `READY <url>` when it serves, `START <stamp0>` at its first row and `DONE
-<rows>` at the end, and
-then keeps serving the last values until it is stopped.
+up yet misses nothing; it prints `READY <url>` when it serves, `START <stamp0>` at its first
+row and `DONE <rows>` at the end, and then keeps serving the last values until it is stopped.
+
+What a plant floor does to a tag, for the source's tests: `--retype COLUMN@ROW` serves the
+tag's value as text from that row on (a PLC program change), `--delete COLUMN@ROW` deletes its
+node, and `--bad COLUMN@ROW+N` serves N rows of BadSensorFailure.
 """
 
 from __future__ import annotations
@@ -226,8 +229,9 @@ async def main(a: argparse.Namespace) -> int:
         stamp0 = time.time() if a.stamp0 is None else a.stamp0
         start = time.monotonic()
         print(f"START {stamp0:.6f}", flush=True)
-        for r in tqdm(
-            body, desc="replay", unit="row", disable=a.quiet, file=sys.stderr
+        deleted: set[str] = set()
+        for i, r in enumerate(
+            tqdm(body, desc="replay", unit="row", disable=a.quiet, file=sys.stderr)
         ):
             t_rec = r[tcol] * scale - t_first
             wait = t_rec / a.speed - (time.monotonic() - start)
@@ -236,7 +240,47 @@ async def main(a: argparse.Namespace) -> int:
             stamp = dt.datetime.fromtimestamp(stamp0 + t_rec, dt.UTC)
             for _, node, col in signals:
                 v = r[col]
-                if v is None:
+                column = cols[col]
+                if column in deleted:
+                    continue
+                if a.delete.get(column) == i:
+                    # The tag disappears from the server's address space.
+                    await server.delete_nodes([server.get_node(node)])
+                    deleted.add(column)
+                    continue
+                lo, n = a.bad.get(column, (-1, 0))
+                if lo <= i < lo + n:
+                    dv = ua.DataValue(
+                        StatusCode=ua.StatusCode(ua.StatusCodes.BadSensorFailure),
+                        SourceTimestamp=stamp,
+                        ServerTimestamp=stamp,
+                    )
+                elif v is not None and i >= a.retype.get(column, len(body)):
+                    # The tag changes type (a PLC program change): its DataType becomes
+                    # String and its value is cleared (asyncua checks a write against the
+                    # type of the value it holds), then it is served as text.
+                    if i == a.retype[column]:
+                        await server.write_attribute_value(
+                            node,
+                            ua.DataValue(
+                                ua.Variant(
+                                    ua.NodeId(ua.ObjectIds.String),
+                                    ua.VariantType.NodeId,
+                                )
+                            ),
+                            ua.AttributeIds.DataType,
+                        )
+                        cleared = ua.DataValue(
+                            SourceTimestamp=stamp, ServerTimestamp=stamp
+                        )
+                        cleared.Value = None
+                        await server.write_attribute_value(node, cleared)
+                    dv = ua.DataValue(
+                        ua.Variant(f"{v:.3f}", ua.VariantType.String),
+                        SourceTimestamp=stamp,
+                        ServerTimestamp=stamp,
+                    )
+                elif v is None:
                     dv = ua.DataValue(
                         StatusCode=ua.StatusCode(ua.StatusCodes.BadNoData),
                         SourceTimestamp=stamp,
@@ -292,11 +336,49 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
+        "--retype",
+        action="append",
+        default=[],
+        metavar="COLUMN@ROW",
+        help="from replayed row ROW on, serve COLUMN's value as a String (repeatable)",
+    )
+    p.add_argument(
+        "--delete",
+        action="append",
+        default=[],
+        metavar="COLUMN@ROW",
+        help="delete COLUMN's node at replayed row ROW (repeatable)",
+    )
+    p.add_argument(
+        "--bad",
+        action="append",
+        default=[],
+        metavar="COLUMN@ROW+N",
+        help="serve COLUMN with BadSensorFailure for N rows from ROW (repeatable)",
+    )
+    p.add_argument(
         "--read-only-setpoints",
         action="store_true",
         help="refuse every write (a controller in local mode)",
     )
     a = p.parse_args(argv)
+
+    def at(flag: str, items: list[str]) -> dict:
+        out = {}
+        for it in items:
+            col, _, where = it.rpartition("@")
+            lo, _, n = where.partition("+")
+            if not col or not lo.isdigit() or (flag == "--bad") != n.isdigit():
+                form = "COLUMN@ROW+N" if flag == "--bad" else "COLUMN@ROW"
+                p.error(f"{flag} {it}: expected {form}")
+            out[col] = (int(lo), int(n)) if flag == "--bad" else int(lo)
+        return out
+
+    a.retype, a.delete, a.bad = (
+        at("--retype", a.retype),
+        at("--delete", a.delete),
+        at("--bad", a.bad),
+    )
     if not a.speed > 0:
         p.error(f"--speed {a.speed}: must be positive")
     return a

@@ -27,6 +27,8 @@ step "ruff"
 .venv/bin/ruff check scripts py tests
 if compgen -G "tests/python/test_*.py" >/dev/null || [ -d py/offline_train/tests ]; then
   step "pytest"
-  .venv/bin/python -m pytest -q --durations=15 tests/python $( [ -d py/offline_train/tests ] && echo py/offline_train/tests )
+  # Two workers, each taking whole files (a file's module fixtures are made once, and its
+  # tests keep their order); --durations still lists the slowest.
+  .venv/bin/python -m pytest -q -n 2 --dist loadfile --durations=15 tests/python $( [ -d py/offline_train/tests ] && echo py/offline_train/tests )
 fi
 step "done"

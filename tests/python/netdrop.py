@@ -43,7 +43,9 @@ class DropProxy:
                 return
             self.connections += 1
             try:
-                server = socket.create_connection(("127.0.0.1", self._target), timeout=5)
+                server = socket.create_connection(
+                    ("127.0.0.1", self._target), timeout=5
+                )
             except OSError:
                 client.close()
                 continue

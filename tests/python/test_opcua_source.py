@@ -11,6 +11,7 @@ Needs the binaries: `cargo build --bins` (or set GASLIFT_BIN_DIR).
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import queue
@@ -137,13 +138,14 @@ def _stop(*procs: subprocess.Popen) -> None:
                 p.wait()
 
 
-@pytest.fixture
-def rig(tmp_path: Path) -> tuple[Path, Path]:
-    table = tmp_path / "hrto1.parquet"
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """HRTO trial 1 as a table and its OPC UA tag map, imported once for the module (every
+    test only reads them; what a test derives from them it writes under its own name)."""
+    d = tmp_path_factory.mktemp("rig")
+    table = d / "hrto1.parquet"
     _import(table)
-    return table, _opcua_tags(
-        tmp_path / "hrto1.tags.toml", tmp_path / "hrto1.opcua.tags.toml"
-    )
+    return table, _opcua_tags(d / "hrto1.tags.toml", d / "hrto1.opcua.tags.toml")
 
 
 def _with_bad_cells(table: Path, tags: Path) -> tuple[Path, Path]:
@@ -480,7 +482,7 @@ def test_a_network_drop_is_flagged_and_the_source_comes_back_by_itself(
     )
     assert [m["seq"] for m in got] == list(range(len(got)))
     t = [m["t_s"] for m in got]
-    assert all(b > a for a, b in zip(t, t[1:], strict=False)), "time only moves on"
+    assert all(b > a for a, b in itertools.pairwise(t)), "time only moves on"
     flagged = {
         m["seq"]
         for m in got
@@ -489,7 +491,9 @@ def test_a_network_drop_is_flagged_and_the_source_comes_back_by_itself(
     holes = {i for i in range(1, len(t)) if t[i] - t[i - 1] > 1.5}
     assert holes <= flagged, (sorted(holes), sorted(flagged))
     plain = re.sub(r"\x1b\[[0-9;]*m", "", err)
-    report = json.loads(plain.split("report=")[-1].split("\n")[0].rsplit("}", 1)[0] + "}")
+    report = json.loads(
+        plain.split("report=")[-1].split("\n")[0].rsplit("}", 1)[0] + "}"
+    )
     lost = rows - len(got)
     if drop_s < 30:
         # Shorter than the session's patience: the network held what was sent, and every
@@ -503,6 +507,106 @@ def test_a_network_drop_is_flagged_and_the_source_comes_back_by_itself(
         f"drop {drop_s:.0f} s at {speed}x: {lost} of {rows} samples lost, holes "
         f"{sorted(holes)}, gap flags {sorted(flagged)}, report {report}"
     )
+
+
+def _value(m: dict, name: str) -> float:
+    if name == "p_pump_bar":
+        return m["p_pump_bar"]
+    well, var = name.split(".")
+    return next(w for w in m["wells"] if w["well"] == int(well[4:]))[var]
+
+
+def _flags(m: dict, name: str) -> set[str]:
+    return {
+        f["kind"]
+        for f in (m.get("quality") or {}).get("flags", [])
+        if f["signal"] == name
+    }
+
+
+def test_a_tag_that_changes_type_disappears_or_goes_bad_is_flagged_and_held(
+    rig: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """What a plant floor does to single tags, served by asyncua's server: FI-101 turns into
+    text at row 60 (a PLC program change), PI-102's node is deleted at row 100, FI-103 reports
+    BadSensorFailure for rows 120-149. Each is flagged on every sample it lost (`bad`, or
+    `stale` for the deleted one once `--stale-after` passed) and holds its last good value;
+    FI-103 is good again from row 150; the source follows the record to its end without a
+    gap, and the other tags read as they were recorded."""
+    import tomllib
+
+    table, tags = rig
+    name = {
+        spec["column"]: n
+        for n, spec in tomllib.loads(tags.read_text())["signals"].items()
+    }
+    retyped, deleted, burst = name["FI-101"], name["PI-102"], name["FI-103"]
+    port, zport = free_port(), free_port()
+    server = _server(
+        table,
+        tags,
+        tmp_path / "server",
+        port,
+        "--rows",
+        "200",
+        "--speed",
+        "20",
+        "--retype",
+        "FI-101@60",
+        "--delete",
+        "PI-102@100",
+        "--bad",
+        "FI-103@120+30",
+        security="none",
+    )
+    site = f"tg{os.getpid()}{port}"
+    src = _source(
+        f"opc.tcp://127.0.0.1:{port}/gaslift/",
+        tags,
+        tmp_path / "pki",
+        site,
+        zport,
+        "--security",
+        "none",
+        "--samples",
+        "200",
+        "--stale-after",
+        "5",
+        "--wait-subscriber",
+        "30",
+    )
+    try:
+        got = _collect(site, zport, lambda m: len(m) >= 200, idle_s=60)
+        _, err = src.communicate(timeout=TIMEOUT_S)
+    finally:
+        _stop(src, server)
+    assert src.returncode == 0, err[-3000:]
+    assert [m["seq"] for m in got] == list(range(200)), len(got)
+    assert [m["t_s"] for m in got] == [float(k) for k in range(200)]
+    assert not any(_flags(m, "t_s") for m in got), "no gap"
+    # Changed type: bad and held from row 60 to the end.
+    assert all(not _flags(m, retyped) for m in got[:60])
+    assert all(_flags(m, retyped) == {"bad"} for m in got[60:]), [
+        _flags(m, retyped) for m in got[58:64]
+    ]
+    assert {_value(m, retyped) for m in got[60:]} == {_value(got[59], retyped)}
+    # Deleted: flagged from the first sample it lost on (at the latest once stale), held.
+    lost = [k for k in range(100, 200) if _flags(got[k], deleted)]
+    assert lost and lost[0] <= 100 + 6 and lost == list(range(lost[0], 200)), lost[:5]
+    assert all(_flags(got[k], deleted) <= {"bad", "stale"} for k in lost)
+    assert {_value(m, deleted) for m in got[100:]} == {_value(got[99], deleted)}
+    # A burst of bad values: flagged and held, then good again.
+    assert all(_flags(m, burst) == {"bad"} for m in got[120:150])
+    assert {_value(m, burst) for m in got[120:150]} == {_value(got[119], burst)}
+    assert all(not _flags(m, burst) for m in got[150:])
+    assert len({_value(m, burst) for m in got[150:]}) > 1, "it reads again"
+    print(
+        f"deleted node flagged from sample {lost[0]}: "
+        f"{sorted(set().union(*(_flags(got[k], deleted) for k in lost)))}"
+    )
+    # The others are untouched: never flagged bad or stale.
+    for n in set(name.values()) - {retyped, deleted, burst}:
+        assert not any(_flags(m, n) & {"bad", "stale"} for m in got), n
 
 
 def _same_card(a: object, b: object, path: str = "") -> list[str]:
@@ -788,6 +892,7 @@ def test_confirm_mode_writes_only_what_an_operator_approves_and_lets_the_rest_ex
         return subprocess.run(
             [str(bin_path("plant")), "approve", *args, "--connect"]
             + [f"tcp/127.0.0.1:{zport}", "--site", site, "--wait", str(wait)],
+            check=False,
             capture_output=True,
             text=True,
             timeout=TIMEOUT_S,
@@ -815,7 +920,9 @@ def test_confirm_mode_writes_only_what_an_operator_approves_and_lets_the_rest_ex
                 return until(lambda e: e.get("id") == id_)
 
             until(lambda e: e["kind"] == "heartbeat" and e["samples_published"] > 0)
-            gas = lambda q: {"kind": "gas_lift", "well": 1, "q_g_slpm": q}  # noqa: E731
+
+            def gas(q: float) -> dict:
+                return {"kind": "gas_lift", "well": 1, "q_g_slpm": q}
 
             # Nobody answers: announced, never written, expired.
             t0 = time.monotonic()
@@ -834,16 +941,21 @@ def test_confirm_mode_writes_only_what_an_operator_approves_and_lets_the_rest_ex
             # Approved on the bus by `plant approve`: written and read back.
             assert send("k2", gas(3.2))["kind"] == "cmd_pending"
             listed = approve("--list", wait=6)
-            assert listed.returncode == 0 and "k2: well1.q_g_slpm = 3.2" in listed.stdout, (
+            assert (
+                listed.returncode == 0 and "k2: well1.q_g_slpm = 3.2" in listed.stdout
+            ), (
                 listed.stdout,
                 listed.stderr,
             )
             done = approve("k2", "--by", "shift-lead")
             assert done.returncode == 0, done.stderr
             assert "k2: approved, written and read back" in done.stdout, done.stdout
-            assert until(lambda e: e.get("id") == "k2" and e["kind"] != "cmd_pending")[
-                "kind"
-            ] == "cmd_accepted"
+            assert (
+                until(lambda e: e.get("id") == "k2" and e["kind"] != "cmd_pending")[
+                    "kind"
+                ]
+                == "cmd_accepted"
+            )
             assert _read_node(url, "ns=2;s=FIC-104.SP") == 3.2
 
             # Superseded, then refused: nothing written.
@@ -862,9 +974,10 @@ def test_confirm_mode_writes_only_what_an_operator_approves_and_lets_the_rest_ex
 
             # The dashboard's button: the move shows on the page's status, the approval
             # goes through its HTTP API, the pump setpoint (bar g on the server) is written.
-            assert send("k5", {"kind": "pump_pressure", "p_pump_bar": 1.41325})[
-                "kind"
-            ] == "cmd_pending"
+            assert (
+                send("k5", {"kind": "pump_pressure", "p_pump_bar": 1.41325})["kind"]
+                == "cmd_pending"
+            )
             end = time.monotonic() + TIMEOUT_S
             while True:
                 try:
