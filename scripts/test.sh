@@ -3,16 +3,6 @@
 # Runs scripts/setup.sh first, so it works on a fresh clone.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-
-# Clippy needs no Python environment, so it runs while scripts/setup.sh downloads one (torch is
-# gigabytes) and builds the extension; in a target folder of its own, because cargo locks a
-# target folder for a whole build and the two would only take turns. Its verdict is read below.
-mkdir -p target
-cargo clippy --workspace --all-targets --locked --target-dir target/clippy -- -D warnings \
-  >target/clippy.log 2>&1 &
-clippy_pid=$!
-trap 'kill "$clippy_pid" 2>/dev/null || true' EXIT
-
 scripts/setup.sh
 
 # Each step prints the wall time since the start, so a slow CI run says where its time went.
@@ -20,13 +10,8 @@ step() { printf '\n\033[1m== %s\033[0m (at %d s)\n' "$*" "$SECONDS"; }
 
 step "rustfmt"
 cargo fmt --all -- --check
-step "clippy (started before the setup)"
-if ! wait "$clippy_pid"; then
-  cat target/clippy.log
-  echo "clippy failed (log above)" >&2
-  exit 1
-fi
-tail -n 2 target/clippy.log
+step "clippy"
+cargo clippy --workspace --all-targets --locked -- -D warnings
 step "domain crates stay pure"
 .venv/bin/python scripts/check_crate_deps.py
 step "the sensor-only paths read no ground truth"
