@@ -64,7 +64,7 @@ pub struct OpcUaArgs {
     /// unwritten.
     #[arg(long, value_name = "S", default_value_t = 120.0)]
     pub confirm_expiry: f64,
-    /// OPC UA, auto mode: at most one write per setpoint in this many seconds.
+    /// OPC UA, confirm and auto mode: at most one write per setpoint in this many seconds.
     #[arg(long, value_name = "S", default_value_t = 5.0)]
     pub write_interval: f64,
 }
